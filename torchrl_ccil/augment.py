@@ -1,0 +1,399 @@
+"""``CCILAugment``: corrective labels on TorchRL replay buffers.
+
+Two ways to use it, both on the same fitted object:
+
+- sample time: ``rb.append_transform(aug)``; every sampled batch ``[B]`` comes back as
+  ``[B, 1 + label_ratio]``: column 0 holds the expert rows untouched, the other columns
+  fresh corrective labels for them (new action noise each time), flagged by
+  ``"is_corrective"`` and masked by ``("ccil", "valid")`` where rejected;
+- offline: ``aug.generate(rb)`` returns every accepted label over the whole storage, and
+  ``aug.write_labels(rb, out)`` writes them (optionally with the expert rows) into a
+  second buffer, chunk by chunk.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.transforms import Transform
+from tqdm.auto import tqdm
+
+from .data.transitions import (
+    ACTION_KEY,
+    NEXT_OBS_KEY,
+    OBS_KEY,
+    TransitionError,
+    iter_storage_chunks,
+    storage_of,
+    usable_rows,
+    validate_transitions,
+)
+from .dynamics.functional import as_residual_function
+from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
+from .labels.bounds import BoundConstants
+from .labels.generate import LabelConfig, LabelCounts, corrective_labels
+
+__all__ = ["CCIL_MASK_KEY", "CORRECTIVE_KEY", "CCILAugment"]
+
+CORRECTIVE_KEY = "is_corrective"
+CCIL_MASK_KEY = ("ccil", "valid")
+_LABEL_FIELDS = ("distance", "residual", "bound", "converged", "source_index", "iterations")
+
+
+class CCILAugment(Transform):
+    """Corrective-label augmentation for behaviour cloning (CCIL), as a buffer transform.
+
+    Args:
+        technique: ``"backtrack"`` (Eq. 1) or ``"disturbed_action"`` (Eq. 2).
+        solver: ``"one_step"`` (backward Euler, the paper's default) or ``"newton"``
+            (exact root of ``x + f(x, a) = s_target``).
+        epsilon: rejection radius on ``‖s_G − s_t‖`` (``None``: keep every solved label).
+        num_labels: action perturbations per transition for ``disturbed_action`` in
+            :meth:`generate`.
+        delta: std δ of the action perturbations.
+        dynamics: a fitted dynamics TensorDictModule (reads ``observation``/``action``,
+            writes ``("next", "observation")``); ``None`` to train one in :meth:`fit`.
+        label_ratio: labels per expert row in each sampled batch (transform path).
+        tol, max_iter: Newton's tolerance on the residual norm and its step budget.
+        compute_residual: report the residual of one-step labels (one more model call).
+        bound_lipschitz, bound_percentile: see :class:`~torchrl_ccil.labels.LabelConfig`.
+        chunk_size: labels solved at once (bounds memory on large storages).
+        seed: seeds model training, :meth:`generate`, and the sample-time noise stream.
+        device: where the model runs (``"cpu"``, ``"cuda"``); data moves there per chunk.
+        progress: tqdm bars for training and generation.
+        logger: a TorchRL logger for dynamics training.
+        **model_and_training_options: any field of
+            :class:`~torchrl_ccil.dynamics.DynamicsConfig` (``hidden_sizes``,
+            ``lipschitz``, ``L``, ``lam``, ``sigma``, ``epochs``, ``batch_size``, ...).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage
+        >>> s = torch.randn(512, 3); a = torch.randn(512, 1)
+        >>> demos = TensorDict(observation=s, action=a, batch_size=[512],
+        ...                    next=TensorDict(observation=s + 0.05 * a, batch_size=[512]))
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(512), batch_size=64)
+        >>> _ = rb.extend(demos)
+        >>> aug = CCILAugment("disturbed_action", epsilon=1.0, num_labels=4, delta=0.1,
+        ...                   hidden_sizes=(32, 32), epochs=5, progress=False).fit(rb)
+        >>> labels = aug.generate(rb)
+        >>> aug.counts.generated
+        2048
+        >>> _ = rb.append_transform(aug)
+        >>> rb.sample().shape
+        torch.Size([64, 2])
+    """
+
+    def __init__(
+        self,
+        technique: str = "backtrack",
+        solver: str = "one_step",
+        epsilon: float | None = None,
+        num_labels: int = 20,
+        delta: float = 1e-4,
+        dynamics: torch.nn.Module | None = None,
+        *,
+        label_ratio: int = 1,
+        tol: float = 1e-5,
+        max_iter: int = 50,
+        compute_residual: bool = True,
+        bound_lipschitz: str = "report",
+        bound_percentile: int = 95,
+        chunk_size: int = 65536,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        progress: bool = True,
+        logger=None,
+        **model_and_training_options,
+    ) -> None:
+        super().__init__(in_keys=[OBS_KEY, ACTION_KEY], out_keys=[OBS_KEY, ACTION_KEY])
+        self.label_config = LabelConfig(
+            technique=technique,
+            solver=solver,
+            epsilon=epsilon,
+            num_labels=num_labels,
+            delta=delta,
+            tol=tol,
+            max_iter=max_iter,
+            compute_residual=compute_residual,
+            bound_lipschitz=bound_lipschitz,
+            bound_percentile=bound_percentile,
+        )
+        if int(label_ratio) != label_ratio or label_ratio < 1:
+            raise ValueError(f"label_ratio must be a positive integer, got {label_ratio}.")
+        if technique == "backtrack" and label_ratio != 1:
+            raise ValueError(
+                "backtrack labels are deterministic (one per expert row): use label_ratio=1, or "
+                "technique='disturbed_action' for several labels per row."
+            )
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+        valid = DynamicsConfig.option_names() - {"device", "seed", "progress", "chunk_size"}
+        unknown = set(model_and_training_options) - valid
+        if unknown:
+            raise TypeError(
+                f"CCILAugment got unknown option(s) {sorted(unknown)}; model and training options are "
+                f"{sorted(valid)}."
+            )
+        self.dynamics_config = DynamicsConfig(
+            device=str(device), seed=seed, progress=progress, **model_and_training_options
+        )
+        self.label_ratio = int(label_ratio)
+        self.chunk_size = int(chunk_size)
+        self.seed = int(seed)
+        self.device = torch.device(device)
+        self.progress = progress
+        self.logger = logger
+        self.dynamics = dynamics.to(self.device) if dynamics is not None else None
+        self.report: DynamicsReport | None = None
+        self.counts = LabelCounts()
+        self.sample_counts = LabelCounts()
+        self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, rb) -> "CCILAugment":
+        """Train the dynamics model on ``rb``'s expert transitions (or, if a model was
+        passed in, measure its ε and local Lipschitz constants on them) and return ``self``."""
+        if self.dynamics is None:
+            self.dynamics, self.report = fit_dynamics(rb, self.dynamics_config, logger=self.logger)
+        else:
+            self.calibrate(rb)
+        return self
+
+    def calibrate(self, rb) -> "CCILAugment":
+        """Measure the current model's ε and local constants on ``rb`` (cached in ``report``)."""
+        if self.dynamics is None:
+            raise RuntimeError("no dynamics model to calibrate: pass dynamics=... or call fit(rb).")
+        self.report = measure_dynamics(
+            self.dynamics,
+            rb,
+            lipschitz_rows=self.dynamics_config.lipschitz_rows,
+            chunk_size=self.chunk_size,
+            seed=self.seed,
+            device=self.device,
+        )
+        return self
+
+    def _ready(self) -> BoundConstants:
+        if self.dynamics is None or self.report is None:
+            raise RuntimeError(
+                "CCILAugment is not fitted: call aug.fit(rb) first (it trains a dynamics model, or "
+                "measures the one you passed) before generate() or sampling."
+            )
+        return BoundConstants.from_report(self.report, self.label_config.bound_percentile)
+
+    @property
+    def _dims(self) -> tuple[int | None, int | None]:
+        dyn = self.dynamics
+        return getattr(dyn, "obs_dim", None), getattr(dyn, "action_dim", None)
+
+    # --------------------------------------------------------------- labelling
+    def _label_rows(
+        self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str
+    ) -> tuple[TensorDict, LabelCounts]:
+        constants = self._ready()
+        disturbed = self.label_config.technique == "disturbed_action"
+        obs_dim, act_dim = self._dims
+        present = set(rows.keys(include_nested=True, leaves_only=True))
+        keys = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if disturbed or NEXT_OBS_KEY in present else [])
+        sel = validate_transitions(
+            rows.select(*keys).clone(False),
+            require_next=disturbed,
+            obs_dim=obs_dim,
+            action_dim=act_dim,
+            where=where,
+        )
+        usable = usable_rows(rows).to(self.device)
+        sel = sel.to(self.device)
+        n = rows.batch_size[0]
+        source = (
+            torch.arange(offset, offset + n, device=self.device)
+            if offset is not None
+            else torch.full((n,), -1, dtype=torch.int64, device=self.device)
+        )
+        f = as_residual_function(self.dynamics)
+        was_training = self.dynamics.training
+        self.dynamics.eval()
+        try:
+            return corrective_labels(
+                f,
+                sel.get(OBS_KEY),
+                sel.get(ACTION_KEY),
+                sel.get(NEXT_OBS_KEY) if disturbed else None,
+                self.label_config,
+                constants,
+                usable=usable,
+                source_index=source,
+                draws=draws,
+                generator=generator,
+            )
+        finally:
+            self.dynamics.train(was_training)
+
+    def _iter_labels(self, rb, seed: int | None, progress: bool | None):
+        """Yield ``(offset, raw rows, accepted labels)`` chunk by chunk over the storage."""
+        self._ready()
+        storage = storage_of(rb)
+        per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
+        rows_per_chunk = max(1, self.chunk_size // per_row)
+        gen = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
+        total = len(storage)
+        show = self.progress if progress is None else progress
+        bar = tqdm(total=total, desc="ccil labels", unit="row", disable=not show or total <= rows_per_chunk, leave=False)
+        self.counts = LabelCounts()
+        try:
+            for offset, rows in iter_storage_chunks(storage, rows_per_chunk):
+                where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
+                labels, counts = self._label_rows(rows, offset, gen, per_row, where)
+                self.counts += counts
+                acc = labels.get(("ccil", "accepted"))
+                out = labels[acc].exclude(("ccil", "accepted")).to(rows.device)
+                bar.update(rows.batch_size[0])
+                yield offset, rows, out
+        finally:
+            bar.close()
+
+    def generate(self, rb, *, seed: int | None = None, progress: bool | None = None) -> TensorDict:
+        """Solve over the whole storage, chunk by chunk, and return the accepted labels.
+
+        The result is a TensorDict ``[M]`` with ``observation``, ``action``,
+        ``("next", "observation")``, ``is_corrective`` (all True) and under ``"ccil"``:
+        ``distance`` ``‖s_G − s_t‖``, ``residual`` ``‖s_G + f(s_G, a) − s_target‖``,
+        ``bound`` (Thm C.1 / C.2), ``converged``, ``source_index`` (the storage row each
+        label was made from) and ``iterations``. ``self.counts`` then holds the numbers
+        generated / accepted / rejected / unconverged / nonfinite / unusable. The same
+        ``seed`` (default: the constructor's) gives the same labels.
+        """
+        parts = [labels for _, _, labels in self._iter_labels(rb, seed, progress)]
+        return torch.cat(parts, 0)
+
+    def write_labels(
+        self,
+        rb,
+        out=None,
+        *,
+        include_expert: bool = False,
+        seed: int | None = None,
+        progress: bool | None = None,
+    ):
+        """Offline augmentation: write accepted labels (and optionally the expert rows) into a buffer.
+
+        ``out`` defaults to a new ``TensorDictReplayBuffer`` on the same kind of storage as
+        ``rb`` (memmap stays memmap). With ``include_expert=True`` it holds one fixed
+        augmented dataset: expert rows (``is_corrective=False``, bit-identical
+        ``observation``/``action``/``("next", "observation")``) then their labels, chunk
+        by chunk, in the label key layout. Returns ``out``.
+        """
+        storage = storage_of(rb)
+        if out is None:
+            per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
+            cap = len(storage) * (per_row + int(include_expert))
+            kind = LazyMemmapStorage if isinstance(storage, LazyMemmapStorage) else LazyTensorStorage
+            out = TensorDictReplayBuffer(storage=kind(cap), batch_size=getattr(rb, "_batch_size", None) or 256)
+        bound_eps = None
+        for offset, rows, labels in self._iter_labels(rb, seed, progress):
+            if include_expert:
+                if bound_eps is None:
+                    bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
+                expert = self._expert_layout(rows, offset, bound_eps)
+                out.extend(torch.cat([expert, labels.to(expert.device)], 0) if labels.numel() else expert)
+            elif labels.numel():
+                out.extend(labels)
+        return out
+
+    @staticmethod
+    def _expert_layout(rows: TensorDictBase, offset: int, epsilon: float) -> TensorDict:
+        n = rows.batch_size[0]
+        keep = usable_rows(rows)
+        rows = rows[keep]
+        n_keep = rows.batch_size[0]
+        dev = rows.device
+        return TensorDict(
+            observation=rows.get(OBS_KEY),
+            action=rows.get(ACTION_KEY),
+            next=TensorDict(observation=rows.get(NEXT_OBS_KEY), batch_size=[n_keep]),
+            is_corrective=torch.zeros(n_keep, dtype=torch.bool, device=dev),
+            ccil=_expert_ccil_fields(
+                n_keep, torch.arange(offset, offset + n, device=dev)[keep], epsilon, dev
+            ),
+            batch_size=[n_keep],
+        )
+
+    # ------------------------------------------------------------ transform path
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Sample-time augmentation: ``[B] -> [B, 1 + label_ratio]`` (see the class docstring)."""
+        if tensordict.batch_dims != 1:
+            raise TransitionError(
+                f"CCILAugment expects sampled batches of shape [B], got {tuple(tensordict.batch_size)}; "
+                f"use a flat sampler layout."
+            )
+        if tensordict.batch_size[0] == 0:
+            raise TransitionError("CCILAugment got an empty batch: the replay buffer is empty.")
+        k = self.label_ratio
+        b = tensordict.batch_size[0]
+        constants = self._ready()
+        parts, counts = [], LabelCounts()
+        rows_per_chunk = max(1, self.chunk_size // k)
+        for lo in range(0, b, rows_per_chunk):
+            chunk = tensordict[lo : lo + rows_per_chunk]
+            labels, c = self._label_rows(chunk, None, self._generator, k, "sampled batch")
+            parts.append(labels.to(tensordict.device))
+            counts += c
+        labels = torch.cat(parts, 0)
+        self.sample_counts += counts
+        return self._assemble(tensordict, labels, k, constants.epsilon)
+
+    @staticmethod
+    def _assemble(td: TensorDictBase, labels: TensorDict, k: int, epsilon: float) -> TensorDictBase:
+        b, dev = td.batch_size[0], td.device
+        acc = labels.get(("ccil", "accepted"))
+        rep = torch.arange(b, device=dev).repeat_interleave(k)
+        present = set(td.keys(include_nested=True, leaves_only=True))
+        layout = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if NEXT_OBS_KEY in present else [])
+        # keys outside the CCIL layout (reward, done, ...) are unknown for a label: zeros
+        lab = td[rep].apply(torch.zeros_like)
+        src = td.select(*layout)[rep]
+        # a rejected label is never written: its row repeats the expert row, masked out
+        for key in layout:
+            lab.set(key, torch.where(acc.unsqueeze(-1), labels.get(key), src.get(key)))
+        lab.set(CORRECTIVE_KEY, torch.ones(b * k, dtype=torch.bool, device=dev))
+        ccil = labels.get("ccil").select(*_LABEL_FIELDS).clone()
+        ccil.set("valid", acc)
+        lab.set("ccil", ccil)
+        expert = td.clone(False)
+        expert.set(CORRECTIVE_KEY, torch.zeros(b, dtype=torch.bool, device=dev))
+        expert.set("ccil", _expert_ccil_fields(b, torch.full((b,), -1, device=dev), epsilon, dev))
+        expert.get("ccil").set("valid", torch.ones(b, dtype=torch.bool, device=dev))
+        return torch.cat([expert.unsqueeze(1), lab.reshape(b, k)], dim=1)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict  # writing to the buffer stores the expert data untouched
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError(
+            "CCILAugment is a replay-buffer transform (rb.append_transform(aug)), not an env transform."
+        )
+
+    def __repr__(self) -> str:
+        c = self.label_config
+        return (
+            f"{type(self).__name__}(technique={c.technique!r}, solver={c.solver!r}, epsilon={c.epsilon}, "
+            f"num_labels={c.num_labels}, delta={c.delta}, label_ratio={self.label_ratio}, "
+            f"fitted={self.report is not None})"
+        )
+
+
+def _expert_ccil_fields(n: int, source: torch.Tensor, epsilon: float, dev) -> TensorDict:
+    """``ccil`` fields of an expert row: distance/residual 0, bound ε (the fitted error)."""
+    return TensorDict(
+        distance=torch.zeros(n, device=dev),
+        residual=torch.zeros(n, device=dev),
+        bound=torch.full((n,), float(epsilon), device=dev),
+        converged=torch.ones(n, dtype=torch.bool, device=dev),
+        source_index=source.to(torch.int64),
+        iterations=torch.zeros(n, dtype=torch.int32, device=dev),
+        batch_size=[n],
+    )
+

@@ -1,0 +1,35 @@
+"""Transition data in TorchRL's layout: builders, loaders, validation, chunked access."""
+
+from .trajectories import (
+    load_pickle_trajectories,
+    make_replay_buffer,
+    trajectories_to_tensordict,
+    transitions_from_flat,
+)
+from .transitions import (
+    ACTION_KEY,
+    NEXT_DONE_KEY,
+    NEXT_OBS_KEY,
+    OBS_KEY,
+    TransitionError,
+    iter_storage_chunks,
+    storage_of,
+    usable_rows,
+    validate_transitions,
+)
+
+__all__ = [
+    "ACTION_KEY",
+    "NEXT_DONE_KEY",
+    "NEXT_OBS_KEY",
+    "OBS_KEY",
+    "TransitionError",
+    "iter_storage_chunks",
+    "load_pickle_trajectories",
+    "make_replay_buffer",
+    "storage_of",
+    "trajectories_to_tensordict",
+    "transitions_from_flat",
+    "usable_rows",
+    "validate_transitions",
+]

@@ -1,0 +1,207 @@
+"""Validation and chunked access to transitions held in TorchRL storages.
+
+A transition is one row ``(observation, action, ("next", "observation"))``. Rows are
+processed independently, so nothing ever pairs row ``i`` with row ``i + 1`` (after a
+ring-buffer wrap-around, physical order is not chronological).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterator
+
+import torch
+from tensordict import TensorDictBase
+
+OBS_KEY = "observation"
+ACTION_KEY = "action"
+NEXT_OBS_KEY = ("next", "observation")
+NEXT_DONE_KEY = ("next", "done")
+STEP_COUNT_KEY = "step_count"
+NEXT_STEP_COUNT_KEY = ("next", "step_count")
+
+__all__ = [
+    "ACTION_KEY",
+    "NEXT_DONE_KEY",
+    "NEXT_OBS_KEY",
+    "OBS_KEY",
+    "TransitionError",
+    "iter_storage_chunks",
+    "storage_of",
+    "usable_rows",
+    "validate_transitions",
+]
+
+
+class TransitionError(ValueError):
+    """Raised when transition data is malformed (keys, shapes, dtypes, values)."""
+
+
+def _key_str(key) -> str:
+    return str(key) if isinstance(key, str) else str(tuple(key))
+
+
+def validate_transitions(
+    td: TensorDictBase,
+    *,
+    require_next: bool = True,
+    obs_dim: int | None = None,
+    action_dim: int | None = None,
+    where: str = "data",
+) -> TensorDictBase:
+    """Check a batch of transitions and return it with float32 observation/action keys.
+
+    Raises :class:`TransitionError` naming the problem for missing keys, wrong shapes,
+    non-float dtypes and NaN/inf values. float64 leaves are cast to float32 with a
+    warning (MuJoCo and Minari data are float64; models here are float32).
+
+    Args:
+        td: a TensorDict with batch dims ``[N]`` holding ``"observation"``, ``"action"``
+            and, if ``require_next``, ``("next", "observation")``.
+        require_next: whether ``("next", "observation")`` must be present.
+        obs_dim, action_dim: expected trailing sizes (e.g. a model's), if known.
+        where: a name for the data used in error messages.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(observation=torch.zeros(4, 3), action=torch.zeros(4, 1),
+        ...                 next=TensorDict(observation=torch.zeros(4, 3), batch_size=[4]),
+        ...                 batch_size=[4])
+        >>> validate_transitions(td).batch_size
+        torch.Size([4])
+    """
+    if not isinstance(td, TensorDictBase):
+        raise TransitionError(f"{where}: expected a TensorDict, got {type(td).__name__}.")
+    if td.batch_dims != 1:
+        raise TransitionError(
+            f"{where}: expected one batch dimension [N] (one transition per row), got batch_size "
+            f"{tuple(td.batch_size)}. Flatten it first, e.g. td.reshape(-1)."
+        )
+    keys = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if require_next else [])
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    missing = [k for k in keys if k not in present]
+    if missing:
+        raise TransitionError(
+            f"{where}: missing key(s) {', '.join(_key_str(k) for k in missing)}. CCIL needs "
+            f"'observation', 'action' and ('next', 'observation') in TorchRL's layout "
+            f"(one transition per row); build it with torchrl_ccil.data.trajectories_to_tensordict."
+        )
+    cast = []
+    for key in keys:
+        value = td.get(key)
+        if value.ndim != 2:
+            raise TransitionError(
+                f"{where}: {_key_str(key)} must have shape [N, dim], got {tuple(value.shape)}."
+            )
+        if not torch.is_floating_point(value):
+            raise TransitionError(
+                f"{where}: {_key_str(key)} must be a floating-point tensor, got {value.dtype}."
+            )
+        if value.dtype != torch.float32:
+            cast.append(_key_str(key))
+            td.set(key, value.to(torch.float32))
+    if cast:
+        warnings.warn(
+            f"{where}: casting {', '.join(cast)} to float32 (dynamics models are float32).",
+            stacklevel=2,
+        )
+    obs, act = td.get(OBS_KEY), td.get(ACTION_KEY)
+    if require_next and td.get(NEXT_OBS_KEY).shape != obs.shape:
+        raise TransitionError(
+            f"{where}: ('next', 'observation') has shape {tuple(td.get(NEXT_OBS_KEY).shape)} but "
+            f"'observation' has {tuple(obs.shape)}."
+        )
+    if obs_dim is not None and obs.shape[-1] != obs_dim:
+        raise TransitionError(
+            f"{where}: observation dim is {obs.shape[-1]} but the dynamics model expects {obs_dim}."
+        )
+    if action_dim is not None and act.shape[-1] != action_dim:
+        raise TransitionError(
+            f"{where}: action dim is {act.shape[-1]} but the dynamics model expects {action_dim}."
+        )
+    for key in keys:
+        value = td.get(key)
+        bad = ~torch.isfinite(value).all(-1)
+        if bad.any():
+            rows = bad.nonzero().squeeze(-1)
+            raise TransitionError(
+                f"{where}: {_key_str(key)} has NaN/inf in {rows.numel()} row(s), first at row "
+                f"{rows[0].item()}. Clean or drop those rows before CCIL."
+            )
+    _check_episode_crossing(td, where)
+    return td
+
+
+def _check_episode_crossing(td: TensorDictBase, where: str) -> None:
+    """Rows whose next step counter does not follow their own cross an episode end."""
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    if STEP_COUNT_KEY in present and NEXT_STEP_COUNT_KEY in present:
+        now, nxt = td.get(STEP_COUNT_KEY), td.get(NEXT_STEP_COUNT_KEY)
+        crossing = (nxt != now + 1).reshape(nxt.shape[0], -1).any(-1)
+        if crossing.any():
+            row = crossing.nonzero()[0].item()
+            raise TransitionError(
+                f"{where}: {int(crossing.sum())} transition(s) cross an episode end (('next', "
+                f"'step_count') != 'step_count' + 1, first at row {row}): their next observation "
+                f"belongs to another episode. Build transitions within episodes only."
+            )
+
+
+def usable_rows(td: TensorDictBase) -> torch.Tensor:
+    """Bool mask of rows usable as dynamics targets.
+
+    D4RL-style data zeroes ``("next", "observation")`` on ``("next", "done")`` rows; such a
+    row has no real next state, so it is excluded from dynamics training and labels.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(observation=torch.ones(2, 2), action=torch.zeros(2, 1),
+        ...     next=TensorDict(observation=torch.tensor([[1., 2.], [0., 0.]]),
+        ...                     done=torch.tensor([[False], [True]]), batch_size=[2]), batch_size=[2])
+        >>> usable_rows(td).tolist()
+        [True, False]
+    """
+    n = td.batch_size[0]
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    if NEXT_DONE_KEY not in present or NEXT_OBS_KEY not in present:
+        return torch.ones(n, dtype=torch.bool, device=td.device)
+    done = td.get(NEXT_DONE_KEY).reshape(n, -1).any(-1)
+    zeroed = (td.get(NEXT_OBS_KEY) == 0).all(-1)
+    return ~(done & zeroed)
+
+
+def storage_of(rb) -> object:
+    """The storage of a TorchRL replay buffer (or a storage itself), with a clear error."""
+    storage = getattr(rb, "storage", rb)
+    if not hasattr(storage, "__getitem__") or not hasattr(storage, "__len__"):
+        raise TypeError(
+            f"expected a TorchRL ReplayBuffer or Storage, got {type(rb).__name__}."
+        )
+    return storage
+
+
+def iter_storage_chunks(
+    rb, chunk_size: int, *, start: int = 0, stop: int | None = None
+) -> Iterator[tuple[int, TensorDictBase]]:
+    """Yield ``(offset, rows)`` chunks of the *raw* storage (transforms are skipped).
+
+    Memory stays bounded by ``chunk_size`` rows, so this works on memmap storages larger
+    than RAM. Each chunk is a copy, so callers may edit it.
+    """
+    storage = storage_of(rb)
+    n = len(storage)
+    if n == 0:
+        raise TransitionError(
+            "the replay buffer is empty: extend it with expert transitions before CCIL."
+        )
+    if chunk_size <= 0:
+        raise ValueError(f"chunk_size must be positive, got {chunk_size}.")
+    stop = n if stop is None else min(stop, n)
+    for lo in range(start, stop, chunk_size):
+        hi = min(lo + chunk_size, stop)
+        rows = storage[lo:hi]
+        if rows.batch_dims != 1:
+            rows = rows.reshape(-1)
+        yield lo, rows.clone()

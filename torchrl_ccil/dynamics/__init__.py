@@ -1,0 +1,50 @@
+"""Dynamics models: the residual model, Lipschitz regularizers, training and measurement."""
+
+from .functional import ResidualFunction, as_residual_function, batched_jacobian
+from .lipschitz import (
+    LIPSCHITZ_OPTIONS,
+    JacobianPenalty,
+    LipschitzConfig,
+    LipschitzRegularizer,
+    NoRegularizer,
+    SampledPenalty,
+    SlackPenalty,
+    SpectralClamp,
+    SpectralRegularizer,
+    make_regularizer,
+)
+from .model import DynamicsModel, ResidualMLP
+from .training import (
+    DynamicsConfig,
+    DynamicsReport,
+    TransitionTensors,
+    bake_parametrizations,
+    fit_dynamics,
+    load_transitions,
+    measure_dynamics,
+)
+
+__all__ = [
+    "LIPSCHITZ_OPTIONS",
+    "DynamicsConfig",
+    "DynamicsModel",
+    "DynamicsReport",
+    "JacobianPenalty",
+    "LipschitzConfig",
+    "LipschitzRegularizer",
+    "NoRegularizer",
+    "ResidualFunction",
+    "ResidualMLP",
+    "SampledPenalty",
+    "SlackPenalty",
+    "SpectralClamp",
+    "SpectralRegularizer",
+    "TransitionTensors",
+    "as_residual_function",
+    "bake_parametrizations",
+    "batched_jacobian",
+    "fit_dynamics",
+    "load_transitions",
+    "measure_dynamics",
+    "make_regularizer",
+]

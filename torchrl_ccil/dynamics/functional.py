@@ -1,0 +1,111 @@
+"""Tensor-level view of a dynamics model: ``f(s, a)`` and its batched Jacobians.
+
+Solvers and bounds work on plain tensors for speed; this adapter gives them one
+interface for the project's :class:`ResidualMLP` and for any user TensorDictModule that
+reads ``observation``/``action`` and writes ``("next", "observation")``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from .model import DynamicsModel, ResidualMLP
+
+__all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian"]
+
+
+def batched_jacobian(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """Per-row Jacobians ``[B, out, in]`` of a row-wise function ``fn: [B, in] -> [B, out]``.
+
+    Rows are independent, so the Jacobian of ``fn(x).sum(0)`` w.r.t. ``x`` holds every
+    per-row Jacobian at once: one reverse pass per output dim (vectorized by
+    ``torch.func.jacrev``), not one Jacobian per transition.
+    """
+    try:
+        jac = torch.func.jacrev(lambda z: fn(z).sum(0))(x)  # [out, B, in]
+        return jac.permute(1, 0, 2)
+    except (RuntimeError, NotImplementedError):
+        # modules that functorch cannot transform: one autograd pass per output dim
+        with torch.enable_grad():
+            z = x.detach().requires_grad_(True)
+            out = fn(z)
+            rows = [
+                torch.autograd.grad(out[:, i].sum(), z, retain_graph=i + 1 < out.shape[1])[0]
+                for i in range(out.shape[1])
+            ]
+        return torch.stack(rows, 1)
+
+
+class ResidualFunction:
+    """``f(s, a) = s' - s`` of a dynamics module, with state and action Jacobians.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ccil.dynamics import DynamicsModel, ResidualMLP
+        >>> f = as_residual_function(DynamicsModel(ResidualMLP(3, 1, hidden_sizes=(8,))))
+        >>> Js, Ja = f.jacobians(torch.zeros(2, 3), torch.zeros(2, 1))
+        >>> Js.shape, Ja.shape
+        (torch.Size([2, 3, 3]), torch.Size([2, 3, 1]))
+    """
+
+    def __init__(self, fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], module: nn.Module):
+        self._fn = fn
+        self.module = module
+
+    def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self._fn(obs, action)
+
+    def jacobian_state(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``∂f/∂s`` per row, ``[B, d, d]``."""
+        return batched_jacobian(lambda s: self._fn(s, action), obs)
+
+    def jacobians(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(∂f/∂s [B, d, d], ∂f/∂a [B, d, k])`` per row."""
+        d = obs.shape[-1]
+        jac = batched_jacobian(lambda x: self._fn(x[:, :d], x[:, d:]), torch.cat([obs, action], -1))
+        return jac[..., :d], jac[..., d:]
+
+    @property
+    def device(self) -> torch.device:
+        for t in list(self.module.parameters()) + list(self.module.buffers()):
+            return t.device
+        return torch.device("cpu")
+
+
+def as_residual_function(dynamics: nn.Module) -> ResidualFunction:
+    """Adapt a dynamics module to :class:`ResidualFunction`.
+
+    Accepts a :class:`DynamicsModel`, a bare :class:`ResidualMLP`, or any
+    ``TensorDictModuleBase`` that maps ``observation``/``action`` to
+    ``("next", "observation")``.
+    """
+    if isinstance(dynamics, DynamicsModel):
+        return ResidualFunction(dynamics.residual_net.residual, dynamics)
+    if isinstance(dynamics, ResidualMLP):
+        return ResidualFunction(dynamics.residual, dynamics)
+    if isinstance(dynamics, TensorDictModuleBase):
+        out_keys = [k if isinstance(k, str) else tuple(k) for k in dynamics.out_keys]
+        if ("next", "observation") not in out_keys:
+            raise ValueError(
+                f"the dynamics module must write ('next', 'observation'); its out_keys are {out_keys}."
+            )
+        missing = {"observation", "action"} - set(dynamics.in_keys)
+        if missing:
+            raise ValueError(
+                f"the dynamics module must read 'observation' and 'action'; it lacks {sorted(missing)}."
+            )
+
+        def fn(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            td = TensorDict(observation=obs, action=action, batch_size=obs.shape[:1])
+            return dynamics(td).get(("next", "observation")) - obs
+
+        return ResidualFunction(fn, dynamics)
+    raise TypeError(
+        f"dynamics must be a TensorDictModule reading observation/action and writing "
+        f"('next', 'observation'); got {type(dynamics).__name__}."
+    )

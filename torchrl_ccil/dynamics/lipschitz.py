@@ -1,0 +1,242 @@
+"""Lipschitz options for the dynamics model, one small class each, selectable by name.
+
+Every regularizer turns a batch of normalized inputs ``z`` and normalized residual
+targets ``y`` into a scalar training loss. They all act on the network in normalized
+space (``ResidualMLP.normalized_net``), so perturbations and outputs are compared in
+the same space (the authors' sampled penalty mixed normalized and raw outputs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn.utils import parametrize
+from torch.nn.utils.parametrizations import _SpectralNorm
+from torchrl.modules import MLP
+
+from .functional import batched_jacobian
+
+__all__ = [
+    "JacobianPenalty",
+    "LIPSCHITZ_OPTIONS",
+    "LipschitzConfig",
+    "LipschitzRegularizer",
+    "NoRegularizer",
+    "SampledPenalty",
+    "SlackPenalty",
+    "SpectralClamp",
+    "SpectralRegularizer",
+    "make_regularizer",
+]
+
+ALIASES = {
+    "none": "none",
+    "spectral": "spectral",
+    "spectral_norm": "spectral",
+    "spectral_normalization": "spectral",
+    "sampled": "sampled",
+    "soft_sampling": "sampled",
+    "jacobian": "jacobian",
+    "soft_jac": "jacobian",
+    "slack": "slack",
+}
+LIPSCHITZ_OPTIONS = ("none", "spectral", "sampled", "jacobian", "slack")
+
+
+@dataclass
+class LipschitzConfig:
+    """Settings of the Lipschitz option.
+
+    Attributes:
+        kind: ``none``, ``spectral``, ``sampled``, ``jacobian`` or ``slack`` (the authors'
+            names ``spectral_normalization``, ``soft_sampling``, ``soft_jac`` also work).
+        L: the Lipschitz constant (per layer for ``spectral``, of the whole network otherwise).
+        lam: penalty weight λ for ``sampled``/``jacobian``.
+        sigma: std of the input perturbations (normalized units) for ``sampled``/``slack``.
+        n_samples: perturbations per sample for ``sampled``/``slack``.
+        beta: sharpness β of the smooth-L0 surrogate ``1 - exp(-β|λ_j - λ̄|)`` (``slack``).
+        slack_baseline: λ̄, the slack every sample is pulled toward (``slack``).
+        slack_weight: weight of the smooth-L0 term (``slack``).
+        slack_hidden: hidden sizes of the slack network (``slack``).
+        jacobian_rows: rows per batch on which ``jacobian`` evaluates its penalty (cost control).
+    """
+
+    kind: str = "none"
+    L: float = 2.0
+    lam: float = 1e-3
+    sigma: float = 3e-4
+    n_samples: int = 5
+    beta: float = 0.1
+    slack_baseline: float = 0.1
+    slack_weight: float = 1.0
+    slack_hidden: tuple[int, ...] = (64, 64)
+    jacobian_rows: int = 64
+
+    def __post_init__(self) -> None:
+        if self.kind not in ALIASES:
+            raise ValueError(
+                f"unknown Lipschitz option {self.kind!r}; choose one of {LIPSCHITZ_OPTIONS}."
+            )
+        self.kind = ALIASES[self.kind]
+        for name in ("L", "sigma", "beta"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
+        if self.lam < 0 or self.slack_weight < 0 or self.slack_baseline < 0:
+            raise ValueError("lam, slack_weight and slack_baseline must be non-negative.")
+        if self.n_samples < 1 or self.jacobian_rows < 1:
+            raise ValueError("n_samples and jacobian_rows must be >= 1.")
+        self.slack_hidden = tuple(self.slack_hidden)
+
+
+def _mse_per_sample(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return (pred - target).pow(2).mean(-1)
+
+
+class LipschitzRegularizer(nn.Module):
+    """Base class: plain MSE on the normalized residual."""
+
+    def __init__(self, config: LipschitzConfig) -> None:
+        super().__init__()
+        self.config = config
+
+    def layer_class(self) -> Callable[..., nn.Module] | None:
+        """Factory for the MLP's linear layers (``None``: plain ``nn.Linear``)."""
+        return None
+
+    def forward(
+        self, net: Callable[[torch.Tensor], torch.Tensor], z: torch.Tensor, y: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        mse = _mse_per_sample(net(z), y).mean()
+        return mse, {"mse": mse.detach().item()}
+
+
+class NoRegularizer(LipschitzRegularizer):
+    """``none``: plain MSE."""
+
+
+class SpectralClamp(nn.Module):
+    """Parametrization ``W -> W / max(‖W‖₂ / L, 1)`` (Eq. 6).
+
+    torch's ``spectral_norm`` divides by σ exactly (‖W‖₂ = 1); the paper clamps at ``L``
+    instead. This reuses torch's power iteration (``_SpectralNorm``: persistent ``u``/``v``,
+    updated in training mode) to read σ = ‖W‖_F / ‖W/σ‖_F, then applies the clamp.
+    """
+
+    def __init__(self, weight: torch.Tensor, L: float, n_power_iterations: int = 1) -> None:
+        super().__init__()
+        self.L = float(L)
+        self.sn = _SpectralNorm(weight, n_power_iterations=n_power_iterations)
+
+    def forward(self, weight: torch.Tensor) -> torch.Tensor:
+        unit = self.sn(weight)
+        sigma = weight.norm() / unit.norm().clamp_min(1e-12)
+        return weight / torch.clamp(sigma / self.L, min=1.0)
+
+
+class SpectralRegularizer(LipschitzRegularizer):
+    """``spectral``: every linear layer has ‖W‖₂ ≤ L, so the network is ≤ L^layers globally."""
+
+    def layer_class(self) -> Callable[..., nn.Module]:
+        L = self.config.L
+
+        def clamped_linear(in_features: int, out_features: int, **kwargs) -> nn.Module:
+            layer = nn.Linear(in_features, out_features, **kwargs)
+            parametrize.register_parametrization(layer, "weight", SpectralClamp(layer.weight, L))
+            return layer
+
+        return clamped_linear
+
+
+class SampledPenalty(LipschitzRegularizer):
+    """``sampled`` (Eq. 7): ``λ·E relu(‖f(z+Δ) − f(z)‖ − L‖Δ‖)``, ``Δ ~ N(0, σ²)``."""
+
+    def violation(self, net, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """Per-sample mean violation over ``n_samples`` perturbations, ``[B]``."""
+        c = self.config
+        zz = z.unsqueeze(0).expand(c.n_samples, *z.shape)
+        dz = c.sigma * torch.randn_like(zz)
+        diff = net((zz + dz).reshape(-1, z.shape[-1])).reshape(c.n_samples, *out.shape) - out
+        ratio_gap = diff.norm(dim=-1) - c.L * dz.norm(dim=-1)
+        return torch.relu(ratio_gap).mean(0)
+
+    def forward(self, net, z, y):
+        out = net(z)
+        mse = _mse_per_sample(out, y).mean()
+        pen = self.violation(net, z, out).mean()
+        return mse + self.config.lam * pen, {"mse": mse.item(), "penalty": pen.item()}
+
+
+class JacobianPenalty(LipschitzRegularizer):
+    """``jacobian``: ``λ·E relu(‖∂f/∂z‖₂ − L)`` with per-sample Jacobians (``torch.func``)."""
+
+    def forward(self, net, z, y):
+        out = net(z)
+        mse = _mse_per_sample(out, y).mean()
+        rows = z[: self.config.jacobian_rows]
+        jac = batched_jacobian(net, rows)  # [b, out, in], differentiable
+        norms = torch.linalg.matrix_norm(jac, ord=2)
+        pen = torch.relu(norms - self.config.L).mean()
+        return mse + self.config.lam * pen, {"mse": mse.item(), "penalty": pen.item()}
+
+
+class SlackPenalty(SampledPenalty):
+    """``slack`` (Eq. 8): per-sample slack ``λ_j = g(s, a) ≥ 0`` weighs the sampled penalty.
+
+    ``loss_j = MSE_j + λ_j·Lip_j + w·(1 − exp(−β|λ_j − λ̄|))``: where continuity cannot hold
+    (a discontinuity in the data), paying the bounded L0 cost and dropping ``λ_j`` is
+    cheaper than violating the fit, so the model stays smooth everywhere else.
+    """
+
+    def __init__(self, config: LipschitzConfig, in_features: int) -> None:
+        super().__init__(config)
+        self.slack_net = MLP(
+            in_features=in_features,
+            out_features=1,
+            num_cells=list(config.slack_hidden),
+            activation_class=nn.ReLU,
+        )
+        # start every slack at the baseline λ̄ (softplus⁻¹)
+        with torch.no_grad():
+            last = self.slack_net[-1]
+            last.weight.zero_()
+            last.bias.fill_(float(torch.log(torch.expm1(torch.tensor(max(config.slack_baseline, 1e-6))))))
+
+    def slack(self, z: torch.Tensor) -> torch.Tensor:
+        return nn.functional.softplus(self.slack_net(z)).squeeze(-1)
+
+    def forward(self, net, z, y):
+        c = self.config
+        out = net(z)
+        mse_j = _mse_per_sample(out, y)
+        lip_j = self.violation(net, z, out)
+        lam_j = self.slack(z)
+        l0 = 1.0 - torch.exp(-c.beta * (lam_j - c.slack_baseline).abs())
+        loss = (mse_j + lam_j * lip_j + c.slack_weight * l0).mean()
+        return loss, {
+            "mse": mse_j.mean().item(),
+            "penalty": lip_j.mean().item(),
+            "slack_mean": lam_j.mean().item(),
+        }
+
+
+def make_regularizer(config: LipschitzConfig, in_features: int) -> LipschitzRegularizer:
+    """Build the regularizer for ``config.kind``.
+
+    Example:
+        >>> reg = make_regularizer(LipschitzConfig("soft_sampling", L=2.0), in_features=4)
+        >>> type(reg).__name__
+        'SampledPenalty'
+    """
+    kind = config.kind
+    if kind == "none":
+        return NoRegularizer(config)
+    if kind == "spectral":
+        return SpectralRegularizer(config)
+    if kind == "sampled":
+        return SampledPenalty(config)
+    if kind == "jacobian":
+        return JacobianPenalty(config)
+    return SlackPenalty(config, in_features)

@@ -1,0 +1,363 @@
+"""Training a residual dynamics model from a TorchRL replay buffer, and measuring any model."""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+from tensordict import TensorDictBase
+from torch.nn.utils import parametrize
+from tqdm.auto import tqdm
+
+from ..data.transitions import (
+    ACTION_KEY,
+    NEXT_OBS_KEY,
+    OBS_KEY,
+    TransitionError,
+    iter_storage_chunks,
+    storage_of,
+    usable_rows,
+    validate_transitions,
+)
+from .functional import ResidualFunction, as_residual_function
+from .lipschitz import LipschitzConfig, make_regularizer
+from .model import DynamicsModel, ResidualMLP
+
+__all__ = [
+    "DynamicsConfig",
+    "DynamicsReport",
+    "TransitionTensors",
+    "bake_parametrizations",
+    "fit_dynamics",
+    "load_transitions",
+    "measure_dynamics",
+]
+
+PERCENTILES = (50, 90, 95, 99, 100)
+
+
+@dataclass
+class DynamicsConfig:
+    """Model, Lipschitz option and training settings (defaults: the authors' optimizer).
+
+    Example:
+        >>> cfg = DynamicsConfig(hidden_sizes=(64, 64), lipschitz="sampled", L=2.0, epochs=5)
+        >>> cfg.lipschitz_config().kind
+        'sampled'
+    """
+
+    hidden_sizes: tuple[int, ...] = (512, 512)
+    activation: str = "relu"
+    lipschitz: str = "none"
+    L: float = 2.0
+    lam: float = 1e-3
+    sigma: float = 3e-4
+    n_samples: int = 5
+    beta: float = 0.1
+    slack_baseline: float = 0.1
+    slack_weight: float = 1.0
+    slack_hidden: tuple[int, ...] = (64, 64)
+    jacobian_rows: int = 64
+    epochs: int = 100
+    batch_size: int = 512
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    val_fraction: float = 0.1
+    patience: int = 20
+    seed: int = 0
+    device: str = "cpu"
+    progress: bool = True
+    lipschitz_rows: int = 4096
+    chunk_size: int = 65536
+
+    def __post_init__(self) -> None:
+        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
+        self.slack_hidden = tuple(int(h) for h in self.slack_hidden)
+        if not self.hidden_sizes:
+            raise ValueError("hidden_sizes must name at least one hidden layer.")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
+        for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        self.lipschitz_config()  # validates the Lipschitz fields
+
+    def lipschitz_config(self) -> LipschitzConfig:
+        names = {f.name for f in fields(LipschitzConfig)} - {"kind"}
+        return LipschitzConfig(kind=self.lipschitz, **{n: getattr(self, n) for n in names})
+
+    @classmethod
+    def option_names(cls) -> set[str]:
+        return {f.name for f in fields(cls)}
+
+
+@dataclass
+class DynamicsReport:
+    """Prediction error ε and local Lipschitz constants of a model on data.
+
+    ``train_error``/``val_error`` map ``mean`` and percentiles ``p50 … p100`` of the
+    per-transition L2 error ``‖ŝ' − s'‖`` (data units). ``lipschitz_state`` and
+    ``lipschitz_action`` map the same percentiles of the spectral norms of ``∂f/∂s`` and
+    ``∂f/∂a`` at the data. ``history`` holds one dict per epoch.
+    """
+
+    train_error: dict[str, float]
+    val_error: dict[str, float]
+    lipschitz_state: dict[str, float]
+    lipschitz_action: dict[str, float]
+    n_train: int
+    n_val: int
+    epochs_run: int = 0
+    best_epoch: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    def epsilon(self, percentile: int = 95, split: str = "train") -> float:
+        """The fitted error ε at a percentile (``split``: ``train`` or ``val``)."""
+        return (self.train_error if split == "train" else self.val_error)[f"p{percentile}"]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TransitionTensors:
+    """Usable transitions as flat tensors (rows excluded by :func:`usable_rows` dropped)."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    next_obs: torch.Tensor
+    index: torch.Tensor  # storage row of each transition
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+
+def load_transitions(
+    source, *, chunk_size: int = 65536, device: str | torch.device = "cpu", where: str = "replay buffer"
+) -> TransitionTensors:
+    """Read, validate and keep the usable transitions of a buffer, storage or TensorDict.
+
+    Reads the raw storage chunk by chunk (transforms are skipped), so an attached
+    ``CCILAugment`` never sees its own training data.
+    """
+    parts = []
+    chunks = (
+        [(0, source)] if isinstance(source, TensorDictBase) else iter_storage_chunks(source, chunk_size)
+    )
+    for offset, rows in chunks:
+        rows = validate_transitions(rows, where=f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}")
+        keep = usable_rows(rows)
+        idx = torch.arange(offset, offset + rows.batch_size[0])[keep]
+        parts.append((rows.get(OBS_KEY)[keep], rows.get(ACTION_KEY)[keep], rows.get(NEXT_OBS_KEY)[keep], idx))
+    if not parts or sum(p[0].shape[0] for p in parts) == 0:
+        raise TransitionError(f"{where}: no usable transitions (empty, or every next state is zeroed at done).")
+    obs, act, nxt, idx = (torch.cat(x, 0) for x in zip(*parts))
+    return TransitionTensors(obs.to(device), act.to(device), nxt.to(device), idx)
+
+
+def _percentiles(x: torch.Tensor) -> dict[str, float]:
+    x = x.detach().float().flatten().cpu()
+    out = {"mean": x.mean().item()}
+    qs = torch.quantile(x, torch.tensor([p / 100 for p in PERCENTILES])) if x.numel() <= 16_000_000 else None
+    for i, p in enumerate(PERCENTILES):
+        out[f"p{p}"] = qs[i].item() if qs is not None else x.kthvalue(max(1, math.ceil(p / 100 * x.numel()))).values.item()
+    return out
+
+
+@torch.no_grad()
+def _prediction_errors(f: ResidualFunction, data: TransitionTensors, chunk: int) -> torch.Tensor:
+    errs = []
+    for lo in range(0, len(data), chunk):
+        sl = slice(lo, lo + chunk)
+        pred = data.obs[sl] + f(data.obs[sl], data.action[sl])
+        errs.append((pred - data.next_obs[sl]).norm(dim=-1))
+    return torch.cat(errs) if errs else torch.zeros(0)
+
+
+def _local_lipschitz(
+    f: ResidualFunction, data: TransitionTensors, rows: int, seed: int, chunk: int = 1024
+) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    n = len(data)
+    pick = torch.randperm(n, generator=g)[: min(rows, n)].to(data.obs.device)
+    ks, ka = [], []
+    for lo in range(0, pick.numel(), chunk):
+        p = pick[lo : lo + chunk]
+        Js, Ja = f.jacobians(data.obs[p], data.action[p])
+        ks.append(torch.linalg.matrix_norm(Js.detach(), ord=2))
+        ka.append(torch.linalg.matrix_norm(Ja.detach(), ord=2))
+    return torch.cat(ks), torch.cat(ka)
+
+
+def measure_dynamics(
+    dynamics,
+    source,
+    *,
+    lipschitz_rows: int = 4096,
+    chunk_size: int = 65536,
+    seed: int = 0,
+    device: str | torch.device | None = None,
+) -> DynamicsReport:
+    """Measure ε and local Lipschitz constants of any dynamics module on a buffer's data.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_ccil.dynamics import DynamicsModel, ResidualMLP
+        >>> td = TensorDict(observation=torch.randn(64, 3), action=torch.randn(64, 1),
+        ...                 next=TensorDict(observation=torch.randn(64, 3), batch_size=[64]), batch_size=[64])
+        >>> rep = measure_dynamics(DynamicsModel(ResidualMLP(3, 1, hidden_sizes=(8,))), td)
+        >>> sorted(rep.lipschitz_state)[:2]
+        ['mean', 'p100']
+    """
+    f = as_residual_function(dynamics)
+    dev = device or f.device
+    data = load_transitions(source, chunk_size=chunk_size, device=dev)
+    was_training = dynamics.training
+    dynamics.eval()
+    try:
+        errs = _prediction_errors(f, data, chunk_size)
+        ks, ka = _local_lipschitz(f, data, lipschitz_rows, seed)
+    finally:
+        dynamics.train(was_training)
+    stats = _percentiles(errs)
+    return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0)
+
+
+def bake_parametrizations(net: torch.nn.Module) -> torch.nn.Module:
+    """Replace parametrized weights (e.g. the spectral clamp) by their current values.
+
+    The trained model becomes a plain MLP with the constrained weights: its ``state_dict``
+    loads into a fresh :class:`ResidualMLP` and inference skips the power iteration.
+    """
+    for module in net.modules():
+        if parametrize.is_parametrized(module):
+            for name in list(module.parametrizations.keys()):
+                parametrize.remove_parametrizations(module, name, leave_parametrized=True)
+    return net
+
+
+def _normalization(data: TransitionTensors) -> tuple[torch.Tensor, ...]:
+    x = torch.cat([data.obs, data.action], -1)
+    r = data.next_obs - data.obs
+    in_shift = x.mean(0)
+    in_scale = (x - in_shift).abs().mean(0)
+    out_shift = r.mean(0)
+    out_scale = (r - out_shift).abs().mean(0)
+    return in_shift, in_scale, out_shift, out_scale
+
+
+def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -> tuple[DynamicsModel, DynamicsReport]:
+    """Train a residual dynamics model on the expert transitions of ``source``.
+
+    ``source`` is a TorchRL replay buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``),
+    a storage, or a TensorDict of transitions. Only usable rows (see
+    :func:`~torchrl_ccil.data.usable_rows`) are used; a random ``val_fraction`` of them is
+    held out, training stops when the validation error has not improved for ``patience``
+    epochs, and the best model is returned with its :class:`DynamicsReport`.
+
+    ``logger``: any TorchRL logger (``torchrl.record.loggers``); scalars are logged under
+    ``dynamics/``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> s = torch.randn(256, 3); a = torch.randn(256, 1)
+        >>> td = TensorDict(observation=s, action=a, batch_size=[256],
+        ...                 next=TensorDict(observation=s + 0.1 * a, batch_size=[256]))
+        >>> model, report = fit_dynamics(td, DynamicsConfig(hidden_sizes=(32,), epochs=3, progress=False))
+        >>> report.n_train + report.n_val
+        256
+    """
+    cfg = config or DynamicsConfig()
+    device = torch.device(cfg.device)
+    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device)
+    n = len(data)
+    g = torch.Generator().manual_seed(cfg.seed)
+    perm = torch.randperm(n, generator=g).to(device)
+    n_val = int(round(cfg.val_fraction * n)) if n >= 10 else 0
+    val_idx, train_idx = perm[:n_val], perm[n_val:]
+    train = TransitionTensors(data.obs[train_idx], data.action[train_idx], data.next_obs[train_idx], data.index[train_idx.cpu()])
+    val = TransitionTensors(data.obs[val_idx], data.action[val_idx], data.next_obs[val_idx], data.index[val_idx.cpu()])
+
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(cfg.seed)
+        lip_cfg = cfg.lipschitz_config()
+        obs_dim, act_dim = data.obs.shape[-1], data.action.shape[-1]
+        reg = make_regularizer(lip_cfg, obs_dim + act_dim)
+        net = ResidualMLP(
+            obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, layer_class=reg.layer_class()
+        )
+        net.set_normalization(*_normalization(train))
+        net.to(device)
+        reg.to(device)
+        params = list(net.parameters()) + list(reg.parameters())
+        optim = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+        z_train = net.normalize_input(train.obs, train.action)
+        y_train = (train.next_obs - train.obs - net.out_shift) / net.out_scale * net.out_mask
+        best_state, best_val, best_epoch, bad_epochs = None, math.inf, 0, 0
+        history: list[dict[str, float]] = []
+        bar = tqdm(range(cfg.epochs), desc="dynamics", disable=not cfg.progress, leave=False)
+        f = ResidualFunction(net.residual, net)
+        epoch = -1
+        for epoch in bar:
+            net.train()
+            order = torch.randperm(len(train), device=device)
+            total, batches = 0.0, 0
+            for lo in range(0, len(train), cfg.batch_size):
+                b = order[lo : lo + cfg.batch_size]
+                loss, info = reg(net.normalized_net, z_train[b], y_train[b])
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                optim.step()
+                total += loss.item()
+                batches += 1
+            net.eval()
+            with torch.no_grad():
+                check = val if len(val) else train
+                val_err = _prediction_errors(f, check, cfg.chunk_size).pow(2).mean().item()
+            row = {"epoch": epoch, "train_loss": total / max(batches, 1), "val_mse": val_err}
+            history.append(row)
+            bar.set_postfix(loss=f"{row['train_loss']:.3g}", val=f"{val_err:.3g}")
+            if logger is not None:
+                logger.log_scalar("dynamics/train_loss", row["train_loss"], step=epoch)
+                logger.log_scalar("dynamics/val_mse", val_err, step=epoch)
+            if val_err < best_val - 1e-12:
+                best_val, best_epoch, bad_epochs = val_err, epoch, 0
+                best_state = copy.deepcopy(net.state_dict())
+            else:
+                bad_epochs += 1
+                if bad_epochs >= cfg.patience:
+                    break
+        bar.close()
+        if best_state is not None:
+            net.load_state_dict(best_state)
+        net.eval()
+
+        with torch.no_grad():
+            train_err = _prediction_errors(f, train, cfg.chunk_size)
+            val_err_all = _prediction_errors(f, val, cfg.chunk_size) if len(val) else train_err
+        ks, ka = _local_lipschitz(f, data, cfg.lipschitz_rows, cfg.seed)
+    bake_parametrizations(net)
+    model = DynamicsModel(net)
+    model.eval()
+    report = DynamicsReport(
+        train_error=_percentiles(train_err),
+        val_error=_percentiles(val_err_all),
+        lipschitz_state=_percentiles(ks),
+        lipschitz_action=_percentiles(ka),
+        n_train=len(train),
+        n_val=len(val),
+        epochs_run=epoch + 1,
+        best_epoch=best_epoch,
+        history=history,
+    )
+    if logger is not None:
+        for split, stats in (("train", report.train_error), ("val", report.val_error)):
+            logger.log_scalar(f"dynamics/{split}_error_p95", stats["p95"], step=report.epochs_run)
+        logger.log_scalar("dynamics/lipschitz_state_p95", report.lipschitz_state["p95"], step=report.epochs_run)
+        logger.log_scalar("dynamics/lipschitz_action_p95", report.lipschitz_action["p95"], step=report.epochs_run)
+    return model, report

@@ -1,0 +1,205 @@
+"""Corrective labels for a batch of transitions: targets, solve, reject, bound.
+
+=================  ================  ===========  ======================  =============
+technique          action used       target       label next state        distance
+=================  ================  ===========  ======================  =============
+backtrack (Eq.1)   expert ``a_t``    ``s_t``      ``s_t``                 ‖s_G − s_t‖
+disturbed (Eq.2)   ``a_t + Δ``       ``s_{t+1}``  ``s_{t+1}``             ‖s_G − s_t‖
+=================  ================  ===========  ======================  =============
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDict
+
+from ..dynamics.functional import ResidualFunction
+from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
+from .solvers import SOLVERS, solve
+
+__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels"]
+
+TECHNIQUES = ("backtrack", "disturbed_action")
+
+
+@dataclass
+class LabelConfig:
+    """How labels are made.
+
+    Attributes:
+        technique: ``backtrack`` (Eq. 1) or ``disturbed_action`` (Eq. 2).
+        solver: ``one_step`` (backward Euler, one model call) or ``newton`` (exact root).
+        epsilon: keep a label only if ``‖s_G − s_t‖ ≤ epsilon`` (``None``: no distance test).
+        num_labels: action perturbations per transition (``disturbed_action``).
+        delta: std δ of the action perturbation ``Δ ~ N(0, δ²I)``.
+        tol, max_iter: Newton's stopping rule on ``‖x + f(x, a) − s_target‖``.
+        compute_residual: for ``one_step``, spend a second model call to report each
+            label's residual (``NaN`` otherwise; the disturbed-action bound then omits it).
+        bound_lipschitz: ``report`` (the model report's percentile constants) or ``exact``
+            (per-label Jacobian norms at ``(s_G, a)``; about ten forward passes per label).
+        bound_percentile: which percentile of the report's ε and constants the bounds use.
+    """
+
+    technique: str = "backtrack"
+    solver: str = "one_step"
+    epsilon: float | None = None
+    num_labels: int = 20
+    delta: float = 1e-4
+    tol: float = 1e-5
+    max_iter: int = 50
+    compute_residual: bool = True
+    bound_lipschitz: str = "report"
+    bound_percentile: int = 95
+
+    def __post_init__(self) -> None:
+        if self.technique not in TECHNIQUES:
+            raise ValueError(f"technique must be one of {TECHNIQUES}, got {self.technique!r}.")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}.")
+        if self.epsilon is not None and not self.epsilon > 0:
+            raise ValueError(f"epsilon must be positive or None, got {self.epsilon}.")
+        if self.num_labels < 1:
+            raise ValueError(f"num_labels must be >= 1, got {self.num_labels}.")
+        if not self.delta >= 0:
+            raise ValueError(f"delta must be >= 0, got {self.delta}.")
+        if not self.tol > 0 or self.max_iter < 1:
+            raise ValueError("tol must be positive and max_iter >= 1.")
+        if self.bound_lipschitz not in ("report", "exact"):
+            raise ValueError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
+        if self.bound_percentile not in (50, 90, 95, 99, 100):
+            raise ValueError("bound_percentile must be one of 50, 90, 95, 99, 100.")
+
+
+@dataclass
+class LabelCounts:
+    """How many labels were generated, accepted, and why the others were not.
+
+    ``rejected``: solved but farther than ε from the expert state. ``unconverged``: the
+    solver did not reach its tolerance. ``nonfinite``: a step produced NaN/inf.
+    ``unusable``: the source row has no real next state (D4RL's zeroed done rows).
+    """
+
+    generated: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    unconverged: int = 0
+    nonfinite: int = 0
+    unusable: int = 0
+
+    def __iadd__(self, other: "LabelCounts") -> "LabelCounts":
+        for k, v in asdict(other).items():
+            setattr(self, k, getattr(self, k) + v)
+        return self
+
+    @property
+    def acceptance_rate(self) -> float:
+        return self.accepted / self.generated if self.generated else float("nan")
+
+    def to_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+def corrective_labels(
+    f: ResidualFunction,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    next_obs: torch.Tensor | None,
+    config: LabelConfig,
+    constants: BoundConstants,
+    *,
+    usable: torch.Tensor | None = None,
+    source_index: torch.Tensor | None = None,
+    draws: int | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[TensorDict, LabelCounts]:
+    """Candidate labels for a batch of transitions, with per-label diagnostics.
+
+    Returns every candidate (accepted or not) as a TensorDict ``[M]`` in the buffer's key
+    layout, plus ``("ccil", "accepted")``; ``M = N`` for backtrack and ``N·draws`` for
+    disturbed action (``draws`` defaults to ``config.num_labels``), ordered row-major
+    (all draws of row 0 first).
+    """
+    n, d = obs.shape
+    dev = obs.device
+    if source_index is None:
+        source_index = torch.arange(n, device=dev)
+    if usable is None:
+        usable = torch.ones(n, dtype=torch.bool, device=dev)
+    if config.technique == "backtrack":
+        k = 1
+        ref, act, target = obs, action, obs
+        delta_norm = torch.zeros(n, device=dev)
+    else:
+        if next_obs is None:
+            raise ValueError("disturbed_action labels need ('next', 'observation').")
+        k = draws or config.num_labels
+        ref = obs.repeat_interleave(k, 0)
+        target = next_obs.repeat_interleave(k, 0)
+        noise = torch.randn(n * k, action.shape[-1], device=dev, generator=generator)
+        dist_act = config.delta * noise
+        act = action.repeat_interleave(k, 0) + dist_act
+        delta_norm = dist_act.norm(dim=-1)
+        usable = usable.repeat_interleave(k, 0)
+        source_index = source_index.repeat_interleave(k, 0)
+    # Newton starts at the expert state s_t (the authors' choice); one-step ignores x0
+    sol = solve(
+        config.solver, f, target, act, ref,
+        tol=config.tol, max_iter=config.max_iter, compute_residual=config.compute_residual,
+    )
+    x = sol.x
+    finite = torch.isfinite(x).all(-1)
+    if config.solver == "newton" or config.compute_residual:
+        finite &= torch.isfinite(sol.residual)
+    distance = (x - ref).norm(dim=-1)
+    within = torch.ones_like(finite) if config.epsilon is None else distance <= config.epsilon
+    converged = sol.converged & finite
+    accepted = finite & converged & within & usable
+
+    if config.bound_lipschitz == "exact":
+        k_s, k_a = _exact_constants(f, torch.where(finite[:, None], x, ref), act)
+    else:
+        k_s, k_a = constants.lipschitz_state, constants.lipschitz_action
+    if config.technique == "backtrack":
+        bound = backtrack_bound(constants.epsilon, k_s, distance)
+    else:
+        res = torch.nan_to_num(sol.residual, nan=0.0)
+        bound = disturbed_action_bound(k_a, k_s, delta_norm, distance, res)
+
+    m = x.shape[0]
+    labels = TensorDict(
+        observation=x,
+        action=act,
+        next=TensorDict(observation=target, batch_size=[m]),
+        is_corrective=torch.ones(m, dtype=torch.bool, device=dev),
+        ccil=TensorDict(
+            distance=distance,
+            residual=sol.residual,
+            bound=bound,
+            converged=converged,
+            source_index=source_index.to(torch.int64),
+            accepted=accepted,
+            iterations=sol.iterations,
+            batch_size=[m],
+        ),
+        batch_size=[m],
+    )
+    counts = LabelCounts(
+        generated=m,
+        accepted=int(accepted.sum()),
+        rejected=int((finite & converged & usable & ~within).sum()),
+        unconverged=int((finite & ~converged & usable).sum()),
+        nonfinite=int((~finite & usable).sum()),
+        unusable=int((~usable).sum()),
+    )
+    return labels, counts
+
+
+def _exact_constants(f: ResidualFunction, x: torch.Tensor, a: torch.Tensor, chunk: int = 4096):
+    ks, ka = [], []
+    for lo in range(0, x.shape[0], chunk):
+        Js, Ja = f.jacobians(x[lo : lo + chunk], a[lo : lo + chunk])
+        ks.append(torch.linalg.matrix_norm(Js.detach(), ord=2))
+        ka.append(torch.linalg.matrix_norm(Ja.detach(), ord=2))
+    return torch.cat(ks), torch.cat(ka)

@@ -183,7 +183,7 @@ class JacobianPenalty(LipschitzRegularizer):
 
 
 class SlackPenalty(SampledPenalty):
-    """``slack`` (Eq. 8): per-sample slack ``λ_j = g(s, a) ≥ 0`` weighs the sampled penalty.
+    """``slack`` (Eq. 8): per-sample slack ``λ_j = g(s, a)`` weighs the sampled penalty.
 
     ``loss_j = MSE_j + λ_j·Lip_j + w·(1 − exp(−β|λ_j − λ̄|))``: where continuity cannot hold
     (a discontinuity in the data), paying the bounded L0 cost and dropping ``λ_j`` is
@@ -198,14 +198,19 @@ class SlackPenalty(SampledPenalty):
             num_cells=list(config.slack_hidden),
             activation_class=nn.ReLU,
         )
-        # start every slack at the baseline λ̄ (softplus⁻¹)
+        # every slack starts at the baseline λ̄ (sigmoid(0) = 1/2)
         with torch.no_grad():
-            last = self.slack_net[-1]
-            last.weight.zero_()
-            last.bias.fill_(float(torch.log(torch.expm1(torch.tensor(max(config.slack_baseline, 1e-6))))))
+            self.slack_net[-1].weight.mul_(0.01)
+            self.slack_net[-1].bias.zero_()
 
     def slack(self, z: torch.Tensor) -> torch.Tensor:
-        return nn.functional.softplus(self.slack_net(z)).squeeze(-1)
+        """Per-sample slack ``λ_j ∈ [0, 2λ̄]``, ``[B]``.
+
+        Bounded around λ̄ (``2λ̄·sigmoid``): early in training, when every sample violates
+        the constraint, an unbounded softplus slack collapses to 0 everywhere and its
+        gradient vanishes; this one recovers where the violation later disappears.
+        """
+        return 2.0 * self.config.slack_baseline * torch.sigmoid(self.slack_net(z)).squeeze(-1)
 
     def forward(self, net, z, y):
         c = self.config

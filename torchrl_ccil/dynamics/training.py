@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -22,7 +23,7 @@ from ..data.transitions import (
     validate_transitions,
 )
 from .functional import ResidualFunction, as_residual_function
-from .lipschitz import LipschitzConfig, make_regularizer
+from .lipschitz import LipschitzConfig, SpectralClamp, make_regularizer
 from .model import DynamicsModel, ResidualMLP
 
 __all__ = [
@@ -112,13 +113,16 @@ class DynamicsReport:
     epochs_run: int = 0
     best_epoch: int = 0
     history: list[dict[str, float]] = field(default_factory=list)
+    regularizer: Any = field(default=None, repr=False, compare=False)
+    """The trained regularizer (e.g. the slack network of ``slack``); not serialized."""
 
     def epsilon(self, percentile: int = 95, split: str = "train") -> float:
         """The fitted error ε at a percentile (``split``: ``train`` or ``val``)."""
         return (self.train_error if split == "train" else self.val_error)[f"p{percentile}"]
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """JSON-ready numbers (the regularizer module is left out)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "regularizer"}
 
 
 @dataclass
@@ -235,7 +239,15 @@ def bake_parametrizations(net: torch.nn.Module) -> torch.nn.Module:
     for module in net.modules():
         if parametrize.is_parametrized(module):
             for name in list(module.parametrizations.keys()):
+                clamps = [p for p in module.parametrizations[name] if isinstance(p, SpectralClamp)]
                 parametrize.remove_parametrizations(module, name, leave_parametrized=True)
+                if clamps:
+                    # power iteration estimates σ from below: finish with the exact norm so
+                    # the baked layer satisfies ‖W‖₂ ≤ L exactly
+                    with torch.no_grad():
+                        w = getattr(module, name)
+                        sigma = torch.linalg.matrix_norm(w, ord=2)
+                        w.div_(torch.clamp(sigma / clamps[0].L, min=1.0))
     return net
 
 
@@ -354,6 +366,7 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
         epochs_run=epoch + 1,
         best_epoch=best_epoch,
         history=history,
+        regularizer=reg,
     )
     if logger is not None:
         for split, stats in (("train", report.train_error), ("val", report.val_error)):

@@ -1,0 +1,54 @@
+import os
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+REFERENCE_DATA = SHARED / "data" / "ccil-reference"
+
+
+def linear_transitions(n=512, d=3, k=1, seed=0, A=None, B=None, episode_len=None):
+    """Transitions of s' = s + A s + B a (a known, smooth system)."""
+    g = torch.Generator().manual_seed(seed)
+    if A is None:
+        A = 0.1 * torch.eye(d) + 0.02 * torch.randn(d, d, generator=g)
+    if B is None:
+        B = 0.2 * torch.randn(d, k, generator=g)
+    s = torch.randn(n, d, generator=g)
+    a = torch.randn(n, k, generator=g)
+    nxt = s + s @ A.T + a @ B.T
+    td = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+    return td, A, B
+
+
+class LinearResidual(nn.Module):
+    """f(s, a) = A s + B a (+ c): a dynamics model whose answers are known in closed form."""
+
+    def __init__(self, A, B, c=None):
+        super().__init__()
+        self.register_buffer("A", A.clone())
+        self.register_buffer("B", B.clone())
+        self.register_buffer("c", torch.zeros(A.shape[0]) if c is None else c.clone())
+
+    def forward(self, s, a):
+        return s + s @ self.A.T + a @ self.B.T + self.c
+
+
+def linear_dynamics(A, B, c=None) -> TensorDictModule:
+    return TensorDictModule(LinearResidual(A, B, c), in_keys=["observation", "action"], out_keys=[("next", "observation")])
+
+
+@pytest.fixture
+def linear_data():
+    return linear_transitions()
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

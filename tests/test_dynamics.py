@@ -1,0 +1,198 @@
+"""Dynamics model, Lipschitz options and training: each does its job on a small problem."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from conftest import linear_transitions
+from torchrl_ccil.data import TransitionError, make_replay_buffer
+from torchrl_ccil.dynamics import (
+    DynamicsConfig,
+    DynamicsModel,
+    LipschitzConfig,
+    ResidualMLP,
+    as_residual_function,
+    fit_dynamics,
+    measure_dynamics,
+)
+
+SMALL = dict(hidden_sizes=(64, 64), progress=False)
+
+
+def noisy_smooth(n=400, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s = torch.randn(n, 2, generator=g)
+    a = torch.randn(n, 1, generator=g)
+    nxt = s + 0.1 * torch.sin(2 * s) + 0.1 * a + 0.05 * torch.randn(n, 2, generator=g)
+    return TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    td = noisy_smooth()
+    out = {}
+    opts = {
+        "none": {},
+        "spectral": dict(L=1.0),
+        "sampled": dict(L=0.5, lam=10.0, sigma=0.1),
+        "jacobian": dict(L=0.5, lam=1.0),
+    }
+    for kind, kw in opts.items():
+        cfg = DynamicsConfig(lipschitz=kind, epochs=150, patience=1000, val_fraction=0.2, **SMALL, **kw)
+        out[kind] = fit_dynamics(td, cfg)
+    return out
+
+
+def test_model_is_tensordict_module_and_state_dict_round_trips():
+    td, _, _ = linear_transitions(n=256, d=3)
+    model, _ = fit_dynamics(td, DynamicsConfig(epochs=3, **SMALL))
+    assert model.in_keys == ["observation", "action"] and model.out_keys == [("next", "observation")]
+    fresh = DynamicsModel(ResidualMLP(3, 1, hidden_sizes=(64, 64)))
+    fresh.load_state_dict(model.state_dict())
+    x = td.select("observation", "action")
+    torch.testing.assert_close(fresh(x.clone())["next", "observation"], model(x.clone())["next", "observation"])
+    # the caller's expert target is untouched when a selected copy is passed
+    before = td["next", "observation"].clone()
+    model(td.select("observation", "action"))
+    assert torch.equal(td["next", "observation"], before)
+
+
+def test_normalization_fitted_and_constant_dims_masked():
+    td, _, _ = linear_transitions(n=512, d=3)
+    td["next", "observation"][:, 2] = td["observation"][:, 2] + 0.25  # constant residual on dim 2
+    model, _ = fit_dynamics(td, DynamicsConfig(epochs=3, **SMALL))
+    net = model.residual_net
+    assert net.out_mask.tolist() == [1.0, 1.0, 0.0]
+    x = torch.cat([td["observation"], td["action"]], -1)
+    torch.testing.assert_close(net.in_shift, x.mean(0), atol=0.05, rtol=0.05)  # train split stats
+    with torch.no_grad():
+        r = net.residual(torch.randn(100, 3) * 5, torch.randn(100, 1) * 5)
+    torch.testing.assert_close(r[:, 2], torch.full((100,), 0.25))
+
+
+def test_spectral_bounds_every_layer_and_the_network(fitted):
+    model, report = fitted["spectral"]
+    net = model.residual_net
+    layers = [m for m in net.net if isinstance(m, nn.Linear)]
+    norms = torch.stack([torch.linalg.matrix_norm(m.weight, ord=2) for m in layers])
+    assert (norms <= 1.0 + 1e-5).all(), norms
+    # the normalized network's Jacobian is bounded by the product of layer bounds
+    z = torch.randn(256, 3) * 3
+    jac = torch.func.vmap(torch.func.jacrev(net.normalized_net))(z)
+    assert torch.linalg.matrix_norm(jac, ord=2).max() <= 1.0 + 1e-4
+    unconstrained = fitted["none"][0].residual_net.net
+    assert max(torch.linalg.matrix_norm(m.weight, ord=2) for m in unconstrained if isinstance(m, nn.Linear)) > 1.5
+
+
+@pytest.mark.parametrize("kind", ["sampled", "jacobian"])
+def test_penalties_lower_the_local_constant_at_similar_fit(fitted, kind):
+    _, base = fitted["none"]
+    _, reg = fitted[kind]
+    assert reg.lipschitz_state["p95"] < 0.7 * base.lipschitz_state["p95"]
+    assert reg.val_error["mean"] < 1.5 * base.val_error["mean"]
+
+
+def test_slack_finds_the_discontinuity():
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    s = 4 * torch.rand(n, 1, generator=g) - 2
+    a = torch.randn(n, 1, generator=g)
+    nxt = s + 0.1 * a + 0.5 * (s > 0).float()  # a jump at s = 0
+    td = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+    cfg = DynamicsConfig(
+        lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
+        epochs=100, patience=1000, **SMALL,
+    )
+    model, report = fit_dynamics(td, cfg)
+    z = model.residual_net.normalize_input(s, a)
+    with torch.no_grad():
+        lam = report.regularizer.slack(z)
+    near, far = s.abs().squeeze() < 0.1, s.abs().squeeze() > 1.0
+    assert lam[near].mean() < 0.2 * lam[far].mean()
+    assert lam[far].mean() > 0.9  # the smooth part keeps the baseline slack
+
+
+def test_lipschitz_option_names_and_validation():
+    assert LipschitzConfig("soft_sampling").kind == "sampled"
+    assert LipschitzConfig("spectral_normalization").kind == "spectral"
+    assert LipschitzConfig("soft_jac").kind == "jacobian"
+    with pytest.raises(ValueError, match="unknown Lipschitz option"):
+        LipschitzConfig("bogus")
+    with pytest.raises(ValueError, match="L must be positive"):
+        LipschitzConfig("spectral", L=0)
+
+
+def test_report_and_early_stopping():
+    td, _, _ = linear_transitions(n=400, d=3)
+    model, rep = fit_dynamics(td, DynamicsConfig(epochs=500, patience=3, lr=1e-1, **SMALL))
+    assert rep.epochs_run < 500  # lr too high: validation error stalls and training stops
+    assert rep.best_epoch < rep.epochs_run
+    assert rep.n_train + rep.n_val == 400 and rep.n_val == 40
+    for stats in (rep.train_error, rep.val_error, rep.lipschitz_state, rep.lipschitz_action):
+        assert set(stats) == {"mean", "p50", "p90", "p95", "p99", "p100"}
+        assert stats["p50"] <= stats["p95"] <= stats["p100"]
+    assert len(rep.history) == rep.epochs_run
+    assert "regularizer" not in rep.to_dict()
+
+
+def test_local_constants_match_a_known_linear_model():
+    from conftest import linear_dynamics
+
+    td, A, B = linear_transitions(n=200, d=3)
+    rep = measure_dynamics(linear_dynamics(A, B), td)
+    assert rep.train_error["p100"] < 1e-5
+    assert rep.lipschitz_state["p50"] == pytest.approx(torch.linalg.matrix_norm(A, ord=2).item(), rel=1e-4)
+    assert rep.lipschitz_action["p50"] == pytest.approx(torch.linalg.matrix_norm(B, ord=2).item(), rel=1e-4)
+
+
+def test_training_is_deterministic_under_a_seed():
+    td, _, _ = linear_transitions(n=300, d=3)
+    m1, _ = fit_dynamics(td, DynamicsConfig(epochs=4, lipschitz="sampled", seed=3, **SMALL))
+    m2, _ = fit_dynamics(td, DynamicsConfig(epochs=4, lipschitz="sampled", seed=3, **SMALL))
+    for (k, v1), v2 in zip(m1.state_dict().items(), m2.state_dict().values()):
+        assert torch.equal(v1, v2), k
+
+
+def test_trains_from_memmap_buffer_with_logger(tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    td, _, _ = linear_transitions(n=300, d=3)
+    rb = make_replay_buffer(td, storage="memmap", scratch_dir=tmp_path / "mm")
+    logger = CSVLogger("dyn", log_dir=str(tmp_path / "logs"))
+    _, rep = fit_dynamics(rb, DynamicsConfig(epochs=3, **SMALL), logger=logger)
+    assert rep.n_train + rep.n_val == 300
+    assert (tmp_path / "logs" / "dyn" / "scalars" / "dynamics" / "val_mse.csv").exists()
+
+
+def test_zeroed_done_rows_are_excluded_from_training():
+    td, _, _ = linear_transitions(n=100, d=3)
+    td["next", "done"] = torch.zeros(100, 1, dtype=torch.bool)
+    td["next", "done"][::10] = True
+    td["next", "observation"][::10] = 0.0  # D4RL layout
+    _, rep = fit_dynamics(td, DynamicsConfig(epochs=2, **SMALL))
+    assert rep.n_train + rep.n_val == 90
+
+
+def test_jacobian_helper_matches_vmap_jacrev():
+    model = DynamicsModel(ResidualMLP(4, 2, hidden_sizes=(16, 16), activation="tanh"))
+    f = as_residual_function(model)
+    s, a = torch.randn(7, 4), torch.randn(7, 2)
+    Js, Ja = f.jacobians(s, a)
+    ref = torch.func.vmap(torch.func.jacrev(lambda x, u: model.residual_net.residual(x[None], u[None])[0], argnums=(0, 1)))(s, a)
+    torch.testing.assert_close(Js, ref[0])
+    torch.testing.assert_close(Ja, ref[1])
+
+
+def test_bad_training_input():
+    td, _, _ = linear_transitions(n=50, d=3)
+    bad = td.clone()
+    bad["observation"][3, 1] = float("nan")
+    with pytest.raises(TransitionError, match="NaN/inf"):
+        fit_dynamics(bad, DynamicsConfig(epochs=1, **SMALL))
+    with pytest.raises(TransitionError, match="missing key"):
+        fit_dynamics(td.exclude(("next", "observation")), DynamicsConfig(epochs=1, **SMALL))
+    with pytest.raises(ValueError, match="activation"):
+        ResidualMLP(3, 1, activation="sigmoidish")
+    with pytest.raises(ValueError, match="val_fraction"):
+        DynamicsConfig(val_fraction=1.5)

@@ -1,0 +1,76 @@
+"""Solvers against systems whose answers are known in closed form."""
+
+import torch
+from torch import nn
+
+from conftest import linear_dynamics, linear_transitions
+from torchrl_ccil.dynamics import as_residual_function
+from torchrl_ccil.dynamics.functional import ResidualFunction
+from torchrl_ccil.labels import solve_newton, solve_one_step
+
+
+def test_newton_reaches_exact_linear_root():
+    td, A, B = linear_transitions(n=1000, d=5, k=2, seed=1)
+    f = as_residual_function(linear_dynamics(A, B))
+    target, a = td["next", "observation"], td["action"]
+    res = solve_newton(f, target, a, td["observation"], tol=1e-6)
+    exact = torch.linalg.solve(torch.eye(5) + A, (target - a @ B.T).T).T
+    assert res.converged.all()
+    assert (res.x - exact).abs().max() < 1e-5
+    assert (res.residual <= 1e-6).all()
+    assert res.iterations.max() <= 3  # linear: one Newton step, up to float round-off
+
+
+def test_one_step_error_matches_analysis():
+    # for f(x) = A x + B a: one-step label x1 = t - f(t, a), residual g(x1) = -A f(t, a),
+    # and its error to the exact root is -(I + A)^-1 A f(t, a)
+    td, A, B = linear_transitions(n=500, d=4, k=1, seed=2)
+    f = as_residual_function(linear_dynamics(A, B))
+    t, a = td["observation"], td["action"]
+    res = solve_one_step(f, t, a)
+    ft = t @ A.T + a @ B.T
+    predicted_residual = (-(ft @ A.T)).norm(dim=-1)
+    torch.testing.assert_close(res.residual, predicted_residual, atol=1e-5, rtol=1e-4)
+    exact = torch.linalg.solve(torch.eye(4) + A, (t - a @ B.T).T).T
+    predicted_error = -torch.linalg.solve(torch.eye(4) + A, (ft @ A.T).T).T
+    torch.testing.assert_close(res.x - exact, predicted_error, atol=1e-5, rtol=1e-4)
+
+
+class Atan(nn.Module):
+    """g(x) = x + f(x) - t with f(x) = atan(x) - x: Newton from |x0| > 1.39 diverges undamped."""
+
+    def forward(self, s, a):
+        return torch.atan(s) - s
+
+
+def test_newton_line_search_rescues_divergent_steps():
+    f = ResidualFunction(Atan(), Atan())
+    x0 = torch.tensor([[3.0], [-5.0], [10.0], [0.5]])
+    target = torch.zeros(4, 1)
+    res = solve_newton(f, target, torch.zeros(4, 1), x0, tol=1e-6, max_iter=100)
+    assert res.converged.all()
+    assert res.x.abs().max() < 1e-5
+
+
+def test_newton_flags_unconverged_and_nonfinite():
+    f = ResidualFunction(Atan(), Atan())
+    x0 = torch.tensor([[10.0], [float("nan")], [0.1]])
+    res = solve_newton(f, torch.zeros(3, 1), torch.zeros(3, 1), x0, tol=1e-8, max_iter=1)
+    assert res.converged.tolist() == [False, False, False]
+    res = solve_newton(f, torch.zeros(3, 1), torch.zeros(3, 1), x0, tol=1e-6, max_iter=50)
+    assert res.converged.tolist() == [True, False, True]
+
+
+def test_newton_on_trained_mlp_is_exact():
+    from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics
+
+    td, _, _ = linear_transitions(n=1024, d=3, seed=3)
+    td["next", "observation"] = td["next", "observation"] + 0.05 * torch.sin(3 * td["observation"])
+    model, _ = fit_dynamics(td, DynamicsConfig(hidden_sizes=(64, 64), epochs=10, progress=False))
+    f = as_residual_function(model)
+    t, a = td["observation"], td["action"]
+    with torch.no_grad():
+        res = solve_newton(f, t, a, t, tol=1e-5)
+        g = res.x + f(res.x, a) - t
+    assert res.converged.float().mean() > 0.99
+    assert g[res.converged].norm(dim=-1).max() <= 1e-5

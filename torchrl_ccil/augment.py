@@ -24,12 +24,15 @@ from .data.transitions import (
     NEXT_OBS_KEY,
     OBS_KEY,
     TransitionError,
+    check_episode_boundaries,
     iter_storage_chunks,
     storage_of,
     usable_rows,
     validate_transitions,
 )
 from .dynamics.functional import as_residual_function
+from .dynamics.lipschitz import SlackPenalty
+from .dynamics.model import DynamicsModel
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels.bounds import BoundConstants
 from .labels.generate import LabelConfig, LabelCounts, corrective_labels
@@ -58,6 +61,10 @@ class CCILAugment(Transform):
         tol, max_iter: Newton's tolerance on the residual norm and its step budget.
         compute_residual: report the residual of one-step labels (one more model call).
         bound_lipschitz, bound_percentile: see :class:`~torchrl_ccil.labels.LabelConfig`.
+        slack_threshold: with a model trained with ``lipschitz="slack"``, labels are not
+            made from rows whose slack ``λ_j`` fell below ``slack_threshold · λ̄``: the
+            model found the dynamics discontinuous there (the paper discards those
+            regions). Counted as ``discontinuous``. ``None`` disables it.
         chunk_size: labels solved at once (bounds memory on large storages).
         seed: seeds model training, :meth:`generate`, and the sample-time noise stream.
         device: where the model runs (``"cpu"``, ``"cuda"``); data moves there per chunk.
@@ -101,6 +108,7 @@ class CCILAugment(Transform):
         compute_residual: bool = True,
         bound_lipschitz: str = "report",
         bound_percentile: int = 95,
+        slack_threshold: float | None = 0.5,
         chunk_size: int = 65536,
         seed: int = 0,
         device: str | torch.device = "cpu",
@@ -140,6 +148,9 @@ class CCILAugment(Transform):
         self.dynamics_config = DynamicsConfig(
             device=str(device), seed=seed, progress=progress, **model_and_training_options
         )
+        if slack_threshold is not None and not 0 <= slack_threshold <= 2:
+            raise ValueError(f"slack_threshold must be in [0, 2] (slack lies in [0, 2λ̄]), got {slack_threshold}.")
+        self.slack_threshold = slack_threshold
         self.label_ratio = int(label_ratio)
         self.chunk_size = int(chunk_size)
         self.seed = int(seed)
@@ -205,6 +216,7 @@ class CCILAugment(Transform):
             action_dim=act_dim,
             where=where,
         )
+        check_episode_boundaries(rows, where)
         usable = usable_rows(rows).to(self.device)
         sel = sel.to(self.device)
         n = rows.batch_size[0]
@@ -217,6 +229,7 @@ class CCILAugment(Transform):
         was_training = self.dynamics.training
         self.dynamics.eval()
         try:
+            trusted = self._trusted_rows(sel.get(OBS_KEY), sel.get(ACTION_KEY))
             return corrective_labels(
                 f,
                 sel.get(OBS_KEY),
@@ -225,12 +238,24 @@ class CCILAugment(Transform):
                 self.label_config,
                 constants,
                 usable=usable,
+                trusted=trusted,
                 source_index=source,
                 draws=draws,
                 generator=generator,
             )
         finally:
             self.dynamics.train(was_training)
+
+    @torch.no_grad()
+    def _trusted_rows(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """Rows outside the discontinuities found by a slack model (``None``: all rows)."""
+        reg = getattr(self.report, "regularizer", None)
+        if self.slack_threshold is None or not isinstance(reg, SlackPenalty):
+            return None
+        if not isinstance(self.dynamics, DynamicsModel):
+            return None
+        z = self.dynamics.residual_net.normalize_input(obs, action)
+        return reg.slack(z) >= self.slack_threshold * reg.config.slack_baseline
 
     def _iter_labels(self, rb, seed: int | None, progress: bool | None):
         """Yield ``(offset, raw rows, accepted labels)`` chunk by chunk over the storage."""
@@ -263,7 +288,8 @@ class CCILAugment(Transform):
         ``distance`` ``‖s_G − s_t‖``, ``residual`` ``‖s_G + f(s_G, a) − s_target‖``,
         ``bound`` (Thm C.1 / C.2), ``converged``, ``source_index`` (the storage row each
         label was made from) and ``iterations``. ``self.counts`` then holds the numbers
-        generated / accepted / rejected / unconverged / nonfinite / unusable. The same
+        generated / accepted / rejected / unconverged / nonfinite / unusable /
+        discontinuous. The same
         ``seed`` (default: the constructor's) gives the same labels.
         """
         parts = [labels for _, _, labels in self._iter_labels(rb, seed, progress)]

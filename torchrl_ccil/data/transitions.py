@@ -26,6 +26,7 @@ __all__ = [
     "NEXT_OBS_KEY",
     "OBS_KEY",
     "TransitionError",
+    "check_episode_boundaries",
     "iter_storage_chunks",
     "storage_of",
     "usable_rows",
@@ -129,12 +130,16 @@ def validate_transitions(
                 f"{where}: {_key_str(key)} has NaN/inf in {rows.numel()} row(s), first at row "
                 f"{rows[0].item()}. Clean or drop those rows before CCIL."
             )
-    _check_episode_crossing(td, where)
+    check_episode_boundaries(td, where)
     return td
 
 
-def _check_episode_crossing(td: TensorDictBase, where: str) -> None:
-    """Rows whose next step counter does not follow their own cross an episode end."""
+def check_episode_boundaries(td: TensorDictBase, where: str = "data") -> None:
+    """Raise if a row's next step counter does not follow its own (it crosses an episode end).
+
+    Checked where both ``step_count`` and ``("next", "step_count")`` exist (TorchRL's
+    ``StepCounter`` rollouts and this package's builders write both).
+    """
     present = set(td.keys(include_nested=True, leaves_only=True))
     if STEP_COUNT_KEY in present and NEXT_STEP_COUNT_KEY in present:
         now, nxt = td.get(STEP_COUNT_KEY), td.get(NEXT_STEP_COUNT_KEY)

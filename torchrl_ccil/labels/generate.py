@@ -79,6 +79,8 @@ class LabelCounts:
     ``rejected``: solved but farther than ε from the expert state. ``unconverged``: the
     solver did not reach its tolerance. ``nonfinite``: a step produced NaN/inf.
     ``unusable``: the source row has no real next state (D4RL's zeroed done rows).
+    ``discontinuous``: the source row lies where the slack model found the dynamics
+    discontinuous (Eq. 8), so the model is not trusted around it.
     """
 
     generated: int = 0
@@ -87,6 +89,7 @@ class LabelCounts:
     unconverged: int = 0
     nonfinite: int = 0
     unusable: int = 0
+    discontinuous: int = 0
 
     def __iadd__(self, other: "LabelCounts") -> "LabelCounts":
         for k, v in asdict(other).items():
@@ -110,6 +113,7 @@ def corrective_labels(
     constants: BoundConstants,
     *,
     usable: torch.Tensor | None = None,
+    trusted: torch.Tensor | None = None,
     source_index: torch.Tensor | None = None,
     draws: int | None = None,
     generator: torch.Generator | None = None,
@@ -127,6 +131,8 @@ def corrective_labels(
         source_index = torch.arange(n, device=dev)
     if usable is None:
         usable = torch.ones(n, dtype=torch.bool, device=dev)
+    if trusted is None:
+        trusted = torch.ones(n, dtype=torch.bool, device=dev)
     if config.technique == "backtrack":
         k = 1
         ref, act, target = obs, action, obs
@@ -142,6 +148,7 @@ def corrective_labels(
         act = action.repeat_interleave(k, 0) + dist_act
         delta_norm = dist_act.norm(dim=-1)
         usable = usable.repeat_interleave(k, 0)
+        trusted = trusted.repeat_interleave(k, 0)
         source_index = source_index.repeat_interleave(k, 0)
     # Newton starts at the expert state s_t (the authors' choice); one-step ignores x0
     sol = solve(
@@ -155,7 +162,7 @@ def corrective_labels(
     distance = (x - ref).norm(dim=-1)
     within = torch.ones_like(finite) if config.epsilon is None else distance <= config.epsilon
     converged = sol.converged & finite
-    accepted = finite & converged & within & usable
+    accepted = finite & converged & within & usable & trusted
 
     if config.bound_lipschitz == "exact":
         k_s, k_a = _exact_constants(f, torch.where(finite[:, None], x, ref), act)
@@ -185,13 +192,18 @@ def corrective_labels(
         ),
         batch_size=[m],
     )
+    # each candidate counts once, under the first reason in this order
+    unusable = ~usable
+    discontinuous = usable & ~trusted
+    considered = usable & trusted
     counts = LabelCounts(
         generated=m,
         accepted=int(accepted.sum()),
-        rejected=int((finite & converged & usable & ~within).sum()),
-        unconverged=int((finite & ~converged & usable).sum()),
-        nonfinite=int((~finite & usable).sum()),
-        unusable=int((~usable).sum()),
+        rejected=int((considered & finite & converged & ~within).sum()),
+        unconverged=int((considered & finite & ~converged).sum()),
+        nonfinite=int((considered & ~finite).sum()),
+        unusable=int(unusable.sum()),
+        discontinuous=int(discontinuous.sum()),
     )
     return labels, counts
 

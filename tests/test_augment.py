@@ -1,0 +1,307 @@
+"""CCILAugment on TorchRL replay buffers: contract, both storages, techniques, solvers, paths."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.modules import MLP, Actor
+from torchrl.objectives import BCLoss
+
+from conftest import linear_dynamics, linear_transitions
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
+from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
+
+FAST = dict(hidden_sizes=(32, 32), epochs=5, progress=False)
+LABEL_KEYS = {"observation", "action", ("next", "observation"), "is_corrective"}
+CCIL_KEYS = {"distance", "residual", "bound", "converged", "source_index", "iterations"}
+
+
+def make_rb(td, storage="tensor", tmp_path=None, batch_size=32):
+    st = LazyTensorStorage(len(td)) if storage == "tensor" else LazyMemmapStorage(len(td), scratch_dir=tmp_path)
+    rb = TensorDictReplayBuffer(storage=st, batch_size=batch_size)
+    rb.extend(td)
+    return rb
+
+
+@pytest.fixture(scope="module")
+def demos():
+    td, A, B = linear_transitions(n=400, d=3, k=2, seed=5)
+    return td, A, B
+
+
+def keys_of(td):
+    return {k for k in td.keys(include_nested=True, leaves_only=True)}
+
+
+@pytest.mark.parametrize("storage", ["tensor", "memmap"])
+@pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
+@pytest.mark.parametrize("solver", ["one_step", "newton"])
+def test_generate_and_sample_everywhere(storage, technique, solver, demos, tmp_path):
+    td, _, _ = demos
+    rb = make_rb(td, storage, tmp_path)
+    before = rb.storage[:].clone()
+    aug = CCILAugment(technique, solver=solver, epsilon=1.0, num_labels=3, delta=0.05, seed=1, **FAST).fit(rb)
+    labels = aug.generate(rb)
+    per_row = 3 if technique == "disturbed_action" else 1
+    c = aug.counts
+    assert c.generated == 400 * per_row
+    assert c.generated == c.accepted + c.rejected + c.unconverged + c.nonfinite + c.unusable + c.discontinuous
+    assert labels.batch_size == (c.accepted,) and c.accepted > 0
+    assert LABEL_KEYS <= keys_of(labels)
+    assert {("ccil", k) for k in CCIL_KEYS} <= keys_of(labels)
+    assert labels["is_corrective"].all() and labels["ccil", "converged"].all()
+    assert (labels["ccil", "distance"] <= 1.0).all()
+    src = before[labels["ccil", "source_index"]]
+    torch.testing.assert_close(labels["ccil", "distance"], (labels["observation"] - src["observation"]).norm(dim=-1))
+    if technique == "backtrack":
+        assert torch.equal(labels["next", "observation"], src["observation"])
+        assert torch.equal(labels["action"], src["action"])
+    else:
+        assert torch.equal(labels["next", "observation"], src["next", "observation"])
+        noise = labels["action"] - src["action"]
+        assert 0.03 < noise.std().item() < 0.07
+    if solver == "newton":
+        assert (labels["ccil", "residual"] <= aug.label_config.tol).all()
+    # expert data bit-identical after generate
+    assert (rb.storage[:] == before).all()
+
+    rb.append_transform(aug)
+    batch = rb.sample()
+    assert batch.batch_size == (32, 2)
+    assert (rb.storage[:] == before).all()
+    expert = batch[:, 0]
+    idx = expert["index"]
+    for key in ("observation", "action", ("next", "observation")):
+        assert torch.equal(expert[key], before[idx][key])  # bit-identical expert rows
+    assert not expert["is_corrective"].any() and expert[CCIL_MASK_KEY].all()
+    lab = batch[:, 1]
+    assert lab["is_corrective"].all()
+    assert torch.isfinite(lab["observation"]).all()
+    # BCLoss trains on the batch as it is, masking rejected labels
+    actor = Actor(MLP(in_features=3, out_features=2, num_cells=[16]), in_keys=["observation"])
+    loss = BCLoss(actor)
+    loss.loss_mask_key = CCIL_MASK_KEY
+    value = loss(batch)["loss_bc"]
+    value.backward()
+    assert torch.isfinite(value)
+
+
+def test_rejected_labels_are_counted_masked_and_never_written(demos):
+    td, _, _ = demos
+    rb = make_rb(td)
+    aug = CCILAugment("backtrack", epsilon=1e-9, **FAST).fit(rb)
+    labels = aug.generate(rb)
+    assert labels.batch_size == (0,)
+    assert aug.counts.rejected == 400 and aug.counts.accepted == 0
+    rb.append_transform(aug)
+    batch = rb.sample()
+    lab = batch[:, 1]
+    assert not lab[CCIL_MASK_KEY].any()
+    # a rejected row repeats the expert row (masked), so no invented state is in the batch
+    assert torch.equal(lab["observation"], batch[:, 0]["observation"])
+    assert aug.sample_counts.rejected == 32
+
+
+def test_nonfinite_solver_steps_are_rejected_and_counted(demos):
+    td, A, B = demos
+
+    class Poisoned(nn.Module):
+        def forward(self, s, a):
+            out = s + s @ A.T + a @ B.T
+            return torch.where(s[:, :1] > 1.0, torch.full_like(out, float("nan")), out)
+
+    dyn = TensorDictModule(Poisoned(), in_keys=["observation", "action"], out_keys=[("next", "observation")])
+    clean = td[td["observation"][:, 0] <= 1.0]
+    rb = make_rb(td)
+    n_bad = int((td["observation"][:, 0] > 1.0).sum())
+    # without the residual, only f(s_t, a_t) is evaluated: exactly the poisoned rows fail
+    aug = CCILAugment("backtrack", dynamics=dyn, compute_residual=False, progress=False).fit(make_rb(clean))
+    labels = aug.generate(rb)
+    assert aug.counts.nonfinite == n_bad > 0
+    assert labels.batch_size == (400 - n_bad,)
+    # with it, a label whose residual check lands in the poisoned region fails too
+    aug = CCILAugment("backtrack", dynamics=dyn, progress=False).fit(make_rb(clean))
+    labels = aug.generate(rb)
+    assert aug.counts.nonfinite >= n_bad and aug.counts.accepted + aug.counts.nonfinite == 400
+    assert torch.isfinite(labels["observation"]).all() and torch.isfinite(labels["ccil", "residual"]).all()
+
+
+def test_newton_unconverged_labels_are_counted(demos):
+    td, _, _ = demos
+    rb = make_rb(td)
+    aug = CCILAugment("backtrack", solver="newton", tol=1e-12, max_iter=1, **FAST).fit(rb)
+    labels = aug.generate(rb)
+    assert aug.counts.unconverged > 0
+    assert labels.batch_size == (aug.counts.accepted,)
+
+
+def test_episode_boundaries_and_zeroed_rows(demos):
+    td, _, _ = demos
+    data = td.clone()
+    data["next", "done"] = torch.zeros(400, 1, dtype=torch.bool)
+    data["next", "done"][99::100] = True
+    data["next", "observation"][99::100] = 0.0  # D4RL's zeroed final rows
+    rb = make_rb(data)
+    aug = CCILAugment("disturbed_action", num_labels=2, **FAST).fit(rb)
+    labels = aug.generate(rb)
+    assert aug.report.n_train + aug.report.n_val == 396
+    assert aug.counts.unusable == 8
+    assert not torch.isin(labels["ccil", "source_index"], torch.arange(99, 400, 100)).any()
+    crossing = trajectories_to_tensordict(
+        [{"observations": torch.randn(11, 3).numpy(), "actions": torch.randn(10, 2).numpy()}]
+    )
+    crossing["next", "step_count"][4] = 0
+    with pytest.raises(TransitionError, match="cross an episode end"):
+        aug.generate(make_rb(crossing))
+
+
+def test_given_dynamics_is_calibrated_once_and_bounds_hold():
+    # true f(s, a) = A s + B a; the model is slightly wrong (Â = A + 0.03 I)
+    td, A, B = linear_transitions(n=500, d=3, k=1, seed=7, A=0.1 * torch.eye(3), B=torch.tensor([[0.3], [0.0], [-0.2]]))
+    A_hat = A + 0.03 * torch.eye(3)
+    rb = make_rb(td)
+    for technique in ("backtrack", "disturbed_action"):
+        for solver in ("one_step", "newton"):
+            aug = CCILAugment(
+                technique, solver=solver, dynamics=linear_dynamics(A_hat, B), num_labels=4, delta=0.1,
+                bound_percentile=100, progress=False,
+            ).fit(rb)
+            assert aug.report.train_error["p100"] > 0
+            labels = aug.generate(rb)
+            s_g, a = labels["observation"], labels["action"]
+            true_err = (s_g @ (A_hat - A).T).norm(dim=-1)  # ‖f(s_G, a) − f̂(s_G, a)‖
+            assert (true_err <= labels["ccil", "bound"] + 1e-5).all(), technique
+
+
+def test_exact_per_label_constants(demos):
+    td, A, B = demos
+    rb = make_rb(td)
+    aug = CCILAugment("disturbed_action", dynamics=linear_dynamics(A, B), num_labels=2, delta=0.1,
+                      bound_lipschitz="exact", progress=False).fit(rb)
+    labels = aug.generate(rb)
+    ks, ka = torch.linalg.matrix_norm(A, ord=2), torch.linalg.matrix_norm(B, ord=2)
+    noise = (labels["action"] - td["action"][labels["ccil", "source_index"]]).norm(dim=-1)
+    expected = ka * noise + (1 + ks) * labels["ccil", "distance"] + labels["ccil", "residual"]
+    torch.testing.assert_close(labels["ccil", "bound"], expected, rtol=1e-4, atol=1e-6)
+
+
+def test_determinism_under_a_seed(demos):
+    td, _, _ = demos
+    runs = []
+    for _ in range(2):
+        rb = make_rb(td)
+        aug = CCILAugment("disturbed_action", num_labels=2, delta=0.1, seed=11, **FAST).fit(rb)
+        runs.append((aug.generate(rb), aug.forward(td[:16].clone())))
+    assert (runs[0][0] == runs[1][0]).all()
+    assert (runs[0][1] == runs[1][1]).all()
+    # a different seed gives different action noise
+    rb = make_rb(td)
+    other = CCILAugment("disturbed_action", num_labels=2, delta=0.1, seed=12, **FAST).fit(rb).generate(rb)
+    assert not torch.equal(other["action"][:10], runs[0][0]["action"][:10])
+
+
+def test_fresh_noise_every_sample_and_label_ratio(demos):
+    td, _, _ = demos
+    rb = make_rb(td)
+    aug = CCILAugment("disturbed_action", delta=0.1, label_ratio=4, **FAST).fit(rb)
+    rows = td[:8].clone()
+    first, second = aug.forward(rows.clone()), aug.forward(rows.clone())
+    assert first.batch_size == (8, 5)
+    assert not torch.equal(first[:, 1:]["action"], second[:, 1:]["action"])
+    assert torch.equal(first[:, 0]["action"], rows["action"])
+
+
+def test_plain_replay_buffer_and_extra_keys(demos):
+    td, _, _ = demos
+    data = td.clone()
+    data["next", "reward"] = torch.ones(400, 1)
+    rb = ReplayBuffer(storage=LazyTensorStorage(400), batch_size=16)
+    rb.extend(data)
+    aug = CCILAugment("backtrack", **FAST).fit(rb)
+    rb.append_transform(aug)
+    batch = rb.sample()
+    assert batch.batch_size == (16, 2)
+    assert (batch[:, 0]["next", "reward"] == 1).all()
+    assert (batch[:, 1]["next", "reward"] == 0).all()  # unknown for a label: not invented
+
+
+@pytest.mark.parametrize("include_expert", [False, True])
+def test_offline_write_labels(include_expert, demos, tmp_path):
+    td, _, _ = demos
+    rb = make_rb(td, "memmap", tmp_path / "src")
+    aug = CCILAugment("disturbed_action", num_labels=2, delta=0.05, epsilon=1.0, **FAST).fit(rb)
+    out = aug.write_labels(rb, include_expert=include_expert)
+    assert isinstance(out.storage, LazyMemmapStorage)
+    stored = out.storage[:]
+    n_expert = 400 if include_expert else 0
+    assert len(out) == aug.counts.accepted + n_expert
+    assert int((~stored["is_corrective"]).sum()) == n_expert
+    if include_expert:
+        exp = stored[~stored["is_corrective"]]
+        order = exp["ccil", "source_index"]
+        assert torch.equal(exp["observation"], td["observation"][order])
+        assert torch.equal(exp["next", "observation"], td["next", "observation"][order])
+    # into a user-given buffer
+    dst = TensorDictReplayBuffer(storage=LazyTensorStorage(2000), batch_size=8)
+    aug.write_labels(rb, dst)
+    assert len(dst) == aug.counts.accepted
+
+
+def test_bad_inputs_raise_clearly(demos, tmp_path):
+    td, _, _ = demos
+    with pytest.raises(TransitionError, match="empty"):
+        CCILAugment(**FAST).fit(TensorDictReplayBuffer(storage=LazyTensorStorage(10)))
+    with pytest.raises(TransitionError, match="missing key"):
+        CCILAugment(**FAST).fit(make_rb(td.exclude("action")))
+    with pytest.raises(RuntimeError, match="not fitted"):
+        CCILAugment(**FAST).generate(make_rb(td))
+    with pytest.raises(TypeError, match="unknown option"):
+        CCILAugment(hiden_sizes=(3,))
+    with pytest.raises(ValueError, match="technique"):
+        CCILAugment("forward")
+    with pytest.raises(ValueError, match="solver"):
+        CCILAugment(solver="lbfgs")
+    with pytest.raises(ValueError, match="label_ratio"):
+        CCILAugment("backtrack", label_ratio=3)
+    aug = CCILAugment(**FAST).fit(make_rb(td))
+    other, _, _ = linear_transitions(n=50, d=4, k=2)
+    with pytest.raises(TransitionError, match="dynamics model expects 3"):
+        aug.generate(make_rb(other))
+    nan = td.clone()
+    nan["observation"][7, 0] = float("nan")
+    with pytest.raises(TransitionError, match="NaN/inf"):
+        aug.generate(make_rb(nan))
+    with pytest.warns(UserWarning, match="casting"):
+        aug.generate(make_rb(td.clone().apply(lambda x: x.double())))
+    with pytest.raises(TransitionError, match=r"\[B\]"):
+        aug.forward(td[:8].reshape(2, 4))
+
+
+def test_slack_model_discards_discontinuous_regions():
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    s = 4 * torch.rand(n, 1, generator=g) - 2
+    a = torch.randn(n, 1, generator=g)
+    nxt = s + 0.1 * a + 0.5 * (s > 0).float()  # a jump at s = 0
+    td = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+    rb = make_rb(td)
+    opts = dict(
+        lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
+        hidden_sizes=(64, 64), epochs=100, patience=1000, progress=False,
+    )
+    aug = CCILAugment("backtrack", **opts).fit(rb)
+    labels = aug.generate(rb)
+    c = aug.counts
+    assert c.discontinuous > 0
+    assert c.generated == c.accepted + c.rejected + c.unconverged + c.nonfinite + c.unusable + c.discontinuous
+    src = td["observation"][labels["ccil", "source_index"], 0]
+    dropped = torch.ones(n, dtype=torch.bool)
+    dropped[labels["ccil", "source_index"]] = False
+    # what is dropped sits at the jump; what is kept is mostly away from it
+    assert td["observation"][dropped, 0].abs().max() < 0.75
+    assert (src.abs() > 0.5).float().mean() > 0.7
+    off = CCILAugment("backtrack", slack_threshold=None, dynamics=aug.dynamics, progress=False).fit(rb)
+    off.generate(rb)
+    assert off.counts.discontinuous == 0 and off.counts.accepted == n

@@ -196,3 +196,15 @@ def test_bad_training_input():
         ResidualMLP(3, 1, activation="sigmoidish")
     with pytest.raises(ValueError, match="val_fraction"):
         DynamicsConfig(val_fraction=1.5)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+def test_closed_form_jacobian_matches_autograd(activation):
+    net = ResidualMLP(5, 2, hidden_sizes=(32, 16), activation=activation)
+    net.set_normalization(torch.randn(7), torch.rand(7) + 0.5, torch.randn(5), torch.rand(5) + 0.1)
+    s, a = torch.randn(9, 5), torch.randn(9, 2)
+    ref = torch.func.vmap(torch.func.jacrev(lambda x, u: net.residual(x[None], u[None])[0], argnums=(0, 1)))(s, a)
+    torch.testing.assert_close(net.residual_jacobian(s, a), ref[0], atol=1e-5, rtol=1e-4)
+    full = net.residual_jacobian(s, a, wrt="all")
+    torch.testing.assert_close(full, torch.cat(ref, -1), atol=1e-5, rtol=1e-4)
+    assert not ResidualMLP(3, 1, activation="elu").has_closed_form_jacobian

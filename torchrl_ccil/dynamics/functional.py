@@ -53,20 +53,32 @@ class ResidualFunction:
         (torch.Size([2, 3, 3]), torch.Size([2, 3, 1]))
     """
 
-    def __init__(self, fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], module: nn.Module):
+    def __init__(
+        self,
+        fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        module: nn.Module,
+        jacobian_fn: Callable[..., torch.Tensor] | None = None,
+    ):
         self._fn = fn
         self.module = module
+        # closed-form Jacobian (``jacobian_fn(s, a, wrt="state"|"all")``) where the model has one
+        self._jacobian_fn = jacobian_fn
 
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self._fn(obs, action)
 
     def jacobian_state(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``∂f/∂s`` per row, ``[B, d, d]``."""
+        if self._jacobian_fn is not None:
+            return self._jacobian_fn(obs, action, wrt="state")
         return batched_jacobian(lambda s: self._fn(s, action), obs)
 
     def jacobians(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(∂f/∂s [B, d, d], ∂f/∂a [B, d, k])`` per row."""
         d = obs.shape[-1]
+        if self._jacobian_fn is not None:
+            jac = self._jacobian_fn(obs, action, wrt="all")
+            return jac[..., :d], jac[..., d:]
         jac = batched_jacobian(lambda x: self._fn(x[:, :d], x[:, d:]), torch.cat([obs, action], -1))
         return jac[..., :d], jac[..., d:]
 
@@ -85,9 +97,10 @@ def as_residual_function(dynamics: nn.Module) -> ResidualFunction:
     ``("next", "observation")``.
     """
     if isinstance(dynamics, DynamicsModel):
-        return ResidualFunction(dynamics.residual_net.residual, dynamics)
+        dynamics = dynamics.residual_net
     if isinstance(dynamics, ResidualMLP):
-        return ResidualFunction(dynamics.residual, dynamics)
+        jac = dynamics.residual_jacobian if dynamics.has_closed_form_jacobian else None
+        return ResidualFunction(dynamics.residual, dynamics, jac)
     if isinstance(dynamics, TensorDictModuleBase):
         out_keys = [k if isinstance(k, str) else tuple(k) for k in dynamics.out_keys]
         if ("next", "observation") not in out_keys:

@@ -20,6 +20,13 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "leaky_relu": nn.LeakyReLU,
 }
 
+_ACTIVATION_DERIVATIVES: dict[type[nn.Module], Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    nn.ReLU: lambda pre, post: (pre > 0).to(pre.dtype),
+    nn.Tanh: lambda pre, post: 1.0 - post * post,
+}
+
+_JACOBIAN_CHUNK = 2048
+
 # Residual dims whose scale is below this are constant in the data: the network's output
 # there is masked, so the model predicts the constant (the facts' "masked to zero").
 MASK_THRESHOLD = 1e-8
@@ -105,6 +112,48 @@ class ResidualMLP(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Predicted next observation ``s + f(s, a)``."""
         return obs + self.residual(obs, action)
+
+    @property
+    def has_closed_form_jacobian(self) -> bool:
+        """True for Linear/ReLU or Linear/Tanh stacks (the default model)."""
+        return self.activation_class in _ACTIVATION_DERIVATIVES and all(
+            isinstance(m, (nn.Linear, self.activation_class)) for m in self.net
+        )
+
+    def residual_jacobian(
+        self, obs: torch.Tensor, action: torch.Tensor, *, wrt: str = "state"
+    ) -> torch.Tensor:
+        """Per-row Jacobian of :meth:`residual` in data units, in closed form.
+
+        ``wrt="state"`` gives ``∂f/∂s`` ``[B, d, d]``; ``"all"`` gives ``[∂f/∂s, ∂f/∂a]``
+        ``[B, d, d + k]``. For a ReLU net this is ``W3·diag(m2)·W2·diag(m1)·W1`` (masks
+        from one forward pass), carried forward from the inputs that matter: about
+        ``d`` forward passes' worth of matmuls, without autograd (``torch.func`` would
+        run one reverse pass per output dim on top).
+        """
+        if not self.has_closed_form_jacobian:
+            raise NotImplementedError("closed-form Jacobian needs a Linear/ReLU or Linear/Tanh MLP.")
+        cols = slice(0, self.obs_dim) if wrt == "state" else slice(None)
+        deriv = _ACTIVATION_DERIVATIVES[self.activation_class]
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        act = torch.relu if self.activation_class is nn.ReLU else torch.tanh
+        out = []
+        for lo in range(0, obs.shape[0], _JACOBIAN_CHUNK):  # bounds the [B, d, h] buffers
+            x = self.normalize_input(obs[lo : lo + _JACOBIAN_CHUNK], action[lo : lo + _JACOBIAN_CHUNK])
+            slopes = []
+            for lin in linears[:-1]:
+                u = torch.nn.functional.linear(x, lin.weight, lin.bias)
+                x = act(u)
+                slopes.append(deriv(u, x))
+            # reverse accumulation: rows of W_L·diag(m)·…, each layer one [B·d, h] @ [h, h'] GEMM
+            b, d = x.shape[0], linears[-1].weight.shape[0]
+            g = linears[-1].weight.unsqueeze(0) * slopes[-1].unsqueeze(1)  # [B, d, h]
+            for lin, slope in zip(reversed(linears[1:-1]), reversed(slopes[:-1])):
+                g = (g.reshape(b * d, -1) @ lin.weight).reshape(b, d, -1) * slope.unsqueeze(1)
+            out.append(g @ linears[0].weight[:, cols])  # [B, d, c]
+        jac = torch.cat(out, 0)
+        scale_out = (self.out_scale * self.out_mask).unsqueeze(-1)
+        return scale_out * jac / self.in_scale[cols]
 
 
 class DynamicsModel(TensorDictModule):

@@ -133,3 +133,28 @@ def test_make_replay_buffer(storage, tmp_path):
     assert len(rb) == 20 and rb.sample().batch_size == (5,)
     with pytest.raises(ValueError, match="storage must be"):
         make_replay_buffer(td, storage="disk")
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(min_value=1, max_value=6), min_size=1, max_size=6))
+def test_flat_and_list_builders_agree_and_never_cross(lengths):
+    rng = np.random.default_rng(len(lengths))
+    eps = [{"observations": rng.normal(size=(T + 1, 2)), "actions": rng.normal(size=(T, 1))} for T in lengths]
+    td = trajectories_to_tensordict(eps)
+    assert td.batch_size[0] == sum(lengths)
+    # every next observation is the following row of the same episode, never another episode's
+    for i, ep in enumerate(eps):
+        rows = td[td["episode"] == i]
+        assert torch.equal(rows["next", "observation"], torch.as_tensor(ep["observations"][1:], dtype=torch.float32))
+    obs = np.concatenate([e["observations"] for e in eps])
+    act = np.concatenate([np.vstack([e["actions"], np.zeros((1, 1))]) for e in eps])
+    ids = np.concatenate([np.full(T + 1, i) for i, T in enumerate(lengths)])
+    flat = transitions_from_flat(obs, act, ids)
+    assert torch.equal(flat["observation"], td["observation"])
+    assert torch.equal(flat["next", "observation"], td["next", "observation"])
+    assert torch.equal(flat["next", "done"], td["next", "done"])
+    validate_transitions(flat)

@@ -208,3 +208,22 @@ def test_closed_form_jacobian_matches_autograd(activation):
     full = net.residual_jacobian(s, a, wrt="all")
     torch.testing.assert_close(full, torch.cat(ref, -1), atol=1e-5, rtol=1e-4)
     assert not ResidualMLP(3, 1, activation="elu").has_closed_form_jacobian
+
+
+def test_out_of_core_training_reads_the_storage_per_batch(tmp_path):
+    from torchrl_ccil.dynamics import StorageTransitions, load_transitions
+
+    td, _, _ = linear_transitions(n=600, d=3)
+    td["next", "done"] = torch.zeros(600, 1, dtype=torch.bool)
+    td["next", "done"][::50] = True
+    td["next", "observation"][::50] = 0.0
+    rb = make_replay_buffer(td, storage="memmap", scratch_dir=tmp_path / "mm")
+    lazy = load_transitions(rb, chunk_size=128, max_in_memory_bytes=1024)
+    assert isinstance(lazy, StorageTransitions) and len(lazy) == 588
+    cfg = dict(epochs=3, chunk_size=128, **SMALL)
+    m_mem, r_mem = fit_dynamics(rb, DynamicsConfig(**cfg))
+    m_disk, r_disk = fit_dynamics(rb, DynamicsConfig(max_in_memory_bytes=1024, **cfg))
+    assert r_disk.n_train == r_mem.n_train == 529
+    for v1, v2 in zip(m_mem.state_dict().values(), m_disk.state_dict().values()):
+        torch.testing.assert_close(v1, v2, atol=1e-4, rtol=1e-4)
+    assert r_disk.val_error["p95"] == pytest.approx(r_mem.val_error["p95"], rel=1e-3)

@@ -17,6 +17,7 @@ from .model import DynamicsModel, ResidualMLP
 from .training import (
     DynamicsConfig,
     DynamicsReport,
+    StorageTransitions,
     TransitionTensors,
     bake_parametrizations,
     fit_dynamics,
@@ -39,6 +40,7 @@ __all__ = [
     "SlackPenalty",
     "SpectralClamp",
     "SpectralRegularizer",
+    "StorageTransitions",
     "TransitionTensors",
     "as_residual_function",
     "bake_parametrizations",

@@ -29,6 +29,7 @@ from .model import DynamicsModel, ResidualMLP
 __all__ = [
     "DynamicsConfig",
     "DynamicsReport",
+    "StorageTransitions",
     "TransitionTensors",
     "bake_parametrizations",
     "fit_dynamics",
@@ -72,6 +73,7 @@ class DynamicsConfig:
     progress: bool = True
     lipschitz_rows: int = 4096
     chunk_size: int = 65536
+    max_in_memory_bytes: int = 4 << 30
 
     def __post_init__(self) -> None:
         self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
@@ -125,40 +127,111 @@ class DynamicsReport:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "regularizer"}
 
 
-@dataclass
 class TransitionTensors:
-    """Usable transitions as flat tensors (rows excluded by :func:`usable_rows` dropped)."""
+    """Usable transitions held as flat tensors (rows excluded by :func:`usable_rows` dropped).
 
-    obs: torch.Tensor
-    action: torch.Tensor
-    next_obs: torch.Tensor
-    index: torch.Tensor  # storage row of each transition
+    ``index`` holds the storage row of each transition.
+    """
+
+    def __init__(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, index: torch.Tensor):
+        self.obs, self.action, self.next_obs, self.index = obs, action, next_obs, index
 
     def __len__(self) -> int:
         return self.obs.shape[0]
 
+    @property
+    def device(self) -> torch.device:
+        return self.obs.device
+
+    def get(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(obs, action, next_obs)`` at positions ``pos``."""
+        return self.obs[pos], self.action[pos], self.next_obs[pos]
+
+    def subset(self, pos: torch.Tensor) -> "TransitionTensors":
+        return TransitionTensors(*self.get(pos), self.index[pos.cpu()])
+
+    def chunks(self, size: int):
+        for lo in range(0, len(self), size):
+            yield self.obs[lo : lo + size], self.action[lo : lo + size], self.next_obs[lo : lo + size]
+
+
+class StorageTransitions(TransitionTensors):
+    """Usable transitions left in a (memmap) storage and gathered on demand.
+
+    Used when the data does not fit the in-memory budget: only the usable row indices
+    (8 bytes per row) stay in RAM; each minibatch or chunk is read from the storage.
+    """
+
+    def __init__(self, storage, index: torch.Tensor, device: torch.device):
+        self.storage, self.index, self._device = storage, index, torch.device(device)
+
+    def __len__(self) -> int:
+        return self.index.numel()
+
+    @property
+    def device(self) -> torch.device:
+        return self._device
+
+    def _read(self, rows: torch.Tensor):
+        td = self.storage[rows]
+        if td.batch_dims != 1:
+            td = td.reshape(-1)
+        td = td.select(OBS_KEY, ACTION_KEY, NEXT_OBS_KEY).to(self._device)
+        return tuple(td.get(k).to(torch.float32) for k in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY))
+
+    def get(self, pos: torch.Tensor):
+        # rows are independent: reading them in storage order keeps memmap access sequential
+        rows = torch.sort(self.index[pos.cpu()]).values
+        return self._read(rows)
+
+    def subset(self, pos: torch.Tensor) -> "StorageTransitions":
+        return StorageTransitions(self.storage, self.index[pos.cpu()], self._device)
+
+    @property
+    def obs(self):  # pragma: no cover - guard against accidental full loads
+        raise AttributeError("StorageTransitions keeps data in the storage; use get() or chunks().")
+
+    def chunks(self, size: int):
+        for lo in range(0, len(self), size):
+            yield self._read(self.index[lo : lo + size])
+
 
 def load_transitions(
-    source, *, chunk_size: int = 65536, device: str | torch.device = "cpu", where: str = "replay buffer"
+    source,
+    *,
+    chunk_size: int = 65536,
+    device: str | torch.device = "cpu",
+    where: str = "replay buffer",
+    max_in_memory_bytes: int = 4 << 30,
 ) -> TransitionTensors:
-    """Read, validate and keep the usable transitions of a buffer, storage or TensorDict.
+    """Validate the transitions of a buffer, storage or TensorDict and index the usable ones.
 
-    Reads the raw storage chunk by chunk (transforms are skipped), so an attached
-    ``CCILAugment`` never sees its own training data.
+    Reads the raw storage chunk by chunk (transforms are skipped, so an attached
+    ``CCILAugment`` never sees its own training data). Data up to
+    ``max_in_memory_bytes`` is loaded into tensors on ``device``; a larger storage is
+    left where it is and read per minibatch (:class:`StorageTransitions`), so memory
+    stays bounded on memmap storages larger than RAM.
     """
-    parts = []
-    chunks = (
-        [(0, source)] if isinstance(source, TensorDictBase) else iter_storage_chunks(source, chunk_size)
-    )
+    in_memory = isinstance(source, TensorDictBase)
+    chunks = [(0, source)] if in_memory else iter_storage_chunks(source, chunk_size)
+    storage = None if in_memory else storage_of(source)
+    parts, indices, keep_data = [], [], True
     for offset, rows in chunks:
         rows = validate_transitions(rows, where=f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}")
+        if offset == 0 and storage is not None:
+            row_bytes = sum(rows.get(k)[:1].numel() * 4 for k in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY))
+            keep_data = row_bytes * len(storage) <= max_in_memory_bytes
         keep = usable_rows(rows)
-        idx = torch.arange(offset, offset + rows.batch_size[0])[keep]
-        parts.append((rows.get(OBS_KEY)[keep], rows.get(ACTION_KEY)[keep], rows.get(NEXT_OBS_KEY)[keep], idx))
-    if not parts or sum(p[0].shape[0] for p in parts) == 0:
+        indices.append(torch.arange(offset, offset + rows.batch_size[0])[keep])
+        if keep_data:
+            parts.append((rows.get(OBS_KEY)[keep], rows.get(ACTION_KEY)[keep], rows.get(NEXT_OBS_KEY)[keep]))
+    index = torch.cat(indices) if indices else torch.zeros(0, dtype=torch.int64)
+    if index.numel() == 0:
         raise TransitionError(f"{where}: no usable transitions (empty, or every next state is zeroed at done).")
-    obs, act, nxt, idx = (torch.cat(x, 0) for x in zip(*parts))
-    return TransitionTensors(obs.to(device), act.to(device), nxt.to(device), idx)
+    if not keep_data:
+        return StorageTransitions(storage, index, torch.device(device))
+    obs, act, nxt = (torch.cat(x, 0).to(device) for x in zip(*parts))
+    return TransitionTensors(obs, act, nxt, index)
 
 
 def _percentiles(x: torch.Tensor) -> dict[str, float]:
@@ -172,11 +245,7 @@ def _percentiles(x: torch.Tensor) -> dict[str, float]:
 
 @torch.no_grad()
 def _prediction_errors(f: ResidualFunction, data: TransitionTensors, chunk: int) -> torch.Tensor:
-    errs = []
-    for lo in range(0, len(data), chunk):
-        sl = slice(lo, lo + chunk)
-        pred = data.obs[sl] + f(data.obs[sl], data.action[sl])
-        errs.append((pred - data.next_obs[sl]).norm(dim=-1))
+    errs = [((obs + f(obs, act)) - nxt).norm(dim=-1) for obs, act, nxt in data.chunks(chunk)]
     return torch.cat(errs) if errs else torch.zeros(0)
 
 
@@ -184,12 +253,11 @@ def _local_lipschitz(
     f: ResidualFunction, data: TransitionTensors, rows: int, seed: int, chunk: int = 1024
 ) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    n = len(data)
-    pick = torch.randperm(n, generator=g)[: min(rows, n)].to(data.obs.device)
+    pick = torch.randperm(len(data), generator=g)[: min(rows, len(data))]
     ks, ka = [], []
     for lo in range(0, pick.numel(), chunk):
-        p = pick[lo : lo + chunk]
-        Js, Ja = f.jacobians(data.obs[p], data.action[p])
+        obs, act, _ = data.get(pick[lo : lo + chunk].to(data.device))
+        Js, Ja = f.jacobians(obs, act)
         ks.append(torch.linalg.matrix_norm(Js.detach(), ord=2))
         ka.append(torch.linalg.matrix_norm(Ja.detach(), ord=2))
     return torch.cat(ks), torch.cat(ka)
@@ -251,14 +319,25 @@ def bake_parametrizations(net: torch.nn.Module) -> torch.nn.Module:
     return net
 
 
-def _normalization(data: TransitionTensors) -> tuple[torch.Tensor, ...]:
-    x = torch.cat([data.obs, data.action], -1)
-    r = data.next_obs - data.obs
-    in_shift = x.mean(0)
-    in_scale = (x - in_shift).abs().mean(0)
-    out_shift = r.mean(0)
-    out_scale = (r - out_shift).abs().mean(0)
-    return in_shift, in_scale, out_shift, out_scale
+@torch.no_grad()
+def _normalization(data: TransitionTensors, chunk: int) -> tuple[torch.Tensor, ...]:
+    """Mean and mean absolute deviation of inputs ``(s, a)`` and residuals ``s' − s``.
+
+    Two streaming passes over chunks (the MAD needs the mean), in float64 for accuracy.
+    """
+    n = len(data)
+    sums = None
+    for obs, act, nxt in data.chunks(chunk):
+        x, r = torch.cat([obs, act], -1).double(), (nxt - obs).double()
+        part = (x.sum(0), r.sum(0))
+        sums = part if sums is None else (sums[0] + part[0], sums[1] + part[1])
+    in_shift, out_shift = sums[0] / n, sums[1] / n
+    dev = None
+    for obs, act, nxt in data.chunks(chunk):
+        x, r = torch.cat([obs, act], -1).double(), (nxt - obs).double()
+        part = ((x - in_shift).abs().sum(0), (r - out_shift).abs().sum(0))
+        dev = part if dev is None else (dev[0] + part[0], dev[1] + part[1])
+    return tuple(t.float() for t in (in_shift, dev[0] / n, out_shift, dev[1] / n))
 
 
 def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -> tuple[DynamicsModel, DynamicsReport]:
@@ -285,31 +364,32 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
     """
     cfg = config or DynamicsConfig()
     device = torch.device(cfg.device)
-    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device)
+    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes)
     n = len(data)
     g = torch.Generator().manual_seed(cfg.seed)
-    perm = torch.randperm(n, generator=g).to(device)
+    perm = torch.randperm(n, generator=g).to(data.device)
     n_val = int(round(cfg.val_fraction * n)) if n >= 10 else 0
-    val_idx, train_idx = perm[:n_val], perm[n_val:]
-    train = TransitionTensors(data.obs[train_idx], data.action[train_idx], data.next_obs[train_idx], data.index[train_idx.cpu()])
-    val = TransitionTensors(data.obs[val_idx], data.action[val_idx], data.next_obs[val_idx], data.index[val_idx.cpu()])
+    val, train = data.subset(perm[:n_val]), data.subset(perm[n_val:])
 
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(cfg.seed)
         lip_cfg = cfg.lipschitz_config()
-        obs_dim, act_dim = data.obs.shape[-1], data.action.shape[-1]
+        obs0, act0, _ = data.get(perm[:1])
+        obs_dim, act_dim = obs0.shape[-1], act0.shape[-1]
         reg = make_regularizer(lip_cfg, obs_dim + act_dim)
         net = ResidualMLP(
             obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, layer_class=reg.layer_class()
         )
-        net.set_normalization(*_normalization(train))
+        net.set_normalization(*_normalization(train, cfg.chunk_size))
         net.to(device)
         reg.to(device)
         params = list(net.parameters()) + list(reg.parameters())
         optim = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
-        z_train = net.normalize_input(train.obs, train.action)
-        y_train = (train.next_obs - train.obs - net.out_shift) / net.out_scale * net.out_mask
+        def normalized(pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            obs, act, nxt = train.get(pos)
+            return net.normalize_input(obs, act), (nxt - obs - net.out_shift) / net.out_scale * net.out_mask
+
         best_state, best_val, best_epoch, bad_epochs = None, math.inf, 0, 0
         history: list[dict[str, float]] = []
         bar = tqdm(range(cfg.epochs), desc="dynamics", disable=not cfg.progress, leave=False)
@@ -317,11 +397,11 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
         epoch = -1
         for epoch in bar:
             net.train()
-            order = torch.randperm(len(train), device=device)
+            order = torch.randperm(len(train), device=train.device)
             total, batches = 0.0, 0
             for lo in range(0, len(train), cfg.batch_size):
-                b = order[lo : lo + cfg.batch_size]
-                loss, info = reg(net.normalized_net, z_train[b], y_train[b])
+                z, y = normalized(order[lo : lo + cfg.batch_size])
+                loss, info = reg(net.normalized_net, z, y)
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 optim.step()

@@ -114,13 +114,13 @@ def test_slack_finds_the_discontinuity():
 
 
 def test_lipschitz_option_names_and_validation():
-    assert LipschitzConfig("soft_sampling").kind == "sampled"
-    assert LipschitzConfig("spectral_normalization").kind == "spectral"
-    assert LipschitzConfig("soft_jac").kind == "jacobian"
+    assert LipschitzConfig(kind="soft_sampling").kind == "sampled"
+    assert LipschitzConfig(kind="spectral_normalization").kind == "spectral"
+    assert LipschitzConfig(kind="soft_jac").kind == "jacobian"
     with pytest.raises(ValueError, match="unknown Lipschitz option"):
-        LipschitzConfig("bogus")
+        LipschitzConfig(kind="bogus")
     with pytest.raises(ValueError, match="L must be positive"):
-        LipschitzConfig("spectral", L=0)
+        LipschitzConfig(kind="spectral", L=0)
 
 
 def test_report_and_early_stopping():

@@ -9,7 +9,7 @@ the same space (the authors' sampled penalty mixed normalized and raw outputs).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import nn
@@ -23,6 +23,7 @@ __all__ = [
     "JacobianPenalty",
     "LIPSCHITZ_OPTIONS",
     "LipschitzConfig",
+    "LipschitzParams",
     "LipschitzRegularizer",
     "NoRegularizer",
     "SampledPenalty",
@@ -30,6 +31,7 @@ __all__ = [
     "SpectralClamp",
     "SpectralRegularizer",
     "make_regularizer",
+    "resolve_lipschitz_name",
 ]
 
 ALIASES = {
@@ -47,12 +49,10 @@ LIPSCHITZ_OPTIONS = ("none", "spectral", "sampled", "jacobian", "slack")
 
 
 @dataclass
-class LipschitzConfig:
-    """Settings of the Lipschitz option.
+class LipschitzParams:
+    """The numbers of the Lipschitz options (shared by :class:`LipschitzConfig` and ``DynamicsConfig``).
 
     Attributes:
-        kind: ``none``, ``spectral``, ``sampled``, ``jacobian`` or ``slack`` (the authors'
-            names ``spectral_normalization``, ``soft_sampling``, ``soft_jac`` also work).
         L: the Lipschitz constant (per layer for ``spectral``, of the whole network otherwise).
         lam: penalty weight λ for ``sampled``/``jacobian``.
         sigma: std of the input perturbations (normalized units) for ``sampled``/``slack``.
@@ -64,7 +64,6 @@ class LipschitzConfig:
         jacobian_rows: rows per batch on which ``jacobian`` evaluates its penalty (cost control).
     """
 
-    kind: str = "none"
     L: float = 2.0
     lam: float = 1e-3
     sigma: float = 3e-4
@@ -76,19 +75,43 @@ class LipschitzConfig:
     jacobian_rows: int = 64
 
     def __post_init__(self) -> None:
-        if self.kind not in ALIASES:
-            raise ValueError(
-                f"unknown Lipschitz option {self.kind!r}; choose one of {LIPSCHITZ_OPTIONS}."
-            )
-        self.kind = ALIASES[self.kind]
         for name in ("L", "sigma", "beta"):
-            if getattr(self, name) <= 0:
+            if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if self.lam < 0 or self.slack_weight < 0 or self.slack_baseline < 0:
             raise ValueError("lam, slack_weight and slack_baseline must be non-negative.")
         if self.n_samples < 1 or self.jacobian_rows < 1:
             raise ValueError("n_samples and jacobian_rows must be >= 1.")
-        self.slack_hidden = tuple(self.slack_hidden)
+        self.slack_hidden = tuple(int(h) for h in self.slack_hidden)
+
+    def lipschitz_params(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(LipschitzParams)}
+
+
+def resolve_lipschitz_name(name: str) -> str:
+    """Canonical option name (the authors' names are accepted as aliases)."""
+    if name not in ALIASES:
+        raise ValueError(f"unknown Lipschitz option {name!r}; choose one of {LIPSCHITZ_OPTIONS}.")
+    return ALIASES[name]
+
+
+@dataclass
+class LipschitzConfig(LipschitzParams):
+    """A Lipschitz option and its numbers (see :class:`LipschitzParams`).
+
+    ``kind``: ``none``, ``spectral``, ``sampled``, ``jacobian`` or ``slack`` (the authors'
+    names ``spectral_normalization``, ``soft_sampling``, ``soft_jac`` also work).
+
+    Example:
+        >>> LipschitzConfig(kind="soft_sampling", L=3.0).kind
+        'sampled'
+    """
+
+    kind: str = "none"
+
+    def __post_init__(self) -> None:
+        self.kind = resolve_lipschitz_name(self.kind)
+        super().__post_init__()
 
 
 def _mse_per_sample(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -231,7 +254,7 @@ def make_regularizer(config: LipschitzConfig, in_features: int) -> LipschitzRegu
     """Build the regularizer for ``config.kind``.
 
     Example:
-        >>> reg = make_regularizer(LipschitzConfig("soft_sampling", L=2.0), in_features=4)
+        >>> reg = make_regularizer(LipschitzConfig(kind="soft_sampling", L=2.0), in_features=4)
         >>> type(reg).__name__
         'SampledPenalty'
     """

@@ -23,7 +23,7 @@ from ..data.transitions import (
     validate_transitions,
 )
 from .functional import ResidualFunction, as_residual_function
-from .lipschitz import LipschitzConfig, SpectralClamp, make_regularizer
+from .lipschitz import LipschitzConfig, LipschitzParams, SpectralClamp, make_regularizer, resolve_lipschitz_name
 from .model import DynamicsModel, ResidualMLP
 
 __all__ = [
@@ -41,8 +41,11 @@ PERCENTILES = (50, 90, 95, 99, 100)
 
 
 @dataclass
-class DynamicsConfig:
+class DynamicsConfig(LipschitzParams):
     """Model, Lipschitz option and training settings (defaults: the authors' optimizer).
+
+    ``lipschitz`` names the option; its numbers (``L``, ``lam``, ``sigma``, ...) are the
+    fields of :class:`~torchrl_ccil.dynamics.LipschitzParams`.
 
     Example:
         >>> cfg = DynamicsConfig(hidden_sizes=(64, 64), lipschitz="sampled", L=2.0, epochs=5)
@@ -53,15 +56,6 @@ class DynamicsConfig:
     hidden_sizes: tuple[int, ...] = (512, 512)
     activation: str = "relu"
     lipschitz: str = "none"
-    L: float = 2.0
-    lam: float = 1e-3
-    sigma: float = 3e-4
-    n_samples: int = 5
-    beta: float = 0.1
-    slack_baseline: float = 0.1
-    slack_weight: float = 1.0
-    slack_hidden: tuple[int, ...] = (64, 64)
-    jacobian_rows: int = 64
     epochs: int = 100
     batch_size: int = 512
     lr: float = 1e-3
@@ -76,8 +70,9 @@ class DynamicsConfig:
     max_in_memory_bytes: int = 4 << 30
 
     def __post_init__(self) -> None:
+        super().__post_init__()
+        self.lipschitz = resolve_lipschitz_name(self.lipschitz)
         self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
-        self.slack_hidden = tuple(int(h) for h in self.slack_hidden)
         if not self.hidden_sizes:
             raise ValueError("hidden_sizes must name at least one hidden layer.")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -85,11 +80,9 @@ class DynamicsConfig:
         for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
-        self.lipschitz_config()  # validates the Lipschitz fields
 
     def lipschitz_config(self) -> LipschitzConfig:
-        names = {f.name for f in fields(LipschitzConfig)} - {"kind"}
-        return LipschitzConfig(kind=self.lipschitz, **{n: getattr(self, n) for n in names})
+        return LipschitzConfig(kind=self.lipschitz, **self.lipschitz_params())
 
     @classmethod
     def option_names(cls) -> set[str]:

@@ -31,7 +31,13 @@ class BoundConstants:
 def backtrack_bound(
     epsilon: float | torch.Tensor, k_state: float | torch.Tensor, distance: torch.Tensor
 ) -> torch.Tensor:
-    """Thm C.1: ``ε + (K1 + K2)·‖s_G − s_t‖`` with ``K1 = K2 = K_s``."""
+    """Thm C.1: ``ε + (K1 + K2)·‖s_G − s_t‖`` with ``K1 = K2 = K_s``.
+
+    Example:
+        >>> import torch
+        >>> backtrack_bound(0.01, 0.5, torch.tensor([0.1]))
+        tensor([0.1100])
+    """
     return epsilon + 2.0 * k_state * distance
 
 
@@ -46,5 +52,10 @@ def disturbed_action_bound(
 
     ``ε_rej`` is taken per label as its own distance ``‖s_G − s_t‖`` (at most the rejection
     threshold) and ``‖ε_opt‖`` is the solver residual.
+
+    Example:
+        >>> import torch
+        >>> disturbed_action_bound(2.0, 0.5, torch.tensor([0.01]), torch.tensor([0.1]), torch.tensor([0.0]))
+        tensor([0.1700])
     """
     return k_action * delta_norm + (1.0 + k_state) * distance + residual

@@ -47,6 +47,13 @@ def solve_one_step(
 
     One model call per label. With ``compute_residual`` a second call measures how far
     the label is from the exact root (``NaN`` otherwise).
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
+        >>> f = as_residual_function(ResidualMLP(3, 1, hidden_sizes=(8,)))
+        >>> solve_one_step(f, torch.zeros(5, 3), torch.zeros(5, 1)).x.shape
+        torch.Size([5, 3])
     """
     x = target - f(target, action)
     if compute_residual:
@@ -75,6 +82,15 @@ def solve_newton(
     to ``max_backtracks`` times (damping where the full step diverges). Rows stop when
     ``‖g(x)‖ ≤ tol``; those still above after ``max_iter`` steps, or that hit a singular
     Jacobian or a non-finite value, are returned with ``converged=False``.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
+        >>> f = as_residual_function(ResidualMLP(3, 1, hidden_sizes=(8,)))
+        >>> t, a = torch.randn(5, 3), torch.zeros(5, 1)
+        >>> res = solve_newton(f, t, a, x0=t, tol=1e-5)
+        >>> bool(res.converged.all()), bool((res.residual <= 1e-5).all())
+        (True, True)
     """
     x = x0.clone()
     n, d = x.shape

@@ -40,6 +40,7 @@ p.add_argument("--steps", type=int, default=1000)
 p.add_argument("--hidden", type=int, default=512)
 p.add_argument("--epochs", type=int, default=20)
 p.add_argument("--seed", type=int, default=0)
+p.add_argument("--epsilon", type=float, default=0.125, help="rejection radius (the median expert step is ~0.12)")
 p.add_argument("--out", type=str, default="results/augment_example.md")
 args = p.parse_args()
 if args.quick:
@@ -81,7 +82,7 @@ print(f"expert data: {len(rb)} transitions, obs {OBS_DIM}, action {ACT_DIM}")
 # ---------------------------------------------------------------- fit once, label four ways
 t0 = time.perf_counter()
 base = CCILAugment(
-    "backtrack", epsilon=0.5, hidden_sizes=(args.hidden, args.hidden), lipschitz="sampled", L=2.0,
+    "backtrack", epsilon=args.epsilon, hidden_sizes=(args.hidden, args.hidden), lipschitz="sampled", L=2.0,
     lam=1e-3, sigma=3e-4, epochs=args.epochs, seed=args.seed,
 ).fit(rb)
 fit_s = time.perf_counter() - t0
@@ -96,7 +97,7 @@ for technique, solver in [
     ("backtrack", "one_step"), ("disturbed_action", "one_step"), ("backtrack", "newton"), ("disturbed_action", "newton"),
 ]:
     aug = CCILAugment(
-        technique, solver=solver, epsilon=0.5, num_labels=20, delta=0.05, dynamics=base.dynamics, progress=False,
+        technique, solver=solver, epsilon=args.epsilon, num_labels=20, delta=0.05, dynamics=base.dynamics, progress=False,
     )
     aug.report = rep  # same model: reuse its measured ε and constants
     aug.generate(rb)  # warm-up
@@ -143,7 +144,7 @@ lines = [
     f"Model: residual MLP {args.hidden}×{args.hidden}, sampled Lipschitz penalty (L=2, λ=1e-3, σ=3e-4), "
     f"{rep.epochs_run} epochs ({fit_s:.1f}s); val error p95 {rep.val_error['p95']:.2e}; "
     f"K_s p95 {rep.lipschitz_state['p95']:.3f}, K_a p95 {rep.lipschitz_action['p95']:.3f}.  ",
-    "Labels: ε = 0.5, disturbed action with 20 labels per transition, δ = 0.05; Newton tol 1e-5.",
+    f"Labels: ε = {args.epsilon}, disturbed action with 20 labels per transition, δ = 0.05; Newton tol 1e-5.",
     "",
     "| technique | solver | labels/s | accepted / generated | acceptance | unconverged | mean Newton it. "
     "| true landing gap (mean L2) | mean bound |",

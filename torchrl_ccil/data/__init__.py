@@ -1,5 +1,6 @@
 """Transition data in TorchRL's layout: builders, loaders, validation, chunked access."""
 
+from .demos import default_cache_dir, load_demos
 from .trajectories import (
     load_pickle_trajectories,
     make_replay_buffer,
@@ -26,7 +27,9 @@ __all__ = [
     "OBS_KEY",
     "TransitionError",
     "check_episode_boundaries",
+    "default_cache_dir",
     "iter_storage_chunks",
+    "load_demos",
     "load_pickle_trajectories",
     "make_replay_buffer",
     "storage_of",

@@ -1,0 +1,105 @@
+"""Environments by task name, as TorchRL envs, with an optional disturbance.
+
+>>> from torchrl_ccil.envs import make_env
+>>> env = make_env("pendulum-wall", batch_size=[4], obs_noise=0.01, act_noise=0.01)
+>>> env.rollout(10)["next", "observation"].shape
+torch.Size([4, 10, 3])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torchrl.envs import Compose, EnvBase, InitTracker, RewardSum, StepCounter, TransformedEnv
+
+from . import pendulum
+from .disturbance import DISTURBANCE_MODES, Disturbance
+from .pendulum import PendulumEnv
+
+__all__ = ["DISTURBANCE_MODES", "TASKS", "Disturbance", "PendulumEnv", "TaskSpec", "make_env", "task_spec"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What the library knows about a task: its episode length, demo count and success test.
+
+    ``success(rollout)`` maps a rollout TensorDict ``[E, T]`` to a bool ``[E]`` (``None`` if
+    the task defines no success).
+    """
+
+    name: str
+    max_steps: int
+    num_trajectories: int
+    make_base: Callable[..., EnvBase]
+    success: Callable | None = None
+    description: str = ""
+
+
+def _pendulum_success(rollout) -> torch.Tensor:
+    """Upright (|θ − π| < 0.1) for each of the last 100 steps (2 s) of the episode."""
+    up = rollout.get(("next", "upright")).squeeze(-1)
+    return up[..., -100:].all(-1)
+
+
+TASKS: dict[str, TaskSpec] = {
+    "pendulum": TaskSpec(
+        "pendulum", pendulum.MAX_STEPS, 50,
+        lambda batch_size=(), device="cpu", seed=None: PendulumEnv(batch_size=batch_size, device=device, seed=seed),
+        _pendulum_success, "pendulum swing-up (App. E.7)",
+    ),
+    "pendulum-wall": TaskSpec(
+        "pendulum-wall", pendulum.MAX_STEPS, 500,
+        lambda batch_size=(), device="cpu", seed=None: PendulumEnv(wall=True, batch_size=batch_size, device=device, seed=seed),
+        _pendulum_success, "discontinuous pendulum: elastic wall at θ = π/3",
+    ),
+}
+
+
+def task_spec(task: str) -> TaskSpec:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known tasks: {sorted(TASKS)}.")
+    return TASKS[task]
+
+
+def make_env(
+    task: str,
+    *,
+    batch_size=(),
+    device: str | torch.device = "cpu",
+    seed: int | None = None,
+    obs_noise: float = 0.0,
+    act_noise: float = 0.0,
+    noise_mode: str = "mix",
+    max_steps: int | None = None,
+) -> TransformedEnv:
+    """Build a task by name as a TorchRL env (float32 observations, episodes of the task's length).
+
+    Args:
+        task: a name in :data:`TASKS` (``pendulum``, ``pendulum-wall``).
+        batch_size: batch of independent episodes simulated together (batched envs only).
+        seed: seeds the reset distribution and the disturbance noise.
+        obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
+            (``"mix"``: ``(1 − n)·x + n·u``, the authors'; ``"gaussian"``: ``x + n·N(0, I)``).
+        max_steps: episode length (default: the task's).
+    """
+    spec = task_spec(task)
+    base = spec.make_base(batch_size=batch_size, device=device, seed=seed)
+    transforms = [StepCounter(max_steps or spec.max_steps), InitTracker(), RewardSum()]
+    if obs_noise or act_noise:
+        transforms.append(Disturbance(obs_noise, act_noise, mode=noise_mode, seed=seed))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def _register_gym() -> None:
+    try:
+        import gymnasium as gym
+    except ImportError:  # gymnasium is an optional extra
+        return
+    for env_id, wall in (("torchrl_ccil/Pendulum-v0", False), ("torchrl_ccil/PendulumWall-v0", True)):
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="torchrl_ccil.envs.pendulum:PendulumGymEnv", kwargs={"wall": wall})
+
+
+_register_gym()

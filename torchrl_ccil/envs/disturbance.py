@@ -1,0 +1,83 @@
+"""Sensor and actuator disturbance for robustness evaluation, as an env ``Transform``."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+__all__ = ["DISTURBANCE_MODES", "Disturbance"]
+
+DISTURBANCE_MODES = ("mix", "gaussian")
+
+
+class Disturbance(Transform):
+    """Perturb observations (sensor noise) and actions (actuator noise) of an env.
+
+    ``mode="mix"`` (the authors' semantics): ``x ← (1 − n)·x + n·u`` with ``u`` drawn from
+    the spec: uniform over a bounded box (actions), standard normal for an unbounded
+    observation. ``mode="gaussian"``: ``x ← x + n·N(0, I)``.
+
+    Observations are perturbed on every step *and on reset*; actions just before they
+    reach the base env. ``TransformedEnv`` inverts a clone, so rollouts record the
+    policy's clean action. Seed it with ``seed`` for reproducible noise.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_ccil.envs.pendulum import PendulumEnv
+        >>> env = TransformedEnv(PendulumEnv(batch_size=[8]), Disturbance(0.1, 0.1, mode="mix", seed=0))
+        >>> env.rollout(5)["observation"].shape
+        torch.Size([8, 5, 3])
+    """
+
+    def __init__(
+        self,
+        obs_noise: float = 0.0,
+        act_noise: float = 0.0,
+        *,
+        mode: str = "mix",
+        obs_key: str = "observation",
+        act_key: str = "action",
+        seed: int | None = None,
+    ) -> None:
+        if mode not in DISTURBANCE_MODES:
+            raise ValueError(f"mode must be one of {DISTURBANCE_MODES}, got {mode!r}.")
+        if obs_noise < 0 or act_noise < 0 or (mode == "mix" and max(obs_noise, act_noise) > 1):
+            raise ValueError(
+                f"noise sizes must be >= 0 (and <= 1 for mode='mix'), got {obs_noise}, {act_noise}."
+            )
+        super().__init__(
+            in_keys=[obs_key] if obs_noise else [],
+            out_keys=[obs_key] if obs_noise else [],
+            in_keys_inv=[act_key] if act_noise else [],
+            out_keys_inv=[act_key] if act_noise else [],
+        )
+        self.obs_noise, self.act_noise, self.mode = float(obs_noise), float(act_noise), mode
+        self.obs_key, self.act_key = obs_key, act_key
+        self._generator = torch.Generator()
+        self._generator.manual_seed(0 if seed is None else int(seed))
+
+    def _draw(self, x: torch.Tensor, spec) -> torch.Tensor:
+        g = self._generator
+        low = getattr(getattr(spec, "space", None), "low", None)
+        high = getattr(getattr(spec, "space", None), "high", None)
+        bounded = low is not None and bool(torch.isfinite(low).all() and torch.isfinite(high).all())
+        if self.mode == "gaussian" or not bounded:
+            return torch.randn(x.shape, generator=g, dtype=x.dtype).to(x.device)
+        low, high = low.to(x), high.to(x)
+        return low + (high - low) * torch.rand(x.shape, generator=g, dtype=x.dtype).to(x.device)
+
+    def _perturb(self, x: torch.Tensor, n: float, spec) -> torch.Tensor:
+        u = self._draw(x, spec)
+        return x + n * u if self.mode == "gaussian" else (1.0 - n) * x + n * u
+
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        spec = self.parent.observation_spec[self.obs_key] if self.parent is not None else None
+        return self._perturb(obs, self.obs_noise, spec)
+
+    def _inv_apply_transform(self, act: torch.Tensor) -> torch.Tensor:
+        spec = self.parent.full_action_spec[self.act_key] if self.parent is not None else None
+        return self._perturb(act, self.act_noise, spec)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)  # the reset observation is a sensor reading too

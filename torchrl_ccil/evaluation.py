@@ -1,0 +1,71 @@
+"""Policy evaluation under disturbance: E episodes per seed, batched in one env."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from .envs import make_env, task_spec
+
+__all__ = ["EvalResult", "evaluate"]
+
+
+@dataclass
+class EvalResult:
+    """Per-episode returns and success flags of one evaluation (one seed)."""
+
+    returns: torch.Tensor
+    success: torch.Tensor | None
+
+    @property
+    def mean(self) -> float:
+        return self.returns.mean().item()
+
+    @property
+    def std(self) -> float:
+        return self.returns.std(unbiased=False).item() if self.returns.numel() > 1 else 0.0
+
+    @property
+    def success_rate(self) -> float | None:
+        return None if self.success is None else self.success.float().mean().item()
+
+    def to_dict(self) -> dict:
+        return {"return_mean": self.mean, "return_std": self.std, "success_rate": self.success_rate,
+                "episodes": self.returns.numel()}
+
+
+@torch.no_grad()
+def evaluate(
+    policy,
+    task: str,
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    obs_noise: float = 0.0,
+    act_noise: float = 0.0,
+    noise_mode: str = "mix",
+    device: str | torch.device = "cpu",
+) -> EvalResult:
+    """Run ``episodes`` full episodes of ``policy`` (deterministic) on ``task``.
+
+    All episodes run in one batched env, seeded by ``seed`` (reset states and noise),
+    with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`).
+
+    Example:
+        >>> from torchrl_ccil.experts import make_expert
+        >>> res = evaluate(make_expert("pendulum"), "pendulum", episodes=4, seed=0)
+        >>> res.success_rate
+        1.0
+    """
+    spec = task_spec(task)
+    env = make_env(
+        task, batch_size=[episodes], seed=seed, obs_noise=obs_noise, act_noise=act_noise,
+        noise_mode=noise_mode, device=device,
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(spec.max_steps, policy=policy, break_when_any_done=False, auto_reset=True)
+    returns = rollout.get(("next", "reward")).sum((-2, -1)).cpu()
+    success = spec.success(rollout).cpu() if spec.success is not None else None
+    return EvalResult(returns, success)

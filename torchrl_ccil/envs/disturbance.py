@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import Bounded
 from torchrl.envs.transforms import Transform
 
 __all__ = ["DISTURBANCE_MODES", "Disturbance"]
@@ -59,12 +60,10 @@ class Disturbance(Transform):
 
     def _draw(self, x: torch.Tensor, spec) -> torch.Tensor:
         g = self._generator
-        low = getattr(getattr(spec, "space", None), "low", None)
-        high = getattr(getattr(spec, "space", None), "high", None)
-        bounded = low is not None and bool(torch.isfinite(low).all() and torch.isfinite(high).all())
-        if self.mode == "gaussian" or not bounded:
+        # Unbounded specs carry ±finfo.max as "bounds": only a Bounded box is sampled uniformly
+        if self.mode == "gaussian" or not isinstance(spec, Bounded):
             return torch.randn(x.shape, generator=g, dtype=x.dtype).to(x.device)
-        low, high = low.to(x), high.to(x)
+        low, high = spec.space.low.to(x), spec.space.high.to(x)
         return low + (high - low) * torch.rand(x.shape, generator=g, dtype=x.dtype).to(x.device)
 
     def _perturb(self, x: torch.Tensor, n: float, spec) -> torch.Tensor:

@@ -134,8 +134,10 @@ class PendulumEnv(EnvBase):
     """Batched TorchRL pendulum (``wall=True`` for the discontinuous variant).
 
     Any batch size; episodes never terminate on their own (wrap it in
-    ``StepCounter(500)``, as :func:`torchrl_ccil.envs.make_env` does). Writes an
-    ``"upright"`` flag each step for the success measure.
+    ``StepCounter(500)``, as :func:`torchrl_ccil.envs.make_env` does). The true state is
+    carried under ``"state"`` and the sensor reading under ``"observation"`` (equal unless
+    a disturbance transform perturbs the reading, which must not move the pendulum).
+    Writes an ``"upright"`` flag each step for the success measure.
 
     Example:
         >>> from torchrl.envs.utils import check_env_specs
@@ -153,6 +155,7 @@ class PendulumEnv(EnvBase):
         bs = self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*bs, 3), dtype=torch.float32, device=self.device),
+            state=Unbounded(shape=(*bs, 3), dtype=torch.float32, device=self.device),
             upright=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=self.device),
             shape=bs,
         )
@@ -171,20 +174,20 @@ class PendulumEnv(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys() and tensordict.get("_reset") is not None:
             # partial reset: keep the running states of sub-envs not being reset
             mask = tensordict.get("_reset").reshape(*self.batch_size, 1)
-            if "observation" in tensordict.keys():
-                obs = torch.where(mask, obs, tensordict.get("observation"))
+            if "state" in tensordict.keys():
+                obs = torch.where(mask, obs, tensordict.get("state"))
         z = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
-            observation=obs, upright=upright(obs).unsqueeze(-1), done=z, terminated=z.clone(),
+            observation=obs, state=obs.clone(), upright=upright(obs).unsqueeze(-1), done=z, terminated=z.clone(),
             batch_size=self.batch_size, device=self.device,
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, act = tensordict.get("observation"), tensordict.get("action")
-        nxt = transition(obs, act, wall=self.wall)
+        state, act = tensordict.get("state"), tensordict.get("action")
+        nxt = transition(state, act, wall=self.wall)
         z = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
-            observation=nxt, upright=upright(nxt).unsqueeze(-1), reward=reward(obs, act), done=z,
+            observation=nxt, state=nxt.clone(), upright=upright(nxt).unsqueeze(-1), reward=reward(state, act), done=z,
             terminated=z.clone(), batch_size=self.batch_size, device=self.device,
         )
 

@@ -74,3 +74,33 @@ def test_newton_on_trained_mlp_is_exact():
         g = res.x + f(res.x, a) - t
     assert res.converged.float().mean() > 0.99
     assert g[res.converged].norm(dim=-1).max() <= 1e-5
+
+
+def test_fixed_point_matches_newton_roots():
+    from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics
+    from torchrl_ccil.labels import solve_fixed_point
+
+    td, _, _ = linear_transitions(n=1024, d=3, seed=3)
+    td["next", "observation"] = td["next", "observation"] + 0.05 * torch.sin(3 * td["observation"])
+    model, _ = fit_dynamics(td, DynamicsConfig(hidden_sizes=(64, 64), epochs=10, progress=False))
+    f = as_residual_function(model)
+    t, a = td["observation"], td["action"]
+    fp = solve_fixed_point(f, t, a, t, tol=1e-6)
+    nt = solve_newton(f, t, a, t, tol=1e-6)
+    assert fp.converged.all() and (fp.residual <= 1e-6).all()
+    assert (fp.x - nt.x).abs().max() < 1e-4
+
+
+def test_fixed_point_falls_back_to_newton_where_it_does_not_contract():
+    from torchrl_ccil.labels import solve_fixed_point
+
+    # f(x) = -2x: the map x <- t - f(x) = t + 2x diverges; Newton solves x - 2x = t at once
+    class Expanding(nn.Module):
+        def forward(self, s, a):
+            return -2.0 * s
+
+    f = ResidualFunction(Expanding(), Expanding())
+    t = torch.randn(50, 2)
+    res = solve_fixed_point(f, t, torch.zeros(50, 1), t, tol=1e-6, max_iter=10)
+    assert res.converged.all()
+    torch.testing.assert_close(res.x, -t, atol=1e-5, rtol=0)

@@ -49,8 +49,9 @@ class CCILAugment(Transform):
 
     Args:
         technique: ``"backtrack"`` (Eq. 1) or ``"disturbed_action"`` (Eq. 2).
-        solver: ``"one_step"`` (backward Euler, the paper's default) or ``"newton"``
-            (exact root of ``x + f(x, a) = s_target``).
+        solver: ``"one_step"`` (backward Euler, the paper's default), ``"newton"``
+            (exact root of ``x + f(x, a) = s_target``) or ``"fixed_point"`` (the same exact
+            root, faster: Anderson-accelerated fixed point, Newton where it fails).
         epsilon: rejection radius on ``‖s_G − s_t‖`` (``None``: keep every solved label).
         num_labels: action perturbations per transition for ``disturbed_action`` in
             :meth:`generate`.

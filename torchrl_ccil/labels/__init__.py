@@ -2,7 +2,7 @@
 
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
 from .generate import TECHNIQUES, LabelConfig, LabelCounts, corrective_labels
-from .solvers import SOLVERS, SolverResult, solve, solve_newton, solve_one_step
+from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newton, solve_one_step
 
 __all__ = [
     "SOLVERS",
@@ -15,6 +15,7 @@ __all__ = [
     "corrective_labels",
     "disturbed_action_bound",
     "solve",
+    "solve_fixed_point",
     "solve_newton",
     "solve_one_step",
 ]

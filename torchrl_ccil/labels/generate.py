@@ -30,11 +30,13 @@ class LabelConfig:
 
     Attributes:
         technique: ``backtrack`` (Eq. 1) or ``disturbed_action`` (Eq. 2).
-        solver: ``one_step`` (backward Euler, one model call) or ``newton`` (exact root).
+        solver: ``one_step`` (backward Euler, one model call), ``newton`` (exact root) or
+            ``fixed_point`` (exact root by the Anderson-accelerated backward-Euler fixed
+            point, Newton where it does not contract; same tolerance as ``newton``).
         epsilon: keep a label only if ``‖s_G − s_t‖ ≤ epsilon`` (``None``: no distance test).
         num_labels: action perturbations per transition (``disturbed_action``).
         delta: std δ of the action perturbation ``Δ ~ N(0, δ²I)``.
-        tol, max_iter: Newton's stopping rule on ``‖x + f(x, a) − s_target‖``.
+        tol, max_iter: the exact solvers' stopping rule on ``‖x + f(x, a) − s_target‖``.
         compute_residual: for ``one_step``, spend a second model call to report each
             label's residual (``NaN`` otherwise; the disturbed-action bound then omits it).
         bound_lipschitz: ``report`` (the model report's percentile constants) or ``exact``
@@ -157,7 +159,7 @@ def corrective_labels(
     )
     x = sol.x
     finite = torch.isfinite(x).all(-1)
-    if config.solver == "newton" or config.compute_residual:
+    if config.solver != "one_step" or config.compute_residual:
         finite &= torch.isfinite(sol.residual)
     distance = (x - ref).norm(dim=-1)
     within = torch.ones_like(finite) if config.epsilon is None else distance <= config.epsilon

@@ -12,9 +12,9 @@ import torch
 
 from ..dynamics.functional import ResidualFunction
 
-__all__ = ["SOLVERS", "SolverResult", "solve", "solve_newton", "solve_one_step"]
+__all__ = ["SOLVERS", "SolverResult", "solve", "solve_fixed_point", "solve_newton", "solve_one_step"]
 
-SOLVERS = ("one_step", "newton")
+SOLVERS = ("one_step", "newton", "fixed_point")
 
 
 @dataclass
@@ -134,6 +134,90 @@ def solve_newton(
     return SolverResult(x, res, ok, iters)
 
 
+@torch.no_grad()
+def solve_fixed_point(
+    f: ResidualFunction,
+    target: torch.Tensor,
+    action: torch.Tensor,
+    x0: torch.Tensor,
+    *,
+    tol: float = 1e-5,
+    max_iter: int = 50,
+    depth: int = 4,
+    newton_max_iter: int = 50,
+) -> SolverResult:
+    """Exact roots by the backward-Euler fixed point ``x ← s_target − f(x, a)``, Anderson-accelerated.
+
+    Each iteration costs one model call and yields the residual for free
+    (``g(x) = x − φ(x)``), where a Newton step costs a Jacobian (about ``d`` calls). With a
+    locally Lipschitz model (``‖∂f/∂x‖ < 1``) the map is a contraction and converges in a
+    few iterations; Anderson mixing of the last ``depth`` iterates (a small batched least
+    squares per row) speeds it up. Rows that do not reach ``tol`` within ``max_iter`` are
+    finished by :func:`solve_newton` from their best iterate, so every returned root
+    satisfies ``‖g(x)‖ ≤ tol`` exactly like the ``newton`` solver. ``iterations`` counts
+    both stages.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
+        >>> f = as_residual_function(ResidualMLP(3, 1, hidden_sizes=(8,)))
+        >>> t, a = torch.randn(5, 3), torch.zeros(5, 1)
+        >>> bool((solve_fixed_point(f, t, a, x0=t).residual <= 1e-5).all())
+        True
+    """
+    n, d = x0.shape
+    x = x0.clone()
+    best_x, best_r = x.clone(), torch.full((n,), float("inf"), device=x.device, dtype=x.dtype)
+    iters = torch.zeros(n, dtype=torch.int32, device=x.device)
+    active = torch.arange(n, device=x.device)
+    xs, rs = [], []  # histories of iterates' images φ(x) and residuals r = φ(x) − x, active rows only
+    converged = torch.zeros(n, dtype=torch.bool, device=x.device)
+    xa, ta, aa = x, target, action
+    for _ in range(max_iter):
+        phi = ta - f(xa, aa)
+        r = phi - xa  # = −g(xa)
+        rn = r.norm(dim=-1)
+        rows = active
+        better = rn < best_r[rows]
+        best_x[rows[better]], best_r[rows[better]] = xa[better], rn[better]
+        done = rn <= tol
+        converged[rows[done]] = True
+        iters[rows] += 1
+        bad = ~torch.isfinite(rn)
+        keep = ~(done | bad)
+        if not keep.any():
+            active = active[:0]
+            break
+        # drop finished rows from the histories
+        xs = [h[keep] for h in xs] + [phi[keep]]
+        rs = [h[keep] for h in rs] + [r[keep]]
+        xs, rs = xs[-(depth + 1):], rs[-(depth + 1):]
+        active, xa, ta, aa = active[keep], xa[keep], ta[keep], aa[keep]
+        if len(rs) == 1:
+            xa = xs[-1]
+            continue
+        dr = torch.stack([rs[i + 1] - rs[i] for i in range(len(rs) - 1)], -1)  # [b, d, m]
+        df = torch.stack([xs[i + 1] - xs[i] for i in range(len(xs) - 1)], -1)
+        gram = dr.transpose(1, 2) @ dr
+        ridge = 1e-10 * gram.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-30)
+        gram = gram + ridge[:, None, None] * torch.eye(gram.shape[-1], device=x.device, dtype=x.dtype)
+        gamma, info = torch.linalg.solve_ex(gram, (dr.transpose(1, 2) @ rs[-1].unsqueeze(-1)))
+        step = xs[-1] - (df @ gamma).squeeze(-1)
+        ok = (info == 0) & torch.isfinite(step).all(-1)
+        xa = torch.where(ok[:, None], step, xs[-1])  # plain fixed-point step where mixing failed
+    # finish what did not contract (or ran out of iterations) with Newton from the best iterate
+    rest = (~converged).nonzero().squeeze(-1)
+    x = best_x
+    res = best_r
+    if rest.numel():
+        start = torch.where(torch.isfinite(best_r[rest])[:, None], best_x[rest], x0[rest])
+        nt = solve_newton(f, target[rest], action[rest], start, tol=tol, max_iter=newton_max_iter)
+        x[rest], res[rest], converged[rest] = nt.x, nt.residual, nt.converged
+        iters[rest] += nt.iterations
+    # report the residual of the returned point exactly as Newton does
+    return SolverResult(x, res, converged & torch.isfinite(x).all(-1), iters)
+
+
 def solve(
     solver: str,
     f: ResidualFunction,
@@ -145,9 +229,11 @@ def solve(
     max_iter: int = 50,
     compute_residual: bool = True,
 ) -> SolverResult:
-    """Dispatch to a solver by name (``one_step`` or ``newton``)."""
+    """Dispatch to a solver by name (``one_step``, ``newton`` or ``fixed_point``)."""
     if solver == "one_step":
         return solve_one_step(f, target, action, compute_residual=compute_residual)
     if solver == "newton":
         return solve_newton(f, target, action, x0, tol=tol, max_iter=max_iter)
+    if solver == "fixed_point":
+        return solve_fixed_point(f, target, action, x0, tol=tol, max_iter=max_iter)
     raise ValueError(f"unknown solver {solver!r}; choose one of {SOLVERS}.")

@@ -37,7 +37,7 @@ def keys_of(td):
 
 @pytest.mark.parametrize("storage", ["tensor", "memmap"])
 @pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
-@pytest.mark.parametrize("solver", ["one_step", "newton"])
+@pytest.mark.parametrize("solver", ["one_step", "newton", "fixed_point"])
 def test_generate_and_sample_everywhere(storage, technique, solver, demos, tmp_path):
     td, _, _ = demos
     rb = make_rb(td, storage, tmp_path)
@@ -62,7 +62,7 @@ def test_generate_and_sample_everywhere(storage, technique, solver, demos, tmp_p
         assert torch.equal(labels["next", "observation"], src["next", "observation"])
         noise = labels["action"] - src["action"]
         assert 0.03 < noise.std().item() < 0.07
-    if solver == "newton":
+    if solver != "one_step":
         assert (labels["ccil", "residual"] <= aug.label_config.tol).all()
     # expert data bit-identical after generate
     assert (rb.storage[:] == before).all()
@@ -163,7 +163,7 @@ def test_given_dynamics_is_calibrated_once_and_bounds_hold():
     A_hat = A + 0.03 * torch.eye(3)
     rb = make_rb(td)
     for technique in ("backtrack", "disturbed_action"):
-        for solver in ("one_step", "newton"):
+        for solver in ("one_step", "newton", "fixed_point"):
             aug = CCILAugment(
                 technique, solver=solver, dynamics=linear_dynamics(A_hat, B), num_labels=4, delta=0.1,
                 bound_percentile=100, progress=False,

@@ -1,0 +1,186 @@
+"""Label generation speed: this library vs the authors' per-transition loop vs one bare forward pass.
+
+    python benchmarks/augment_speed.py            # full run (a few minutes on 2 cores)
+    python benchmarks/augment_speed.py --quick    # under a minute
+    python benchmarks/augment_speed.py --json     # last line: one JSON object
+    python benchmarks/augment_speed.py --device cuda
+
+Every figure is a ratio measured side by side in this process, on the same model and
+data: a residual MLP 512×512 on Hopper's dimensions (11-dim state, 3-dim action), fitted
+on the paper's D4RL Hopper subset from ``../shared/data/ccil-reference/`` when present,
+else on synthetic data of the same size (~24k transitions). Rates are labels per second,
+medians over repeats; the baseline loop runs on a subset of rows (its rate per label
+does not depend on how many rows it is given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from reference_loop import ReferenceLoop  # noqa: E402
+
+from torchrl_ccil import CCILAugment  # noqa: E402
+from torchrl_ccil.data import load_pickle_trajectories, make_replay_buffer  # noqa: E402
+from torchrl_ccil.dynamics import as_residual_function  # noqa: E402
+
+HOPPER = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ccil-reference" / "hopper-expert-v2_25.pkl"
+
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--quick", action="store_true")
+p.add_argument("--json", action="store_true")
+p.add_argument("--device", default="cpu")
+p.add_argument("--repeats", type=int, default=3)
+p.add_argument("--epochs", type=int, default=5, help="dynamics training epochs (the speed does not depend on the fit)")
+p.add_argument("--baseline-rows", type=int, default=300)
+args = p.parse_args()
+if args.quick:
+    args.repeats, args.epochs, args.baseline_rows = 1, 1, 40
+dev = torch.device(args.device)
+torch.manual_seed(0)
+
+# ---------------------------------------------------------------- data and model
+if HOPPER.exists():
+    data = load_pickle_trajectories(HOPPER, allow_pickle=True)
+    source = f"D4RL hopper-expert-v2, the paper's 25-trajectory subset ({HOPPER.name})"
+else:
+    n = 24_130
+    s = torch.randn(n, 11)
+    a = torch.randn(n, 3)
+    nxt = s + 0.05 * torch.tanh(s @ torch.randn(11, 11) / 4 + a @ torch.randn(3, 11))
+    from tensordict import TensorDict
+
+    data = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+    source = "synthetic smooth system, 24,130 transitions (../shared not present)"
+if args.quick:
+    data = data[:4000]
+rb = make_replay_buffer(data, batch_size=256)
+fit = CCILAugment(hidden_sizes=(512, 512), lipschitz="sampled", L=2.0, lam=5e-4, sigma=3e-4, epochs=args.epochs,
+                  device=dev, progress=False).fit(rb)
+model, report = fit.dynamics, fit.report
+f = as_residual_function(model)
+obs, act, nxt = (data[k].to(dev) for k in ("observation", "action", ("next", "observation")))
+N = obs.shape[0]
+EPS = 10.0  # the authors' Hopper rejection radius
+
+
+def timed(fn, repeats=args.repeats):
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        out = fn()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), out
+
+
+# ---------------------------------------------------------------- the limit: one bare forward pass
+@torch.no_grad()
+def bare_forward():
+    return [model.residual_net(obs[i : i + 65536], act[i : i + 65536]) for i in range(0, N, 65536)]
+
+
+t_fwd, _ = timed(bare_forward)
+forward_rate = N / t_fwd
+
+# ---------------------------------------------------------------- the library
+rows = []
+configs = [
+    ("backtrack", "one_step"), ("disturbed_action", "one_step"),
+    ("backtrack", "newton"), ("disturbed_action", "newton"),
+    ("backtrack", "fixed_point"), ("disturbed_action", "fixed_point"),
+]
+for technique, solver in configs:
+    aug = CCILAugment(technique, solver=solver, epsilon=EPS, num_labels=20, delta=1e-4, dynamics=model,
+                      compute_residual=False, device=dev, progress=False, tol=1e-5)
+    aug.report = report
+    t, labels = timed(lambda: aug.generate(rb))
+    c = aug.counts
+    rows.append({
+        "impl": "library generate", "technique": technique, "solver": solver, "labels_per_s": c.generated / t,
+        "generated": c.generated, "acceptance": c.acceptance_rate, "unconverged": c.unconverged,
+        "mean_iterations": labels["ccil", "iterations"].float().mean().item() if labels.numel() else float("nan"),
+    })
+
+# the transform path: one sampled batch of 256 rows with labels vs plain sampling + one forward
+for technique, k in (("backtrack", 1), ("disturbed_action", 1)):
+    plain = make_replay_buffer(data, batch_size=256)
+    aug_rb = make_replay_buffer(data, batch_size=256)
+    aug = CCILAugment(technique, epsilon=EPS, delta=1e-4, dynamics=model, compute_residual=False, label_ratio=k,
+                      device=dev, progress=False)
+    aug.report = report
+    aug_rb.append_transform(aug)
+    reps = 20 if args.quick else 200
+
+    @torch.no_grad()
+    def plain_plus_forward():
+        for _ in range(reps):
+            b = plain.sample()
+            model.residual_net(b["observation"].to(dev), b["action"].to(dev))
+
+    def with_aug():
+        for _ in range(reps):
+            aug_rb.sample()
+
+    t_plain, _ = timed(plain_plus_forward)
+    t_aug, _ = timed(with_aug)
+    rows.append({"impl": "library transform", "technique": technique, "solver": "one_step",
+                 "labels_per_s": reps * 256 * k / t_aug, "ms_per_batch": 1e3 * t_aug / reps,
+                 "ratio_to_plain_plus_forward": t_aug / t_plain})
+
+# ---------------------------------------------------------------- the authors' per-transition loop
+ref = ReferenceLoop(lambda s, a: model.residual_net.residual(s, a))
+g = torch.Generator().manual_seed(0)
+m = min(args.baseline_rows, N)
+cpu = lambda x: x[:m].cpu()  # noqa: E731  the loop is CPU/numpy code, as theirs
+if dev.type == "cpu":
+    baseline = {
+        ("backtrack", "one_step"): (lambda: ref.backtrack_one_step(cpu(obs), cpu(act)), m),
+        ("disturbed_action", "one_step"): (lambda: ref.disturbed_one_step(cpu(nxt), cpu(act), 20, 1e-4, g), 20 * m),
+        ("backtrack", "newton"): (lambda: ref.backtrack_newton(cpu(obs)[: m // 4], cpu(act)[: m // 4]), m // 4),
+        ("disturbed_action", "newton"): (lambda: ref.disturbed_newton(cpu(obs)[: m // 20 or 1], cpu(nxt)[: m // 20 or 1],
+                                                                      cpu(act)[: m // 20 or 1], 20, 1e-4, g),
+                                         20 * (m // 20 or 1)),
+    }
+    for (technique, solver), (fn, count) in baseline.items():
+        t, (_, iters) = timed(fn, repeats=1)
+        rows.append({"impl": "baseline loop", "technique": technique, "solver": solver, "labels_per_s": count / t,
+                     "mean_iterations": iters / count if solver == "newton" else 1})
+
+# ---------------------------------------------------------------- ratios and report
+base = {(r["technique"], r["solver"]): r["labels_per_s"] for r in rows if r["impl"] == "baseline loop"}
+for r in rows:
+    r["ratio_to_forward"] = r["labels_per_s"] / forward_rate
+    key = (r["technique"], "newton" if r["solver"] == "fixed_point" else r["solver"])
+    if r["impl"] != "baseline loop" and key in base:
+        r["ratio_to_baseline"] = r["labels_per_s"] / base[key]
+
+machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads, device {dev}"
+print(f"data: {source}; {N} transitions; model 512x512 residual MLP ({report.epochs_run} epochs)")
+print(f"machine: {machine}")
+print(f"bare forward: {forward_rate:,.0f} rows/s")
+print(f"{'impl':<18} {'technique':<17} {'solver':<12} {'labels/s':>12} {'x forward':>10} {'x baseline':>11} {'iters':>6} {'accept':>7}")
+for r in rows:
+    print(f"{r['impl']:<18} {r['technique']:<17} {r['solver']:<12} {r['labels_per_s']:>12,.0f} "
+          f"{r['ratio_to_forward']:>10.2f} {r.get('ratio_to_baseline', float('nan')):>11.1f} "
+          f"{r.get('mean_iterations', float('nan')):>6.2f} {r.get('acceptance', float('nan')):>7.3f}"
+          + (f"  ({r['ms_per_batch']:.2f} ms/batch, {r['ratio_to_plain_plus_forward']:.2f}x plain sample + forward)"
+             if "ms_per_batch" in r else ""))
+if args.json:
+    print(json.dumps({"source": source, "machine": machine, "transitions": N, "forward_rows_per_s": forward_rate,
+                      "quick": args.quick, "rows": rows}))

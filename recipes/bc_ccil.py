@@ -190,7 +190,7 @@ def train_bc(cfg, seed, expert_rb, label_rb, obs_std, method, logger) -> Actor:
         loss.backward()
         optim.step()
         if step % 200 == 0:
-            logger.log_scalar(f"{method}/seed{seed}/bc_loss", loss.item(), step=step)
+            logger.log_scalar("bc/loss", loss.item(), step=step)
     return policy
 
 
@@ -220,8 +220,9 @@ def audit_labels(labels: TensorDict, wall: bool) -> dict:
 
 
 # ============================================================================ run
-def run_cell(cfg, seed, method, expert_rb, obs_std, logger, run_dir) -> dict:
+def run_cell(cfg, seed, method, expert_rb, obs_std, run_dir) -> dict:
     t0 = time.perf_counter()
+    logger = CSVLogger(f"{method}_s{seed}", log_dir=str(run_dir / "logs"))  # CSV per cell: <cell>/scalars/*.csv
     out = {"task": cfg.task, "seed": seed, "method": method}
     label_rb = None
     if method.startswith("ccil"):
@@ -257,7 +258,6 @@ def main(argv=None) -> dict:
     run_dir = Path(cfg.run_dir)
     (run_dir / "cells").mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-    logger = CSVLogger("logs", log_dir=str(run_dir))
     print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {cfg.seeds}, methods {cfg.methods}")
     if cfg.preset == "quick":
         print(f"[bc_ccil] quick preset: {QUICK} (use --preset paper for the paper's settings)")
@@ -272,7 +272,7 @@ def main(argv=None) -> dict:
         if cfg.resume and path.exists():
             cells.append(json.loads(path.read_text()))
             continue
-        cell = run_cell(cfg, seed, method, expert_rb, obs_std, logger, run_dir)
+        cell = run_cell(cfg, seed, method, expert_rb, obs_std, run_dir)
         path.write_text(json.dumps(cell, indent=1))
         cells.append(cell)
         ev = cell["eval"][str(cfg.eval_noise[0])]

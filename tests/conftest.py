@@ -27,6 +27,15 @@ def linear_transitions(n=512, d=3, k=1, seed=0, A=None, B=None, episode_len=None
     return td, A, B
 
 
+def jump_transitions(n=2000, seed=0):
+    """1-d system with a jump at s = 0: s' = s + 0.1 a + 0.5·[s > 0] (a discontinuity)."""
+    g = torch.Generator().manual_seed(seed)
+    s = 4 * torch.rand(n, 1, generator=g) - 2
+    a = torch.randn(n, 1, generator=g)
+    nxt = s + 0.1 * a + 0.5 * (s > 0).float()
+    return TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+
+
 class LinearResidual(nn.Module):
     """f(s, a) = A s + B a (+ c): a dynamics model whose answers are known in closed form."""
 

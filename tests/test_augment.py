@@ -9,7 +9,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.modules import MLP, Actor
 from torchrl.objectives import BCLoss
 
-from conftest import linear_dynamics, linear_transitions
+from conftest import jump_transitions, linear_dynamics, linear_transitions
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
 
@@ -280,12 +280,8 @@ def test_bad_inputs_raise_clearly(demos, tmp_path):
 
 
 def test_slack_model_discards_discontinuous_regions():
-    g = torch.Generator().manual_seed(0)
-    n = 2000
-    s = 4 * torch.rand(n, 1, generator=g) - 2
-    a = torch.randn(n, 1, generator=g)
-    nxt = s + 0.1 * a + 0.5 * (s > 0).float()  # a jump at s = 0
-    td = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+    td = jump_transitions()
+    n, s = td.shape[0], td["observation"]
     rb = make_rb(td)
     opts = dict(
         lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from conftest import linear_transitions
+from conftest import jump_transitions, linear_transitions
 from torchrl_ccil.data import TransitionError, make_replay_buffer
 from torchrl_ccil.dynamics import (
     DynamicsConfig,
@@ -94,12 +94,8 @@ def test_penalties_lower_the_local_constant_at_similar_fit(fitted, kind):
 
 
 def test_slack_finds_the_discontinuity():
-    g = torch.Generator().manual_seed(0)
-    n = 2000
-    s = 4 * torch.rand(n, 1, generator=g) - 2
-    a = torch.randn(n, 1, generator=g)
-    nxt = s + 0.1 * a + 0.5 * (s > 0).float()  # a jump at s = 0
-    td = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+    td = jump_transitions()
+    s, a = td["observation"], td["action"]
     cfg = DynamicsConfig(
         lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
         epochs=100, patience=1000, **SMALL,

@@ -27,7 +27,7 @@ def test_bc_ccil_recipe_smoke(tmp_path, monkeypatch):
     assert set(summary["returns"]) == {"bc", "noisebc", "ccil", "ccil-unreg"}
     assert summary["q1"]["ccil"]["labels"] > 0
     assert json.loads((run / "config.json").read_text())["bc_steps"] == 20
-    assert list((run / "logs" / "scalars").rglob("*.csv"))
+    assert list((run / "logs" / "ccil_s40" / "scalars").rglob("*.csv"))
     # resume: finished cells are read back, not recomputed
     before = {p.name: p.stat().st_mtime for p in (run / "cells").iterdir()}
     bc_ccil.main(args + ["--resume", "true"])

@@ -95,6 +95,7 @@ print(
 rows = []
 for technique, solver in [
     ("backtrack", "one_step"), ("disturbed_action", "one_step"), ("backtrack", "newton"), ("disturbed_action", "newton"),
+    ("backtrack", "fixed_point"), ("disturbed_action", "fixed_point"),
 ]:
     aug = CCILAugment(
         technique, solver=solver, epsilon=args.epsilon, num_labels=20, delta=0.05, dynamics=base.dynamics, progress=False,
@@ -144,9 +145,10 @@ lines = [
     f"Model: residual MLP {args.hidden}×{args.hidden}, sampled Lipschitz penalty (L=2, λ=1e-3, σ=3e-4), "
     f"{rep.epochs_run} epochs ({fit_s:.1f}s); val error p95 {rep.val_error['p95']:.2e}; "
     f"K_s p95 {rep.lipschitz_state['p95']:.3f}, K_a p95 {rep.lipschitz_action['p95']:.3f}.  ",
-    f"Labels: ε = {args.epsilon}, disturbed action with 20 labels per transition, δ = 0.05; Newton tol 1e-5.",
+    f"Labels: ε = {args.epsilon}, disturbed action with 20 labels per transition, δ = 0.05; exact solvers' tol 1e-5; "
+    "one-step labels include the residual check (a second model call).",
     "",
-    "| technique | solver | labels/s | accepted / generated | acceptance | unconverged | mean Newton it. "
+    "| technique | solver | labels/s | accepted / generated | acceptance | unconverged | mean solver it. "
     "| true landing gap (mean L2) | mean bound |",
     "|---|---|---|---|---|---|---|---|---|",
 ]

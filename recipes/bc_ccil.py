@@ -33,7 +33,6 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torch import nn  # noqa: E402
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
 from torchrl.modules import MLP, Actor  # noqa: E402
 from torchrl.objectives import BCLoss  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
@@ -194,15 +193,6 @@ def train_bc(cfg, seed, expert_rb, label_rb, obs_std, method, logger) -> Actor:
     return policy
 
 
-def label_buffer(labels_rb) -> TensorDictReplayBuffer:
-    """The written labels (and expert rows, if included) with the ("ccil", "valid") mask BCLoss reads."""
-    td = labels_rb.storage[:].select("observation", "action", "is_corrective").clone()
-    td.set(CCIL_MASK_KEY, torch.ones(td.shape, dtype=torch.bool))
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(max(len(td), 1)), batch_size=256)
-    rb.extend(td)
-    return rb
-
-
 def audit_labels(labels: TensorDict, wall: bool) -> dict:
     """Paper's Q1: execute each accepted label in the true dynamics; how far from the intended state?"""
     if labels.numel() == 0:
@@ -232,9 +222,10 @@ def run_cell(cfg, seed, method, expert_rb, obs_std, run_dir) -> dict:
             L=cfg.L, lam=cfg.lam, sigma=cfg.sigma, slack_weight=cfg.slack_weight, epochs=cfg.dyn_epochs,
             batch_size=cfg.dyn_batch_size, seed=seed, progress=cfg.progress, logger=logger,
         ).fit(expert_rb)
-        labels_only = aug.write_labels(expert_rb, include_expert=not cfg.balanced, progress=cfg.progress)
-        label_rb = label_buffer(labels_only)
-        labels = labels_only.storage[:]
+        # offline augmentation: one fixed buffer of labels (plus the expert rows unless balanced),
+        # every row carrying the ("ccil", "valid") mask BCLoss reads
+        label_rb = aug.write_labels(expert_rb, include_expert=not cfg.balanced, progress=cfg.progress)
+        labels = label_rb.storage[:]
         labels = labels[labels["is_corrective"]] if labels.numel() else labels
         out["dynamics"] = {k: v for k, v in aug.report.to_dict().items() if k != "history"}
         out["label_counts"] = aug.counts.to_dict()

@@ -15,7 +15,7 @@ from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
 
 FAST = dict(hidden_sizes=(32, 32), epochs=5, progress=False)
 LABEL_KEYS = {"observation", "action", ("next", "observation"), "is_corrective"}
-CCIL_KEYS = {"distance", "residual", "bound", "converged", "source_index", "iterations"}
+CCIL_KEYS = {"distance", "residual", "bound", "converged", "source_index", "iterations", "valid"}
 
 
 def make_rb(td, storage="tensor", tmp_path=None, batch_size=32):

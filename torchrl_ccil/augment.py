@@ -275,7 +275,9 @@ class CCILAugment(Transform):
                 labels, counts = self._label_rows(rows, offset, gen, per_row, where)
                 self.counts += counts
                 acc = labels.get(("ccil", "accepted"))
-                out = labels[acc].exclude(("ccil", "accepted")).to(rows.device)
+                out = labels[acc].exclude(("ccil", "accepted"))
+                out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
+                out = out.to(rows.device)
                 bar.update(rows.batch_size[0])
                 yield offset, rows, out
         finally:
@@ -288,7 +290,8 @@ class CCILAugment(Transform):
         ``("next", "observation")``, ``is_corrective`` (all True) and under ``"ccil"``:
         ``distance`` ``‖s_G − s_t‖``, ``residual`` ``‖s_G + f(s_G, a) − s_target‖``,
         ``bound`` (Thm C.1 / C.2), ``converged``, ``source_index`` (the storage row each
-        label was made from) and ``iterations``. ``self.counts`` then holds the numbers
+        label was made from), ``iterations`` and ``valid`` (all True: the mask key
+        ``BCLoss`` reads, so the result trains as it is). ``self.counts`` then holds the numbers
         generated / accepted / rejected / unconverged / nonfinite / unusable /
         discontinuous. The same
         ``seed`` (default: the constructor's) gives the same labels.
@@ -392,7 +395,6 @@ class CCILAugment(Transform):
         expert = td.clone(False)
         expert.set(CORRECTIVE_KEY, torch.zeros(b, dtype=torch.bool, device=dev))
         expert.set("ccil", _expert_ccil_fields(b, torch.full((b,), -1, device=dev), epsilon, dev))
-        expert.get("ccil").set("valid", torch.ones(b, dtype=torch.bool, device=dev))
         return torch.cat([expert.unsqueeze(1), lab.reshape(b, k)], dim=1)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -421,6 +423,7 @@ def _expert_ccil_fields(n: int, source: torch.Tensor, epsilon: float, dev) -> Te
         converged=torch.ones(n, dtype=torch.bool, device=dev),
         source_index=source.to(torch.int64),
         iterations=torch.zeros(n, dtype=torch.int32, device=dev),
+        valid=torch.ones(n, dtype=torch.bool, device=dev),
         batch_size=[n],
     )
 

@@ -46,7 +46,7 @@ p.add_argument("--epochs", type=int, default=5, help="dynamics training epochs (
 p.add_argument("--baseline-rows", type=int, default=300)
 args = p.parse_args()
 if args.quick:
-    args.repeats, args.epochs, args.baseline_rows = 1, 1, 40
+    args.repeats, args.epochs, args.baseline_rows = 1, 1, 20
 dev = torch.device(args.device)
 torch.manual_seed(0)
 
@@ -64,7 +64,7 @@ else:
     data = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
     source = "synthetic smooth system, 24,130 transitions (../shared not present)"
 if args.quick:
-    data = data[:4000]
+    data = data[:2000]
 rb = make_replay_buffer(data, batch_size=256)
 fit = CCILAugment(hidden_sizes=(512, 512), lipschitz="sampled", L=2.0, lam=5e-4, sigma=3e-4, epochs=args.epochs,
                   device=dev, progress=False).fit(rb)

@@ -1,0 +1,95 @@
+"""Out-of-core augmentation: memmap storages of 100k, 1M and 10M Hopper-sized transitions.
+
+    python benchmarks/augment_scale.py                    # 100k, 1M, 10M rows (needs ~4 GB of disk)
+    python benchmarks/augment_scale.py --quick            # 20k and 100k rows, under a minute
+    python benchmarks/augment_scale.py --sizes 100000 1000000 --json
+
+For each size: synthetic transitions (11-dim state, 3-dim action) are written to a
+``LazyMemmapStorage`` in chunks, then ``CCILAugment.write_labels`` streams the storage
+chunk by chunk (progress bar) and writes the accepted labels into a second memmap
+buffer. Reported: labels/s per size (the write included), its ratio to the smallest
+size, and the peak resident memory of the process (model included). The dynamics
+model is fitted once on 100k rows (20k with ``--quick``): the speed does not depend on the fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer  # noqa: E402
+
+from torchrl_ccil import CCILAugment  # noqa: E402
+
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000, 10_000_000])
+p.add_argument("--quick", action="store_true")
+p.add_argument("--json", action="store_true")
+p.add_argument("--device", default="cpu")
+p.add_argument("--technique", default="backtrack")
+p.add_argument("--chunk-size", type=int, default=65536)
+p.add_argument("--scratch", default=None, help="folder for the memmap files (default: a temp dir)")
+args = p.parse_args()
+if args.quick:
+    args.sizes = [20_000, 100_000]
+dev = torch.device(args.device)
+scratch = Path(args.scratch or tempfile.mkdtemp(prefix="ccil_scale_"))
+g = torch.Generator().manual_seed(0)
+A = torch.randn(11, 11, generator=g) / 4
+B = torch.randn(3, 11, generator=g)
+
+
+def synthetic(n: int, seed: int) -> TensorDict:
+    gg = torch.Generator().manual_seed(seed)
+    s = torch.randn(n, 11, generator=gg)
+    a = torch.randn(n, 3, generator=gg)
+    nxt = s + 0.05 * torch.tanh(s @ A + a @ B)
+    return TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def build(n: int, folder: Path) -> TensorDictReplayBuffer:
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=folder, existsok=True), batch_size=256)
+    for lo in range(0, n, 1_000_000):  # written in chunks: the data never sits in RAM whole
+        rb.extend(synthetic(min(1_000_000, n - lo), seed=lo))
+    return rb
+
+
+fit_rb = build(min(20_000 if args.quick else 100_000, max(args.sizes)), scratch / "fit")
+aug = CCILAugment(args.technique, epsilon=10.0, hidden_sizes=(512, 512), epochs=1 if args.quick else 2, device=dev,
+                  compute_residual=False, chunk_size=args.chunk_size, progress=True).fit(fit_rb)
+rows = []
+for n in args.sizes:
+    src = build(n, scratch / f"src_{n}")
+    out = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=scratch / f"out_{n}", existsok=True))
+    t0 = time.perf_counter()
+    aug.write_labels(src, out)
+    dt = time.perf_counter() - t0
+    rows.append({"rows": n, "labels": aug.counts.generated, "accepted": aug.counts.accepted, "seconds": dt,
+                 "labels_per_s": aug.counts.generated / dt, "peak_rss_mb": peak_rss_mb()})
+    print(f"{n:>11,} rows: {rows[-1]['labels_per_s']:>10,.0f} labels/s ({dt:.1f}s), accepted {aug.counts.accepted:,}, "
+          f"peak RSS {rows[-1]['peak_rss_mb']:,.0f} MB")
+    del src, out
+    shutil.rmtree(scratch / f"src_{n}", ignore_errors=True)
+    shutil.rmtree(scratch / f"out_{n}", ignore_errors=True)
+for r in rows:
+    r["ratio_to_smallest"] = r["labels_per_s"] / rows[0]["labels_per_s"]
+shutil.rmtree(scratch, ignore_errors=True)
+machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, device {dev}"
+print(f"machine: {machine}")
+if args.json:
+    print(json.dumps({"machine": machine, "technique": args.technique, "quick": args.quick, "rows": rows}))

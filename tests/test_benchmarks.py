@@ -1,0 +1,25 @@
+"""The benchmarks run in --quick mode and end with one well-formed JSON line (no timing asserted)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.mark.parametrize("script", ["augment_speed.py", "augment_scale.py"])
+def test_benchmark_quick_json(script, tmp_path):
+    env = dict(os.environ, RL_LOGGING_LEVEL="WARNING")
+    out = subprocess.run(
+        [sys.executable, str(BENCH / script), "--quick", "--json"],
+        capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["quick"] is True and result["rows"]
+    for row in result["rows"]:
+        assert row["labels_per_s"] > 0

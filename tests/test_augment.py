@@ -243,6 +243,11 @@ def test_offline_write_labels(include_expert, demos, tmp_path):
         order = exp["ccil", "source_index"]
         assert torch.equal(exp["observation"], td["observation"][order])
         assert torch.equal(exp["next", "observation"], td["next", "observation"][order])
+    # the written buffer trains with BCLoss as it is
+    actor = Actor(MLP(in_features=3, out_features=2, num_cells=[16]), in_keys=["observation"])
+    loss = BCLoss(actor)
+    loss.loss_mask_key = CCIL_MASK_KEY
+    assert torch.isfinite(loss(out.sample(64))["loss_bc"])
     # into a user-given buffer
     dst = TensorDictReplayBuffer(storage=LazyTensorStorage(2000), batch_size=8)
     aug.write_labels(rb, dst)

@@ -345,7 +345,7 @@ def plots(cfg, summary, expert_rb, run_dir) -> None:
     except ImportError:
         print("[bc_ccil] matplotlib not installed: no plots (pip install -e '.[recipes]')")
         return
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(7, 4))
     width = 0.8 / len(cfg.methods)
     for i, method in enumerate(cfg.methods):
         ms = [summary["returns"][method][str(n)] for n in cfg.eval_noise]
@@ -355,7 +355,7 @@ def plots(cfg, summary, expert_rb, run_dir) -> None:
     ax.set_xticklabels([f"n={n}" for n in cfg.eval_noise])
     ax.set_ylabel("return (mean ± std over seeds)")
     ax.set_title(f"{cfg.task}: {len(cfg.seeds)} seeds × {cfg.eval_episodes} episodes")
-    ax.legend()
+    ax.legend(bbox_to_anchor=(1.02, 1), loc="upper left", fontsize=8)  # outside: bars fill the axes
     fig.tight_layout()
     fig.savefig(run_dir / "returns.png", dpi=120)
     plt.close(fig)

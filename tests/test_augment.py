@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
@@ -170,7 +169,7 @@ def test_given_dynamics_is_calibrated_once_and_bounds_hold():
             ).fit(rb)
             assert aug.report.train_error["p100"] > 0
             labels = aug.generate(rb)
-            s_g, a = labels["observation"], labels["action"]
+            s_g = labels["observation"]
             true_err = (s_g @ (A_hat - A).T).norm(dim=-1)  # ‖f(s_G, a) − f̂(s_G, a)‖
             assert (true_err <= labels["ccil", "bound"] + 1e-5).all(), technique
 
@@ -286,7 +285,7 @@ def test_bad_inputs_raise_clearly(demos, tmp_path):
 
 def test_slack_model_discards_discontinuous_regions():
     td = jump_transitions()
-    n, s = td.shape[0], td["observation"]
+    n = td.shape[0]
     rb = make_rb(td)
     opts = dict(
         lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,

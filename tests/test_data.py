@@ -5,7 +5,6 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 
 from conftest import REFERENCE_DATA, linear_transitions
 from torchrl_ccil.data import (

@@ -1,7 +1,6 @@
 """Smoke test of recipes/bc_ccil.py with tiny settings."""
 
 import json
-import sys
 from pathlib import Path
 
 import pytest

@@ -51,6 +51,7 @@ def evaluate(
     """Run ``episodes`` full episodes of ``policy`` (deterministic) on ``task``.
 
     All episodes run in one batched env, seeded by ``seed`` (reset states and noise),
+    each counted up to its first ``done`` (a terminated episode's env is reset and ignored),
     with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`).
 
     Example:
@@ -66,6 +67,10 @@ def evaluate(
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(spec.max_steps, policy=policy, break_when_any_done=False, auto_reset=True)
-    returns = rollout.get(("next", "reward")).sum((-2, -1)).cpu()
+    # envs that end early (a fallen Hopper) are reset and run on: count each env's first episode only
+    done = rollout.get(("next", "done")).reshape(*rollout.shape, -1).any(-1)
+    first_episode = (done.cumsum(-1) - done.to(torch.long)) == 0
+    reward = rollout.get(("next", "reward")).reshape(*rollout.shape, -1).sum(-1)
+    returns = (reward * first_episode).sum(-1).cpu()
     success = spec.success(rollout).cpu() if spec.success is not None else None
     return EvalResult(returns, success)

@@ -1,6 +1,7 @@
 """Transition data in TorchRL's layout: builders, loaders, validation, chunked access."""
 
-from .demos import default_cache_dir, load_demos
+from .demos import default_cache_dir, load_demos, reference_data_dir
+from .external import convert_offline_dataset, load_external_dataset
 from .trajectories import (
     load_pickle_trajectories,
     make_replay_buffer,
@@ -27,11 +28,14 @@ __all__ = [
     "OBS_KEY",
     "TransitionError",
     "check_episode_boundaries",
+    "convert_offline_dataset",
     "default_cache_dir",
     "iter_storage_chunks",
     "load_demos",
+    "load_external_dataset",
     "load_pickle_trajectories",
     "make_replay_buffer",
+    "reference_data_dir",
     "storage_of",
     "trajectories_to_tensordict",
     "transitions_from_flat",

@@ -15,10 +15,11 @@ import torch
 from torchrl.envs import Compose, EnvBase, InitTracker, RewardSum, StepCounter, TransformedEnv
 
 from . import pendulum
+from .gym_tasks import LOCOMOTION, METAWORLD, make_gym_task
 from .disturbance import DISTURBANCE_MODES, Disturbance
 from .pendulum import PendulumEnv
 
-__all__ = ["DISTURBANCE_MODES", "TASKS", "Disturbance", "PendulumEnv", "TaskSpec", "make_env", "task_spec"]
+__all__ = ["DISTURBANCE_MODES", "LOCOMOTION", "METAWORLD", "TASKS", "Disturbance", "PendulumEnv", "TaskSpec", "make_env", "task_spec"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,11 @@ def _pendulum_success(rollout) -> torch.Tensor:
     return up[..., -100:].all(-1)
 
 
+def _metaworld_success(rollout) -> torch.Tensor:
+    """MetaWorld's ``info["success"]`` at any step of the episode (the usual MetaWorld metric)."""
+    return rollout.get(("next", "success")).reshape(*rollout.shape, -1).any(-1).any(-1)
+
+
 TASKS: dict[str, TaskSpec] = {
     "pendulum": TaskSpec(
         "pendulum", pendulum.MAX_STEPS, 50,
@@ -55,6 +61,19 @@ TASKS: dict[str, TaskSpec] = {
         _pendulum_success, "discontinuous pendulum: elastic wall at θ = π/3",
     ),
 }
+# Table 4's demonstration counts; Hopper/Walker2d come as the paper's D4RL subsets
+for _task, (_id, _), _n in zip(LOCOMOTION, LOCOMOTION.values(), (25, 20, 50, 10)):
+    TASKS[_task] = TaskSpec(
+        _task, 1000, _n,
+        lambda batch_size=(), device="cpu", seed=None, _t=_task: make_gym_task(_t, batch_size, device, seed),
+        None, f"MuJoCo locomotion, Gymnasium {_id}",
+    )
+for _task in METAWORLD:
+    TASKS[_task] = TaskSpec(
+        _task, 500, 50,
+        lambda batch_size=(), device="cpu", seed=None, _t=_task: make_gym_task(_t, batch_size, device, seed),
+        _metaworld_success, f"MetaWorld v3 {_task}-v3 (MT1, goal observable)",
+    )
 
 
 def task_spec(task: str) -> TaskSpec:
@@ -77,7 +96,8 @@ def make_env(
     """Build a task by name as a TorchRL env (float32 observations, episodes of the task's length).
 
     Args:
-        task: a name in :data:`TASKS` (``pendulum``, ``pendulum-wall``).
+        task: a name in :data:`TASKS` (``pendulum``, ``pendulum-wall``, ``hopper``,
+            ``walker2d``, ``halfcheetah``, ``ant``, the MetaWorld names such as ``coffee-pull``).
         batch_size: batch of independent episodes simulated together (batched envs only).
         seed: seeds the reset distribution and the disturbance noise.
         obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
@@ -89,6 +109,10 @@ def make_env(
     transforms = [StepCounter(max_steps or spec.max_steps), InitTracker(), RewardSum()]
     if obs_noise or act_noise:
         transforms.append(Disturbance(obs_noise, act_noise, mode=noise_mode, seed=seed))
+    if isinstance(base, TransformedEnv):  # e.g. a Gymnasium env already in DoubleToFloat: extend, don't nest
+        for t in transforms:
+            base.append_transform(t)
+        return base
     return TransformedEnv(base, Compose(*transforms))
 
 

@@ -64,7 +64,13 @@ class Disturbance(Transform):
         if self.mode == "gaussian" or not isinstance(spec, Bounded):
             return torch.randn(x.shape, generator=g, dtype=x.dtype).to(x.device)
         low, high = spec.space.low.to(x), spec.space.high.to(x)
-        return low + (high - low) * torch.rand(x.shape, generator=g, dtype=x.dtype).to(x.device)
+        uniform = low + (high - low) * torch.rand(x.shape, generator=g, dtype=x.dtype).to(x.device)
+        finite = torch.isfinite(low) & torch.isfinite(high) & ((high - low) < 1e30)
+        if bool(finite.all()):
+            return uniform
+        # a partly unbounded box (e.g. MetaWorld's object coordinates): normal where unbounded
+        normal = torch.randn(x.shape, generator=g, dtype=x.dtype).to(x.device)
+        return torch.where(finite, uniform, normal)
 
     def _perturb(self, x: torch.Tensor, n: float, spec) -> torch.Tensor:
         u = self._draw(x, spec)

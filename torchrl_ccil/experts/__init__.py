@@ -1,5 +1,12 @@
 """Expert policies by task name, as TensorDictModules.
 
+- ``pendulum``, ``pendulum-wall``: the paper's LQR + energy-shaping controller.
+- MetaWorld tasks: MetaWorld's scripted v3 policies.
+- ``halfcheetah``, ``ant``: SAC experts trained by ``recipes/train_expert.py``;
+  ``hopper``, ``walker2d``: BC distilled from the paper's D4RL expert subsets by
+  ``recipes/distill_expert.py`` (their demonstrations come from the subsets themselves).
+  The weights ship in ``torchrl_ccil/experts/weights/`` as ``state_dict`` files.
+
 >>> from torchrl_ccil.experts import make_expert
 >>> expert = make_expert("pendulum")
 >>> expert.out_keys
@@ -8,17 +15,35 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tensordict.nn import TensorDictModule
 
 from .pendulum import pendulum_expert, pendulum_expert_action
 
-__all__ = ["make_expert", "pendulum_expert", "pendulum_expert_action"]
+__all__ = ["NEURAL_EXPERTS", "WEIGHTS_DIR", "expert_weights_path", "make_expert", "pendulum_expert", "pendulum_expert_action"]
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+NEURAL_EXPERTS = ("hopper", "walker2d", "halfcheetah", "ant")
+
+
+def expert_weights_path(task: str) -> Path:
+    """Where the committed weights of a neural expert live."""
+    return WEIGHTS_DIR / f"{task}.pt"
 
 
 def make_expert(task: str) -> TensorDictModule:
     """The expert policy of a task (``observation`` → ``action``)."""
+    from ..envs import METAWORLD, TASKS
+
     if task in ("pendulum", "pendulum-wall"):
         return pendulum_expert()
-    from ..envs import TASKS
+    if task in METAWORLD:
+        from .metaworld import metaworld_expert
 
+        return metaworld_expert(task)
+    if task in NEURAL_EXPERTS:
+        from .sac import load_expert_file
+
+        return load_expert_file(expert_weights_path(task))
     raise ValueError(f"no expert for task {task!r}; tasks with experts: {sorted(TASKS)}.")

@@ -1,0 +1,239 @@
+"""Train a MuJoCo locomotion expert with TorchRL's SAC, resumable across stopped sessions.
+
+    python recipes/train_expert.py --task halfcheetah                  # trains, checkpoints, resumes by default
+    python recipes/train_expert.py --task ant --total_frames 1000000
+    python recipes/train_expert.py --task halfcheetah --eval_only true # 10 noise-free episodes of the saved expert
+
+TorchRL pieces: ``GymEnv`` + ``Collector`` (exploration with the stochastic actor),
+``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``SACLoss`` + ``SoftUpdate``,
+``CSVLogger``. The expert is the deterministic policy ``tanh(loc)``; its trunk
+``state_dict`` is written to ``torchrl_ccil/experts/weights/<task>.pt`` whenever the
+selection evaluation improves (selection episodes use seeds 10_000+, never the seeds of
+the reported evaluation, which ``--eval_only`` runs on seeds 0..9).
+
+Checkpoints (networks, optimizers, alpha, frame count, RNG states) go to
+``results/experts/<task>/checkpoint.pt`` every ``checkpoint_every`` frames, small
+enough to commit. The replay buffer is not saved (hundreds of MB): on resume it is
+refilled with ``refill_frames`` frames of the current policy before updates restart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
+from torchrl.envs import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
+from torchrl.record.loggers import CSVLogger  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
+from torchrl_ccil.experts.sac import (  # noqa: E402
+    DeterministicTanhPolicy,
+    actor_backbone,
+    load_expert_file,
+    make_qvalue,
+    make_sac_actor,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ============================================================================ config
+@dataclass
+class Config:
+    task: str = "halfcheetah"
+    seed: int = 0
+    total_frames: int = 1_000_000
+    init_random_frames: int = 10_000
+    refill_frames: int = 10_000  # after a resume: policy frames collected before updates restart
+    frames_per_batch: int = 1000
+    utd_ratio: float = 1.0  # gradient updates per collected frame
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    eval_every: int = 25_000
+    eval_episodes: int = 5
+    checkpoint_every: int = 25_000
+    run_dir: str = ""  # default: results/experts/<task>
+    weights_out: str = ""  # default: torchrl_ccil/experts/weights/<task>.pt
+    resume: bool = True
+    eval_only: bool = False
+    threads: int = 1
+    progress: bool = True
+
+
+def parse_config(argv=None) -> Config:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Config):
+        default = f.default
+        if isinstance(default, bool):
+            parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
+        elif isinstance(default, tuple):
+            parser.add_argument(f"--{f.name}", type=int, nargs="+", default=list(default))
+        else:
+            parser.add_argument(f"--{f.name}", type=type(default), default=default)
+    cfg = Config(**vars(parser.parse_args(argv)))
+    cfg.hidden_sizes = tuple(cfg.hidden_sizes)
+    cfg.run_dir = cfg.run_dir or str(ROOT / "results" / "experts" / cfg.task)
+    cfg.weights_out = cfg.weights_out or str(ROOT / "torchrl_ccil" / "experts" / "weights" / f"{cfg.task}.pt")
+    return cfg
+
+
+def evaluate_policy(policy, task: str, episodes: int, first_seed: int) -> np.ndarray:
+    """Returns of ``episodes`` noise-free episodes, env seeds first_seed, first_seed+1, ..."""
+    returns = []
+    for k in range(episodes):
+        env = make_env(task, seed=first_seed + k)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            ro = env.rollout(task_spec(task).max_steps, policy=policy)
+        returns.append(ro["next", "reward"].sum().item())
+        env.close()
+    return np.asarray(returns)
+
+
+def main(cfg: Config) -> None:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    run_dir, weights_out = Path(cfg.run_dir), Path(cfg.weights_out)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    weights_out.parent.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+
+    # ------------------------------------------------------------------ env, networks, loss
+    probe = make_env(cfg.task, seed=cfg.seed)
+    obs_dim = probe.observation_spec["observation"].shape[-1]
+    act_spec = probe.full_action_spec["action"]
+    act_dim = act_spec.shape[-1]
+    low, high = act_spec.space.low, act_spec.space.high
+    probe.close()
+    actor = make_sac_actor(obs_dim, act_dim, cfg.hidden_sizes, low, high)
+    qvalue = make_qvalue(obs_dim, act_dim, cfg.hidden_sizes)
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_qvalue=True, alpha_init=1.0,
+                   action_spec=act_spec)
+    loss.make_value_estimator(gamma=cfg.gamma)
+    target_updater = SoftUpdate(loss, tau=cfg.tau)
+    opt_actor = torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.lr)
+    opt_critic = torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.lr)
+    opt_alpha = torch.optim.Adam([loss.log_alpha], lr=cfg.lr)
+
+    policy = DeterministicTanhPolicy(actor_backbone(actor), act_dim, low, high)  # shares the actor's weights
+
+    def save_expert(meta: dict) -> None:
+        tmp = weights_out.with_suffix(".tmp")
+        torch.save({"policy": policy.state_dict(),
+                    "meta": {"obs_dim": obs_dim, "act_dim": act_dim, "out_features": 2 * act_dim,
+                             "hidden_sizes": list(cfg.hidden_sizes), "source": "SAC (recipes/train_expert.py)", **meta}},
+                   tmp)
+        tmp.replace(weights_out)
+
+    if cfg.eval_only:
+        expert = load_expert_file(weights_out)
+        meta = torch.load(weights_out, weights_only=True)["meta"]
+        rets = evaluate_policy(expert, cfg.task, 10, first_seed=0)
+        print(json.dumps({"task": cfg.task, "frames": meta.get("frames"), "return_mean": float(rets.mean()),
+                          "return_std": float(rets.std()), "returns": rets.round(1).tolist()}))
+        return
+
+    # ------------------------------------------------------------------ resume
+    ckpt_path = run_dir / "checkpoint.pt"
+    frames, best, updates = 0, -float("inf"), 0
+    if cfg.resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=True)
+        loss.load_state_dict(ck["loss"])
+        for opt, k in ((opt_actor, "opt_actor"), (opt_critic, "opt_critic"), (opt_alpha, "opt_alpha")):
+            opt.load_state_dict(ck[k])
+        frames, best, updates = ck["frames"], ck["best"], ck["updates"]
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resumed from {ckpt_path} at {frames} frames (best selection return {best:.1f})", flush=True)
+    if frames >= cfg.total_frames:
+        print(f"already trained for {frames} frames; nothing to do")
+        return
+
+    def save_checkpoint() -> None:
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save({"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(), "opt_critic": opt_critic.state_dict(),
+                    "opt_alpha": opt_alpha.state_dict(), "frames": frames, "best": best, "updates": updates,
+                    "torch_rng": torch.get_rng_state()}, tmp)
+        tmp.replace(ckpt_path)
+
+    # ------------------------------------------------------------------ collection
+    resumed = frames > 0
+    warmup = cfg.refill_frames if resumed else cfg.init_random_frames
+    collector = Collector(
+        lambda: make_env(cfg.task, seed=cfg.seed * 1000 + frames),  # a fresh env stream per (re)start
+        policy=actor,
+        frames_per_batch=cfg.frames_per_batch,
+        total_frames=cfg.total_frames - frames,
+        init_random_frames=0 if resumed else cfg.init_random_frames,
+    )
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+    logger = CSVLogger(exp_name="sac", log_dir=str(run_dir / "logs"))
+    curve_path = run_dir / "curve.csv"
+    if not curve_path.exists():
+        curve_path.write_text("frames,updates,selection_return_mean,selection_return_std,train_episode_return,alpha,fps\n")
+    bar = tqdm(total=cfg.total_frames, initial=frames, disable=not cfg.progress, desc=f"SAC {cfg.task}")
+    collected_here, t0, next_eval = 0, time.perf_counter(), (frames // cfg.eval_every + 1) * cfg.eval_every
+    next_ckpt = (frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    ep_returns: list[float] = []
+    for batch in collector:
+        n = batch.numel()
+        frames += n
+        collected_here += n
+        bar.update(n)
+        rb.extend(batch.reshape(-1).exclude("collector"))
+        done = batch["next", "done"].reshape(-1)
+        if done.any():
+            ep_returns += batch["next", "episode_reward"].reshape(-1)[done].tolist()
+        if collected_here >= warmup:
+            for _ in range(int(n * cfg.utd_ratio)):
+                out = loss(rb.sample())
+                total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+                opt_actor.zero_grad(), opt_critic.zero_grad(), opt_alpha.zero_grad()
+                total.backward()
+                opt_actor.step(), opt_critic.step(), opt_alpha.step()
+                target_updater.step()
+                updates += 1
+        collector.update_policy_weights_()
+        fps = collected_here / (time.perf_counter() - t0)
+        if frames >= next_eval or frames >= cfg.total_frames:
+            next_eval += cfg.eval_every
+            rets = evaluate_policy(actor, cfg.task, cfg.eval_episodes, first_seed=10_000 + frames)
+            train_ret = float(np.mean(ep_returns[-10:])) if ep_returns else float("nan")
+            alpha = loss.log_alpha.exp().item()
+            with curve_path.open("a") as f:
+                f.write(f"{frames},{updates},{rets.mean():.2f},{rets.std():.2f},{train_ret:.2f},{alpha:.4f},{fps:.1f}\n")
+            for k, v in (("selection_return", rets.mean()), ("train_return", train_ret), ("alpha", alpha), ("fps", fps)):
+                logger.log_scalar(k, float(v), step=frames)
+            if rets.mean() > best:
+                best = float(rets.mean())
+                save_expert({"frames": frames, "selection_return": best, "task": cfg.task})
+            bar.write(f"{frames:>8} frames  selection return {rets.mean():8.1f} ± {rets.std():6.1f}  "
+                      f"train {train_ret:8.1f}  alpha {alpha:.3f}  {fps:.0f} fps")
+        if frames >= next_ckpt or frames >= cfg.total_frames:
+            next_ckpt += cfg.checkpoint_every
+            save_checkpoint()
+    collector.shutdown()
+    bar.close()
+    save_checkpoint()
+    print(f"done: {frames} frames, best selection return {best:.1f}, weights in {weights_out}")
+
+
+if __name__ == "__main__":
+    main(parse_config(sys.argv[1:]))

@@ -29,13 +29,12 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
+from hopper_data import hopper_sized_data  # noqa: E402
 from reference_loop import ReferenceLoop  # noqa: E402
 
 from torchrl_ccil import CCILAugment  # noqa: E402
-from torchrl_ccil.data import load_pickle_trajectories, make_replay_buffer  # noqa: E402
+from torchrl_ccil.data import make_replay_buffer  # noqa: E402
 from torchrl_ccil.dynamics import as_residual_function  # noqa: E402
-
-HOPPER = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ccil-reference" / "hopper-expert-v2_25.pkl"
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--quick", action="store_true")
@@ -43,7 +42,7 @@ p.add_argument("--json", action="store_true")
 p.add_argument("--device", default="cpu")
 p.add_argument("--repeats", type=int, default=3)
 p.add_argument("--epochs", type=int, default=5, help="dynamics training epochs (the speed does not depend on the fit)")
-p.add_argument("--baseline-rows", type=int, default=300)
+p.add_argument("--baseline-rows", type=int, default=1000)
 args = p.parse_args()
 if args.quick:
     args.repeats, args.epochs, args.baseline_rows = 1, 1, 20
@@ -51,18 +50,7 @@ dev = torch.device(args.device)
 torch.manual_seed(0)
 
 # ---------------------------------------------------------------- data and model
-if HOPPER.exists():
-    data = load_pickle_trajectories(HOPPER, allow_pickle=True)
-    source = f"D4RL hopper-expert-v2, the paper's 25-trajectory subset ({HOPPER.name})"
-else:
-    n = 24_130
-    s = torch.randn(n, 11)
-    a = torch.randn(n, 3)
-    nxt = s + 0.05 * torch.tanh(s @ torch.randn(11, 11) / 4 + a @ torch.randn(3, 11))
-    from tensordict import TensorDict
-
-    data = TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
-    source = "synthetic smooth system, 24,130 transitions (../shared not present)"
+data, source = hopper_sized_data()
 if args.quick:
     data = data[:2000]
 rb = make_replay_buffer(data, batch_size=256)
@@ -117,31 +105,37 @@ for technique, solver in configs:
         "mean_iterations": labels["ccil", "iterations"].float().mean().item() if labels.numel() else float("nan"),
     })
 
-# the transform path: one sampled batch of 256 rows with labels vs plain sampling + one forward
-for technique, k in (("backtrack", 1), ("disturbed_action", 1)):
-    plain = make_replay_buffer(data, batch_size=256)
-    aug_rb = make_replay_buffer(data, batch_size=256)
-    aug = CCILAugment(technique, epsilon=EPS, delta=1e-4, dynamics=model, compute_residual=False, label_ratio=k,
+# the transform path: sampled batches with labels vs plain sampling + one forward of the same rows
+for technique, bs in (("backtrack", 256), ("disturbed_action", 256), ("backtrack", 4096), ("disturbed_action", 4096)):
+    plain = make_replay_buffer(data, batch_size=bs)
+    aug_rb = make_replay_buffer(data, batch_size=bs)
+    aug = CCILAugment(technique, epsilon=EPS, delta=1e-4, dynamics=model, compute_residual=False, label_ratio=1,
                       device=dev, progress=False)
     aug.report = report
     aug_rb.append_transform(aug)
-    reps = 20 if args.quick else 200
+    reps = max(2, (5 if args.quick else 50) * 256 // bs)
+    batches = [plain.sample() for _ in range(reps)]
+
+    def plain_sample():
+        for _ in range(reps):
+            plain.sample()
 
     @torch.no_grad()
-    def plain_plus_forward():
-        for _ in range(reps):
-            b = plain.sample()
+    def forward_only():
+        for b in batches:
             model.residual_net(b["observation"].to(dev), b["action"].to(dev))
 
     def with_aug():
         for _ in range(reps):
             aug_rb.sample()
 
-    t_plain, _ = timed(plain_plus_forward)
+    t_sample, _ = timed(plain_sample)
+    t_forward, _ = timed(forward_only)
     t_aug, _ = timed(with_aug)
-    rows.append({"impl": "library transform", "technique": technique, "solver": "one_step",
-                 "labels_per_s": reps * 256 * k / t_aug, "ms_per_batch": 1e3 * t_aug / reps,
-                 "ratio_to_plain_plus_forward": t_aug / t_plain})
+    rows.append({"impl": "library transform", "technique": technique, "solver": "one_step", "batch_size": bs,
+                 "labels_per_s": reps * bs / t_aug, "ms_per_batch": 1e3 * t_aug / reps,
+                 "ratio_to_plain_plus_forward": t_aug / (t_sample + t_forward),
+                 "added_cost_in_forwards": (t_aug - t_sample) / t_forward})
 
 # ---------------------------------------------------------------- the authors' per-transition loop
 ref = ReferenceLoop(lambda s, a: model.residual_net.residual(s, a))
@@ -179,8 +173,8 @@ for r in rows:
     print(f"{r['impl']:<18} {r['technique']:<17} {r['solver']:<12} {r['labels_per_s']:>12,.0f} "
           f"{r['ratio_to_forward']:>10.2f} {r.get('ratio_to_baseline', float('nan')):>11.1f} "
           f"{r.get('mean_iterations', float('nan')):>6.2f} {r.get('acceptance', float('nan')):>7.3f}"
-          + (f"  ({r['ms_per_batch']:.2f} ms/batch, {r['ratio_to_plain_plus_forward']:.2f}x plain sample + forward)"
-             if "ms_per_batch" in r else ""))
+          + (f"  (batch {r['batch_size']}: {r['ms_per_batch']:.2f} ms/batch, {r['ratio_to_plain_plus_forward']:.2f}x plain "
+             f"sample + forward, adds {r['added_cost_in_forwards']:.2f} forwards)" if "ms_per_batch" in r else ""))
 if args.json:
     print(json.dumps({"source": source, "machine": machine, "transitions": N, "forward_rows_per_s": forward_rate,
                       "quick": args.quick, "rows": rows}))

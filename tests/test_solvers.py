@@ -55,10 +55,21 @@ def test_newton_line_search_rescues_divergent_steps():
 def test_newton_flags_unconverged_and_nonfinite():
     f = ResidualFunction(Atan(), Atan())
     x0 = torch.tensor([[10.0], [float("nan")], [0.1]])
-    res = solve_newton(f, torch.zeros(3, 1), torch.zeros(3, 1), x0, tol=1e-8, max_iter=1)
+    res = solve_newton(f, torch.zeros(3, 1), torch.zeros(3, 1), x0, tol=1e-8, max_iter=1, warm_start=False)
     assert res.converged.tolist() == [False, False, False]
     res = solve_newton(f, torch.zeros(3, 1), torch.zeros(3, 1), x0, tol=1e-6, max_iter=50)
     assert res.converged.tolist() == [True, False, True]
+
+
+def test_newton_warm_start_saves_iterations_same_roots():
+    f = ResidualFunction(Atan(), Atan())
+    x0 = torch.linspace(-1.0, 1.0, 64).unsqueeze(-1)  # contraction region of x <- -f(x)... close to the root 0
+    cold = solve_newton(f, torch.zeros(64, 1), torch.zeros(64, 1), x0, tol=1e-7, warm_start=False)
+    warm = solve_newton(f, torch.zeros(64, 1), torch.zeros(64, 1), x0, tol=1e-7)
+    assert cold.converged.all() and warm.converged.all()
+    assert (warm.residual <= 1e-7).all()
+    torch.testing.assert_close(warm.x, cold.x, atol=1e-6, rtol=0)
+    assert warm.iterations.float().mean() < cold.iterations.float().mean()
 
 
 def test_newton_on_trained_mlp_is_exact():

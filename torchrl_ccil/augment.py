@@ -35,7 +35,7 @@ from .dynamics.lipschitz import SlackPenalty
 from .dynamics.model import DynamicsModel
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels.bounds import BoundConstants
-from .labels.generate import LabelConfig, LabelCounts, corrective_labels
+from .labels.generate import LabelConfig, LabelCounts, corrective_labels, label_tensors
 
 __all__ = ["CCIL_MASK_KEY", "CORRECTIVE_KEY", "CCILAugment"]
 
@@ -203,8 +203,9 @@ class CCILAugment(Transform):
 
     # --------------------------------------------------------------- labelling
     def _label_rows(
-        self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str
-    ) -> tuple[TensorDict, LabelCounts]:
+        self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str,
+        as_tensors: bool = False,
+    ) -> tuple[TensorDict | dict[str, torch.Tensor], LabelCounts]:
         constants = self._ready()
         disturbed = self.label_config.technique == "disturbed_action"
         obs_dim, act_dim = self._dims
@@ -228,10 +229,11 @@ class CCILAugment(Transform):
         )
         f = as_residual_function(self.dynamics)
         was_training = self.dynamics.training
-        self.dynamics.eval()
+        if was_training:  # eval() walks every submodule: skip it on the hot path when already in eval
+            self.dynamics.eval()
         try:
             trusted = self._trusted_rows(sel.get(OBS_KEY), sel.get(ACTION_KEY))
-            return corrective_labels(
+            return (label_tensors if as_tensors else corrective_labels)(
                 f,
                 sel.get(OBS_KEY),
                 sel.get(ACTION_KEY),
@@ -245,7 +247,8 @@ class CCILAugment(Transform):
                 generator=generator,
             )
         finally:
-            self.dynamics.train(was_training)
+            if was_training:
+                self.dynamics.train(True)
 
     @torch.no_grad()
     def _trusted_rows(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
@@ -364,38 +367,62 @@ class CCILAugment(Transform):
         k = self.label_ratio
         b = tensordict.batch_size[0]
         constants = self._ready()
-        parts, counts = [], LabelCounts()
         rows_per_chunk = max(1, self.chunk_size // k)
-        for lo in range(0, b, rows_per_chunk):
-            chunk = tensordict[lo : lo + rows_per_chunk]
-            labels, c = self._label_rows(chunk, None, self._generator, k, "sampled batch")
-            parts.append(labels.to(tensordict.device))
-            counts += c
-        labels = torch.cat(parts, 0)
+        if b <= rows_per_chunk:  # the usual case: one sampled batch, one solve
+            labels, counts = self._label_rows(tensordict, None, self._generator, k, "sampled batch", as_tensors=True)
+        else:
+            parts, counts = [], LabelCounts()
+            for lo in range(0, b, rows_per_chunk):
+                part, c = self._label_rows(
+                    tensordict[lo : lo + rows_per_chunk], None, self._generator, k, "sampled batch", as_tensors=True
+                )
+                parts.append(part)
+                counts += c
+            labels = {key: torch.cat([p_[key] for p_ in parts], 0) for key in parts[0]}
+        if labels["observation"].device != tensordict.device and tensordict.device is not None:
+            labels = {key: v.to(tensordict.device) for key, v in labels.items()}
         self.sample_counts += counts
         return self._assemble(tensordict, labels, k, constants.epsilon)
 
     @staticmethod
-    def _assemble(td: TensorDictBase, labels: TensorDict, k: int, epsilon: float) -> TensorDictBase:
+    def _assemble(td: TensorDictBase, labels: dict[str, torch.Tensor], k: int, epsilon: float) -> TensorDictBase:
+        # Built leaf by leaf (one where/cat per key) rather than with TensorDict indexing and
+        # stacking: at a few hundred rows per sampled batch the per-op overhead of the latter
+        # cost more than the model call itself (benchmarks/augment_speed.py measures it).
         b, dev = td.batch_size[0], td.device
-        acc = labels.get(("ccil", "accepted"))
-        rep = torch.arange(b, device=dev).repeat_interleave(k)
+        acc = labels["accepted"].reshape(b, k)
         present = set(td.keys(include_nested=True, leaves_only=True))
-        layout = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if NEXT_OBS_KEY in present else [])
-        # keys outside the CCIL layout (reward, done, ...) are unknown for a label: zeros
-        lab = td[rep].apply(torch.zeros_like)
-        src = td.select(*layout)[rep]
-        # a rejected label is never written: its row repeats the expert row, masked out
-        for key in layout:
-            lab.set(key, torch.where(acc.unsqueeze(-1), labels.get(key), src.get(key)))
-        lab.set(CORRECTIVE_KEY, torch.ones(b * k, dtype=torch.bool, device=dev))
-        ccil = labels.get("ccil").select(*_LABEL_FIELDS).clone()
-        ccil.set("valid", acc)
-        lab.set("ccil", ccil)
-        expert = td.clone(False)
-        expert.set(CORRECTIVE_KEY, torch.zeros(b, dtype=torch.bool, device=dev))
-        expert.set("ccil", _expert_ccil_fields(b, torch.full((b,), -1, device=dev), epsilon, dev))
-        return torch.cat([expert.unsqueeze(1), lab.reshape(b, k)], dim=1)
+        layout = {OBS_KEY: "observation", ACTION_KEY: "action"}
+        if NEXT_OBS_KEY in present:
+            layout[NEXT_OBS_KEY] = "next_observation"
+
+        def merge(key, leaf: torch.Tensor) -> torch.Tensor:
+            key = key if isinstance(key, str) else tuple(key)
+            if key in layout:
+                # a rejected label is never written: its slot repeats the expert row, masked out
+                lab = labels[layout[key]].to(leaf.dtype).reshape(b, k, *leaf.shape[1:])
+                acc_b = acc.reshape(b, k, *([1] * (leaf.ndim - 1)))
+                lab = torch.where(acc_b, lab, leaf.unsqueeze(1))
+            else:  # keys outside the CCIL layout (reward, done, ...) are unknown for a label: zeros
+                lab = leaf.new_zeros(b, k, *leaf.shape[1:])
+            return torch.cat([leaf.unsqueeze(1), lab], 1)
+
+        out = td.named_apply(merge, nested_keys=True, batch_size=[b, 1 + k])
+        out.set(CORRECTIVE_KEY, torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=dev),
+                                           torch.ones(b, k, dtype=torch.bool, device=dev)], 1))
+        expert_vals = {
+            "distance": torch.zeros(b, 1, device=dev), "residual": torch.zeros(b, 1, device=dev),
+            "bound": torch.full((b, 1), float(epsilon), device=dev),
+            "converged": torch.ones(b, 1, dtype=torch.bool, device=dev),
+            "source_index": torch.full((b, 1), -1, dtype=torch.int64, device=dev),
+            "iterations": torch.zeros(b, 1, dtype=torch.int32, device=dev),
+        }
+        fields = {
+            name: torch.cat([val, labels[name].to(val.dtype).reshape(b, k)], 1) for name, val in expert_vals.items()
+        }
+        fields["valid"] = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=dev), acc], 1)
+        out.set("ccil", TensorDict(fields, batch_size=[b, 1 + k], device=td.device))
+        return out
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # writing to the buffer stores the expert data untouched

@@ -133,7 +133,7 @@ class LipschitzRegularizer(nn.Module):
         self, net: Callable[[torch.Tensor], torch.Tensor], z: torch.Tensor, y: torch.Tensor
     ) -> tuple[torch.Tensor, dict[str, float]]:
         mse = _mse_per_sample(net(z), y).mean()
-        return mse, {"mse": mse.detach().item()}
+        return mse, {"mse": mse.detach()}
 
 
 class NoRegularizer(LipschitzRegularizer):
@@ -145,7 +145,7 @@ class SpectralClamp(nn.Module):
 
     torch's ``spectral_norm`` divides by σ exactly (‖W‖₂ = 1); the paper clamps at ``L``
     instead. This reuses torch's power iteration (``_SpectralNorm``: persistent ``u``/``v``,
-    updated in training mode) to read σ = ‖W‖_F / ‖W/σ‖_F, then applies the clamp.
+    updated in training mode), reads σ = uᵀWv as torch does, then applies the clamp.
     """
 
     def __init__(self, weight: torch.Tensor, L: float, n_power_iterations: int = 1) -> None:
@@ -154,8 +154,14 @@ class SpectralClamp(nn.Module):
         self.sn = _SpectralNorm(weight, n_power_iterations=n_power_iterations)
 
     def forward(self, weight: torch.Tensor) -> torch.Tensor:
-        unit = self.sn(weight)
-        sigma = weight.norm() / unit.norm().clamp_min(1e-12)
+        sn = self.sn
+        mat = sn._reshape_weight_to_matrix(weight)
+        if self.training:  # torch's power iteration, updating the persistent u, v in place
+            sn._power_method(mat, sn.n_power_iterations)
+        u, v = sn._u.clone(memory_format=torch.contiguous_format), sn._v.clone(memory_format=torch.contiguous_format)
+        # σ = uᵀWv read from u, v directly: one mat-vec, where W/σ then two Frobenius norms
+        # would cost three extra passes over W (measured by benchmarks/train_speed.py)
+        sigma = torch.vdot(u, torch.mv(mat, v))
         return weight / torch.clamp(sigma / self.L, min=1.0)
 
 
@@ -189,7 +195,7 @@ class SampledPenalty(LipschitzRegularizer):
         out = net(z)
         mse = _mse_per_sample(out, y).mean()
         pen = self.violation(net, z, out).mean()
-        return mse + self.config.lam * pen, {"mse": mse.item(), "penalty": pen.item()}
+        return mse + self.config.lam * pen, {"mse": mse.detach(), "penalty": pen.detach()}
 
 
 class JacobianPenalty(LipschitzRegularizer):
@@ -202,7 +208,7 @@ class JacobianPenalty(LipschitzRegularizer):
         jac = batched_jacobian(net, rows)  # [b, out, in], differentiable
         norms = torch.linalg.matrix_norm(jac, ord=2)
         pen = torch.relu(norms - self.config.L).mean()
-        return mse + self.config.lam * pen, {"mse": mse.item(), "penalty": pen.item()}
+        return mse + self.config.lam * pen, {"mse": mse.detach(), "penalty": pen.detach()}
 
 
 class SlackPenalty(SampledPenalty):
@@ -244,9 +250,9 @@ class SlackPenalty(SampledPenalty):
         l0 = 1.0 - torch.exp(-c.beta * (lam_j - c.slack_baseline).abs())
         loss = (mse_j + lam_j * lip_j + c.slack_weight * l0).mean()
         return loss, {
-            "mse": mse_j.mean().item(),
-            "penalty": lip_j.mean().item(),
-            "slack_mean": lam_j.mean().item(),
+            "mse": mse_j.detach().mean(),
+            "penalty": lip_j.detach().mean(),
+            "slack_mean": lam_j.detach().mean(),
         }
 
 

@@ -391,15 +391,16 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
         for epoch in bar:
             net.train()
             order = torch.randperm(len(train), device=train.device)
-            total, batches = 0.0, 0
+            total, batches = torch.zeros((), device=device), 0
             for lo in range(0, len(train), cfg.batch_size):
                 z, y = normalized(order[lo : lo + cfg.batch_size])
                 loss, info = reg(net.normalized_net, z, y)
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 optim.step()
-                total += loss.item()
+                total += loss.detach()  # summed on device: no host sync per step
                 batches += 1
+            total = total.item()
             net.eval()
             with torch.no_grad():
                 check = val if len(val) else train

@@ -10,7 +10,7 @@ disturbed (Eq.2)   ``a_t + Δ``       ``s_{t+1}``  ``s_{t+1}``             ‖s_
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import torch
 from tensordict import TensorDict
@@ -19,7 +19,7 @@ from ..dynamics.functional import ResidualFunction
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
 from .solvers import SOLVERS, solve
 
-__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels"]
+__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels", "label_tensors"]
 
 TECHNIQUES = ("backtrack", "disturbed_action")
 
@@ -94,8 +94,8 @@ class LabelCounts:
     discontinuous: int = 0
 
     def __iadd__(self, other: "LabelCounts") -> "LabelCounts":
-        for k, v in asdict(other).items():
-            setattr(self, k, getattr(self, k) + v)
+        for f in fields(self):  # not asdict(): this runs on every sampled batch
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
         return self
 
     @property
@@ -106,7 +106,7 @@ class LabelCounts:
         return asdict(self)
 
 
-def corrective_labels(
+def label_tensors(
     f: ResidualFunction,
     obs: torch.Tensor,
     action: torch.Tensor,
@@ -119,13 +119,13 @@ def corrective_labels(
     source_index: torch.Tensor | None = None,
     draws: int | None = None,
     generator: torch.Generator | None = None,
-) -> tuple[TensorDict, LabelCounts]:
-    """Candidate labels for a batch of transitions, with per-label diagnostics.
+) -> tuple[dict[str, torch.Tensor], LabelCounts]:
+    """Candidate labels as plain tensors ``[M, ...]`` (see :func:`corrective_labels`).
 
-    Returns every candidate (accepted or not) as a TensorDict ``[M]`` in the buffer's key
-    layout, plus ``("ccil", "accepted")``; ``M = N`` for backtrack and ``N·draws`` for
-    disturbed action (``draws`` defaults to ``config.num_labels``), ordered row-major
-    (all draws of row 0 first).
+    Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target),
+    ``distance``, ``residual``, ``bound``, ``converged``, ``source_index``, ``accepted``,
+    ``iterations``. The transform path assembles these directly, without an
+    intermediate TensorDict.
     """
     n, d = obs.shape
     dev = obs.device
@@ -177,35 +177,48 @@ def corrective_labels(
         bound = disturbed_action_bound(k_a, k_s, delta_norm, distance, res)
 
     m = x.shape[0]
-    labels = TensorDict(
-        observation=x,
-        action=act,
-        next=TensorDict(observation=target, batch_size=[m]),
-        is_corrective=torch.ones(m, dtype=torch.bool, device=dev),
-        ccil=TensorDict(
-            distance=distance,
-            residual=sol.residual,
-            bound=bound,
-            converged=converged,
-            source_index=source_index.to(torch.int64),
-            accepted=accepted,
-            iterations=sol.iterations,
-            batch_size=[m],
-        ),
-        batch_size=[m],
-    )
     # each candidate counts once, under the first reason in this order
     unusable = ~usable
     discontinuous = usable & ~trusted
     considered = usable & trusted
-    counts = LabelCounts(
-        generated=m,
-        accepted=int(accepted.sum()),
-        rejected=int((considered & finite & converged & ~within).sum()),
-        unconverged=int((considered & finite & ~converged).sum()),
-        nonfinite=int((considered & ~finite).sum()),
-        unusable=int(unusable.sum()),
-        discontinuous=int(discontinuous.sum()),
+    # one host sync for all counts (this runs on every sampled batch)
+    tallies = torch.stack([
+        accepted,
+        considered & finite & converged & ~within,
+        considered & finite & ~converged,
+        considered & ~finite,
+        unusable,
+        discontinuous,
+    ]).sum(1).tolist()
+    counts = LabelCounts(m, *tallies)
+    out = {
+        "observation": x, "action": act, "next_observation": target, "distance": distance,
+        "residual": sol.residual, "bound": bound, "converged": converged,
+        "source_index": source_index.to(torch.int64), "accepted": accepted, "iterations": sol.iterations,
+    }
+    return out, counts
+
+
+def corrective_labels(*args, **kwargs) -> tuple[TensorDict, LabelCounts]:
+    """Candidate labels for a batch of transitions, with per-label diagnostics.
+
+    Same arguments as :func:`label_tensors`. Returns every candidate (accepted or not) as a
+    TensorDict ``[M]`` in the buffer's key layout, plus ``("ccil", "accepted")``; ``M = N``
+    for backtrack and ``N·draws`` for disturbed action (``draws`` defaults to
+    ``config.num_labels``), ordered row-major (all draws of row 0 first).
+    """
+    t, counts = label_tensors(*args, **kwargs)
+    m = t["observation"].shape[0]
+    labels = TensorDict(
+        observation=t["observation"],
+        action=t["action"],
+        next=TensorDict(observation=t["next_observation"], batch_size=[m]),
+        is_corrective=torch.ones(m, dtype=torch.bool, device=t["observation"].device),
+        ccil=TensorDict(
+            {k: t[k] for k in ("distance", "residual", "bound", "converged", "source_index", "accepted", "iterations")},
+            batch_size=[m],
+        ),
+        batch_size=[m],
     )
     return labels, counts
 

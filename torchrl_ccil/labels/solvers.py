@@ -74,8 +74,15 @@ def solve_newton(
     tol: float = 1e-5,
     max_iter: int = 50,
     max_backtracks: int = 8,
+    warm_start: bool = True,
 ) -> SolverResult:
     """Newton's method on ``x + f(x, a) = s_target``, batched, with a backtracking line search.
+
+    With ``warm_start`` each row first tries one backward-Euler step ``x0 − g(x0)`` (the
+    one-step label, one model call) and starts Newton from it where it lowers ``‖g‖``: for
+    a locally Lipschitz model that point is already close to the root, which saves about
+    one Newton iteration (a Jacobian costs ~``d`` model calls). ``iterations`` counts
+    Newton steps only.
 
     Each step solves ``(I + ∂f/∂x) Δ = g(x)`` for all active rows at once (batched
     Jacobians and ``torch.linalg.solve``). A step that does not reduce ``‖g‖`` is halved up
@@ -97,6 +104,14 @@ def solve_newton(
     eye = torch.eye(d, device=x.device, dtype=x.dtype)
     g = _residual(f, x, action, target)
     res = g.norm(dim=-1)
+    if warm_start:
+        x1 = x - g
+        g1 = _residual(f, x1, action, target)
+        r1 = g1.norm(dim=-1)
+        better = r1 < res  # NaN never wins
+        x = torch.where(better[:, None], x1, x)
+        g = torch.where(better[:, None], g1, g)
+        res = torch.where(better, r1, res)
     converged = res <= tol
     failed = ~torch.isfinite(res)
     iters = torch.zeros(n, dtype=torch.int32, device=x.device)
@@ -211,7 +226,7 @@ def solve_fixed_point(
     res = best_r
     if rest.numel():
         start = torch.where(torch.isfinite(best_r[rest])[:, None], best_x[rest], x0[rest])
-        nt = solve_newton(f, target[rest], action[rest], start, tol=tol, max_iter=newton_max_iter)
+        nt = solve_newton(f, target[rest], action[rest], start, tol=tol, max_iter=newton_max_iter, warm_start=False)
         x[rest], res[rest], converged[rest] = nt.x, nt.residual, nt.converged
         iters[rest] += nt.iterations
     # report the residual of the returned point exactly as Newton does

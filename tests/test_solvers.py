@@ -115,3 +115,30 @@ def test_fixed_point_falls_back_to_newton_where_it_does_not_contract():
     res = solve_fixed_point(f, t, torch.zeros(50, 1), t, tol=1e-6, max_iter=10)
     assert res.converged.all()
     torch.testing.assert_close(res.x, -t, atol=1e-5, rtol=0)
+
+
+def test_newton_jacobian_reuse_same_roots_fewer_jacobians():
+    from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
+
+    torch.manual_seed(0)
+    net = ResidualMLP(4, 2, hidden_sizes=(32, 32))
+    base = as_residual_function(net)
+    calls = {"rows": 0}
+
+    class Counting(type(base)):
+        def jacobian_state(self, obs, action):
+            calls["rows"] += obs.shape[0]
+            return base.jacobian_state(obs, action)
+
+    f = Counting.__new__(Counting)
+    f.__dict__.update(base.__dict__)
+    t, a = torch.randn(256, 4), torch.randn(256, 2)
+    out = {}
+    for reuse in (False, True):
+        calls["rows"] = 0
+        out[reuse] = (solve_newton(f, t, a, t, tol=1e-6, reuse_jacobian=reuse), calls["rows"])
+    (plain, j_plain), (chord, j_chord) = out[False], out[True]
+    assert plain.converged.all() and chord.converged.all()
+    assert (chord.residual <= 1e-6).all()
+    torch.testing.assert_close(chord.x, plain.x, atol=1e-5, rtol=0)
+    assert j_chord < j_plain

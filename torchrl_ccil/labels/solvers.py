@@ -75,20 +75,27 @@ def solve_newton(
     max_iter: int = 50,
     max_backtracks: int = 8,
     warm_start: bool = True,
+    reuse_jacobian: bool = True,
+    reuse_contraction: float = 0.25,
 ) -> SolverResult:
     """Newton's method on ``x + f(x, a) = s_target``, batched, with a backtracking line search.
 
-    With ``warm_start`` each row first tries one backward-Euler step ``x0 − g(x0)`` (the
-    one-step label, one model call) and starts Newton from it where it lowers ``‖g‖``: for
-    a locally Lipschitz model that point is already close to the root, which saves about
-    one Newton iteration (a Jacobian costs ~``d`` model calls). ``iterations`` counts
-    Newton steps only.
-
     Each step solves ``(I + ∂f/∂x) Δ = g(x)`` for all active rows at once (batched
-    Jacobians and ``torch.linalg.solve``). A step that does not reduce ``‖g‖`` is halved up
-    to ``max_backtracks`` times (damping where the full step diverges). Rows stop when
+    Jacobians, LU factorizations and solves). A step that does not reduce ``‖g‖`` is halved
+    up to ``max_backtracks`` times (damping where the full step diverges). Rows stop when
     ``‖g(x)‖ ≤ tol``; those still above after ``max_iter`` steps, or that hit a singular
     Jacobian or a non-finite value, are returned with ``converged=False``.
+
+    Cost savers (both keep the stopping rule, so roots are as exact as plain Newton's):
+
+    - ``warm_start``: each row first tries one backward-Euler step ``x0 − g(x0)`` (the
+      one-step label, one model call) and starts from it where it lowers ``‖g‖``.
+    - ``reuse_jacobian``: a row whose last step shrank ``‖g‖`` by at least
+      ``reuse_contraction`` keeps its LU factors for the next step (a chord step: one
+      model call instead of a Jacobian, ~``d`` calls); a row whose reused step fails to
+      improve gets a fresh Jacobian before it can be declared stuck.
+
+    ``iterations`` counts steps (full and chord), not the warm start.
 
     Example:
         >>> import torch
@@ -101,7 +108,8 @@ def solve_newton(
     """
     x = x0.clone()
     n, d = x.shape
-    eye = torch.eye(d, device=x.device, dtype=x.dtype)
+    dev, dt = x.device, x.dtype
+    eye = torch.eye(d, device=dev, dtype=dt)
     g = _residual(f, x, action, target)
     res = g.norm(dim=-1)
     if warm_start:
@@ -114,22 +122,32 @@ def solve_newton(
         res = torch.where(better, r1, res)
     converged = res <= tol
     failed = ~torch.isfinite(res)
-    iters = torch.zeros(n, dtype=torch.int32, device=x.device)
+    iters = torch.zeros(n, dtype=torch.int32, device=dev)
+    lu = torch.zeros(n, d, d, device=dev, dtype=dt)
+    piv = torch.zeros(n, d, dtype=torch.int32, device=dev)
+    fresh_lu = torch.zeros(n, dtype=torch.bool, device=dev)  # factors of the current iterate's Jacobian
+    have_lu = torch.zeros(n, dtype=torch.bool, device=dev)  # factors worth reusing
     for _ in range(max_iter):
         active = (~converged & ~failed).nonzero().squeeze(-1)
         if active.numel() == 0:
             break
+        need = active[~have_lu[active]]
+        singular = torch.zeros(n, dtype=torch.bool, device=dev)
+        if need.numel():
+            jac = eye + f.jacobian_state(x[need], action[need])
+            lu_n, piv_n, info = torch.linalg.lu_factor_ex(jac)
+            lu[need], piv[need] = lu_n, piv_n
+            singular[need] = (info != 0) | ~torch.isfinite(lu_n).all(-1).all(-1)
+        fresh_lu[active] = ~have_lu[active]
         xa, aa, ta, ga, ra = x[active], action[active], target[active], g[active], res[active]
-        jac = eye + f.jacobian_state(xa, aa)
-        step, info = torch.linalg.solve_ex(jac, ga.unsqueeze(-1))
-        step = step.squeeze(-1)
-        singular = (info != 0) | ~torch.isfinite(step).all(-1)
-        alpha = torch.ones(active.numel(), device=x.device, dtype=x.dtype)
+        step = torch.linalg.lu_solve(lu[active], piv[active], ga.unsqueeze(-1)).squeeze(-1)
+        sing = singular[active] | ~torch.isfinite(step).all(-1)
+        alpha = torch.ones(active.numel(), device=dev, dtype=dt)
         x_new = xa - step
         g_new = _residual(f, x_new, aa, ta)
         r_new = g_new.norm(dim=-1)
         for _ in range(max_backtracks):
-            worse = ~(r_new < ra) & ~singular  # NaN counts as worse
+            worse = ~(r_new < ra) & ~sing  # NaN counts as worse
             if not worse.any():
                 break
             w = worse.nonzero().squeeze(-1)
@@ -139,12 +157,16 @@ def solve_newton(
             x_new[w], g_new[w], r_new[w] = x_try, g_try, g_try.norm(dim=-1)
         stuck = ~(r_new < ra)
         # keep the last good iterate for rows whose step could not improve
-        keep = singular | stuck
+        keep = sing | stuck
         x_new[keep], g_new[keep], r_new[keep] = xa[keep], ga[keep], ra[keep]
         x[active], g[active], res[active] = x_new, g_new, r_new
         iters[active] += 1
         converged[active] = r_new <= tol
-        failed[active] = (keep & ~(r_new <= tol)) | ~torch.isfinite(r_new)
+        stale = ~fresh_lu[active]
+        # a reused (stale) Jacobian that fails gets a fresh one next step, not a verdict
+        failed[active] = (keep & ~stale & ~(r_new <= tol)) | ~torch.isfinite(r_new)
+        fast = r_new <= reuse_contraction * ra
+        have_lu[active] = reuse_jacobian & ~keep & fast & (alpha == 1)
     ok = converged & torch.isfinite(x).all(-1)
     return SolverResult(x, res, ok, iters)
 

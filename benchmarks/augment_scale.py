@@ -115,6 +115,7 @@ aug = CCILAugment(args.technique, epsilon=10.0, hidden_sizes=(512, 512), epochs=
 rows = []
 for n in args.sizes:
     src = build(n, scratch / f"src_{n}")
+    os.sync()  # flush the freshly written source: the timing measures labelling, not the build's writeback
     out = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=scratch / f"out_{n}", existsok=True))
     with AnonPeak() as mem:
         t0 = time.perf_counter()

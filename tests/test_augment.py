@@ -305,3 +305,30 @@ def test_slack_model_discards_discontinuous_regions():
     off = CCILAugment("backtrack", slack_threshold=None, dynamics=aug.dynamics, progress=False).fit(rb)
     off.generate(rb)
     assert off.counts.discontinuous == 0 and off.counts.accepted == n
+
+
+@pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
+def test_transform_path_host_syncs(technique, demos, monkeypatch):
+    """One host sync per sampled batch (the input-validation flag), none for the counts:
+    on CUDA the sample-time path never waits on the device otherwise."""
+    td, _, _ = demos
+    rb = make_rb(td)
+    aug = CCILAugment(technique, epsilon=1.0, num_labels=2, **FAST).fit(rb)
+    batch = rb.sample()
+    aug(batch)  # warm-up
+    syncs = []
+    for name in ("__bool__", "item", "tolist", "__int__", "__float__", "nonzero", "cpu", "numpy"):
+        orig = getattr(torch.Tensor, name)
+
+        def counted(self, *a, _orig=orig, _name=name, **kw):
+            syncs.append(_name)
+            return _orig(self, *a, **kw)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+    out = aug(batch)
+    monkeypatch.undo()
+    assert out.shape == (32, 2)
+    assert syncs == ["__bool__"], syncs
+    before = aug.sample_counts.generated
+    aug(batch)
+    assert aug.sample_counts.generated == before + 32  # counts read lazily, still exact

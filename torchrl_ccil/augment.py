@@ -22,9 +22,10 @@ from tqdm.auto import tqdm
 from .data.transitions import (
     ACTION_KEY,
     NEXT_OBS_KEY,
+    NEXT_STEP_COUNT_KEY,
     OBS_KEY,
+    STEP_COUNT_KEY,
     TransitionError,
-    check_episode_boundaries,
     iter_storage_chunks,
     storage_of,
     usable_rows,
@@ -161,8 +162,21 @@ class CCILAugment(Transform):
         self.dynamics = dynamics.to(self.device) if dynamics is not None else None
         self.report: DynamicsReport | None = None
         self.counts = LabelCounts()
-        self.sample_counts = LabelCounts()
+        self.reset_sample_counts()
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
+
+    @property
+    def sample_counts(self) -> LabelCounts:
+        """Counts over every batch labelled by the transform path since the last reset.
+
+        Accumulated on the model's device; reading them is the only host sync they cost.
+        """
+        return LabelCounts.from_tally(self._sample_generated, self._sample_tally)
+
+    def reset_sample_counts(self) -> None:
+        """Zero :attr:`sample_counts`."""
+        self._sample_generated = 0
+        self._sample_tally = torch.zeros(6, dtype=torch.int64, device=self.device)
 
     # ------------------------------------------------------------------ fitting
     def fit(self, rb) -> "CCILAugment":
@@ -205,12 +219,14 @@ class CCILAugment(Transform):
     def _label_rows(
         self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str,
         as_tensors: bool = False,
-    ) -> tuple[TensorDict | dict[str, torch.Tensor], LabelCounts]:
+    ) -> tuple[TensorDict | dict[str, torch.Tensor], LabelCounts | tuple[int, torch.Tensor]]:
         constants = self._ready()
         disturbed = self.label_config.technique == "disturbed_action"
         obs_dim, act_dim = self._dims
         present = set(rows.keys(include_nested=True, leaves_only=True))
         keys = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if disturbed or NEXT_OBS_KEY in present else [])
+        # the step counters travel with the selection: validation checks episode boundaries too
+        keys += [k for k in (STEP_COUNT_KEY, NEXT_STEP_COUNT_KEY) if k in present]
         sel = validate_transitions(
             rows.select(*keys).clone(False),
             require_next=disturbed,
@@ -218,7 +234,6 @@ class CCILAugment(Transform):
             action_dim=act_dim,
             where=where,
         )
-        check_episode_boundaries(rows, where)
         usable = usable_rows(rows).to(self.device)
         sel = sel.to(self.device)
         n = rows.batch_size[0]
@@ -233,6 +248,7 @@ class CCILAugment(Transform):
             self.dynamics.eval()
         try:
             trusted = self._trusted_rows(sel.get(OBS_KEY), sel.get(ACTION_KEY))
+            extra = {"sync_counts": False} if as_tensors else {}
             return (label_tensors if as_tensors else corrective_labels)(
                 f,
                 sel.get(OBS_KEY),
@@ -245,6 +261,7 @@ class CCILAugment(Transform):
                 source_index=source,
                 draws=draws,
                 generator=generator,
+                **extra,
             )
         finally:
             if was_training:
@@ -369,19 +386,20 @@ class CCILAugment(Transform):
         constants = self._ready()
         rows_per_chunk = max(1, self.chunk_size // k)
         if b <= rows_per_chunk:  # the usual case: one sampled batch, one solve
-            labels, counts = self._label_rows(tensordict, None, self._generator, k, "sampled batch", as_tensors=True)
+            labels, (m, tally) = self._label_rows(tensordict, None, self._generator, k, "sampled batch", as_tensors=True)
         else:
-            parts, counts = [], LabelCounts()
+            parts, m, tally = [], 0, 0
             for lo in range(0, b, rows_per_chunk):
-                part, c = self._label_rows(
+                part, (m_i, t_i) = self._label_rows(
                     tensordict[lo : lo + rows_per_chunk], None, self._generator, k, "sampled batch", as_tensors=True
                 )
                 parts.append(part)
-                counts += c
+                m, tally = m + m_i, tally + t_i
             labels = {key: torch.cat([p_[key] for p_ in parts], 0) for key in parts[0]}
         if labels["observation"].device != tensordict.device and tensordict.device is not None:
             labels = {key: v.to(tensordict.device) for key, v in labels.items()}
-        self.sample_counts += counts
+        self._sample_generated += m
+        self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
         return self._assemble(tensordict, labels, k, constants.epsilon)
 
     @staticmethod

@@ -121,9 +121,15 @@ def validate_transitions(
         raise TransitionError(
             f"{where}: action dim is {act.shape[-1]} but the dynamics model expects {action_dim}."
         )
-    for key in keys:
-        value = td.get(key)
-        bad = ~torch.isfinite(value).all(-1)
+    # every check folded into one flag: a single host sync per batch on the good path
+    bad_rows = [~torch.isfinite(td.get(key)).all(-1) for key in keys]
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    steps = STEP_COUNT_KEY in present and NEXT_STEP_COUNT_KEY in present
+    if steps:
+        bad_rows.append(_crossing(td))
+    if not bool(torch.stack(bad_rows).any()):
+        return td
+    for key, bad in zip(keys, bad_rows):
         if bad.any():
             rows = bad.nonzero().squeeze(-1)
             raise TransitionError(
@@ -134,6 +140,11 @@ def validate_transitions(
     return td
 
 
+def _crossing(td: TensorDictBase) -> torch.Tensor:
+    now, nxt = td.get(STEP_COUNT_KEY), td.get(NEXT_STEP_COUNT_KEY)
+    return (nxt != now + 1).reshape(nxt.shape[0], -1).any(-1)
+
+
 def check_episode_boundaries(td: TensorDictBase, where: str = "data") -> None:
     """Raise if a row's next step counter does not follow its own (it crosses an episode end).
 
@@ -142,8 +153,7 @@ def check_episode_boundaries(td: TensorDictBase, where: str = "data") -> None:
     """
     present = set(td.keys(include_nested=True, leaves_only=True))
     if STEP_COUNT_KEY in present and NEXT_STEP_COUNT_KEY in present:
-        now, nxt = td.get(STEP_COUNT_KEY), td.get(NEXT_STEP_COUNT_KEY)
-        crossing = (nxt != now + 1).reshape(nxt.shape[0], -1).any(-1)
+        crossing = _crossing(td)
         if crossing.any():
             row = crossing.nonzero()[0].item()
             raise TransitionError(

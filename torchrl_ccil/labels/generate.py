@@ -98,6 +98,11 @@ class LabelCounts:
             setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
         return self
 
+    @classmethod
+    def from_tally(cls, generated: int, tally: torch.Tensor) -> "LabelCounts":
+        """From ``generated`` and a tensor ``[accepted, rejected, unconverged, nonfinite, unusable, discontinuous]``."""
+        return cls(int(generated), *(int(v) for v in tally.tolist()))
+
     @property
     def acceptance_rate(self) -> float:
         return self.accepted / self.generated if self.generated else float("nan")
@@ -119,13 +124,16 @@ def label_tensors(
     source_index: torch.Tensor | None = None,
     draws: int | None = None,
     generator: torch.Generator | None = None,
+    sync_counts: bool = True,
 ) -> tuple[dict[str, torch.Tensor], LabelCounts]:
     """Candidate labels as plain tensors ``[M, ...]`` (see :func:`corrective_labels`).
 
     Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target),
     ``distance``, ``residual``, ``bound``, ``converged``, ``source_index``, ``accepted``,
     ``iterations``. The transform path assembles these directly, without an
-    intermediate TensorDict.
+    intermediate TensorDict. With ``sync_counts=False`` the counts come back as
+    ``(generated, tally)``, ``tally`` a device tensor (see :meth:`LabelCounts.from_tally`),
+    so no host sync happens here.
     """
     n, d = obs.shape
     dev = obs.device
@@ -181,16 +189,16 @@ def label_tensors(
     unusable = ~usable
     discontinuous = usable & ~trusted
     considered = usable & trusted
-    # one host sync for all counts (this runs on every sampled batch)
-    tallies = torch.stack([
+    # all counts in one device tensor: read (one host sync) only when asked
+    tally = torch.stack([
         accepted,
         considered & finite & converged & ~within,
         considered & finite & ~converged,
         considered & ~finite,
         unusable,
         discontinuous,
-    ]).sum(1).tolist()
-    counts = LabelCounts(m, *tallies)
+    ]).sum(1)
+    counts = LabelCounts.from_tally(m, tally) if sync_counts else (m, tally)
     out = {
         "observation": x, "action": act, "next_observation": target, "distance": distance,
         "residual": sol.residual, "bound": bound, "converged": converged,

@@ -91,11 +91,20 @@ def reference_data_dir() -> Path:
     return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ccil-reference"
 
 
-REFERENCE_SUBSETS = {"hopper": "hopper-expert-v2_25.pkl", "walker2d": "walker2d-expert-v2_20.pkl"}
+REFERENCE_SUBSETS = {"hopper": "hopper-expert-v2_25.pkl", "walker2d": "walker2d-expert-v2_20.pkl", "f1tenth": "f1.pkl"}
+AUTO_REFERENCE = ("hopper", "walker2d")  # tasks whose demonstrations are the reference data by default
+
+
+def _reference_path(task: str) -> Path:
+    if task == "f1tenth":  # the authors' single racing demonstration lives with the track
+        from ..envs.f1tenth import f1tenth_data_dir
+
+        return f1tenth_data_dir() / REFERENCE_SUBSETS[task]
+    return reference_data_dir() / REFERENCE_SUBSETS[task]
 
 
 def _load_reference(task: str, num_trajectories: int, allow_pickle: bool) -> TensorDict:
-    path = reference_data_dir() / REFERENCE_SUBSETS[task]
+    path = _reference_path(task)
     if not path.exists():
         raise FileNotFoundError(
             f"the paper's {task} subset {path.name} is not in {path.parent}: put the shared data there or set "
@@ -134,6 +143,8 @@ def load_demos(
     - ``hopper``, ``walker2d``: the paper's exact D4RL expert subsets (pickles in
       :func:`reference_data_dir`; reading them needs ``allow_pickle=True`` once).
       ``source="expert"`` collects with ``make_expert(task)`` instead.
+    - ``f1tenth`` with ``source="reference"``: the authors' single demonstration
+      ``f1.pkl`` (799 transitions); by default the project's expert regenerates one.
     - every other task: collected with the task's expert through
       ``torchrl.collectors.Collector``, deterministic under ``seed``.
     - ``"d4rl:<id>"`` / ``"minari:<id>"``: TorchRL's ``D4RLExperienceReplay`` /
@@ -175,13 +186,13 @@ def load_demos(
             raise ValueError(f"source must be 'auto', 'expert' or 'reference', got {source!r}.")
         if source == "reference" and task not in REFERENCE_SUBSETS:
             raise ValueError(f"only {sorted(REFERENCE_SUBSETS)} have reference subsets, not {task!r}.")
-        src = "reference" if (source in ("auto", "reference") and task in REFERENCE_SUBSETS) else "expert"
-        batched = task in ("pendulum", "pendulum-wall")
+        src = "reference" if (source == "reference" or (source == "auto" and task in AUTO_REFERENCE)) else "expert"
+        batched = task in ("pendulum", "pendulum-wall", "f1tenth")  # batched torch envs
         name = task
     if n is not None and n < 1:
         raise ValueError(f"num_trajectories must be >= 1, got {n}.")
     # the pendulum caches keep their v1 names (results/pendulum.md was produced with them)
-    suffix = "" if batched else f"-{src}"
+    suffix = "" if task in ("pendulum", "pendulum-wall") else f"-{src}"
     path = Path(cache_dir or default_cache_dir()) / f"{name}-n{n or 'all'}-seed{seed}{suffix}-{CACHE_VERSION}"
     if refresh and path.exists():
         shutil.rmtree(path)
@@ -197,6 +208,8 @@ def load_demos(
             data = _load_reference(task, n, allow_pickle)
         elif batched:
             data = _collect_batched(task, n, seed, device)
+            if task == "f1tenth":  # the expert reads the true state; keep only what the policy sees
+                data = data.exclude("state", ("next", "state"))
         else:
             data = _collect_sequential(task, n, seed, device, progress)
         check_episode_boundaries(data, f"{task} demonstrations")

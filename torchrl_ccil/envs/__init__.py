@@ -68,6 +68,21 @@ for _task, (_id, _), _n in zip(LOCOMOTION, LOCOMOTION.values(), (25, 20, 50, 10)
         lambda batch_size=(), device="cpu", seed=None, _t=_task: make_gym_task(_t, batch_size, device, seed),
         None, f"MuJoCo locomotion, Gymnasium {_id}",
     )
+def _f1tenth_success(rollout) -> torch.Tensor:
+    """Survived all 800 control steps: no collision (the paper's Table 2 success)."""
+    return ~rollout.get(("next", "collision")).reshape(*rollout.shape, -1).any(-1).any(-1)
+
+
+def _make_f1tenth(batch_size=(), device="cpu", seed=None, **options):
+    from .f1tenth import F1TenthEnv
+
+    return F1TenthEnv(batch_size=batch_size, device=device, seed=seed, **options)
+
+
+TASKS["f1tenth"] = TaskSpec(
+    "f1tenth", 800, 1, _make_f1tenth, _f1tenth_success,
+    "F1TENTH LiDAR racing on map0 (f1tenth_gym re-implemented, batched)",
+)
 for _task in METAWORLD:
     TASKS[_task] = TaskSpec(
         _task, 500, 50,
@@ -92,6 +107,7 @@ def make_env(
     act_noise: float = 0.0,
     noise_mode: str = "mix",
     max_steps: int | None = None,
+    **options,
 ) -> TransformedEnv:
     """Build a task by name as a TorchRL env (float32 observations, episodes of the task's length).
 
@@ -103,9 +119,16 @@ def make_env(
         obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
             (``"mix"``: ``(1 − n)·x + n·u``, the authors'; ``"gaussian"``: ``x + n·N(0, I)``).
         max_steps: episode length (default: the task's).
+        **options: task-specific options (e.g. ``f1tenth``: ``fixed_reward``,
+            ``full_scan``, ``lidar_noise``, ``start_noise``).
     """
     spec = task_spec(task)
-    base = spec.make_base(batch_size=batch_size, device=device, seed=seed)
+    try:
+        base = spec.make_base(batch_size=batch_size, device=device, seed=seed, **options)
+    except TypeError as e:
+        if options and "unexpected keyword" in str(e):
+            raise ValueError(f"task {task!r} does not take the option(s) {sorted(options)}: {e}") from e
+        raise
     transforms = [StepCounter(max_steps or spec.max_steps), InitTracker(), RewardSum()]
     if obs_noise or act_noise:
         transforms.append(Disturbance(obs_noise, act_noise, mode=noise_mode, seed=seed))

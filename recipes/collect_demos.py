@@ -26,7 +26,7 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 import torch  # noqa: E402
 
 from torchrl_ccil.data import load_demos  # noqa: E402
-from torchrl_ccil.data.demos import REFERENCE_SUBSETS  # noqa: E402
+from torchrl_ccil.data.demos import AUTO_REFERENCE  # noqa: E402
 from torchrl_ccil.envs import METAWORLD, task_spec  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import NEURAL_EXPERTS, expert_weights_path, make_expert  # noqa: E402
@@ -36,7 +36,7 @@ OUT = ROOT / "results" / "experts"
 # the paper's expert returns (Table 1; reference-facts §5)
 PAPER_EXPERT = {"hopper": 3234.30, "walker2d": 4592.30, "ant": 3879.70, "halfcheetah": 12135.00, "coffee-pull": 4409.95,
                 "button-press-topdown": 3895.82, "coffee-push": 4488.29, "drawer-close": 4329.34}
-ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD]
+ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD, "f1tenth"]
 
 
 def parse_args(argv=None):
@@ -61,7 +61,7 @@ def report(task: str, args) -> dict:
     row = {
         "task": task,
         "description": task_spec(task).description,
-        "source": "the paper's D4RL expert-v2 subset" if task in REFERENCE_SUBSETS else "Collector + make_expert",
+        "source": "the paper's D4RL expert-v2 subset" if task in AUTO_REFERENCE else "Collector + make_expert",
         "trajectories": n_ep,
         "transitions": td.batch_size[0],
         "collect_or_load_s": round(collect_s, 1),

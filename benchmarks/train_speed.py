@@ -7,8 +7,9 @@
 For each Lipschitz option (none, spectral, sampled, jacobian, slack) the library's
 ``fit_dynamics`` and a hand-written loop (plain ``nn.Linear`` stack, plain tensors, the
 same normalization, loss, penalty, optimizer, batch size and per-epoch validation) train
-the same 512×512 residual MLP on the same rows. Time per epoch is the difference between
-runs of ``E + 2`` and ``E`` epochs divided by 2, so one-off costs (data loading,
+the same 512×512 residual MLP on the same rows. Time per epoch (training steps + the
+per-epoch validation) is timed inside each loop (``fit_dynamics`` records it in
+``report.history``), median over epochs after the first, so one-off costs (data loading,
 normalization statistics, the final Lipschitz report) are excluded from both sides. The
 ratio library / plain is the overhead of TorchRL/TensorDict and this package's structure.
 """
@@ -58,14 +59,12 @@ def sync():
 
 
 # ---------------------------------------------------------------- the library
-def library_time(option: str, epochs: int) -> float:
+def library_epochs(option: str, epochs: int) -> list[float]:
+    """Seconds of each epoch (training + validation), as ``fit_dynamics`` records them."""
     cfg = DynamicsConfig(hidden_sizes=HIDDEN, batch_size=BATCH, lr=LR, weight_decay=WD, epochs=epochs, patience=10**6,
                          lipschitz=option, device=str(dev), progress=False, **LIP)
-    sync()
-    t0 = time.perf_counter()
-    fit_dynamics(data, cfg)
-    sync()
-    return time.perf_counter() - t0
+    _, report = fit_dynamics(data, cfg)
+    return [row["seconds"] for row in report.history]
 
 
 # ---------------------------------------------------------------- the plain PyTorch loop
@@ -78,7 +77,7 @@ def power_clamp(w: torch.Tensor, u: torch.Tensor, L: float) -> torch.Tensor:
     return w / torch.clamp(sigma / L, min=1.0)
 
 
-def plain_time(option: str, epochs: int) -> float:
+def plain_epochs(option: str, epochs: int) -> list[float]:
     torch.manual_seed(0)
     obs, act, nxt = (data[k].to(dev) for k in ("observation", "action", ("next", "observation")))
     n = obs.shape[0]
@@ -115,9 +114,10 @@ def plain_time(option: str, epochs: int) -> float:
         diff = forward((zz + dz).reshape(-1, z.shape[-1])).reshape(5, *out.shape) - out
         return torch.relu(diff.norm(dim=-1) - LIP["L"] * dz.norm(dim=-1)).mean(0)
 
-    sync()
-    t0 = time.perf_counter()
+    times = []
     for _ in range(epochs):
+        sync()
+        t0 = time.perf_counter()
         order = tr[torch.randperm(tr.numel(), device=dev)]
         for lo in range(0, order.numel(), BATCH):
             idx = order[lo : lo + BATCH]
@@ -148,24 +148,24 @@ def plain_time(option: str, epochs: int) -> float:
             ])
             err.pow(2).mean().item()
         copy.deepcopy(net.state_dict())
-    sync()
-    return time.perf_counter() - t0
+        sync()
+        times.append(time.perf_counter() - t0)
+    return times
 
 
 def per_epoch(fn, option: str) -> float:
-    """Median over repeats of (t(E + 2) − t(E)) / 2."""
-    base = 1
-    fn(option, base)  # warm-up
-    vals = []
+    """Median epoch time over ``repeats`` runs of 1 + ``EPOCHS`` epochs, the first epoch of each dropped (warm-up)."""
+    times = []
     for _ in range(args.repeats):
-        vals.append((fn(option, base + 2) - fn(option, base)) / 2)
-    return statistics.median(vals)
+        times += fn(option, 1 + EPOCHS)[1:]
+    return statistics.median(times)
 
 
+EPOCHS = 1 if args.quick else 3
 rows = []
-for option in args.options:
-    lib = per_epoch(library_time, option)
-    plain = per_epoch(plain_time, option)
+for option in args.options:  # library and plain alternate, so slow drifts of the machine hit both
+    lib = per_epoch(library_epochs, option)
+    plain = per_epoch(plain_epochs, option)
     rows.append({"option": option, "library_s_per_epoch": lib, "plain_s_per_epoch": plain, "ratio": lib / plain})
 
 machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads, device {dev}"

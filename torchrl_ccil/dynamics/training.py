@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -389,6 +390,7 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
         f = ResidualFunction(net.residual, net)
         epoch = -1
         for epoch in bar:
+            t_epoch = time.perf_counter()
             net.train()
             order = torch.randperm(len(train), device=train.device)
             total, batches = torch.zeros((), device=device), 0
@@ -405,7 +407,8 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
             with torch.no_grad():
                 check = val if len(val) else train
                 val_err = _prediction_errors(f, check, cfg.chunk_size).pow(2).mean().item()
-            row = {"epoch": epoch, "train_loss": total / max(batches, 1), "val_mse": val_err}
+            row = {"epoch": epoch, "train_loss": total / max(batches, 1), "val_mse": val_err,
+                   "seconds": time.perf_counter() - t_epoch}  # training + validation of this epoch
             history.append(row)
             bar.set_postfix(loss=f"{row['train_loss']:.3g}", val=f"{val_err:.3g}")
             if logger is not None:

@@ -34,7 +34,7 @@ def _collect_batched(task: str, num_trajectories: int, seed: int, device) -> Ten
     spec = task_spec(task)
     frames = num_trajectories * spec.max_steps
     collector = Collector(
-        lambda: make_env(task, batch_size=[num_trajectories], seed=seed, device=device),
+        lambda: make_env(task, batch_size=[num_trajectories], seed=seed, device=device, **spec.demo_options),
         policy=make_expert(task),
         frames_per_batch=frames,
         total_frames=frames,
@@ -56,7 +56,7 @@ def _collect_sequential(task: str, num_trajectories: int, seed: int, device, pro
 
     spec = task_spec(task)
     collector = Collector(
-        lambda: make_env(task, seed=seed, device=device),
+        lambda: make_env(task, seed=seed, device=device, **spec.demo_options),
         policy=make_expert(task),
         frames_per_batch=spec.max_steps,
         total_frames=-1,
@@ -187,7 +187,8 @@ def load_demos(
         if source == "reference" and task not in REFERENCE_SUBSETS:
             raise ValueError(f"only {sorted(REFERENCE_SUBSETS)} have reference subsets, not {task!r}.")
         src = "reference" if (source == "reference" or (source == "auto" and task in AUTO_REFERENCE)) else "expert"
-        batched = task in ("pendulum", "pendulum-wall", "f1tenth")  # batched torch envs
+        # batched envs with fixed-length episodes: one Collector batch holds them all
+        batched = task in ("pendulum", "pendulum-wall", "f1tenth") or task.startswith("drone-")
         name = task
     if n is not None and n < 1:
         raise ValueError(f"num_trajectories must be >= 1, got {n}.")

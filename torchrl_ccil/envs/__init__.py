@@ -9,7 +9,7 @@ torch.Size([4, 10, 3])
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torchrl.envs import Compose, EnvBase, InitTracker, RewardSum, StepCounter, TransformedEnv
@@ -36,6 +36,7 @@ class TaskSpec:
     make_base: Callable[..., EnvBase]
     success: Callable | None = None
     description: str = ""
+    demo_options: dict = field(default_factory=dict)  # make_env options used when collecting demonstrations
 
 
 def _pendulum_success(rollout) -> torch.Tensor:
@@ -78,6 +79,41 @@ def _make_f1tenth(batch_size=(), device="cpu", seed=None, **options):
 
     return F1TenthEnv(batch_size=batch_size, device=device, seed=seed, **options)
 
+
+def _make_drone(task):
+    def make(batch_size=(), device="cpu", seed=None, **options):
+        from .drone import DroneEnv
+
+        return DroneEnv(task, batch_size=batch_size, device=device, seed=seed, **options)
+
+    return make
+
+
+def _drone_success(task):
+    def success(rollout) -> torch.Tensor:
+        obs = rollout.get(("next", "observation"))
+        pos, target = obs[..., :3], rollout.get("target")
+        if task == "drone-hover":  # within 5 cm of the goal for the last second
+            return ((pos[..., -240:, :] - target[..., -240:, :]).norm(dim=-1) < 0.05).all(-1)
+        if task == "drone-circle":  # mean tracking error after the first second under 5 cm
+            return (pos[..., 240:, :] - target[..., 240:, :]).norm(dim=-1).mean(-1) < 0.05
+        # gate: crosses y = -1 inside the opening, never touching the gate
+        y = pos[..., 1]
+        cross = (y[..., :-1] > -1.0) & (y[..., 1:] <= -1.0)
+        x, z = pos[..., 1:, 0], pos[..., 1:, 2]
+        inside = cross & (x.abs() < 0.275) & (z > 0.0) & (z < 0.49)
+        touched = rollout.get(("next", "contact")).reshape(*rollout.shape, -1).any(-1).any(-1)
+        return inside.any(-1) & ~touched
+
+    return success
+
+
+for _task, _what in (("drone-hover", "hover at (0, 0, 0.7)"), ("drone-circle", "circle r = 0.3 m"),
+                     ("drone-gate", "fly through the gate")):
+    # demonstrations: the executed action is the PID's + 0.1·N(0, 1) RPM, the recorded one is clean
+    TASKS[_task] = TaskSpec(_task, 4802, 50, _make_drone(_task), _drone_success(_task),
+                            f"Crazyflie in MuJoCo, 240 Hz: {_what}",
+                            demo_options={"act_noise": 0.1, "noise_mode": "gaussian"})
 
 TASKS["f1tenth"] = TaskSpec(
     "f1tenth", 800, 1, _make_f1tenth, _f1tenth_success,

@@ -2,6 +2,7 @@
 
 - ``pendulum``, ``pendulum-wall``: the paper's LQR + energy-shaping controller.
 - MetaWorld tasks: MetaWorld's scripted v3 policies.
+- ``drone-hover``, ``drone-circle``, ``drone-gate``: the DSL PID controller on the via points.
 - ``f1tenth``: pure pursuit on the centerline at 4 m/s (reads the car's ``state``).
 - ``halfcheetah``, ``ant``: SAC experts trained by ``recipes/train_expert.py``;
   ``hopper``, ``walker2d``: BC distilled from the paper's D4RL expert subsets by
@@ -39,6 +40,10 @@ def make_expert(task: str) -> TensorDictModule:
 
     if task in ("pendulum", "pendulum-wall"):
         return pendulum_expert()
+    if task.startswith("drone-"):
+        from .drone import drone_expert
+
+        return drone_expert()
     if task == "f1tenth":
         from .f1tenth import f1tenth_expert
 

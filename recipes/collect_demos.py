@@ -28,6 +28,7 @@ import torch  # noqa: E402
 from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.data.demos import AUTO_REFERENCE  # noqa: E402
 from torchrl_ccil.envs import METAWORLD, task_spec  # noqa: E402
+from torchrl_ccil.envs.drone import DRONE_TASKS  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import NEURAL_EXPERTS, expert_weights_path, make_expert  # noqa: E402
 
@@ -36,7 +37,7 @@ OUT = ROOT / "results" / "experts"
 # the paper's expert returns (Table 1; reference-facts §5)
 PAPER_EXPERT = {"hopper": 3234.30, "walker2d": 4592.30, "ant": 3879.70, "halfcheetah": 12135.00, "coffee-pull": 4409.95,
                 "button-press-topdown": 3895.82, "coffee-push": 4488.29, "drawer-close": 4329.34}
-ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD, "f1tenth"]
+ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD, "f1tenth", *DRONE_TASKS]
 
 
 def parse_args(argv=None):
@@ -84,6 +85,46 @@ def report(task: str, args) -> dict:
     return row
 
 
+NOTES = """
+## Notes and choices
+
+- **Hopper, Walker2d**: the demonstrations are the paper's exact D4RL subsets (no rewards stored, so the
+  demo return column is empty; the paper's expert returns are in the last column). `make_expert` for them
+  is BC distilled from the subsets (`recipes/distill_expert.py`, 256×256, 30k steps, seed 0), evaluated in
+  Gymnasium `-v4`: Hopper 3440 ± 429, Walker2d 3764 ± 1738 (7 of 10 episodes at ~4900, 3 falls). It is
+  only used to regenerate extra demonstrations, never as the paper's data.
+- **HalfCheetah, Ant**: SAC experts trained by `recipes/train_expert.py` (TorchRL `SACLoss`, `Collector`,
+  replay buffer; checkpoints in `results/experts/<task>/`, resumable across sessions; learning curve in
+  `results/experts/<task>/curve.csv`). A task is listed once its weights exist.
+- **MetaWorld**: MT1 with the goal observable, 500 steps, no stop on success; scripted v3 policies. The
+  demos use env seed 0 (one env, 50 consecutive episodes); the expert evaluation uses 10 envs seeded 0..9.
+  Success = `info["success"]` at any step.
+- **F1TENTH** (re-implemented, `torchrl_ccil/envs/f1tenth.py`): faithful to f1tenth_gym as the authors ran
+  it: RK4 single-track model with default parameters, 2-step steering delay, low-level PID, action repeat 5,
+  1080-beam ray-marched LiDAR with the per-reset noise sequence, iTTC collision with the half-wheelbase
+  box, the 62-dim observation, 800 steps, the start sampler (seeded here). Fixed or chosen: the reward's
+  dead skid/collision terms are kept dead by default (`fixed_reward=True` enables them); the observed speed
+  is the raw v everywhere (the authors' training data had v·cos β); no lap counting (two laps take 82 s >
+  40 s). Pure pursuit with the original defaults (lookahead 1.0, kp 1.1) at 4 m/s: 100 % success and
+  return 3153.1 ± 0.9 over 100 random starts (the authors' `f1.pkl`: 3153.4), checked by
+  `tests/test_f1tenth.py` (R1–R4). `load_demos("f1tenth", source="reference", allow_pickle=True)` gives
+  the authors' single demonstration.
+- **Drone** (re-implemented in MuJoCo, `torchrl_ccil/envs/drone.py`, model `envs/assets/cf2x.xml`):
+  cf2x constants, 240 Hz physics and control, thrust kf·rpm² per rotor, the original's yaw mixing and
+  Bullet's default base damping through `xfrc_applied`; no drone–ground contact; the gate as static geoms
+  (the original's cubes are dynamic); the 20-dim state observation; raw unclipped RPM actions. Choices:
+  hover goal z = 0.7 (the commit CCIL's setup.py pins; its CCIL branch uses 1.0); the PID state resets each
+  episode (the original never resets it); demos record the clean PID action and execute it + 0.1·N(0, 1)
+  RPM, 50 trajectories per task (the authors' configs; Table 4 says 5000, any count on request). Success
+  (none in the original): hover within 5 cm of the goal for the last second; circle mean tracking error
+  < 5 cm after the first second; gate crossing y = −1 inside the opening without touching it. Checked by
+  `tests/test_drone.py` (D1–D3). The circle expert's tracking error peaks at ≈ 5 cm (a PID with zero
+  target velocity lags the moving via point), above the facts' suggested 2 cm tolerance.
+- Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
+  (racing) and ≈ 13 s (drone) on this machine.
+"""
+
+
 def write_table() -> None:
     rows = [json.loads(p.read_text()) for p in OUT.glob("*.json")]
     rows.sort(key=lambda r: ORDER.index(r["task"]) if r["task"] in ORDER else len(ORDER))
@@ -105,7 +146,7 @@ def write_table() -> None:
         src = r["source"] + (f"; expert: {r['expert_source']}" if r.get("expert_source") else "")
         lines.append(f"| {r['task']} | {src} | {r['trajectories']} | {r['transitions']} | {demo_ret} | {demo_succ} | "
                      f"{ev['return_mean']:.1f} ± {ev['return_std']:.1f} | {succ} | {PAPER_EXPERT.get(r['task'], '–')} |")
-    (ROOT / "results" / "experts.md").write_text("\n".join(lines) + "\n")
+    (ROOT / "results" / "experts.md").write_text("\n".join(lines) + "\n" + NOTES)
 
 
 def main(args) -> None:

@@ -105,3 +105,16 @@ def test_reference_demo_loads_only_with_opt_in(tmp_path):
     ref = load_demos("f1tenth", source="reference", allow_pickle=True, cache_dir=tmp_path).storage[:]
     assert ref.batch_size[0] == 799 and ref["observation"].shape[-1] == 62
     assert (ref["action"][:, 1] == 4.0).all()
+
+
+def test_r5_score_pipeline():
+    """Score = return ÷ the expert's mean return (expert = 1.00 by construction); success = 800 steps."""
+    from torchrl_ccil.evaluation import evaluate, normalized_score
+    from torchrl_ccil.experts import make_expert
+
+    res = evaluate(make_expert("f1tenth"), "f1tenth", episodes=10, seed=0)
+    assert normalized_score(res, "f1tenth", expert_episodes=10, expert_seed=0) == pytest.approx(1.0, abs=1e-6)
+    crash = evaluate(lambda td: td.set("action", torch.zeros(td.shape + (2,)) + torch.tensor([0.0, 8.0])),
+                     "f1tenth", episodes=2, seed=0)
+    assert crash.success_rate == 0.0
+    assert normalized_score(crash, "f1tenth", expert_episodes=10, expert_seed=0) < 0.5

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .envs import make_env, task_spec
 
-__all__ = ["EvalResult", "evaluate"]
+__all__ = ["EvalResult", "evaluate", "expert_mean_return", "normalized_score"]
 
 
 @dataclass
@@ -74,3 +75,27 @@ def evaluate(
     returns = (reward * first_episode).sum(-1).cpu()
     success = spec.success(rollout).cpu() if spec.success is not None else None
     return EvalResult(returns, success)
+
+
+@lru_cache(maxsize=16)
+def expert_mean_return(task: str, episodes: int = 100, seed: int = 0) -> float:
+    """The task expert's mean return over ``episodes`` noise-free episodes (cached per process)."""
+    from .experts import make_expert
+
+    return evaluate(make_expert(task), task, episodes=episodes, seed=seed).mean
+
+
+def normalized_score(result: EvalResult, task: str, *, expert_episodes: int = 100, expert_seed: int = 0) -> float:
+    """The paper's racing "Avg. Score": each episode's return ÷ the expert's mean return, averaged.
+
+    The expert is recorded over ``expert_episodes`` random starts (``expert_seed``), so the
+    expert's own score is 1.00 by construction.
+
+    Example:
+        >>> from torchrl_ccil.experts import make_expert
+        >>> res = evaluate(make_expert("pendulum"), "pendulum", episodes=4, seed=1)
+        >>> 0.9 < normalized_score(res, "pendulum", expert_episodes=4, expert_seed=1) < 1.1
+        True
+    """
+    ref = expert_mean_return(task, expert_episodes, expert_seed)
+    return (result.returns / ref).mean().item()

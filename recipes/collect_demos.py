@@ -94,8 +94,12 @@ NOTES = """
   Gymnasium `-v4`: Hopper 3440 ± 429, Walker2d 3764 ± 1738 (7 of 10 episodes at ~4900, 3 falls). It is
   only used to regenerate extra demonstrations, never as the paper's data.
 - **HalfCheetah, Ant**: SAC experts trained by `recipes/train_expert.py` (TorchRL `SACLoss`, `Collector`,
-  replay buffer; checkpoints in `results/experts/<task>/`, resumable across sessions; learning curve in
-  `results/experts/<task>/curve.csv`). A task is listed once its weights exist.
+  replay buffer, UTD 1, batch 256, 256×256; checkpoints in `results/experts/<task>/`, resumable across
+  sessions; learning curves `results/experts/<task>/curve.csv` / `curve.png`). HalfCheetah: 150k frames
+  (about 1.3 h of one core at 30–40 frames/s), `python recipes/train_expert.py --task halfcheetah
+  --eval_only true` gives 6652 ± 85 over 10 noise-free episodes (seeds 0..9; target ≥ 6000; the paper's
+  D4RL expert: 12135). The weights kept are the best selection evaluation (seeds 10,000+, never 0..9).
+  A task is listed once its weights exist.
 - **MetaWorld**: MT1 with the goal observable, 500 steps, no stop on success; scripted v3 policies. The
   demos use env seed 0 (one env, 50 consecutive episodes); the expert evaluation uses 10 envs seeded 0..9.
   Success = `info["success"]` at any step.

@@ -107,6 +107,31 @@ def evaluate_policy(policy, task: str, episodes: int, first_seed: int) -> np.nda
     return np.asarray(returns)
 
 
+def plot_curve(curve_path: Path, task: str) -> None:
+    """``curve.png`` beside ``curve.csv``: selection return (± std over its episodes) vs frames."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # plots are optional (the recipes extra)
+        return
+    rows = np.atleast_2d(np.genfromtxt(curve_path, delimiter=",", skip_header=1))
+    if rows.size == 0:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.errorbar(rows[:, 0], rows[:, 2], yerr=rows[:, 3], marker="o", ms=3, capsize=2, label="deterministic policy")
+    ax.plot(rows[:, 0], rows[:, 4], "--", alpha=0.7, label="training episodes (stochastic)")
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel("return")
+    ax.set_title(f"SAC {task}", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(curve_path.with_suffix(".png"), dpi=120)
+    plt.close(fig)
+
+
 def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -224,6 +249,7 @@ def main(cfg: Config) -> None:
             if rets.mean() > best:
                 best = float(rets.mean())
                 save_expert({"frames": frames, "selection_return": best, "task": cfg.task})
+            plot_curve(curve_path, cfg.task)
             bar.write(f"{frames:>8} frames  selection return {rets.mean():8.1f} ± {rets.std():6.1f}  "
                       f"train {train_ret:8.1f}  alpha {alpha:.3f}  {fps:.0f} fps")
         if frames >= next_ckpt or frames >= cfg.total_frames:

@@ -119,6 +119,7 @@ def plain_epochs(option: str, epochs: int) -> list[float]:
         sync()
         t0 = time.perf_counter()
         order = tr[torch.randperm(tr.numel(), device=dev)]
+        total = torch.zeros((), device=dev)
         for lo in range(0, order.numel(), BATCH):
             idx = order[lo : lo + BATCH]
             z = (x[idx] - in_shift) / in_scale
@@ -139,7 +140,7 @@ def plain_epochs(option: str, epochs: int) -> list[float]:
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
-            total = loss.detach() if lo == 0 else total + loss.detach()
+            total = total + loss.detach()
         total.item()
         with torch.no_grad():  # per-epoch validation error, as fit_dynamics
             err = torch.cat([

@@ -70,11 +70,8 @@ def _make_gymnasium(task: str, seed: int | None):
     inner = env.unwrapped
     inner.__dict__.pop("sawyer_observation_space", None)  # cached while partially observable
     inner.observation_space = inner.sawyer_observation_space
-    return _SuccessAsArray(env)
 
-
-def _success_as_array(gym):
-    class SuccessAsArray(gym.Wrapper):
+    class SuccessAsArray(gym.Wrapper):  # defined here: gymnasium is an optional import
         """MetaWorld reports ``info["success"]`` as a Python float; TorchRL's info reader wants an array."""
 
         def step(self, action):
@@ -82,11 +79,7 @@ def _success_as_array(gym):
             info["success"] = np.asarray(info.get("success", 0.0) >= 1.0)
             return obs, reward, terminated, truncated, info
 
-    return SuccessAsArray
-
-
-def _SuccessAsArray(env):  # noqa: N802  (a class built lazily: gymnasium is optional)
-    return _success_as_array(_import_gym())(env)
+    return SuccessAsArray(env)
 
 
 def _make_single(task: str, seed: int | None, device) -> EnvBase:

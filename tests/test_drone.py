@@ -78,3 +78,11 @@ def test_d3_expert_accuracy(task):
     else:
         err = (pos[:, 240:] - target[:, 240:]).norm(dim=-1)
         assert err.mean() < 0.05 and ret.abs().max() < 20.0
+
+
+def test_unknown_task_option_is_a_clear_error():
+    with pytest.raises(ValueError, match="does not take the option"):
+        make_env("pendulum", hover_z=1.0)
+    env = make_env("drone-hover", seed=0, hover_z=1.0)  # a drone option reaches the drone env
+    env.reset()
+    assert abs(env.base_env._goal[0, 2] - 1.0) < 0.01

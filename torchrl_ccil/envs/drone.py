@@ -87,8 +87,8 @@ class DroneEnv(EnvBase):
     """``batch_size=[n]`` Crazyflies, one ``MjData`` each, stepped together (see the module doc).
 
     Example:
-        >>> env = DroneEnv("drone-hover", batch_size=[2], seed=0)       # doctest: +SKIP
-        >>> env.rollout(3)["observation"].shape                         # doctest: +SKIP
+        >>> env = DroneEnv("drone-hover", batch_size=[2], seed=0)
+        >>> env.rollout(3)["observation"].shape
         torch.Size([2, 3, 20])
     """
 

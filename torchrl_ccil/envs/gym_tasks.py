@@ -13,9 +13,9 @@ never stop on success (500 steps, like the authors), and ``info["success"]`` is 
 ``("next", "success")``. Goals and initial object positions are drawn from MT1's 50 tasks
 per seed on every reset.
 
->>> env = make_gym_task("coffee-pull", seed=0)                     # doctest: +SKIP
->>> env.rollout(3)["next", "success"].shape                        # doctest: +SKIP
-torch.Size([3, 1])
+>>> env = make_gym_task("coffee-pull", seed=0)
+>>> env.rollout(3)["next", "success"].shape
+torch.Size([3])
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ is the env's current via point (``target``), target velocity 0 as the demo scrip
 *Choice* (§C.1.5): the controller's integrals and last attitude reset at every episode start
 (read from ``is_init``); the original never resets them across its demo episodes.
 
->>> expert = drone_expert()                                           # doctest: +SKIP
->>> expert.in_keys                                                    # doctest: +SKIP
+>>> expert = drone_expert()
+>>> expert.in_keys
 ['observation', 'target', 'is_init']
 """
 

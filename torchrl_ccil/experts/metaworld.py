@@ -6,8 +6,8 @@ batched as tensors: a batch is evaluated row by row. MetaWorld envs step one obs
 at a time anyway, so this costs nothing in collection. Actions are clipped to the
 env's box [-1, 1], which the env applies too: the recorded action is the executed one.
 
->>> expert = metaworld_expert("drawer-close")                     # doctest: +SKIP
->>> expert.in_keys, expert.out_keys                                # doctest: +SKIP
+>>> expert = metaworld_expert("drawer-close")
+>>> expert.in_keys, expert.out_keys
 (['observation'], ['action'])
 """
 

@@ -106,12 +106,15 @@ for technique, solver in configs:
     })
 
 # the transform path: sampled batches with labels vs plain sampling + one forward of the same rows
-for technique, bs in (("backtrack", 256), ("disturbed_action", 256), ("backtrack", 4096), ("disturbed_action", 4096)):
+for technique, bs, cache in (("backtrack", 256, False), ("disturbed_action", 256, False), ("backtrack", 4096, False),
+                             ("disturbed_action", 4096, False), ("backtrack", 256, True), ("backtrack", 4096, True)):
     plain = make_replay_buffer(data, batch_size=bs)
     aug_rb = make_replay_buffer(data, batch_size=bs)
     aug = CCILAugment(technique, epsilon=EPS, delta=1e-4, dynamics=model, compute_residual=False, label_ratio=1,
-                      device=dev, progress=False)
+                      device=dev, progress=False, cache_labels=cache)
     aug.report = report
+    if cache:
+        aug.build_label_cache(aug_rb)
     aug_rb.append_transform(aug)
     reps = max(2, (5 if args.quick else 50) * 256 // bs)
     batches = [plain.sample() for _ in range(reps)]
@@ -132,7 +135,8 @@ for technique, bs in (("backtrack", 256), ("disturbed_action", 256), ("backtrack
     t_sample, _ = timed(plain_sample)
     t_forward, _ = timed(forward_only)
     t_aug, _ = timed(with_aug)
-    rows.append({"impl": "library transform", "technique": technique, "solver": "one_step", "batch_size": bs,
+    rows.append({"impl": "transform + cache" if cache else "library transform", "technique": technique,
+                 "solver": "one_step", "batch_size": bs, "cache_labels": cache,
                  "labels_per_s": reps * bs / t_aug, "ms_per_batch": 1e3 * t_aug / reps,
                  "ratio_to_plain_plus_forward": t_aug / (t_sample + t_forward),
                  "added_cost_in_forwards": (t_aug - t_sample) / t_forward})

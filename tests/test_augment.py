@@ -332,3 +332,27 @@ def test_transform_path_host_syncs(technique, demos, monkeypatch):
     before = aug.sample_counts.generated
     aug(batch)
     assert aug.sample_counts.generated == before + 32  # counts read lazily, still exact
+
+
+def test_label_cache_matches_fresh_labels_and_detects_stale_rows(demos):
+    td, _, _ = demos
+    rb = make_rb(td, batch_size=64)
+    fresh = CCILAugment("backtrack", epsilon=0.05, **FAST).fit(rb)
+    cached = CCILAugment("backtrack", epsilon=0.05, dynamics=fresh.dynamics, cache_labels=True, progress=False)
+    cached.calibrate(rb)
+    assert cached._cache is not None and cached._cache["observation"].shape[0] == len(rb)
+    batch = rb.sample()
+    a, b = fresh(batch.clone()), cached(batch.clone())
+    assert torch.equal(a[:, 0]["observation"], b[:, 0]["observation"])  # expert rows untouched
+    torch.testing.assert_close(a[:, 1]["observation"], b[:, 1]["observation"], atol=1e-5, rtol=0)
+    assert torch.equal(a[CCIL_MASK_KEY], b[CCIL_MASK_KEY])
+    assert fresh.sample_counts == cached.sample_counts
+    # rows that changed in storage (or carry no index) are solved afresh, never served stale
+    stale = batch.clone()
+    stale["observation"] = stale["observation"] + 0.5
+    torch.testing.assert_close(cached(stale.clone())[:, 1]["observation"], fresh(stale.clone())[:, 1]["observation"],
+                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(cached(batch.exclude("index"))[:, 1]["observation"], a[:, 1]["observation"],
+                               atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="backtrack"):
+        CCILAugment("disturbed_action", cache_labels=True)

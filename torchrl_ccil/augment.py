@@ -116,6 +116,7 @@ class CCILAugment(Transform):
         device: str | torch.device = "cpu",
         progress: bool = True,
         logger=None,
+        cache_labels: bool = False,
         **model_and_training_options,
     ) -> None:
         super().__init__(in_keys=[OBS_KEY, ACTION_KEY], out_keys=[OBS_KEY, ACTION_KEY])
@@ -140,6 +141,11 @@ class CCILAugment(Transform):
             )
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+        if cache_labels and technique != "backtrack":
+            raise ValueError(
+                "cache_labels=True needs technique='backtrack' (its labels are a function of the row); "
+                "disturbed-action labels draw fresh noise at every sample."
+            )
         valid = DynamicsConfig.option_names() - {"device", "seed", "progress", "chunk_size"}
         unknown = set(model_and_training_options) - valid
         if unknown:
@@ -162,6 +168,8 @@ class CCILAugment(Transform):
         self.dynamics = dynamics.to(self.device) if dynamics is not None else None
         self.report: DynamicsReport | None = None
         self.counts = LabelCounts()
+        self.cache_labels = bool(cache_labels)
+        self._cache: dict[str, torch.Tensor] | None = None
         self.reset_sample_counts()
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
 
@@ -184,14 +192,60 @@ class CCILAugment(Transform):
         passed in, measure its ε and local Lipschitz constants on them) and return ``self``."""
         if self.dynamics is None:
             self.dynamics, self.report = fit_dynamics(rb, self.dynamics_config, logger=self.logger)
+            if self.cache_labels:
+                self.build_label_cache(rb)
         else:
             self.calibrate(rb)
         return self
+
+    def build_label_cache(self, rb) -> "CCILAugment":
+        """Solve every row of ``rb`` once and keep the results for the transform path.
+
+        Backtrack labels are a function of their row, so with the cache a sampled batch
+        costs a gather by its ``index`` instead of a model call. Each sampled row is checked
+        against the cached one (its ``observation`` and ``action`` must be bit-identical);
+        a batch with any changed, new or index-less row is solved afresh, so a stale cache is
+        never used. Memory: about ``4·(2·obs_dim + action_dim + 5)`` bytes per row on ``device``.
+        """
+        if self.label_config.technique != "backtrack":
+            raise ValueError("build_label_cache needs technique='backtrack'.")
+        self._ready()
+        storage = storage_of(rb)
+        gen = torch.Generator(device=self.device).manual_seed(self.seed)
+        parts = []
+        for offset, rows in iter_storage_chunks(storage, self.chunk_size):
+            where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
+            labels, _ = self._label_rows(rows, offset, gen, 1, where, as_tensors=True)
+            parts.append(labels)
+        keys = ("observation", "action", "next_observation", *_LABEL_FIELDS, "accepted", "fate")
+        self._cache = {k: torch.cat([p_[k] for p_ in parts], 0) for k in keys}
+        self._cache["source_index"] = torch.full_like(self._cache["source_index"], -1)  # as sampled labels
+        return self
+
+    def _cached_labels(self, tensordict: TensorDictBase) -> tuple[dict[str, torch.Tensor], torch.Tensor] | None:
+        """The cached labels of a sampled batch, or ``None`` if any row is not in the cache as is."""
+        c = self._cache
+        if c is None or "index" not in tensordict.keys():
+            return None
+        idx = tensordict.get("index").reshape(-1).to(self.device, torch.int64)
+        n = c["observation"].shape[0]
+        safe = idx.clamp(0, n - 1)
+        obs = tensordict.get(OBS_KEY).to(self.device)
+        act = tensordict.get(ACTION_KEY).to(self.device)
+        same = (idx >= 0) & (idx < n)
+        same &= (c["next_observation"][safe] == obs.to(c["next_observation"].dtype)).reshape(idx.shape[0], -1).all(-1)
+        same &= (c["action"][safe] == act.to(c["action"].dtype)).reshape(idx.shape[0], -1).all(-1)
+        if not bool(same.all()):  # the only host sync of the cached path
+            return None
+        labels = {k: v[safe] for k, v in c.items() if k != "fate"}
+        tally = torch.nn.functional.one_hot(c["fate"][safe].long(), 6).sum(0)
+        return labels, tally
 
     def calibrate(self, rb) -> "CCILAugment":
         """Measure the current model's ε and local constants on ``rb`` (cached in ``report``)."""
         if self.dynamics is None:
             raise RuntimeError("no dynamics model to calibrate: pass dynamics=... or call fit(rb).")
+        self._cache = None  # a new model invalidates cached labels
         self.report = measure_dynamics(
             self.dynamics,
             rb,
@@ -200,6 +254,8 @@ class CCILAugment(Transform):
             seed=self.seed,
             device=self.device,
         )
+        if self.cache_labels:
+            self.build_label_cache(rb)
         return self
 
     def _ready(self) -> BoundConstants:
@@ -385,7 +441,11 @@ class CCILAugment(Transform):
         b = tensordict.batch_size[0]
         constants = self._ready()
         rows_per_chunk = max(1, self.chunk_size // k)
-        if b <= rows_per_chunk:  # the usual case: one sampled batch, one solve
+        cached = self._cached_labels(tensordict) if self._cache is not None else None
+        if cached is not None:  # backtrack with cache_labels: a gather, no model call
+            labels, tally = cached
+            m = b
+        elif b <= rows_per_chunk:  # the usual case: one sampled batch, one solve
             labels, (m, tally) = self._label_rows(tensordict, None, self._generator, k, "sampled batch", as_tensors=True)
         else:
             parts, m, tally = [], 0, 0

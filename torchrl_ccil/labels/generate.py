@@ -130,7 +130,8 @@ def label_tensors(
 
     Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target),
     ``distance``, ``residual``, ``bound``, ``converged``, ``source_index``, ``accepted``,
-    ``iterations``. The transform path assembles these directly, without an
+    ``iterations`` and ``fate`` (int8: 0 accepted, 1 rejected, 2 unconverged, 3 nonfinite,
+    4 unusable, 5 discontinuous). The transform path assembles these directly, without an
     intermediate TensorDict. With ``sync_counts=False`` the counts come back as
     ``(generated, tally)``, ``tally`` a device tensor (see :meth:`LabelCounts.from_tally`),
     so no host sync happens here.
@@ -189,20 +190,24 @@ def label_tensors(
     unusable = ~usable
     discontinuous = usable & ~trusted
     considered = usable & trusted
-    # all counts in one device tensor: read (one host sync) only when asked
-    tally = torch.stack([
+    # each candidate's fate as a code (the LabelCounts order after `generated`), and all counts
+    # in one device tensor: read (one host sync) only when asked
+    fates = torch.stack([
         accepted,
         considered & finite & converged & ~within,
         considered & finite & ~converged,
         considered & ~finite,
         unusable,
         discontinuous,
-    ]).sum(1)
+    ])
+    tally = fates.sum(1)
+    fate = fates.to(torch.int8).argmax(0).to(torch.int8)  # exactly one row of `fates` is set per candidate
     counts = LabelCounts.from_tally(m, tally) if sync_counts else (m, tally)
     out = {
         "observation": x, "action": act, "next_observation": target, "distance": distance,
         "residual": sol.residual, "bound": bound, "converged": converged,
         "source_index": source_index.to(torch.int64), "accepted": accepted, "iterations": sol.iterations,
+        "fate": fate,
     }
     return out, counts
 

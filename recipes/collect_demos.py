@@ -99,7 +99,9 @@ NOTES = """
   (about 1.3 h of one core at 30–40 frames/s), `python recipes/train_expert.py --task halfcheetah
   --eval_only true` gives 6652 ± 85 over 10 noise-free episodes (seeds 0..9; target ≥ 6000; the paper's
   D4RL expert: 12135). The weights kept are the best selection evaluation (seeds 10,000+, never 0..9).
-  A task is listed once its weights exist.
+  Ant: still training (`results/experts/ant/curve.csv`; resume with `python recipes/train_expert.py --task ant
+  --total_frames 1000000`); the `ant.pt` in the package is the best policy so far, not yet an expert, and
+  Ant joins this table once it reaches the target (≥ 3000).
 - **MetaWorld**: MT1 with the goal observable, 500 steps, no stop on success; scripted v3 policies. The
   demos use env seed 0 (one env, 50 consecutive episodes); the expert evaluation uses 10 envs seeded 0..9.
   Success = `info["success"]` at any step.

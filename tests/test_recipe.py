@@ -31,3 +31,33 @@ def test_bc_ccil_recipe_smoke(tmp_path, monkeypatch):
     before = {p.name: p.stat().st_mtime for p in (run / "cells").iterdir()}
     bc_ccil.main(args + ["--resume", "true"])
     assert {p.name: p.stat().st_mtime for p in (run / "cells").iterdir()} == before
+
+
+def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch):
+    """SAC expert training writes a checkpoint, the expert file and the curve, and resumes from them."""
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("mujoco")
+    import torch
+
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import train_expert
+
+    common = ["--task", "halfcheetah", "--init_random_frames", "200", "--refill_frames", "100",
+              "--frames_per_batch", "100", "--eval_every", "300", "--eval_episodes", "1", "--checkpoint_every", "300",
+              "--batch_size", "32", "--hidden_sizes", "16", "16", "--run_dir", str(tmp_path / "run"),
+              "--weights_out", str(tmp_path / "expert.pt"), "--progress", "false"]
+    train_expert.main(train_expert.parse_config(common + ["--total_frames", "300"]))
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    # one update per frame from the batch that completes the 200 warm-up (random) frames on
+    assert ck["frames"] == 300 and ck["updates"] == 200
+    blob = torch.load(tmp_path / "expert.pt", weights_only=True)
+    assert blob["meta"]["frames"] == 300
+    train_expert.main(train_expert.parse_config(common + ["--total_frames", "600"]))  # resumes at 300
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert ck["frames"] == 600 and ck["updates"] == 500  # the 100 refill frames complete the warm-up at once
+    rows = (tmp_path / "run" / "curve.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["300", "600"]
+    from torchrl_ccil.experts.sac import load_expert_file
+
+    expert = load_expert_file(tmp_path / "expert.pt")
+    assert expert.in_keys == ["observation"]

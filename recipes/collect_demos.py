@@ -127,7 +127,7 @@ NOTES = """
   `tests/test_drone.py` (D1–D3). The circle expert's tracking error peaks at ≈ 5 cm (a PID with zero
   target velocity lags the moving via point), above the facts' suggested 2 cm tolerance.
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
-  (racing) and ≈ 13 s (drone) on this machine.
+  (racing) and ≈ 9 s (drone) on this machine.
 """
 
 

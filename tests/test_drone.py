@@ -23,11 +23,10 @@ def _accelerations(rpm) -> tuple[np.ndarray, np.ndarray]:
     """Linear and angular (body) acceleration from rest, level, after one 1/240 s step."""
     env = DroneEnv("drone-hover", batch_size=[1], seed=0)
     env.reset()
-    d = env.datas[0]
-    d.qvel[:] = 0.0
-    d.qpos[3:7] = (1, 0, 0, 0)
+    env.qvel[:] = 0.0
+    env.qpos[:, 3:7] = (1, 0, 0, 0)
     env.step(TensorDict(action=torch.tensor([rpm], dtype=torch.float32), batch_size=[1]))
-    return d.qvel[:3] * 240, d.qvel[3:6] * 240
+    return env.qvel[0, :3] * 240, env.qvel[0, 3:6] * 240
 
 
 def test_d1_hover_thrust_and_torque_signs():

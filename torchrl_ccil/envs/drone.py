@@ -84,7 +84,11 @@ def quat_to_rpy(q: torch.Tensor) -> torch.Tensor:
 
 
 class DroneEnv(EnvBase):
-    """``batch_size=[n]`` Crazyflies, one ``MjData`` each, stepped together (see the module doc).
+    """``batch_size=[n]`` Crazyflies stepped together by ``mujoco.rollout`` (see the module doc).
+
+    The physics state of every drone lives in one array (``mjSTATE_FULLPHYSICS`` rows; the
+    :attr:`qpos` / :attr:`qvel` views), and each step is one ``rollout`` call over the whole
+    batch with the rotor forces as ``xfrc_applied`` controls: no Python loop per drone.
 
     Example:
         >>> env = DroneEnv("drone-hover", batch_size=[2], seed=0)
@@ -102,13 +106,22 @@ class DroneEnv(EnvBase):
             import mujoco
         except ImportError as e:
             raise ImportError("the drone tasks need mujoco: pip install 'torchrl_ccil[envs]'.") from e
+        from mujoco import rollout as mj_rollout
+
         super().__init__(device=device, batch_size=torch.Size(batch_size))
-        self._mj = mujoco
+        self._mj, self._rollout = mujoco, mj_rollout.rollout
         self.task, self.hover_z = task, float(hover_z)
         self.model = mujoco.MjModel.from_xml_path(str(ASSETS / ("cf2x_gate.xml" if task == "drone-gate" else "cf2x.xml")))
         self.n = int(np.prod(self.batch_size)) if len(self.batch_size) else 1
-        self.datas = [mujoco.MjData(self.model) for _ in range(self.n)]
         self.body = self.model.body("drone").id
+        self._mj_state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._mj_control_spec = mujoco.mjtState.mjSTATE_XFRC_APPLIED
+        self._scratch = mujoco.MjData(self.model)  # resets are built here, then copied into the state array
+        self._rollout_data = mujoco.MjData(self.model)
+        self._S = np.zeros((self.n, mujoco.mj_stateSize(self.model, self._mj_state_spec)))
+        nq, nv = self.model.nq, self.model.nv
+        self._qpos_cols, self._qvel_cols = slice(1, 1 + nq), slice(1 + nq, 1 + nq + nv)  # after `time`
+        self._touch = self.model.sensor("hull_touch").adr[0]
         self._rng = np.random.default_rng(seed)
         shape = self.batch_size
         f32 = dict(dtype=torch.float32, device=self.device)
@@ -135,13 +148,25 @@ class DroneEnv(EnvBase):
         self._inertia = np.asarray(INERTIA)
 
     # -------------------------------------------------------------- task definition
+    @property
+    def qpos(self) -> np.ndarray:
+        """``[n, 7]`` view of every drone's position and quaternion (w, x, y, z: MuJoCo's order)."""
+        return self._S[:, self._qpos_cols]
+
+    @property
+    def qvel(self) -> np.ndarray:
+        """``[n, 6]`` view of every drone's world linear and body angular velocity."""
+        return self._S[:, self._qvel_cols]
+
     def _new_episode(self, i: int) -> None:
-        rng, d = self._rng, self.datas[i]
+        rng, d = self._rng, self._scratch
         self._mj.mj_resetData(self.model, d)
         start = np.array([rng.normal(0, 0.002), rng.normal(0, 0.002), 0.1125 + max(0.0, rng.normal(0, 0.002))])
         d.qpos[:3], d.qpos[3:7] = start, (1.0, 0.0, 0.0, 0.0)
         d.qvel[:3] = rng.normal(0, 0.005, 3)
         d.qvel[3:6] = rng.normal(0, 0.005, 3)  # level attitude: body frame = world frame
+        self._mj.mj_forward(self.model, d)
+        self._mj.mj_getState(self.model, d, self._S[i], self._mj_state_spec)
         steps = np.arange(TRAJ_STEPS)
         if self.task == "drone-circle":
             r = abs(0.3 + rng.normal(0, 0.002))
@@ -162,12 +187,10 @@ class DroneEnv(EnvBase):
         self._step_count[i] = 0
         self._last_rpm[i] = 0.0
         self._contact[i] = False
-        self._mj.mj_forward(self.model, d)
 
     # -------------------------------------------------------------- state
     def _state_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        qpos = np.stack([d.qpos[:7] for d in self.datas])
-        qvel = np.stack([d.qvel[:6] for d in self.datas])
+        qpos, qvel = self.qpos, self.qvel
         return qpos[:, :3], qpos[:, [4, 5, 6, 3]], qvel[:, :3], qvel[:, 3:6]  # pos, quat xyzw, v, ω_body
 
     def _observation(self) -> torch.Tensor:
@@ -220,17 +243,18 @@ class DroneEnv(EnvBase):
         force_w = rot[:, :, 2] * f.sum(-1, keepdims=True) - MASS * vel * DAMPING * (1 + speed)
         torque_b = torque_b - self._inertia * w_body * DAMPING * (1 + wn)
         torque_w = np.einsum("nij,nj->ni", rot, torque_b)
-        for i, d in enumerate(self.datas):
-            d.xfrc_applied[self.body, :3] = force_w[i]
-            d.xfrc_applied[self.body, 3:] = torque_w[i]
-            self._mj.mj_step(self.model, d)
-            if d.ncon:
-                self._contact[i] = True
+        control = np.zeros((self.n, 1, 6 * self.model.nbody))
+        control[:, 0, 6 * self.body:6 * self.body + 3] = force_w
+        control[:, 0, 6 * self.body + 3:6 * self.body + 6] = torque_w
+        state, sensordata = self._rollout(self.model, self._rollout_data, self._S, control,
+                                          control_spec=self._mj_control_spec, nstep=1)
+        self._S = np.ascontiguousarray(state[:, 0])
+        self._contact |= sensordata[:, 0, self._touch] > 0
         self._last_rpm = rpm
         # done when step/240 > 20, checked before the increment: 4802 steps
         done = self._step_count / FREQ > EPISODE_SEC
         idx = np.minimum(self._step_count, TRAJ_STEPS - 1)
-        pos_new = np.stack([d.qpos[:3] for d in self.datas])
+        pos_new = self.qpos[:, :3]
         ref = self._via[np.arange(self.n), idx] if self.task == "drone-circle" else self._goal
         reward = -((ref - pos_new) ** 2).sum(-1)
         self._step_count += 1

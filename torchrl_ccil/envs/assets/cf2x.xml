@@ -17,6 +17,11 @@
       <site name="prop1" pos="-0.028 0.028 0" size="0.005"/>
       <site name="prop2" pos="-0.028 -0.028 0" size="0.005"/>
       <site name="prop3" pos="0.028 -0.028 0" size="0.005"/>
+      <!-- a touch sensor's volume around the hull: a drone-gate contact shows in sensordata -->
+      <site name="hull_touch" type="cylinder" size="0.065 0.02" rgba="0 0 0 0"/>
     </body>
   </worldbody>
+  <sensor>
+    <touch name="hull_touch" site="hull_touch"/>
+  </sensor>
 </mujoco>

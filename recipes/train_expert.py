@@ -3,13 +3,17 @@
     python recipes/train_expert.py --task halfcheetah                  # trains, checkpoints, resumes by default
     python recipes/train_expert.py --task ant --total_frames 1000000
     python recipes/train_expert.py --task halfcheetah --eval_only true # 10 noise-free episodes of the saved expert
+    python recipes/train_expert.py --task ant --reselect true          # saved expert vs latest checkpoint, 20 episodes
 
 TorchRL pieces: ``GymEnv`` + ``Collector`` (exploration with the stochastic actor),
 ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``SACLoss`` + ``SoftUpdate``,
 ``CSVLogger``. The expert is the deterministic policy ``tanh(loc)``; its trunk
 ``state_dict`` is written to ``torchrl_ccil/experts/weights/<task>.pt`` whenever the
 selection evaluation improves (selection episodes use seeds 10_000+, never the seeds of
-the reported evaluation, which ``--eval_only`` runs on seeds 0..9).
+the reported evaluation, which ``--eval_only`` runs on seeds 0..9). Five selection episodes
+are noisy on tasks that can fall (Ant); ``--reselect`` compares the saved expert with the
+latest checkpoint (or any ``--candidates``, e.g. earlier checkpoints from git history) on
+``reselect_episodes`` further selection episodes (seeds 20,000+) and keeps the best.
 
 Checkpoints (networks, optimizers, alpha, frame count, RNG states) go to
 ``results/experts/<task>/checkpoint.pt`` every ``checkpoint_every`` frames, small
@@ -74,6 +78,9 @@ class Config:
     weights_out: str = ""  # default: torchrl_ccil/experts/weights/<task>.pt
     resume: bool = True
     eval_only: bool = False
+    reselect: bool = False
+    reselect_episodes: int = 20
+    candidates: tuple[str, ...] = ()  # checkpoint files for --reselect; default: the run's checkpoint.pt
     threads: int = 1
     progress: bool = True
 
@@ -85,11 +92,12 @@ def parse_config(argv=None) -> Config:
         if isinstance(default, bool):
             parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
         elif isinstance(default, tuple):
-            parser.add_argument(f"--{f.name}", type=int, nargs="+", default=list(default))
+            kind = str if "str" in str(f.type) else int
+            parser.add_argument(f"--{f.name}", type=kind, nargs="+" if kind is int else "*", default=list(default))
         else:
             parser.add_argument(f"--{f.name}", type=type(default), default=default)
     cfg = Config(**vars(parser.parse_args(argv)))
-    cfg.hidden_sizes = tuple(cfg.hidden_sizes)
+    cfg.hidden_sizes, cfg.candidates = tuple(cfg.hidden_sizes), tuple(cfg.candidates)
     cfg.run_dir = cfg.run_dir or str(ROOT / "results" / "experts" / cfg.task)
     cfg.weights_out = cfg.weights_out or str(ROOT / "torchrl_ccil" / "experts" / "weights" / f"{cfg.task}.pt")
     return cfg
@@ -176,6 +184,26 @@ def main(cfg: Config) -> None:
         rets = evaluate_policy(expert, cfg.task, 10, first_seed=0)
         print(json.dumps({"task": cfg.task, "frames": meta.get("frames"), "return_mean": float(rets.mean()),
                           "return_std": float(rets.std()), "returns": rets.round(1).tolist()}))
+        return
+
+    if cfg.reselect:
+        # every candidate on the same fresh selection seeds (20,000+), disjoint from the reported 0..9
+        seeds0, n = 20_000, cfg.reselect_episodes
+        saved_meta = torch.load(weights_out, weights_only=True)["meta"]
+        scores = {f"saved ({saved_meta.get('frames')} frames)": evaluate_policy(load_expert_file(weights_out), cfg.task, n, seeds0)}
+        best_name = max(scores, key=lambda k: scores[k].mean())
+        for path in cfg.candidates or (str(run_dir / "checkpoint.pt"),):
+            ck = torch.load(path, weights_only=True)
+            loss.load_state_dict(ck["loss"])  # the actor (and `policy`, which shares its weights) now holds it
+            name = f"{path} ({ck['frames']} frames)"
+            scores[name] = evaluate_policy(actor, cfg.task, n, seeds0)
+            print(f"{name}: {scores[name].mean():.1f} ± {scores[name].std():.1f}", flush=True)
+            if scores[name].mean() > scores[best_name].mean():
+                best_name = name
+                save_expert({"frames": ck["frames"], "selection_return": float(scores[name].mean()), "task": cfg.task,
+                             "selection": f"--reselect: {n} episodes, seeds {seeds0}+"})
+        print(json.dumps({"kept": best_name, **{k: [round(float(v.mean()), 1), round(float(v.std()), 1)]
+                                               for k, v in scores.items()}}))
         return
 
     # ------------------------------------------------------------------ resume

@@ -33,7 +33,7 @@ def test_bc_ccil_recipe_smoke(tmp_path, monkeypatch):
     assert {p.name: p.stat().st_mtime for p in (run / "cells").iterdir()} == before
 
 
-def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch):
+def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     """SAC expert training writes a checkpoint, the expert file and the curve, and resumes from them."""
     pytest.importorskip("gymnasium")
     pytest.importorskip("mujoco")
@@ -57,6 +57,21 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch):
     assert ck["frames"] == 600 and ck["updates"] == 500  # the 100 refill frames complete the warm-up at once
     rows = (tmp_path / "run" / "curve.csv").read_text().strip().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["300", "600"]
+    # --reselect: the saved expert and the given checkpoints on the same fresh selection seeds; the best is kept
+    import shutil
+
+    shutil.copy(tmp_path / "run" / "checkpoint.pt", tmp_path / "ck600.pt")
+    train_expert.main(train_expert.parse_config(common + ["--reselect", "true", "--reselect_episodes", "1",
+                                                          "--candidates", str(tmp_path / "ck600.pt")]))
+    kept = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(kept) == 3 and kept["kept"] in kept  # saved + one candidate, and the name of the one kept
+    blob = torch.load(tmp_path / "expert.pt", weights_only=True)
+    scores = {k: v for k, v in kept.items() if k != "kept"}
+    assert kept["kept"] == max(scores, key=lambda k: scores[k][0])
+    if "ck600" in kept["kept"]:  # the candidate won: its weights replaced the file
+        assert blob["meta"]["selection"].startswith("--reselect") and blob["meta"]["frames"] == 600
+    else:
+        assert "selection" not in blob["meta"]
     from torchrl_ccil.experts.sac import load_expert_file
 
     expert = load_expert_file(tmp_path / "expert.pt")

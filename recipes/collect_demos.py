@@ -99,9 +99,16 @@ NOTES = """
   (about 1.3 h of one core at 30–40 frames/s), `python recipes/train_expert.py --task halfcheetah
   --eval_only true` gives 6652 ± 85 over 10 noise-free episodes (seeds 0..9; target ≥ 6000; the paper's
   D4RL expert: 12135). The weights kept are the best selection evaluation (seeds 10,000+, never 0..9).
-  Ant: still training (`results/experts/ant/curve.csv`; resume with `python recipes/train_expert.py --task ant
-  --total_frames 1000000`); the `ant.pt` in the package is the best policy so far, not yet an expert, and
-  Ant joins this table once it reaches the target (≥ 3000).
+  Ant: 725k frames over two sessions (225k at 50 frames/s on one core, 1.25 h; then 500k at 68 frames/s
+  on two cores with fused Adam, 2 h; the resume refills the replay buffer with 10k policy frames). The
+  deterministic policy stood still (~900) until ~350k frames, then learned to walk (2049 at 400k, 4193 at
+  500k; `results/experts/ant/curve.png`). Its five-episode selection scores swing with occasional falls, so the
+  kept weights were re-selected with `python recipes/train_expert.py --task ant --reselect true
+  --candidates <checkpoints at 500k, 600k, 675k, 700k from git history>` on 20 further selection
+  episodes (seeds 20,000+): the 675k policy, 5176 ± 73 (725k: 5107 ± 1090). `--eval_only true` gives
+  5029 ± 318 over 10 noise-free episodes (seeds 0..9; target ≥ 3000; the paper's D4RL expert: 3880). The
+  table's expert column runs the 10 episodes in one `SerialEnv` (`evaluation.evaluate`, sub-envs seeded
+  0..9), whose first episodes start from other states of the same seeds: 5047 ± 577 (HalfCheetah 6640 ± 64).
 - **MetaWorld**: MT1 with the goal observable, 500 steps, no stop on success; scripted v3 policies. The
   demos use env seed 0 (one env, 50 consecutive episodes); the expert evaluation uses 10 envs seeded 0..9.
   Success = `info["success"]` at any step.

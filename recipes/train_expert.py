@@ -147,7 +147,6 @@ def main(cfg: Config) -> None:
     run_dir, weights_out = Path(cfg.run_dir), Path(cfg.weights_out)
     run_dir.mkdir(parents=True, exist_ok=True)
     weights_out.parent.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 
     # ------------------------------------------------------------------ env, networks, loss
     probe = make_env(cfg.task, seed=cfg.seed)
@@ -207,6 +206,7 @@ def main(cfg: Config) -> None:
         return
 
     # ------------------------------------------------------------------ resume
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))  # training runs only
     ckpt_path = run_dir / "checkpoint.pt"
     frames, best, updates = 0, -float("inf"), 0
     if cfg.resume and ckpt_path.exists():

@@ -29,6 +29,7 @@ import json
 import os
 import sys
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,13 +88,13 @@ class Config:
 
 def parse_config(argv=None) -> Config:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    hints = typing.get_type_hints(Config)
     for f in dataclasses.fields(Config):
         default = f.default
         if isinstance(default, bool):
             parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
-        elif isinstance(default, tuple):
-            kind = str if "str" in str(f.type) else int
-            parser.add_argument(f"--{f.name}", type=kind, nargs="+" if kind is int else "*", default=list(default))
+        elif isinstance(default, tuple):  # tuple[int, ...] / tuple[str, ...]
+            parser.add_argument(f"--{f.name}", type=typing.get_args(hints[f.name])[0], nargs="*", default=list(default))
         else:
             parser.add_argument(f"--{f.name}", type=type(default), default=default)
     cfg = Config(**vars(parser.parse_args(argv)))
@@ -188,9 +189,8 @@ def main(cfg: Config) -> None:
     if cfg.reselect:
         # every candidate on the same fresh selection seeds (20,000+), disjoint from the reported 0..9
         seeds0, n = 20_000, cfg.reselect_episodes
-        saved_meta = torch.load(weights_out, weights_only=True)["meta"]
-        scores = {f"saved ({saved_meta.get('frames')} frames)": evaluate_policy(load_expert_file(weights_out), cfg.task, n, seeds0)}
-        best_name = max(scores, key=lambda k: scores[k].mean())
+        best_name = f"saved ({torch.load(weights_out, weights_only=True)['meta'].get('frames')} frames)"
+        scores = {best_name: evaluate_policy(load_expert_file(weights_out), cfg.task, n, seeds0)}
         for path in cfg.candidates or (str(run_dir / "checkpoint.pt"),):
             ck = torch.load(path, weights_only=True)
             loss.load_state_dict(ck["loss"])  # the actor (and `policy`, which shares its weights) now holds it

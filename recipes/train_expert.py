@@ -162,8 +162,9 @@ def main(cfg: Config) -> None:
                    action_spec=act_spec)
     loss.make_value_estimator(gamma=cfg.gamma)
     target_updater = SoftUpdate(loss, tau=cfg.tau)
-    # fused Adam: one kernel per parameter group instead of ~10 ops per tensor; 1.15x faster updates on this
-    # CPU (17.0 -> 14.8 ms per update, Ant, one thread). Same state_dict layout, so old checkpoints resume.
+    # fused Adam: one kernel per parameter group instead of ~10 ops per tensor; 1.07x / 1.11x faster updates
+    # on this CPU at 1 / 2 threads (`python benchmarks/sac_update_speed.py`, benchmarks/RESULTS.md).
+    # Same state_dict layout, so old checkpoints resume.
     opt_actor = torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.lr, fused=True)
     opt_critic = torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.lr, fused=True)
     opt_alpha = torch.optim.Adam([loss.log_alpha], lr=cfg.lr)

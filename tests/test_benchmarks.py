@@ -11,7 +11,7 @@ import pytest
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-@pytest.mark.parametrize("script", ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py"])
+@pytest.mark.parametrize("script", ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py"])
 def test_benchmark_quick_json(script, tmp_path):
     env = dict(os.environ, RL_LOGGING_LEVEL="WARNING")
     out = subprocess.run(
@@ -24,6 +24,8 @@ def test_benchmark_quick_json(script, tmp_path):
     for row in result["rows"]:
         if script == "env_speed.py":
             assert row["steps_per_s"] > 0
+        elif script == "sac_update_speed.py":
+            assert row["adam"] in ("foreach", "fused") and row["ms_per_update"] > 0
         elif script == "train_speed.py":
             # per-epoch times are differences of two runs: well-formed numbers, sign not asserted (no timing tests)
             assert all(isinstance(row[k], float) for k in ("library_s_per_epoch", "plain_s_per_epoch", "ratio"))

@@ -54,6 +54,8 @@ def evaluate(
     All episodes run in one batched env, seeded by ``seed`` (reset states and noise),
     each counted up to its first ``done`` (a terminated episode's env is reset and ignored),
     with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`).
+    Gymnasium tasks reuse their simulators across calls (``make_env(..., reuse=True)``):
+    the result depends only on the arguments, not on what ran before.
 
     Example:
         >>> from torchrl_ccil.experts import make_expert
@@ -64,7 +66,7 @@ def evaluate(
     spec = task_spec(task)
     env = make_env(
         task, batch_size=[episodes], seed=seed, obs_noise=obs_noise, act_noise=act_noise,
-        noise_mode=noise_mode, device=device,
+        noise_mode=noise_mode, device=device, reuse=True,
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(spec.max_steps, policy=policy, break_when_any_done=False, auto_reset=True)

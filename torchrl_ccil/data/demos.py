@@ -18,7 +18,7 @@ from .transitions import check_episode_boundaries
 
 __all__ = ["REFERENCE_SUBSETS", "default_cache_dir", "load_demos", "reference_data_dir"]
 
-CACHE_VERSION = "v1"  # bump when the collection procedure changes
+CACHE_VERSION = "v2"  # bump when the collection procedure changes (v2: seeded MetaWorld resets)
 
 
 def default_cache_dir() -> Path:
@@ -153,7 +153,7 @@ def load_demos(
       observations dropped); ``num_trajectories`` keeps the first episodes.
 
     The result is cached as a memmap TensorDict under
-    ``cache_dir/<task>-n<N>-seed<S>-<source>-v1`` (a folder is complete or absent); a
+    ``cache_dir/<task>-n<N>-seed<S>-<source>-<version>`` (a folder is complete or absent); a
     second call maps the cache and is instant. The buffer is read-only
     (``ImmutableDatasetWriter``), like TorchRL's datasets.
 

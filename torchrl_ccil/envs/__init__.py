@@ -37,6 +37,15 @@ class TaskSpec:
     success: Callable | None = None
     description: str = ""
     demo_options: dict = field(default_factory=dict)  # make_env options used when collecting demonstrations
+    reusable: bool = False  # make_base takes ``reuse=``: its simulators are expensive to build (gymnasium tasks)
+    # ``() -> step``: the true ``step(observation [N, d], action [N, a]) -> next observation``,
+    # with an optional ``step.unclipped(observation) -> bool [N]`` for rows it determines;
+    # ``None`` where a state cannot be set from an observation (label audits say so)
+    ground_truth: Callable[[], Callable] | None = None
+    no_ground_truth_reason: str = ""
+    # ``observation [N, d] -> (x [N], y [N])`` and the axis names, for label scatter plots
+    scatter: Callable | None = None
+    scatter_labels: tuple[str, str] = ("observation[0]", "observation[1]")
 
 
 def _pendulum_success(rollout) -> torch.Tensor:
@@ -50,24 +59,55 @@ def _metaworld_success(rollout) -> torch.Tensor:
     return rollout.get(("next", "success")).reshape(*rollout.shape, -1).any(-1).any(-1)
 
 
+def _pendulum_truth(wall: bool):
+    return lambda: (lambda observation, action: pendulum.transition(observation, action, wall=wall))
+
+
+def _pendulum_axes(observation: torch.Tensor):
+    return pendulum.angle(observation), observation[..., 2]
+
+
+def _mujoco_truth(task: str):
+    def make():
+        from .ground_truth import MujocoGroundTruth
+
+        return MujocoGroundTruth(task)
+
+    return make
+
+
+def _column_axes(i: int, j: int):
+    return lambda observation: (observation[..., i], observation[..., j])
+
+
+_PENDULUM_AXES = {"scatter": _pendulum_axes, "scatter_labels": ("θ (rad, π = upright)", "θ̇ (rad/s)")}
 TASKS: dict[str, TaskSpec] = {
     "pendulum": TaskSpec(
         "pendulum", pendulum.MAX_STEPS, 50,
         lambda batch_size=(), device="cpu", seed=None: PendulumEnv(batch_size=batch_size, device=device, seed=seed),
-        _pendulum_success, "pendulum swing-up (App. E.7)",
+        _pendulum_success, "pendulum swing-up (App. E.7)", ground_truth=_pendulum_truth(False), **_PENDULUM_AXES,
     ),
     "pendulum-wall": TaskSpec(
         "pendulum-wall", pendulum.MAX_STEPS, 500,
         lambda batch_size=(), device="cpu", seed=None: PendulumEnv(wall=True, batch_size=batch_size, device=device, seed=seed),
-        _pendulum_success, "discontinuous pendulum: elastic wall at θ = π/3",
+        _pendulum_success, "discontinuous pendulum: elastic wall at θ = π/3", ground_truth=_pendulum_truth(True),
+        **_PENDULUM_AXES,
     ),
+}
+# label scatter axes per locomotion task: the torso's angle against its angular velocity
+_LOCOMOTION_AXES = {
+    "hopper": (1, 7, ("torso angle", "torso angular velocity")),
+    "walker2d": (1, 10, ("torso angle", "torso angular velocity")),
+    "halfcheetah": (1, 10, ("torso angle", "torso angular velocity")),
+    "ant": (0, 13, ("torso height", "torso z velocity")),
 }
 # Table 4's demonstration counts; Hopper/Walker2d come as the paper's D4RL subsets
 for _task, (_id, _), _n in zip(LOCOMOTION, LOCOMOTION.values(), (25, 20, 50, 10)):
     TASKS[_task] = TaskSpec(
         _task, 1000, _n,
-        lambda batch_size=(), device="cpu", seed=None, _t=_task: make_gym_task(_t, batch_size, device, seed),
-        None, f"MuJoCo locomotion, Gymnasium {_id}",
+        lambda batch_size=(), device="cpu", seed=None, reuse=False, _t=_task: make_gym_task(_t, batch_size, device, seed, reuse),
+        None, f"MuJoCo locomotion, Gymnasium {_id}", reusable=True, ground_truth=_mujoco_truth(_task),
+        scatter=_column_axes(*_LOCOMOTION_AXES[_task][:2]), scatter_labels=_LOCOMOTION_AXES[_task][2],
     )
 def _f1tenth_success(rollout) -> torch.Tensor:
     """Survived all 800 control steps: no collision (the paper's Table 2 success)."""
@@ -85,6 +125,15 @@ def _make_drone(task):
         from .drone import DroneEnv
 
         return DroneEnv(task, batch_size=batch_size, device=device, seed=seed, **options)
+
+    return make
+
+
+def _drone_truth(task):
+    def make():
+        from .drone import DroneGroundTruth
+
+        return DroneGroundTruth(task)
 
     return make
 
@@ -113,17 +162,23 @@ for _task, _what in (("drone-hover", "hover at (0, 0, 0.7)"), ("drone-circle", "
     # demonstrations: the executed action is the PID's + 0.1·N(0, 1) RPM, the recorded one is clean
     TASKS[_task] = TaskSpec(_task, 4802, 50, _make_drone(_task), _drone_success(_task),
                             f"Crazyflie in MuJoCo, 240 Hz: {_what}",
-                            demo_options={"act_noise": 0.1, "noise_mode": "gaussian"})
+                            demo_options={"act_noise": 0.1, "noise_mode": "gaussian"},
+                            scatter=_column_axes(0, 2), scatter_labels=("x (m)", "z (m)"),
+                            ground_truth=_drone_truth(_task))
 
 TASKS["f1tenth"] = TaskSpec(
     "f1tenth", 800, 1, _make_f1tenth, _f1tenth_success,
     "F1TENTH LiDAR racing on map0 (f1tenth_gym re-implemented, batched)",
+    no_ground_truth_reason="the policy sees a 1080-beam LiDAR scan: the car's state cannot be set from it",
 )
 for _task in METAWORLD:
     TASKS[_task] = TaskSpec(
         _task, 500, 50,
-        lambda batch_size=(), device="cpu", seed=None, _t=_task: make_gym_task(_t, batch_size, device, seed),
-        _metaworld_success, f"MetaWorld v3 {_task}-v3 (MT1, goal observable)",
+        lambda batch_size=(), device="cpu", seed=None, reuse=False, _t=_task: make_gym_task(_t, batch_size, device, seed, reuse),
+        _metaworld_success, f"MetaWorld v3 {_task}-v3 (MT1, goal observable)", reusable=True,
+        scatter=_column_axes(0, 1), scatter_labels=("hand x", "hand y"),
+        no_ground_truth_reason="the 39-dim observation holds object poses but not the arm's joint state or the "
+        "objects' velocities, so the simulator cannot be set from it",
     )
 
 
@@ -143,6 +198,7 @@ def make_env(
     act_noise: float = 0.0,
     noise_mode: str = "mix",
     max_steps: int | None = None,
+    reuse: bool = False,
     **options,
 ) -> TransformedEnv:
     """Build a task by name as a TorchRL env (float32 observations, episodes of the task's length).
@@ -155,10 +211,15 @@ def make_env(
         obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
             (``"mix"``: ``(1 − n)·x + n·u``, the authors'; ``"gaussian"``: ``x + n·N(0, I)``).
         max_steps: episode length (default: the task's).
+        reuse: keep expensive simulators (gymnasium/MetaWorld vector envs) of an earlier
+            call with the same task and batch, reseeded by ``seed``. For sequential use
+            only: envs built with ``reuse=True`` share simulators, never step two at once.
         **options: task-specific options (e.g. ``f1tenth``: ``fixed_reward``,
             ``full_scan``, ``lidar_noise``, ``start_noise``).
     """
     spec = task_spec(task)
+    if spec.reusable:
+        options["reuse"] = bool(reuse)
     try:
         base = spec.make_base(batch_size=batch_size, device=device, seed=seed, **options)
     except TypeError as e:

@@ -264,3 +264,31 @@ class DroneEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
+
+
+class DroneGroundTruth:
+    """``(observation [N, 20], action [N, 4]) -> next observation [N, 20]``: the true drone step.
+
+    The 20-dim observation holds the whole simulator state (position, attitude, world
+    velocities; the last RPMs are only reported), so the step is exact. One batched
+    ``mujoco.rollout`` call per chunk of rows.
+    """
+
+    def __init__(self, task: str = "drone-hover", chunk_size: int = 8192) -> None:
+        self.task, self.chunk_size = task, int(chunk_size)
+
+    def __call__(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        obs = observation.detach().reshape(-1, 20).cpu().double()
+        act = action.detach().reshape(obs.shape[0], 4).cpu().float()
+        out = []
+        for start in range(0, obs.shape[0], self.chunk_size):
+            o, a = obs[start:start + self.chunk_size], act[start:start + self.chunk_size]
+            env = DroneEnv(self.task, batch_size=[o.shape[0]])
+            env.reset()
+            quat_xyzw = o[:, 3:7]
+            w_body = (quat_to_matrix(quat_xyzw).transpose(-1, -2) @ o[:, 13:16].unsqueeze(-1)).squeeze(-1)
+            env.qpos[:, :3], env.qpos[:, 3:7] = o[:, :3].numpy(), quat_xyzw[:, [3, 0, 1, 2]].numpy()
+            env.qvel[:, :3], env.qvel[:, 3:6] = o[:, 10:13].numpy(), w_body.numpy()
+            td = TensorDict(action=a.reshape(*env.batch_size, 4), batch_size=env.batch_size)
+            out.append(env._step(td)["observation"].reshape(-1, 20))
+        return torch.cat(out, 0).to(observation.dtype).to(observation.device).reshape(observation.shape)

@@ -25,7 +25,7 @@ import warnings
 import numpy as np
 import torch
 from torchrl.data import Categorical
-from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, SerialEnv, TransformedEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
 
 __all__ = ["LOCOMOTION", "METAWORLD", "make_gym_task"]
@@ -71,15 +71,26 @@ def _make_gymnasium(task: str, seed: int | None):
     inner.__dict__.pop("sawyer_observation_space", None)  # cached while partially observable
     inner.observation_space = inner.sawyer_observation_space
 
-    class SuccessAsArray(gym.Wrapper):  # defined here: gymnasium is an optional import
-        """MetaWorld reports ``info["success"]`` as a Python float; TorchRL's info reader wants an array."""
+    class MetaWorldAdapter(gym.Wrapper):  # defined here: gymnasium is an optional import
+        """Success as an array, and resets that depend on their seed alone.
+
+        MetaWorld reports ``info["success"]`` as a Python float; TorchRL's info reader wants
+        an array. MT1's task wrapper draws the next goal from the env's RNG *before*
+        ``reset(seed=...)`` reseeds it, so without this a seeded reset's goal depended on
+        the episodes run before (measured: a reused env gave other returns for the same seed).
+        """
+
+        def reset(self, *, seed=None, options=None):
+            if seed is not None:
+                self.np_random, _ = gym.utils.seeding.np_random(int(seed))
+            return self.env.reset(seed=seed, options=options)
 
         def step(self, action):
             obs, reward, terminated, truncated, info = self.env.step(action)
             info["success"] = np.asarray(info.get("success", 0.0) >= 1.0)
             return obs, reward, terminated, truncated, info
 
-    return SuccessAsArray(env)
+    return MetaWorldAdapter(env)
 
 
 def _make_single(task: str, seed: int | None, device) -> EnvBase:
@@ -91,11 +102,42 @@ def _make_single(task: str, seed: int | None, device) -> EnvBase:
     return TransformedEnv(env, DoubleToFloat())
 
 
-def make_gym_task(task: str, batch_size=(), device: str | torch.device = "cpu", seed: int | None = None) -> EnvBase:
+# gymnasium vector envs kept for reuse (``make_gym_task(..., reuse=True)``): building 100
+# MetaWorld envs takes ~70 s (each MT1 env samples its 50 tasks by resetting 51 times),
+# far longer than a 100-episode evaluation, so sequential evaluations share them.
+_VECTOR_ENVS: dict[tuple, object] = {}
+
+
+def _make_vector(task: str, n: int, seed: int | None, reuse: bool):
+    gym = _import_gym()
+    # MetaWorld's MT1 seed picks each sub-env's 50 goals; with reuse it is fixed (sub-env k: k)
+    # so one set of envs serves every evaluation seed, which reseeds the resets
+    first = 0 if reuse or seed is None else int(seed)
+    key = (task, n)
+    if reuse and key in _VECTOR_ENVS:
+        return _VECTOR_ENVS[key]
+    venv = gym.vector.SyncVectorEnv(
+        [(lambda k=k: _make_gymnasium(task, first + k)) for k in range(n)],
+        autoreset_mode=gym.vector.AutoresetMode.DISABLED,  # TorchRL resets finished sub-envs itself
+    )
+    if reuse:
+        _VECTOR_ENVS[key] = venv
+    return venv
+
+
+def make_gym_task(
+    task: str, batch_size=(), device: str | torch.device = "cpu", seed: int | None = None, reuse: bool = False
+) -> EnvBase:
     """One MuJoCo/MetaWorld task as a TorchRL env (float32 observations and rewards).
 
-    ``batch_size=[n]`` steps ``n`` copies in a ``SerialEnv`` (MuJoCo steps are cheap and
-    2 cores leave little to parallelize), seeded ``seed, seed + 1, ...``.
+    ``batch_size=[n]`` steps ``n`` copies in one ``gymnasium.vector.SyncVectorEnv`` behind
+    TorchRL's ``GymWrapper`` (one process: within 10 % of the raw MuJoCo step rate, where a
+    ``SerialEnv`` of ``n`` TorchRL envs pays TorchRL's per-env overhead ``n`` times; see
+    ``benchmarks/env_speed.py``); sub-env ``k`` resets from seed ``seed + k``.
+
+    ``reuse=True`` keeps the gymnasium envs of a ``(task, n)`` pair for the next call
+    (reseeded by ``seed``): for sequential evaluations only — two TorchRL envs built this
+    way share their simulators, so never step them at the same time.
     """
     if task not in LOCOMOTION and task not in METAWORLD:
         raise ValueError(f"{task!r} is neither a locomotion task {sorted(LOCOMOTION)} nor a MetaWorld task {list(METAWORLD)}.")
@@ -105,8 +147,11 @@ def make_gym_task(task: str, batch_size=(), device: str | torch.device = "cpu", 
     if not batch_size:
         return _make_single(task, seed, device)
     n = batch_size[0]
-    base = None if seed is None else int(seed)
-    fns = [
-        (lambda k=k: _make_single(task, None if base is None else base + k, device)) for k in range(n)
-    ]
-    return SerialEnv(n, fns, device=device)
+    env = GymWrapper(_make_vector(task, n, seed, reuse), device=device)
+    if task in METAWORLD:
+        env.set_info_dict_reader(
+            default_info_dict_reader(["success"], spec={"success": Categorical(2, (n,), dtype=torch.bool)})
+        )
+    if seed is not None:
+        env.set_seed(int(seed))
+    return TransformedEnv(env, DoubleToFloat())

@@ -1,37 +1,60 @@
-"""BC vs NoiseBC vs CCIL (vs CCIL with an unregularized model) on the paper's pendulum tasks.
+"""BC vs NoiseBC vs CCIL, with controls, on any task of the suite.
 
-    python recipes/bc_ccil.py                                  # quick preset: pendulum, 3 seeds, minutes on 2 cores
-    python recipes/bc_ccil.py --preset paper --seeds 40 41 42 43 44 45 46 47 48 49
-    python recipes/bc_ccil.py --task pendulum-wall --preset paper --resume
-    python recipes/bc_ccil.py --bc_steps 2000 --eval_episodes 20   # any config field can be overridden
+    python recipes/bc_ccil.py                                   # quick: pendulum, one seed, minutes on 2 cores
+    python recipes/bc_ccil.py --task hopper --preset quick      # any task end to end in minutes
+    python recipes/bc_ccil.py --task hopper --preset paper --resume   # the table's protocol, seeds 40-49
+    python recipes/bc_ccil.py --task drawer-close --preset paper --seeds 40 --methods bc ccil
+    python recipes/bc_ccil.py --help                            # every option, its default and its choices
 
-Pipeline per (task, seed): expert demonstrations (TorchRL Collector, cached) → dynamics
-model (``CCILAugment.fit``) → corrective labels (``CCILAugment.write_labels``) → BC with
-``torchrl.objectives.BCLoss`` → evaluation over ``eval_episodes`` episodes at each
-disturbance level. Every (task, seed, method) cell is saved as JSON as soon as it is
-done, so ``--resume`` skips finished cells. Outputs in ``run_dir``: ``results.md``,
-``results.json``, ``config.json`` (the resolved config), plots, CSV logs.
+Pipeline per (task, seed): expert demonstrations (TorchRL ``Collector``, cached) → dynamics
+model (``CCILAugment.fit``) → corrective labels (``CCILAugment.write_labels``), audited in
+the true simulator where the task registry has its step → BC with
+``torchrl.objectives.BCLoss`` for each method → evaluation over ``eval.episodes`` episodes
+at each disturbance level. Methods:
+
+- ``bc``: expert rows only. ``noisebc``: the authors' NoiseBC (a random half of each batch
+  gets ``scale·U[0, 1)`` in standardized units). ``noisebc-matched``: zero-mean Gaussian
+  noise on every row, fresh each batch, scaled so its mean norm equals this seed's mean
+  CCIL label distance (is it just noise?).
+- ``ccil``: expert rows plus accepted labels. ``ccil-states``: the same label states with
+  the source transition's expert action (is it the corrective *pairing*, or smoothing?).
+  ``ccil-unreg``: labels from an unregularized model. ``ccil-online``:
+  ``rb.append_transform(CCILAugment(...))``, fresh labels in every sampled batch.
+
+One BC rule for every method: the policy width is chosen per method among
+``bc.hidden_candidates`` on the development seeds (``select_seeds``, never the evaluation
+seeds) by mean return over the evaluation noise levels; training stops early on a held-out
+slice of each method's own training rows (the same expert rows held out for every method,
+with the labels made from them). The per-task files in ``recipes/configs/`` hold the
+authors' settings (``../shared/docs/reference-facts.md`` §4); presets apply on top; the
+command line last. The resolved config is saved beside the cells.
+
+Outputs: one JSON per (task, seed, method) in ``cells_dir`` (``--preset paper``:
+``results/table/<task>/cells``, what ``results/table/summarize.py`` reads); logs, label
+caches and selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import hashlib
 import json
+import math
 import os
-import platform
 import sys
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
+import tyro  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torch import nn  # noqa: E402
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer  # noqa: E402
 from torchrl.modules import MLP, Actor  # noqa: E402
 from torchrl.objectives import BCLoss  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
@@ -39,92 +62,148 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.data import load_demos  # noqa: E402
-from torchrl_ccil.envs import pendulum  # noqa: E402
+from torchrl_ccil.dynamics import DynamicsConfig  # noqa: E402
+from torchrl_ccil.envs import TASKS, task_spec  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import make_expert  # noqa: E402
+from torchrl_ccil.labels import LabelConfig  # noqa: E402
+from torchrl_ccil.report import atomic_write_json, audit_labels, cell_line  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
-warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")  # we pass the batch size to sample()
-warnings.filterwarnings("ignore", message="The name target_actor_network_params")
-METHODS = ("bc", "noisebc", "ccil", "ccil-unreg")
+warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
+METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online")
 
 
 # ============================================================================ config
 @dataclass
+class BCConfig:
+    """Behaviour cloning (the paper: MLP ReLU, lr 1e-3, batch 512)."""
+
+    hidden_candidates: tuple[str, ...] = ("64x64", "256x256")
+    """policy widths tried per method on the development seeds, as 64x64 (one entry: no selection)"""
+    lr: float = 1e-3
+    batch_size: int = 512
+    max_steps: int = 30_000
+    """gradient steps at most; early stopping usually ends training sooner"""
+    val_fraction: float = 0.1
+    """expert rows held out (with their labels) for early stopping"""
+    eval_every: int = 500
+    patience: int = 6
+    """validation checks without improvement before stopping"""
+    balanced: bool = False
+    """expert rows and labels half and half in each batch (the authors' "balanced")"""
+    noisebc_scale: float = 1e-4
+    noisebc_mode: Literal["uniform_half", "gaussian"] = "uniform_half"
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation under disturbance (the paper: 100 episodes per seed)."""
+
+    episodes: int = 100
+    noise: tuple[float, ...] = (0.0,)
+    """disturbance sizes n: the paper's level for the task and one larger level per task family"""
+    noise_mode: Literal["mix", "gaussian"] = "mix"
+    """mix: (1-n)·x + n·u on sensors and actuators (the authors')"""
+    select_episodes: int = 30
+    """episodes per noise level when selecting the policy width on the development seeds"""
+
+
+@dataclass
 class Config:
     task: str = "pendulum"
-    preset: str = "quick"  # "quick": fewer seeds/epochs/steps so the default run takes minutes; "paper": the config as is
-    seeds: list[int] = field(default_factory=lambda: list(range(40, 50)))
-    methods: list[str] = field(default_factory=lambda: list(METHODS))
-    num_trajectories: int = 0  # 0: the paper's Table 4 count
-    demo_seed: int = 0  # demonstrations are shared by every seed; training and evaluation vary
-    # dynamics model (CCILAugment options)
-    hidden_sizes: list[int] = field(default_factory=lambda: [512, 512])
-    lipschitz: str = "sampled"
-    L: float = 2.0
-    lam: float = 1e-3
-    sigma: float = 3e-4
-    slack_weight: float = 1.0
-    dyn_epochs: int = 100
-    dyn_batch_size: int = 512
-    # labels
-    technique: str = "disturbed_action"
-    solver: str = "one_step"
-    num_labels: int = 20
-    delta: float = 1e-5
-    epsilon: float = 1.0
-    balanced: bool = False  # sample expert and labels half and half (the authors' "balanced")
-    # behaviour cloning (the paper: MLP 64x64 ReLU, lr 1e-3, batch 512)
-    bc_hidden: list[int] = field(default_factory=lambda: [64, 64])
-    bc_lr: float = 1e-3
-    bc_batch_size: int = 512
-    bc_steps: int = 10_000  # the same number of gradient steps for every method
-    noisebc_scale: float = 1e-4
-    noisebc_mode: str = "uniform_half"  # the authors': a random half of each batch gets scale·U[0,1) (standardized obs); or "gaussian"
-    # evaluation
-    eval_episodes: int = 100
-    eval_noise: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.03])
-    noise_mode: str = "mix"  # (1-n)·x + n·u, the authors' semantics
-    # bookkeeping
+    """one of the suite's tasks (see the list in --help's epilog)"""
+    preset: Literal["quick", "paper", "tiny"] = "quick"
+    """quick: one seed, shorter training (minutes); paper: the table's protocol; tiny: a smoke test"""
+    seeds: tuple[int, ...] = tuple(range(40, 50))
+    select_seeds: tuple[int, ...] = (1,)
+    """development seeds for the width selection (never evaluation seeds)"""
+    methods: tuple[str, ...] = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states")
+    num_trajectories: int = 0
+    """0: the paper's Table 4 count"""
+    demo_seed: int = 0
+    """demonstrations are shared by every seed; training and evaluation vary"""
+    dynamics: DynamicsConfig = field(default_factory=lambda: DynamicsConfig(lipschitz="sampled"))
+    labels: LabelConfig = field(default_factory=lambda: LabelConfig(technique="disturbed_action", epsilon=1.0))
+    bc: BCConfig = field(default_factory=BCConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    online_label_ratio: int = 1
+    """labels per expert row in each sampled batch for ccil-online"""
+    audit_rows: int = 20_000
+    """labels executed in the true simulator per seed (a random subset)"""
+    threads: int = 0
+    """torch threads (0: torch's default)"""
+    cells_dir: str = ""
+    """default: results/table/<task>/cells for --preset paper, else under run_dir"""
     run_dir: str = ""
+    """default: runs/bc_ccil/<task>-<preset> (logs, label caches, selection cells)"""
     resume: bool = False
-    progress: bool = True
+    progress: bool = sys.stderr.isatty()
+    """progress bars (default: on a terminal); else one line per finished stage"""
 
 
-QUICK = {"seeds": [40, 41, 42], "dyn_epochs": 20, "bc_steps": 3000}
+PRESETS: dict[str, dict] = {
+    "paper": {},
+    "quick": {"seeds": (40,), "methods": ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states"),
+              "bc": {"hidden_candidates": ("256x256",), "max_steps": 10_000},
+              "dynamics": {"epochs": 20}, "eval": {"episodes": 50}},
+    "tiny": {"seeds": (40,), "bc": {"hidden_candidates": ("32x32",), "max_steps": 200, "eval_every": 100},
+             "dynamics": {"epochs": 1, "hidden_sizes": (32, 32)}, "eval": {"episodes": 2, "noise": (0.0,)},
+             "num_trajectories": 2, "audit_rows": 200},
+}
+
+
+def _merge(cfg, values: dict):
+    """Apply a nested dict of overrides to a (nested) dataclass; unknown keys are errors."""
+    updates = {}
+    for key, value in values.items():
+        if key.startswith("_"):
+            continue
+        if not hasattr(cfg, key):
+            raise SystemExit(f"unknown config key {key!r} for {type(cfg).__name__}")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            value = _merge(current, value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        updates[key] = value
+    return dataclasses.replace(cfg, **updates)
 
 
 def parse_config(argv=None) -> Config:
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--task", default="pendulum")
-    pre.add_argument("--preset", default="quick", choices=["quick", "paper"])
-    known, _ = pre.parse_known_args(argv)
-    values = dataclasses.asdict(Config())
-    task_file = CONFIG_DIR / f"{known.task}.json"
+    argv = list(sys.argv[1:] if argv is None else argv)
+    task = _flag(argv, "--task", Config.task)
+    preset = _flag(argv, "--preset", Config.preset)
+    epilog = "tasks: " + ", ".join(TASKS)
+    if task not in TASKS:
+        raise SystemExit(f"unknown task {task!r}; {epilog}")
+    if preset not in PRESETS:
+        raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    task_file = CONFIG_DIR / f"{task}.json"
     if not task_file.exists():
-        raise SystemExit(f"no config for task {known.task!r} in {CONFIG_DIR}")
-    values.update({k: v for k, v in json.loads(task_file.read_text()).items() if not k.startswith("_")})
-    if known.preset == "quick":
-        values.update(QUICK)
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(Config):
-        default = values[f.name]
-        if isinstance(default, bool):
-            p.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
-            if f.name in ("resume",):
-                p.add_argument(f"--no-{f.name}", dest=f.name, action="store_false")
-        elif isinstance(default, list):
-            kind = type(default[0]) if default else str
-            p.add_argument(f"--{f.name}", type=kind, nargs="+", default=default)
-        else:
-            p.add_argument(f"--{f.name}", type=type(default), default=default)
-    args = p.parse_args(argv)
-    cfg = Config(**vars(args))
-    cfg.run_dir = cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}"
+        raise SystemExit(f"no config for task {task!r} in {CONFIG_DIR}")
+    # defaults → the task's file → the preset → the command line, resolved here and saved
+    base = _merge(Config(task=task, preset=preset), json.loads(task_file.read_text()))
+    base = _merge(base, PRESETS[preset])
+    cfg = tyro.cli(Config, args=argv, default=base, description=__doc__.split("\n")[0] + "\n\n" + epilog)
     bad = set(cfg.methods) - set(METHODS)
     if bad:
         raise SystemExit(f"unknown method(s) {sorted(bad)}; choose from {METHODS}")
+    for name in cfg.bc.hidden_candidates:
+        if not all(h.isdigit() and int(h) > 0 for h in name.split("x")):
+            raise SystemExit(f"--bc.hidden-candidates: {name!r} is not a width like 64x64 or 256x256x256")
+    if cfg.task != task or cfg.preset != preset:
+        raise SystemExit("--task and --preset must be given once")
     return cfg
+
+
+def _flag(argv: list[str], name: str, default: str) -> str:
+    for i, a in enumerate(argv):
+        if a == name and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(name + "="):
+            return a.split("=", 1)[1]
+    return default
 
 
 # ============================================================================ pieces
@@ -148,238 +227,298 @@ def make_policy(obs_mean, obs_std, act_dim, hidden) -> Actor:
     return Actor(net, in_keys=["observation"], out_keys=["action"])
 
 
-def train_bc(cfg, seed, expert_rb, label_rb, obs_std, method, logger) -> Actor:
-    """BC with BCLoss for cfg.bc_steps steps; labels (if any) masked by ("ccil", "valid")."""
+def rows_buffer(td: TensorDict, batch_size: int) -> TensorDictReplayBuffer:
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(max(td.shape[0], 1)), sampler=RandomSampler(),
+                                batch_size=batch_size)
+    rb.extend(td)
+    return rb
+
+
+def bc_rows(td: TensorDict) -> TensorDict:
+    """The keys BC reads, with the ("ccil", "valid") mask (expert rows: all valid)."""
+    valid = td.get(CCIL_MASK_KEY) if CCIL_MASK_KEY in td.keys(True) else torch.ones(td.shape, dtype=torch.bool)
+    out = td.select("observation", "action")
+    out.set(CCIL_MASK_KEY, valid)
+    return out
+
+
+def gaussian_mean_norm(dim: int) -> float:
+    """E‖z‖ for z ~ N(0, I_dim): √2·Γ((d+1)/2)/Γ(d/2)."""
+    return math.sqrt(2.0) * math.exp(math.lgamma((dim + 1) / 2) - math.lgamma(dim / 2))
+
+
+def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=None, online=None):
+    """BCLoss with early stopping on ``data["val"]``; returns the best policy and its record.
+
+    ``data``: {"train": TensorDict, "val": TensorDict} of bc_rows (``train`` may hold
+    ``is_corrective`` for the balanced mix); ``noise(batch, g)`` perturbs sampled
+    observations; ``online``: a replay buffer with ``CCILAugment`` appended (ccil-online).
+    """
     torch.manual_seed(seed)
-    expert = expert_rb.storage[:]
-    obs = expert["observation"]
-    policy = make_policy(obs.mean(0), obs.std(0), expert["action"].shape[-1], cfg.bc_hidden)
+    mean, std = obs_stats
+    policy = make_policy(mean, std, data["val"]["action"].shape[-1], hidden)
     loss_fn = BCLoss(policy)
     loss_fn.loss_mask_key = CCIL_MASK_KEY
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.bc_lr)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.bc.lr)
     g = torch.Generator().manual_seed(seed)
+    bs = cfg.bc.batch_size
+    train = data["train"]
+    if cfg.bc.balanced and "is_corrective" in train.keys():
+        corrective = train["is_corrective"]
+        pools = [rows_buffer(bc_rows(train[~corrective]), bs // 2), rows_buffer(bc_rows(train[corrective]), bs - bs // 2)]
+    elif online is None:
+        pools = [rows_buffer(bc_rows(train), bs)]
+    val = data["val"]
 
-    def draw(rb, n):  # the keys BC needs; expert rows are always valid
-        b = rb.sample(n)
-        valid = b.get(CCIL_MASK_KEY) if CCIL_MASK_KEY in b.keys(True) else torch.ones(b.shape, dtype=torch.bool)
-        out = b.select("observation", "action")
-        out.set(CCIL_MASK_KEY, valid)
-        return out
+    def val_loss() -> float:
+        with torch.no_grad():
+            err = ((policy(val.select("observation"))["action"] - val["action"]) ** 2).mean(-1)
+            mask = val.get(CCIL_MASK_KEY).float()
+            return float((err * mask).sum() / mask.sum().clamp_min(1))
 
-    bar = tqdm(range(cfg.bc_steps), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False)
+    best, best_state, best_step, bad, step = math.inf, None, 0, 0, 0
+    bar = tqdm(range(cfg.bc.max_steps), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False)
     for step in bar:
-        if label_rb is None:
-            batch = draw(expert_rb, cfg.bc_batch_size)
-        elif cfg.balanced:  # expert and labels weigh alike
-            half = cfg.bc_batch_size // 2
-            batch = torch.cat([draw(expert_rb, half), draw(label_rb, cfg.bc_batch_size - half)], 0)
-        else:  # one pool: expert rows and labels treated alike
-            batch = draw(label_rb, cfg.bc_batch_size)
-        if method == "noisebc":
-            x = batch["observation"]
-            if cfg.noisebc_mode == "uniform_half":  # the authors' NoiseBC: half the batch, scale·U[0,1) in std units
-                half = torch.rand(x.shape[0], 1, generator=g) < 0.5
-                noise = cfg.noisebc_scale * torch.rand(x.shape, generator=g) * obs_std * half
-            else:
-                noise = cfg.noisebc_scale * torch.randn(x.shape, generator=g) * obs_std
-            batch.set("observation", x + noise)
+        if online is not None:
+            batch = bc_rows(online.sample().reshape(-1))  # [B, 1 + k] → rows; rejected labels masked
+        else:
+            batch = torch.cat([bc_rows(p.sample()) for p in pools], 0)
+        if noise is not None:
+            batch.set("observation", noise(batch["observation"], g))
         loss = loss_fn(batch)["loss_bc"]
         optim.zero_grad()
         loss.backward()
         optim.step()
-        if step % 200 == 0:
+        if (step + 1) % cfg.bc.eval_every == 0 or step + 1 == cfg.bc.max_steps:
+            v = val_loss()
+            logger.log_scalar("bc/val_loss", v, step=step)
             logger.log_scalar("bc/loss", loss.item(), step=step)
-    return policy
+            if v < best:
+                best, best_step, bad = v, step + 1, 0
+                best_state = {k: t.clone() for k, t in policy.state_dict().items()}
+            else:
+                bad += 1
+                if bad >= cfg.bc.patience:
+                    break
+    if best_state is not None:
+        policy.load_state_dict(best_state)
+    return policy, {"hidden": list(hidden), "steps_run": step + 1, "best_step": best_step, "best_val_loss": best}
 
 
-def audit_labels(labels: TensorDict, wall: bool) -> dict:
-    """Paper's Q1: execute each accepted label in the true dynamics; how far from the intended state?"""
-    if labels.numel() == 0:
-        return {"labels": 0}
-    landed = pendulum.transition(labels["observation"], labels["action"], wall=wall)
-    gap = (landed - labels["next", "observation"]).norm(dim=-1)
-    bound = labels["ccil", "bound"]
-    q = torch.quantile(gap, torch.tensor([0.5, 0.9, 0.99]))
-    return {
-        "labels": labels.numel(),
-        "gap_mean": gap.mean().item(), "gap_p50": q[0].item(), "gap_p90": q[1].item(), "gap_p99": q[2].item(),
-        "bound_mean": bound.mean().item(), "within_bound": (gap <= bound).float().mean().item(),
-        "distance_mean": labels["ccil", "distance"].mean().item(),
-    }
-
-
-# ============================================================================ run
-def run_cell(cfg, seed, method, expert_rb, obs_std, run_dir) -> dict:
-    t0 = time.perf_counter()
-    logger = CSVLogger(f"{method}_s{seed}", log_dir=str(run_dir / "logs"))  # CSV per cell: <cell>/scalars/*.csv
-    out = {"task": cfg.task, "seed": seed, "method": method}
-    label_rb = None
-    if method.startswith("ccil"):
-        aug = CCILAugment(
-            cfg.technique, solver=cfg.solver, epsilon=cfg.epsilon, num_labels=cfg.num_labels, delta=cfg.delta,
-            hidden_sizes=tuple(cfg.hidden_sizes), lipschitz="none" if method == "ccil-unreg" else cfg.lipschitz,
-            L=cfg.L, lam=cfg.lam, sigma=cfg.sigma, slack_weight=cfg.slack_weight, epochs=cfg.dyn_epochs,
-            batch_size=cfg.dyn_batch_size, seed=seed, progress=cfg.progress, logger=logger,
-        ).fit(expert_rb)
-        # offline augmentation: one fixed buffer of labels (plus the expert rows unless balanced),
-        # every row carrying the ("ccil", "valid") mask BCLoss reads
-        label_rb = aug.write_labels(expert_rb, include_expert=not cfg.balanced, progress=cfg.progress)
-        labels = label_rb.storage[:]
-        labels = labels[labels["is_corrective"]] if labels.numel() else labels
-        out["dynamics"] = {k: v for k, v in aug.report.to_dict().items() if k != "history"}
-        out["label_counts"] = aug.counts.to_dict()
-        out["q1"] = audit_labels(labels, wall=cfg.task == "pendulum-wall")
-        if seed == cfg.seeds[0]:  # keep a sample of labels for the figures
-            keep = labels[torch.randperm(labels.numel(), generator=torch.Generator().manual_seed(0))[:5000]]
-            torch.save({k: keep[k] for k in ("observation", "action")} | {"distance": keep["ccil", "distance"]},
-                       run_dir / f"labels_{method}_s{seed}.pt")
-    policy = train_bc(cfg, seed, expert_rb, label_rb, obs_std, method, logger)
-    out["eval"] = {}
-    for n in cfg.eval_noise:
-        res = evaluate(policy, cfg.task, episodes=cfg.eval_episodes, seed=10_000 + seed, obs_noise=n,
-                       act_noise=n, noise_mode=cfg.noise_mode)
-        out["eval"][str(n)] = res.to_dict()
-    out["seconds"] = time.perf_counter() - t0
+def run_eval(cfg: Config, policy, seed: int, episodes: int) -> dict:
+    out = {}
+    for n in cfg.eval.noise:
+        # evaluation seeds never overlap: seed s runs reset seeds 10_000 + 1000·s + [0, episodes)
+        res = evaluate(policy, cfg.task, episodes=episodes, seed=10_000 + 1000 * seed, obs_noise=n, act_noise=n,
+                       noise_mode=cfg.eval.noise_mode)
+        out[str(n)] = res.to_dict() | {"returns": [round(r, 3) for r in res.returns.tolist()]}
     return out
 
 
-def main(argv=None) -> dict:
+# ============================================================================ one seed
+class Seed:
+    """Everything one seed's cells share: the held-out split, the labels (built once), the models."""
+
+    def __init__(self, cfg: Config, seed: int, expert: TensorDict, run_dir: Path):
+        self.cfg, self.seed, self.expert, self.run_dir = cfg, seed, expert, run_dir
+        n = expert.shape[0]
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+        self.is_val = torch.zeros(n, dtype=torch.bool)
+        self.is_val[perm[: int(round(cfg.bc.val_fraction * n))]] = True
+        obs = expert["observation"]
+        self.obs_stats = (obs.mean(0), obs.std(0))
+        self._labels: dict[str, tuple[TensorDict, dict]] = {}
+        self._augs: dict[str, CCILAugment] = {}
+
+    def expert_rows(self) -> dict:
+        e = bc_rows(self.expert)
+        return {"train": e[~self.is_val], "val": e[self.is_val]}
+
+    def augmenter(self, kind: str) -> CCILAugment:
+        cfg = self.cfg
+        if kind not in self._augs:
+            dyn = dataclasses.asdict(cfg.dynamics)
+            for k in ("seed", "progress", "device"):
+                dyn.pop(k)
+            if kind == "unreg":
+                dyn["lipschitz"] = "none"
+            logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
+            aug = CCILAugment(**dataclasses.asdict(cfg.labels), seed=self.seed, progress=cfg.progress, logger=logger,
+                              device=cfg.dynamics.device, **dyn)
+            t0 = time.perf_counter()
+            self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
+            print(f"[bc_ccil] s{self.seed} dynamics ({kind}): {time.perf_counter() - t0:.0f}s, "
+                  f"val ε p50 {aug.report.val_error['p50']:.3g}", flush=True)
+        return self._augs[kind]
+
+    def labels(self, kind: str) -> tuple[TensorDict, dict]:
+        """Accepted labels of the regularized ("reg") or unregularized model, and their record."""
+        if kind in self._labels:
+            return self._labels[kind]
+        # keyed by everything the labels depend on, so a changed config never reads stale labels
+        key = json.dumps([dataclasses.asdict(self.cfg.dynamics), dataclasses.asdict(self.cfg.labels),
+                          self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows], sort_keys=True)
+        digest = hashlib.sha1(key.encode()).hexdigest()[:10]
+        path = self.run_dir / "labels" / f"{self.cfg.task}_s{self.seed}_{kind}_{digest}.pt"
+        if path.exists():  # our own file from an earlier run of this config: plain tensors only
+            saved = torch.load(path, weights_only=True)
+            labels = TensorDict.from_dict(saved["labels"], batch_size=[int(saved["rows"])])
+            info = json.loads(saved["info"])
+        else:
+            aug = self.augmenter(kind)
+            t0 = time.perf_counter()
+            written = aug.write_labels(rows_buffer(self.expert, 512), progress=self.cfg.progress).storage
+            labels = written[: len(written)] if len(written) else TensorDict({}, batch_size=[0])
+            info = {"dynamics": {k: v for k, v in aug.report.to_dict().items() if k != "history"},
+                    "label_counts": aug.counts.to_dict(), "label_seconds": time.perf_counter() - t0}
+            info["audit"] = audit_labels(self.cfg.task, labels, self.expert, self.cfg.audit_rows, seed=self.seed)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info)}, tmp)
+            os.replace(tmp, path)
+        self._labels[kind] = (labels, info)
+        return labels, info
+
+    def label_rows(self, kind: str, states_only: bool = False) -> dict:
+        """Expert rows plus labels, split by the source row's held-out flag."""
+        labels, _ = self.labels(kind)
+        if labels.numel() == 0:
+            rows = self.expert_rows()
+            return rows
+        lab = bc_rows(labels)
+        src = labels["ccil", "source_index"].reshape(-1)
+        if states_only:  # the label state with the source transition's expert action
+            lab.set("action", self.expert["action"][src])
+        lab.set("is_corrective", torch.ones(lab.shape, dtype=torch.bool))
+        e = bc_rows(self.expert)
+        e.set("is_corrective", torch.zeros(e.shape, dtype=torch.bool))
+        val_lab = self.is_val[src]
+        return {"train": torch.cat([e[~self.is_val], lab[~val_lab]], 0), "val": torch.cat([e[self.is_val], lab[val_lab]], 0)}
+
+    def run(self, method: str, hidden, logger):
+        """Train one method's policy; returns (policy, record)."""
+        cfg, extra = self.cfg, {}
+        if method in ("bc", "noisebc", "noisebc-matched"):
+            data, noise = self.expert_rows(), None
+            std = self.obs_stats[1]
+            if method == "noisebc":
+                if cfg.bc.noisebc_mode == "uniform_half":  # the authors': half the batch, scale·U[0,1) in std units
+                    def noise(x, g):
+                        half = torch.rand(x.shape[0], 1, generator=g) < 0.5
+                        return x + cfg.bc.noisebc_scale * torch.rand(x.shape, generator=g) * std * half
+                else:
+                    def noise(x, g):
+                        return x + cfg.bc.noisebc_scale * torch.randn(x.shape, generator=g) * std
+            elif method == "noisebc-matched":  # mean ‖noise‖ = this seed's mean CCIL label distance
+                labels, _ = self.labels("reg")
+                dist = float(labels["ccil", "distance"].mean()) if labels.numel() else 0.0
+                scale = dist / gaussian_mean_norm(self.expert["observation"].shape[-1])
+                extra["noise_std"], extra["matched_distance"] = scale, dist
+
+                def noise(x, g):
+                    return x + scale * torch.randn(x.shape, generator=g)
+            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, noise=noise)
+        elif method == "ccil-online":
+            aug = self.augmenter("reg")
+            online_aug = CCILAugment(**dataclasses.asdict(cfg.labels), dynamics=aug.dynamics, seed=self.seed,
+                                     label_ratio=cfg.online_label_ratio, progress=False,
+                                     cache_labels=cfg.labels.technique == "backtrack")
+            data = self.expert_rows()
+            rb = rows_buffer(self.expert[~self.is_val], cfg.bc.batch_size // (1 + cfg.online_label_ratio))
+            online_aug.fit(rb)  # a given model: measures its ε and constants on the training rows
+            rb.append_transform(online_aug)
+            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, online=rb)
+            extra["sample_counts"] = online_aug.sample_counts.to_dict()
+        else:
+            kind = "unreg" if method == "ccil-unreg" else "reg"
+            data = self.label_rows(kind, states_only=method == "ccil-states")
+            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger)
+            _, info = self.labels(kind)
+            extra.update(info)
+        rec["train_rows"] = int(data["train"].shape[0])
+        return policy, rec | extra
+
+
+# ============================================================================ run
+def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, select_dir: Path):
+    """The policy width for ``method``: best mean return on the development seeds (cells kept in ``select_dir``)."""
+    if len(cfg.bc.hidden_candidates) == 1:
+        return parse_width(cfg.bc.hidden_candidates[0]), {}
+    scores = {}
+    for name in cfg.bc.hidden_candidates:
+        hidden, vals = parse_width(name), []
+        for s in cfg.select_seeds:
+            path = select_dir / f"{cfg.task}_s{s}_{method}_{name}.json"
+            if path.exists():
+                cell = json.loads(path.read_text())
+            else:
+                seed = seeds.setdefault(s, Seed(cfg, s, expert, run_dir))
+                logger = CSVLogger(f"select_{method}_{name}_s{s}", log_dir=str(run_dir / "logs"))
+                policy, rec = seed.run(method, hidden, logger)
+                cell = {"task": cfg.task, "seed": s, "method": method, "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes),
+                        "bc": {k: v for k, v in rec.items() if k in ("hidden", "steps_run", "best_step", "best_val_loss")}}
+                atomic_write_json(path, cell)
+            vals.append(sum(v["return_mean"] for v in cell["eval"].values()) / len(cell["eval"]))
+        scores[name] = sum(vals) / len(vals)
+    best = max(scores, key=scores.get)
+    return parse_width(best), {"scores": scores, "seeds": list(cfg.select_seeds)}
+
+
+def parse_width(name: str) -> tuple[int, ...]:
+    return tuple(int(h) for h in name.split("x"))
+
+
+def main(argv=None) -> list[dict]:
     cfg = parse_config(argv)
-    run_dir = Path(cfg.run_dir)
-    (run_dir / "cells").mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
-    print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {cfg.seeds}, methods {cfg.methods}")
-    if cfg.preset == "quick":
-        print(f"[bc_ccil] quick preset: {QUICK} (use --preset paper for the paper's settings)")
-    expert_rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, batch_size=cfg.bc_batch_size)
-    obs_std = expert_rb.storage[:]["observation"].std(0)
-    expert_eval = {str(n): evaluate(make_expert(cfg.task), cfg.task, episodes=cfg.eval_episodes, seed=10_000,
-                                    obs_noise=n, act_noise=n, noise_mode=cfg.noise_mode).to_dict() for n in cfg.eval_noise}
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
+    cells_dir = Path(cfg.cells_dir or (f"results/table/{cfg.task}/cells" if cfg.preset == "paper" else run_dir / "cells"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
+    atomic_write_json(cells_dir.parent / "config.json", dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
+    print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {list(cfg.seeds)}, methods {list(cfg.methods)}; "
+          f"cells in {cells_dir}", flush=True)
+    spec = task_spec(cfg.task)
+    rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True,
+                    progress=cfg.progress)
+    expert = rb.storage[: len(rb.storage)]
+    expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
+                                         ("next", "terminated"), ("next", "truncated"), "episode")
+                             if k in expert.keys(True)]).clone()
+    expert_path = cells_dir.parent / "expert.json"
+    if not expert_path.exists() or not cfg.resume:
+        ev = run_eval(cfg, make_expert(cfg.task), 0, cfg.eval.episodes)
+        atomic_write_json(expert_path, {"task": cfg.task, "eval": ev, "demo_transitions": expert.shape[0]})
+    print(f"[bc_ccil] {expert.shape[0]} expert transitions", flush=True)
+    seeds: dict[int, Seed] = {}
+    widths = {}
     cells = []
     todo = [(s, m) for s in cfg.seeds for m in cfg.methods]
     for seed, method in tqdm(todo, desc="cells", disable=not cfg.progress):
-        path = run_dir / "cells" / f"{cfg.task}_s{seed}_{method}.json"
+        path = cells_dir / f"{cfg.task}_s{seed}_{method}.json"
         if cfg.resume and path.exists():
             cells.append(json.loads(path.read_text()))
             continue
-        cell = run_cell(cfg, seed, method, expert_rb, obs_std, run_dir)
-        path.write_text(json.dumps(cell, indent=1))
+        if method not in widths:
+            widths[method] = select_width(cfg, method, seeds, expert, run_dir, cells_dir.parent / "select")
+        hidden, selection = widths[method]
+        t0 = time.perf_counter()
+        state = seeds.setdefault(seed, Seed(cfg, seed, expert, run_dir))
+        logger = CSVLogger(f"{method}_s{seed}", log_dir=str(run_dir / "logs"))
+        policy, rec = state.run(method, hidden, logger)
+        cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,
+                "eval": run_eval(cfg, policy, seed, cfg.eval.episodes)}
+        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "label_seconds") if k in rec}
+        cell["bc"] = rec | {"selection": selection}
+        cell["seconds"] = time.perf_counter() - t0
+        atomic_write_json(path, cell)
         cells.append(cell)
-        ev = cell["eval"][str(cfg.eval_noise[0])]
-        print(f"  seed {seed} {method:>10}: return {ev['return_mean']:.1f} success {ev['success_rate']:.2f} "
-              f"({cell['seconds']:.0f}s)")
-    summary = summarize(cfg, cells, expert_eval, argv)
-    (run_dir / "results.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "expert": expert_eval,
-                                                       "summary": summary, "cells": cells}, indent=1))
-    (run_dir / "results.md").write_text(markdown(cfg, summary, expert_eval, argv))
-    plots(cfg, summary, expert_rb, run_dir)
-    print((run_dir / "results.md").read_text())
-    return summary
-
-
-# ============================================================================ report
-def summarize(cfg, cells, expert_eval, argv) -> dict:
-    summary = {"returns": {}, "success": {}, "q1": {}}
-    for method in cfg.methods:
-        mine = [c for c in cells if c["method"] == method]
-        for n in cfg.eval_noise:
-            per_seed = np.array([c["eval"][str(n)]["return_mean"] for c in mine])
-            succ = np.array([c["eval"][str(n)]["success_rate"] for c in mine])
-            summary["returns"].setdefault(method, {})[str(n)] = [per_seed.mean(), per_seed.std(), len(per_seed)]
-            summary["success"].setdefault(method, {})[str(n)] = [succ.mean(), succ.std()]
-        if method.startswith("ccil"):
-            qs = [c["q1"] for c in mine if c.get("q1", {}).get("labels")]
-            if qs:
-                summary["q1"][method] = {k: float(np.mean([q[k] for q in qs])) for k in qs[0]}
-                summary["q1"][method]["accept_rate"] = float(np.mean(
-                    [c["label_counts"]["accepted"] / max(c["label_counts"]["generated"], 1) for c in mine]))
-    return summary
-
-
-def markdown(cfg, summary, expert_eval, argv) -> str:
-    cmd = "python recipes/bc_ccil.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    lines = [
-        f"# {cfg.task}: BC vs NoiseBC vs CCIL",
-        "",
-        f"Command: `{cmd.strip()}`  ",
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}  ",
-        f"Preset: {cfg.preset}; seeds {cfg.seeds}; {cfg.eval_episodes} episodes per seed and noise level; "
-        f"BC {cfg.bc_steps} steps for every method; dynamics {cfg.lipschitz} (L={cfg.L}, λ={cfg.lam}, σ={cfg.sigma}), "
-        f"{cfg.dyn_epochs} epochs; labels {cfg.technique}/{cfg.solver}, {cfg.num_labels} per transition, "
-        f"δ={cfg.delta}, ε={cfg.epsilon}, balanced={cfg.balanced}; disturbance {cfg.noise_mode} with the same n "
-        f"on sensors and actuators.",
-        "",
-        "Returns: mean ± std over seeds of each seed's mean episode return (success rate: upright for the final 2 s).",
-        "",
-        "| method | " + " | ".join(f"n = {n}" for n in cfg.eval_noise) + " |",
-        "|---|" + "---|" * len(cfg.eval_noise),
-        "| expert | " + " | ".join(
-            f"{expert_eval[str(n)]['return_mean']:.1f} ({100 * expert_eval[str(n)]['success_rate']:.0f}%)"
-            for n in cfg.eval_noise) + " |",
-    ]
-    for method in cfg.methods:
-        row = []
-        for n in cfg.eval_noise:
-            m, s, _ = summary["returns"][method][str(n)]
-            sr, _ = summary["success"][method][str(n)]
-            row.append(f"{m:.1f} ± {s:.1f} ({100 * sr:.0f}%)")
-        lines.append(f"| {method} | " + " | ".join(row) + " |")
-    if summary["q1"]:
-        lines += ["", "Label quality against the true dynamics (the paper's Q1: mean gap 0.02367, bound 0.065):", "",
-                  "| model | labels/seed | accepted | mean gap | p90 gap | mean bound | within bound | mean ‖s_G − s_t‖ |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for method, q in summary["q1"].items():
-            lines.append(f"| {method} | {q['labels']:.0f} | {100 * q['accept_rate']:.1f}% | {q['gap_mean']:.2e} | "
-                         f"{q['gap_p90']:.2e} | {q['bound_mean']:.2e} | {100 * q['within_bound']:.1f}% | "
-                         f"{q['distance_mean']:.2e} |")
-    return "\n".join(lines) + "\n"
-
-
-def plots(cfg, summary, expert_rb, run_dir) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("[bc_ccil] matplotlib not installed: no plots (pip install -e '.[recipes]')")
-        return
-    fig, ax = plt.subplots(figsize=(7, 4))
-    width = 0.8 / len(cfg.methods)
-    for i, method in enumerate(cfg.methods):
-        ms = [summary["returns"][method][str(n)] for n in cfg.eval_noise]
-        ax.bar(np.arange(len(cfg.eval_noise)) + i * width, [m[0] for m in ms], width, yerr=[m[1] for m in ms],
-               capsize=3, label=method)
-    ax.set_xticks(np.arange(len(cfg.eval_noise)) + width * (len(cfg.methods) - 1) / 2)
-    ax.set_xticklabels([f"n={n}" for n in cfg.eval_noise])
-    ax.set_ylabel("return (mean ± std over seeds)")
-    ax.set_title(f"{cfg.task}: {len(cfg.seeds)} seeds × {cfg.eval_episodes} episodes")
-    ax.legend(bbox_to_anchor=(1.02, 1), loc="upper left", fontsize=8)  # outside: bars fill the axes
-    fig.tight_layout()
-    fig.savefig(run_dir / "returns.png", dpi=120)
-    plt.close(fig)
-    expert = expert_rb.storage[:]
-    th = pendulum.angle(expert["observation"])
-    for method in [m for m in cfg.methods if m.startswith("ccil")]:
-        path = run_dir / f"labels_{method}_s{cfg.seeds[0]}.pt"
-        if not path.exists():
-            continue
-        lab = torch.load(path, weights_only=True)
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        axes[0].scatter(th, expert["observation"][:, 2], s=1, c="tab:blue", label="expert states")
-        axes[0].scatter(pendulum.angle(lab["observation"]), lab["observation"][:, 2], s=1, c="tab:red",
-                        alpha=0.5, label="generated states")
-        axes[0].set_xlabel("θ (rad, π = upright)")
-        axes[0].set_ylabel("θ̇ (rad/s)")
-        axes[0].legend(markerscale=8)
-        axes[0].set_title(f"{method} labels (cf. paper Fig. 3b)")
-        axes[1].hist(lab["distance"].numpy(), bins=60)
-        axes[1].set_xlabel("‖s_G − s_t‖")
-        axes[1].set_yscale("log")
-        axes[1].set_title("label distances")
-        fig.tight_layout()
-        fig.savefig(run_dir / f"labels_{method}.png", dpi=120)
-        plt.close(fig)
+        print(cell_line(cell), flush=True)
+        for s in [s for s in seeds if s != seed and s not in cfg.select_seeds]:
+            del seeds[s]  # one seed's labels and models in memory at a time
+    return cells
 
 
 if __name__ == "__main__":

@@ -1,0 +1,115 @@
+"""What the recipes and the results summarizers share: atomic cell files, label audits, one-line reports.
+
+The label audit is the paper's Q1 on any task whose simulator state can be set from an
+observation (the task registry's ``ground_truth``): each accepted label's action is run
+from the label's state in the true simulator, and the landing point is compared with the
+state the label promised.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_ccil.envs import pendulum
+    >>> s = torch.tensor([[0.0, -1.0, 0.0]]).repeat(8, 1); a = torch.zeros(8, 1)
+    >>> expert = TensorDict(observation=s, action=a, batch_size=[8],
+    ...                     next=TensorDict(observation=pendulum.transition(s, a), batch_size=[8]))
+    >>> labels = expert.clone()
+    >>> labels.set(("ccil", "bound"), torch.full((8,), 0.1)); labels.set(("ccil", "distance"), torch.zeros(8))
+    >>> audit = audit_labels("pendulum", labels, expert)
+    >>> audit["within_bound"], audit["gap_mean"] < 1e-6
+    (1.0, True)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+
+from .envs import task_spec
+
+__all__ = ["atomic_write_json", "audit_labels", "cell_line"]
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    """Write JSON through a temporary file and a rename: a kill never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+@lru_cache(maxsize=4)
+def _ground_truth(task: str):
+    return task_spec(task).ground_truth()
+
+
+def _stats(x: torch.Tensor) -> dict[str, float]:
+    if x.numel() == 0:
+        return {"mean": float("nan"), "p50": float("nan"), "p90": float("nan")}
+    q = torch.quantile(x.double(), torch.tensor([0.5, 0.9], dtype=torch.float64))
+    return {"mean": float(x.double().mean()), "p50": float(q[0]), "p90": float(q[1])}
+
+
+@torch.no_grad()
+def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_rows: int = 20_000,
+                 *, seed: int = 0) -> dict:
+    """Execute accepted labels in the task's true simulator: gap to the intended state, bound, floor.
+
+    Returns ``{"available": False, "reason": ...}`` where the task has no ground-truth step.
+    Otherwise, on up to ``max_rows`` random labels (and as many expert transitions): the gap
+    ``‖step(s_G, a) − s_target‖`` (mean, p50, p90), the fraction within the label's bound,
+    the bound's tightness (mean bound ÷ mean gap), the same gap for expert transitions
+    (``floor_*``: simulator vs data), and the gap-to-floor ratio at the median. Rows whose
+    state the observation does not determine (clipped velocities) are skipped and counted.
+    """
+    spec = task_spec(task)
+    if spec.ground_truth is None:
+        return {"available": False, "reason": spec.no_ground_truth_reason or "no ground-truth step for this task"}
+    step = _ground_truth(task)
+    g = torch.Generator().manual_seed(seed)
+    out: dict = {"available": True}
+
+    def sample(td: TensorDictBase) -> TensorDictBase:
+        n = td.shape[0]
+        return td[torch.randperm(n, generator=g)[:max_rows]] if n > max_rows else td
+
+    def gaps(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        obs, act = td["observation"], td["action"]
+        keep = step.unclipped(obs) if hasattr(step, "unclipped") else torch.ones(obs.shape[0], dtype=torch.bool)
+        landed = step(obs[keep], act[keep])
+        return (landed - td["next", "observation"][keep]).norm(dim=-1), keep
+
+    ex = sample(expert)
+    floor, kept = gaps(ex)
+    out |= {f"floor_{k}": v for k, v in _stats(floor).items()}
+    out["floor_rows"] = int(kept.sum())
+    if labels.numel() == 0:
+        return out | {"labels": 0}
+    lab = sample(labels)
+    gap, kept = gaps(lab)
+    bound = lab["ccil", "bound"].reshape(-1)[kept]
+    out |= {"labels": int(kept.sum()), "skipped_unobservable": int((~kept).sum())}
+    out |= {f"gap_{k}": v for k, v in _stats(gap).items()}
+    out["bound_mean"] = float(bound.double().mean()) if bound.numel() else float("nan")
+    out["within_bound"] = float((gap <= bound).double().mean()) if bound.numel() else float("nan")
+    out["tightness"] = out["bound_mean"] / out["gap_mean"] if out["gap_mean"] > 0 else None
+    out["gap_over_floor_p50"] = out["gap_p50"] / out["floor_p50"] if out["floor_p50"] > 0 else None  # exact simulator: no floor
+    out["distance_mean"] = float(lab["ccil", "distance"].reshape(-1)[kept].double().mean())
+    return out
+
+
+def cell_line(cell: dict) -> str:
+    """One line per finished cell: return (success) at each noise level, time."""
+    parts = []
+    for n, ev in cell["eval"].items():
+        s = "" if ev.get("success_rate") is None else f" ({100 * ev['success_rate']:.0f}%)"
+        parts.append(f"n={n}: {ev['return_mean']:.1f}{s}")
+    bc = cell.get("bc", {})
+    width = "x".join(map(str, bc.get("hidden", [])))
+    return (f"  {cell['task']} s{cell['seed']} {cell['method']:>15}: " + ", ".join(parts)
+            + f" [bc {width}, {bc.get('best_step', '?')} steps] ({cell.get('seconds', 0):.0f}s)")

@@ -23,9 +23,11 @@ at each disturbance level. Methods:
 
 One BC rule for every method: the policy width is chosen per method among
 ``bc.hidden_candidates`` on the development seeds (``select_seeds``, never the evaluation
-seeds) by mean return over the evaluation noise levels; training stops early on a held-out
-slice of each method's own training rows (the same expert rows held out for every method,
-with the labels made from them). The per-task files in ``recipes/configs/`` hold the
+seeds) by mean return over the evaluation noise levels; every policy squashes its action
+into the env's box (tanh) and trains ``bc.max_steps`` steps on a cosine schedule (the
+recipe that distilled a 3440-return Hopper expert from the same data); a held-out slice of
+each method's own training rows (the same expert rows for every method, with the labels
+made from them) gives the validation loss (``bc.early_stopping`` stops on it). The per-task files in ``recipes/configs/`` hold the
 authors' settings (``../shared/docs/reference-facts.md`` §4); presets apply on top; the
 command line last. The resolved config is saved beside the cells.
 
@@ -63,7 +65,7 @@ from tqdm.auto import tqdm  # noqa: E402
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig  # noqa: E402
-from torchrl_ccil.envs import TASKS, task_spec  # noqa: E402
+from torchrl_ccil.envs import TASKS, make_env, task_spec  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import make_expert  # noqa: E402
 from torchrl_ccil.labels import LabelConfig  # noqa: E402
@@ -84,12 +86,17 @@ class BCConfig:
     lr: float = 1e-3
     batch_size: int = 512
     max_steps: int = 30_000
-    """gradient steps at most; early stopping usually ends training sooner"""
+    """gradient steps (the length of the cosine schedule)"""
+    schedule: Literal["cosine", "constant"] = "cosine"
+    """learning rate: cosine-annealed to 0 over max_steps, or constant"""
+    head: Literal["tanh", "linear"] = "tanh"
+    """tanh: actions squashed into the env's action box (d3rlpy's min-max scaled actions); linear: unbounded"""
     val_fraction: float = 0.1
-    """expert rows held out (with their labels) for early stopping"""
+    """expert rows held out (with their labels): validation loss logged, and used by early_stopping"""
     eval_every: int = 500
+    early_stopping: bool = False
+    """stop after `patience` validation checks without improvement and keep the best checkpoint"""
     patience: int = 6
-    """validation checks without improvement before stopping"""
     balanced: bool = False
     """expert rows and labels half and half in each batch (the authors' "balanced")"""
     noisebc_scale: float = 1e-4
@@ -219,12 +226,37 @@ class Standardize(nn.Module):
         return (x - self.mean) / self.std
 
 
-def make_policy(obs_mean, obs_std, act_dim, hidden) -> Actor:
-    net = nn.Sequential(
+class SquashToBox(nn.Module):
+    """``low + (high − low)·(tanh(z) + 1)/2``: the policy's action stays inside the env's box."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+
+    def forward(self, z):
+        return self.low + (self.high - self.low) * (torch.tanh(z) + 1) / 2
+
+
+def make_policy(obs_mean, obs_std, act_box, hidden, head: str) -> Actor:
+    low, high = act_box
+    layers = [
         Standardize(obs_mean, obs_std),
-        MLP(in_features=obs_mean.numel(), out_features=act_dim, num_cells=list(hidden), activation_class=nn.ReLU),
-    )
-    return Actor(net, in_keys=["observation"], out_keys=["action"])
+        MLP(in_features=obs_mean.numel(), out_features=low.numel(), num_cells=list(hidden), activation_class=nn.ReLU),
+    ]
+    if head == "tanh":
+        layers.append(SquashToBox(low, high))
+    return Actor(nn.Sequential(*layers), in_keys=["observation"], out_keys=["action"])
+
+
+def action_box(task: str, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The env's action bounds (the demonstrations' range where the spec is unbounded)."""
+    from torchrl.data import Bounded
+
+    spec = make_env(task).full_action_spec["action"]
+    if isinstance(spec, Bounded) and torch.isfinite(spec.space.low).all() and torch.isfinite(spec.space.high).all():
+        return spec.space.low.float().reshape(-1), spec.space.high.float().reshape(-1)
+    return action.min(0).values, action.max(0).values
 
 
 def rows_buffer(td: TensorDict, batch_size: int) -> TensorDictReplayBuffer:
@@ -248,18 +280,19 @@ def gaussian_mean_norm(dim: int) -> float:
 
 
 def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=None, online=None):
-    """BCLoss with early stopping on ``data["val"]``; returns the best policy and its record.
+    """BCLoss for ``bc.max_steps`` steps (validation loss on ``data["val"]``); returns the policy and its record.
 
     ``data``: {"train": TensorDict, "val": TensorDict} of bc_rows (``train`` may hold
     ``is_corrective`` for the balanced mix); ``noise(batch, g)`` perturbs sampled
     observations; ``online``: a replay buffer with ``CCILAugment`` appended (ccil-online).
     """
     torch.manual_seed(seed)
-    mean, std = obs_stats
-    policy = make_policy(mean, std, data["val"]["action"].shape[-1], hidden)
+    mean, std, box = obs_stats
+    policy = make_policy(mean, std, box, hidden, cfg.bc.head)
     loss_fn = BCLoss(policy)
     loss_fn.loss_mask_key = CCIL_MASK_KEY
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.bc.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, cfg.bc.max_steps) if cfg.bc.schedule == "cosine" else None
     g = torch.Generator().manual_seed(seed)
     bs = cfg.bc.batch_size
     train = data["train"]
@@ -289,20 +322,25 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
         optim.zero_grad()
         loss.backward()
         optim.step()
+        if sched is not None:
+            sched.step()
         if (step + 1) % cfg.bc.eval_every == 0 or step + 1 == cfg.bc.max_steps:
             v = val_loss()
             logger.log_scalar("bc/val_loss", v, step=step)
             logger.log_scalar("bc/loss", loss.item(), step=step)
             if v < best:
                 best, best_step, bad = v, step + 1, 0
-                best_state = {k: t.clone() for k, t in policy.state_dict().items()}
-            else:
+                if cfg.bc.early_stopping:
+                    best_state = {k: t.clone() for k, t in policy.state_dict().items()}
+            elif cfg.bc.early_stopping:
                 bad += 1
                 if bad >= cfg.bc.patience:
                     break
     if best_state is not None:
         policy.load_state_dict(best_state)
-    return policy, {"hidden": list(hidden), "steps_run": step + 1, "best_step": best_step, "best_val_loss": best}
+    final = val_loss()
+    return policy, {"hidden": list(hidden), "steps_run": step + 1, "best_step": best_step if best_state else step + 1,
+                    "best_val_loss": best, "final_val_loss": final}
 
 
 def run_eval(cfg: Config, policy, seed: int, episodes: int) -> dict:
@@ -326,7 +364,7 @@ class Seed:
         self.is_val = torch.zeros(n, dtype=torch.bool)
         self.is_val[perm[: int(round(cfg.bc.val_fraction * n))]] = True
         obs = expert["observation"]
-        self.obs_stats = (obs.mean(0), obs.std(0))
+        self.obs_stats = (obs.mean(0), obs.std(0), action_box(cfg.task, expert["action"]))
         self._labels: dict[str, tuple[TensorDict, dict]] = {}
         self._augs: dict[str, CCILAugment] = {}
 
@@ -400,7 +438,7 @@ class Seed:
         cfg, extra = self.cfg, {}
         if method in ("bc", "noisebc", "noisebc-matched"):
             data, noise = self.expert_rows(), None
-            std = self.obs_stats[1]
+            std = self.obs_stats[1].clamp_min(1e-6)
             if method == "noisebc":
                 if cfg.bc.noisebc_mode == "uniform_half":  # the authors': half the batch, scale·U[0,1) in std units
                     def noise(x, g):

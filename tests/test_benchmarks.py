@@ -23,7 +23,7 @@ def test_benchmark_quick_json(script, tmp_path):
     assert result["quick"] is True and result["rows"]
     for row in result["rows"]:
         if script == "env_speed.py":
-            assert row["steps_per_s"] > 0
+            assert row["bc_steps_per_s"] > 0 and row["expert_steps_per_s"] > 0
         elif script == "sac_update_speed.py":
             assert row["adam"] in ("foreach", "fused") and row["ms_per_update"] > 0
         elif script == "train_speed.py":

@@ -8,29 +8,77 @@ import pytest
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
-def test_bc_ccil_recipe_smoke(tmp_path, monkeypatch):
-    pytest.importorskip("matplotlib")
+METHODS = ["bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online"]
+
+
+def _tiny(tmp_path, task, *extra):
+    return ["--task", task, "--preset", "tiny", "--methods", *METHODS, "--run-dir", str(tmp_path / "run"),
+            "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", *extra]
+
+
+def test_bc_ccil_recipe_smoke_pendulum(tmp_path, monkeypatch):
+    """Every method end to end on the pendulum (tiny preset), width selection, audit, resume."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
     monkeypatch.syspath_prepend(str(RECIPES))
     import bc_ccil
 
-    args = [
-        "--seeds", "40", "--num_trajectories", "3", "--hidden_sizes", "32", "32", "--dyn_epochs", "2",
-        "--bc_steps", "20", "--bc_batch_size", "64", "--eval_episodes", "3", "--eval_noise", "0", "0.01",
-        "--num_labels", "2", "--run_dir", str(tmp_path / "run"), "--progress", "false",
-    ]
-    summary = bc_ccil.main(args)
-    run = tmp_path / "run"
-    for name in ("results.md", "results.json", "config.json", "returns.png", "labels_ccil.png"):
-        assert (run / name).exists(), name
-    assert set(summary["returns"]) == {"bc", "noisebc", "ccil", "ccil-unreg"}
-    assert summary["q1"]["ccil"]["labels"] > 0
-    assert json.loads((run / "config.json").read_text())["bc_steps"] == 20
-    assert list((run / "logs" / "ccil_s40" / "scalars").rglob("*.csv"))
+    args = _tiny(tmp_path, "pendulum", "--bc.hidden-candidates", "16x16", "32x32", "--eval.noise", "0", "0.01")
+    cells = bc_ccil.main(args)
+    assert [c["method"] for c in cells] == METHODS
+    out = tmp_path / "out"
+    for c in cells:
+        assert set(c["eval"]) == {"0.0", "0.01"}
+        assert len(c["eval"]["0.0"]["returns"]) == c["eval"]["0.0"]["episodes"] == 2
+        assert c["bc"]["hidden"] in ([16, 16], [32, 32]) and c["bc"]["selection"]["seeds"] == [1]
+    by = {c["method"]: c for c in cells}
+    audit = by["ccil"]["audit"]
+    assert audit["available"] and audit["labels"] > 0 and 0 <= audit["within_bound"] <= 1
+    assert by["noisebc-matched"]["bc"]["matched_distance"] > 0
+    # ccil-states trains on the same rows as ccil, only the actions differ
+    assert by["ccil-states"]["bc"]["train_rows"] == by["ccil"]["bc"]["train_rows"]
+    assert (out / "expert.json").exists() and (out / "config.json").exists()
+    assert len(list((out / "select").glob("*.json"))) == 2 * len(METHODS)
+    assert list((tmp_path / "run" / "logs" / "ccil_s40" / "scalars").rglob("*.csv"))
     # resume: finished cells are read back, not recomputed
-    before = {p.name: p.stat().st_mtime for p in (run / "cells").iterdir()}
-    bc_ccil.main(args + ["--resume", "true"])
-    assert {p.name: p.stat().st_mtime for p in (run / "cells").iterdir()} == before
+    before = {p.name: p.stat().st_mtime for p in (out / "cells").iterdir()}
+    bc_ccil.main(args + ["--resume"])
+    assert {p.name: p.stat().st_mtime for p in (out / "cells").iterdir()} == before
+
+
+@pytest.mark.parametrize("task", ["halfcheetah", "drawer-close"])
+def test_bc_ccil_recipe_smoke_mujoco_and_metaworld(tmp_path, monkeypatch, task):
+    pytest.importorskip("mujoco")
+    if task == "drawer-close":
+        pytest.importorskip("metaworld")
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    cells = bc_ccil.main(_tiny(tmp_path, task, "--methods", "bc", "ccil", "ccil-states"))
+    by = {c["method"]: c for c in cells}
+    assert set(by) == {"bc", "ccil", "ccil-states"}
+    audit = by["ccil"]["audit"]
+    if task == "halfcheetah":  # the simulator's state is set from the observation: a real audit
+        assert audit["available"] and audit["labels"] > 0 and audit["floor_p50"] < 1e-3
+    else:
+        assert not audit["available"] and "joint" in audit["reason"]
+        assert by["bc"]["eval"]["0.0"]["success_rate"] is not None
+
+
+def test_bc_ccil_recipe_rejects_bad_options(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    def run(*a):
+        return subprocess.run([sys.executable, str(RECIPES / "bc_ccil.py"), *a], capture_output=True, text=True,
+                              timeout=120)
+
+    bad_task = run("--task", "nosuch")
+    assert bad_task.returncode != 0 and "hopper" in bad_task.stderr and "f1tenth" in bad_task.stderr
+    assert run("--resume", "ture").returncode != 0  # a bad bool is an error, not False
+    bad_method = run("--methods", "bc", "nope")
+    assert bad_method.returncode != 0 and "noisebc-matched" in bad_method.stderr
+    assert run("--help").returncode == 0
 
 
 def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):

@@ -1,0 +1,274 @@
+"""Rebuild results/table.md and the per-family figures from the committed cells.
+
+    python results/table/summarize.py
+
+Reads ``results/table/<task>/cells/*.json`` (one per task, seed, method, written by
+``recipes/bc_ccil.py --preset paper``), ``expert.json`` and ``config.json`` beside them.
+Everything in the table is derived from those files; nothing is typed in by hand except
+the paper's published numbers (reference-facts §5), which are labelled as such.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(HERE))
+from campaign import REST, TABLE1  # noqa: E402
+
+METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online")
+PROTOCOL_SEEDS = 10
+FAMILIES = {
+    "MuJoCo locomotion": ("hopper", "walker2d", "halfcheetah", "ant"),
+    "MetaWorld": ("coffee-pull", "button-press-topdown", "coffee-push", "drawer-close", "drawer-open",
+                  "window-close", "push", "soccer"),
+    "Drone": ("drone-hover", "drone-circle", "drone-gate"),
+    "Racing": ("f1tenth",),
+    "Pendulum": ("pendulum", "pendulum-wall"),
+}
+# The paper's Table 1 (returns under its per-task noise) and Table 2 (racing success), reference-facts §5
+PAPER = {
+    "hopper": {"expert": 3234.30, "bc": (1983.98, 672.66), "noisebc": (1563.56, 1012.02), "ccil": (2631.25, 303.86)},
+    "walker2d": {"expert": 4592.30, "bc": (1922.55, 1410.09), "noisebc": (2893.21, 1076.89), "ccil": (3538.48, 573.23)},
+    "ant": {"expert": 3879.70, "bc": (2965.20, 202.71), "noisebc": (3776.65, 442.13), "ccil": (3338.35, 474.17)},
+    "halfcheetah": {"expert": 12135.00, "bc": (1798.98, 791.89), "noisebc": (2044.24, 291.59), "ccil": (8893.81, 472.70)},
+    "coffee-pull": {"expert": 4409.95, "bc": (3552.59, 233.41), "noisebc": (3072.86, 785.91), "ccil": (4168.46, 192.98)},
+    "button-press-topdown": {"expert": 3895.82, "bc": (3693.02, 104.99), "noisebc": (3663.44, 63.10),
+                             "ccil": (3775.22, 91.24)},
+    "coffee-push": {"expert": 4488.29, "bc": (1288.19, 746.37), "noisebc": (2551.11, 857.79), "ccil": (2484.19, 976.03)},
+    "drawer-close": {"expert": 4329.34, "bc": (3247.06, 468.73), "noisebc": (4226.71, 18.90), "ccil": (4145.45, 76.23)},
+}
+PAPER_RACING_SUCCESS = {"expert": 1.0, "bc": 0.319, "noisebc": 0.392, "ccil": 0.564}
+
+
+def load(task: str):
+    d = HERE / task
+    cells = [json.loads(p.read_text()) for p in sorted((d / "cells").glob("*.json"))]
+    expert = json.loads((d / "expert.json").read_text()) if (d / "expert.json").exists() else None
+    config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
+    return cells, expert, config
+
+
+def paired_bootstrap(a: dict[int, float], b: dict[int, float], reps: int = 10_000, seed: int = 0):
+    """Mean of a − b over the seeds both have, with a 95 % bootstrap interval over seeds."""
+    seeds = sorted(set(a) & set(b))
+    if len(seeds) < 2:
+        return None
+    diff = np.array([a[s] - b[s] for s in seeds])
+    rng = np.random.default_rng(seed)
+    boots = diff[rng.integers(0, len(diff), (reps, len(diff)))].mean(1)
+    return float(diff.mean()), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5)), len(seeds)
+
+
+def fmt(x, digits=1):
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def summarize_task(task):
+    cells, expert, config = load(task)
+    per = defaultdict(lambda: defaultdict(dict))  # method -> noise -> seed -> (return, success)
+    seconds = defaultdict(list)
+    audits = defaultdict(list)
+    for c in cells:
+        seconds[c["method"]].append(c.get("seconds", 0.0))
+        for n, ev in c["eval"].items():
+            per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
+        if c.get("audit", {}).get("labels"):
+            audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
+                                                     max(c["label_counts"]["generated"], 1)})
+    return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds, "audits": audits}
+
+
+def task_section(task, s) -> list[str]:
+    per, expert, config = s["per"], s["expert"], s["config"]
+    noises = list(config["eval"]["noise"]) if config else sorted({n for m in per.values() for n in m}, key=float)
+    noises = [str(float(n)) for n in noises]
+    has_success = any(v[1] is not None for m in per.values() for nn in m.values() for v in nn.values())
+    lines = [f"### {task}", ""]
+    head = "| method | seeds | " + " | ".join(f"n = {n}" for n in noises) + " |"
+    lines += [head, "|---|---|" + "---|" * len(noises)]
+    if expert:
+        row = []
+        for n in noises:
+            ev = expert["eval"].get(n)
+            row.append("–" if ev is None else fmt(ev["return_mean"]) + (
+                f" ({100 * ev['success_rate']:.0f} %)" if ev.get("success_rate") is not None else ""))
+        lines.append("| expert | – | " + " | ".join(row) + " |")
+    for m in [m for m in METHOD_ORDER if m in per]:
+        row, nseeds = [], 0
+        for n in noises:
+            vals = per[m].get(n, {})
+            if not vals:
+                row.append("–")
+                continue
+            r = np.array([v[0] for v in vals.values()])
+            nseeds = max(nseeds, len(r))
+            txt = f"{r.mean():.1f} ± {r.std():.1f}"
+            if has_success:
+                sr = np.array([v[1] for v in vals.values()], dtype=float)
+                txt += f" ({100 * sr.mean():.0f} ± {100 * sr.std():.0f} %)"
+            row.append(txt)
+        lines.append(f"| {m} | {nseeds} | " + " | ".join(row) + " |")
+    if task in PAPER:
+        p = PAPER[task]
+        lines.append(f"| *paper (its noise level)* | 10? | expert {p['expert']:.0f}; BC {p['bc'][0]:.0f} ± {p['bc'][1]:.0f}; "
+                     f"NoiseBC {p['noisebc'][0]:.0f} ± {p['noisebc'][1]:.0f}; CCIL {p['ccil'][0]:.0f} ± {p['ccil'][1]:.0f} |"
+                     + " |" * (len(noises) - 1))
+    if task == "f1tenth":
+        lines.append("| *paper (Table 2)* | 10 | success: expert 100 %, BC 31.9 %, NoiseBC 39.2 %, CCIL 56.4 % |"
+                     + " |" * (len(noises) - 1))
+    # CCIL − baseline, paired over seeds
+    diffs = []
+    for base in ("bc", "noisebc", "noisebc-matched", "ccil-states"):
+        if "ccil" not in per or base not in per:
+            continue
+        for n in noises:
+            a = {k: v[0] for k, v in per["ccil"].get(n, {}).items()}
+            b = {k: v[0] for k, v in per[base].get(n, {}).items()}
+            r = paired_bootstrap(a, b)
+            if r:
+                verdict = "CCIL better" if r[1] > 0 else ("CCIL worse" if r[2] < 0 else "no difference resolved")
+                diffs.append(f"ccil − {base} at n = {n}: {r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}] over {r[3]} seeds ({verdict})")
+    if diffs:
+        lines += ["", "Paired differences of per-seed mean returns, 95 % bootstrap interval over seeds:", ""]
+        lines += [f"- {d}" for d in diffs]
+    for m, rows in s["audits"].items():
+        if not rows:
+            continue
+        def avg(k):
+            vals = [r[k] for r in rows if r.get(k) is not None]
+            return float(np.mean(vals)) if vals else None
+        lines += ["", f"Label audit ({m}, {len(rows)} seeds, true simulator): accepted {100 * avg('accept'):.1f} %, "
+                  f"gap mean {avg('gap_mean'):.3g} / p90 {avg('gap_p90'):.3g}, within bound {100 * avg('within_bound'):.1f} %, "
+                  f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
+                  f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
+                  f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
+    first = s["cells"][0]["audit"] if s["cells"] and "audit" in s["cells"][0] else None
+    if first is not None and not first.get("available", True):
+        lines += ["", f"No label audit: {first['reason']}."]
+    lines.append("")
+    return lines
+
+
+def cost_lines(summaries) -> list[str]:
+    lines = ["## Campaign cost (measured here, one core of 2, `nice`)", "",
+             "| task | cells done | of | mean s/cell | estimated remaining CPU-hours |", "|---|---|---|---|---|"]
+    total = 0.0
+    for task, s in summaries.items():
+        methods = s["config"]["methods"] if s["config"] else list(METHOD_ORDER[:5])
+        want = PROTOCOL_SEEDS * len(methods)
+        done = len(s["cells"])
+        secs = [x for v in s["seconds"].values() for x in v]
+        if secs:
+            mean = float(np.mean(secs))
+            remaining = max(want - done, 0) * mean / 3600
+            total += remaining
+            lines.append(f"| {task} | {done} | {want} | {mean:.0f} | {remaining:.1f} |")
+        else:
+            lines.append(f"| {task} | 0 | {want} | not measured yet | – |")
+    lines += ["", f"Remaining for the measured tasks: about {total:.0f} CPU-hours (cells' own time; width selection on "
+              "the development seed and dynamics fits are inside the first seed's cells)."]
+    return lines + [""]
+
+
+def figures(summaries) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    out = []
+    for fam, tasks in FAMILIES.items():
+        tasks = [t for t in tasks if t in summaries and summaries[t]["cells"]]
+        if not tasks:
+            continue
+        has_success = {t: any(c["eval"][n].get("success_rate") is not None for c in summaries[t]["cells"]
+                              for n in c["eval"]) for t in tasks}
+        rows = 2 if any(has_success.values()) else 1
+        fig, axes = plt.subplots(rows, len(tasks), figsize=(3.6 * len(tasks), 3.2 * rows), squeeze=False)
+        for j, t in enumerate(tasks):
+            s = summaries[t]
+            noises = sorted({n for m in s["per"].values() for n in m}, key=float)
+            methods = [m for m in METHOD_ORDER if m in s["per"]]
+            for k, m in enumerate(methods):
+                for row, idx in ((0, 0), (1, 1)):
+                    if row == 1 and (rows == 1 or not has_success[t]):
+                        continue
+                    xs, ys, es = [], [], []
+                    for i, n in enumerate(noises):
+                        vals = [v[idx] for v in s["per"][m].get(n, {}).values() if v[idx] is not None]
+                        if vals:
+                            xs.append(i + (k - len(methods) / 2) * 0.08)
+                            ys.append(np.mean(vals) * (100 if idx else 1))
+                            es.append(np.std(vals) * (100 if idx else 1))
+                    axes[row, j].errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=m, ms=4)
+            if s["expert"]:
+                ev = [s["expert"]["eval"].get(n) for n in noises]
+                axes[0, j].plot(range(len(noises)), [e["return_mean"] if e else np.nan for e in ev], "k--", lw=1,
+                                label="expert")
+            for row in range(rows):
+                axes[row, j].set_xticks(range(len(noises)))
+                axes[row, j].set_xticklabels([f"n={n}" for n in noises], fontsize=7)
+            axes[0, j].set_title(t, fontsize=9)
+            axes[0, 0].set_ylabel("return (mean ± std over seeds)")
+            if rows == 2:
+                axes[1, 0].set_ylabel("success % (mean ± std)")
+                if not has_success[t]:
+                    axes[1, j].axis("off")
+        axes[0, -1].legend(fontsize=6, loc="best")
+        fig.suptitle(f"{fam}: CCIL vs baselines under disturbance", fontsize=10)
+        fig.tight_layout()
+        name = "fig_" + fam.split()[0].lower() + ".png"
+        fig.savefig(HERE / name, dpi=110)
+        plt.close(fig)
+        out.append(f"![{fam}](table/{name})")
+    return out
+
+
+def main() -> None:
+    summaries = {t: summarize_task(t) for t in TABLE1 + REST if (HERE / t).exists()}
+    lines = [
+        "# The results table: every task, BC vs NoiseBC vs CCIL, with controls",
+        "",
+        "Generated by `python results/table/summarize.py` from the cells in `results/table/<task>/cells/` "
+        "(written by `nice -n 10 python results/table/campaign.py`, i.e. `python recipes/bc_ccil.py --task T "
+        "--preset paper --seeds S --resume` per task and seed). Do not edit by hand.",
+        "",
+        "Protocol: evaluation seeds 40–49 (the table fills one seed of every task at a time), 100 episodes per seed "
+        "and noise level, disturbance `(1 − n)·x + n·u` on sensors and actuators; per-task settings and every "
+        "deviation from the authors' in `recipes/configs/<task>.json` (and `config.json` beside the cells). "
+        "BC width chosen per method among 64×64 and 256×256 on development seed 1; every BC policy has a tanh head "
+        "into the action box and trains 30,000 steps on a cosine schedule (validation loss on a held-out 10 % of "
+        "each method's own rows is recorded). Returns: mean ± std over seeds of each seed's mean episode "
+        "return; success rates (in parentheses) where the task defines one.",
+        "",
+        "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
+        "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "
+        "`ccil-states` (CCIL's label states with the source transition's expert action); `ccil-unreg` "
+        "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch).",
+        "",
+    ]
+    lines += cost_lines(summaries)
+    lines += figures(summaries) + [""]
+    for fam, tasks in FAMILIES.items():
+        lines += [f"## {fam}", ""]
+        for t in tasks:
+            if t in summaries and summaries[t]["cells"]:
+                lines += task_section(t, summaries[t])
+            else:
+                lines += [f"### {t}", "", "No cells yet.", ""]
+    (ROOT / "results" / "table.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote results/table.md ({sum(len(s['cells']) for s in summaries.values())} cells)")
+
+
+if __name__ == "__main__":
+    main()

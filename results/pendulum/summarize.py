@@ -1,16 +1,28 @@
 """Tables for results/pendulum.md from whatever cells results/pendulum/<task>/cells/ hold.
 
     python results/pendulum/summarize.py > results/pendulum/tables.md
+
+These cells came from the recipe as of commit 28f099a (its config layout and reporting),
+which this script loads from git history; the current recipe writes results/table/.
 """
 
 import dataclasses
+import importlib.util
 import json
+import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "recipes"))
-import bc_ccil  # noqa: E402
+RECIPE_COMMIT = "28f099a"
+_old = ROOT / "runs" / f"bc_ccil_{RECIPE_COMMIT}.py"
+if not _old.exists():
+    _old.parent.mkdir(parents=True, exist_ok=True)
+    _old.write_text(subprocess.check_output(["git", "show", f"{RECIPE_COMMIT}:recipes/bc_ccil.py"], cwd=ROOT, text=True))
+_spec = importlib.util.spec_from_file_location("bc_ccil_v0", _old)
+bc_ccil = importlib.util.module_from_spec(_spec)
+sys.modules["bc_ccil_v0"] = bc_ccil  # dataclasses resolve their module while the file executes
+_spec.loader.exec_module(bc_ccil)
 
 for task in ("pendulum", "pendulum-wall"):
     run = ROOT / "results" / "pendulum" / task

@@ -13,6 +13,8 @@ Two ways to use it, both on the same fitted object:
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
@@ -27,6 +29,8 @@ from .data.transitions import (
     STEP_COUNT_KEY,
     TransitionError,
     iter_storage_chunks,
+    num_transitions,
+    storage_layout,
     storage_of,
     usable_rows,
     validate_transitions,
@@ -219,6 +223,7 @@ class CCILAugment(Transform):
             parts.append(labels)
         keys = ("observation", "action", "next_observation", *_LABEL_FIELDS, "accepted", "fate")
         self._cache = {k: torch.cat([p_[k] for p_ in parts], 0) for k in keys}
+        self._cache_layout = storage_layout(storage)
         self._cache["source_index"] = torch.full_like(self._cache["source_index"], -1)  # as sampled labels
         return self
 
@@ -227,7 +232,15 @@ class CCILAugment(Transform):
         c = self._cache
         if c is None or "index" not in tensordict.keys():
             return None
-        idx = tensordict.get("index").reshape(-1).to(self.device, torch.int64)
+        idx = tensordict.get("index").to(self.device, torch.int64)
+        shape, extra = self._cache_layout
+        if extra:  # rows with their own batch dims are never sampled as flat transitions
+            return None
+        if idx.dim() == 2 and idx.shape[-1] == len(shape) > 1:  # an ndim>1 storage's [B, ndim] index
+            strides = torch.tensor([math.prod(shape[k + 1:]) for k in range(len(shape))], device=idx.device)
+            idx = (idx * strides).sum(-1)
+        elif idx.dim() != 1:
+            return None
         n = c["observation"].shape[0]
         safe = idx.clamp(0, n - 1)
         obs = tensordict.get(OBS_KEY).to(self.device)
@@ -341,7 +354,7 @@ class CCILAugment(Transform):
         per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
         rows_per_chunk = max(1, self.chunk_size // per_row)
         gen = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
-        total = len(storage)
+        total = num_transitions(storage)
         show = self.progress if progress is None else progress
         bar = tqdm(total=total, desc="ccil labels", unit="row", disable=not show or total <= rows_per_chunk, leave=False)
         self.counts = LabelCounts()
@@ -395,7 +408,7 @@ class CCILAugment(Transform):
         storage = storage_of(rb)
         if out is None:
             per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
-            cap = len(storage) * (per_row + int(include_expert))
+            cap = num_transitions(storage) * (per_row + int(include_expert))
             kind = LazyMemmapStorage if isinstance(storage, LazyMemmapStorage) else LazyTensorStorage
             out = TensorDictReplayBuffer(storage=kind(cap), batch_size=getattr(rb, "_batch_size", None) or 256)
         bound_eps = None

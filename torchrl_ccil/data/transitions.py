@@ -3,10 +3,18 @@
 A transition is one row ``(observation, action, ("next", "observation"))``. Rows are
 processed independently, so nothing ever pairs row ``i`` with row ``i + 1`` (after a
 ring-buffer wrap-around, physical order is not chronological).
+
+Storages come in several layouts: ``ndim=1`` (one transition per row), ``ndim=2`` (as
+TorchRL's batched collectors write, ``[T, envs]``), and rows that carry their own batch
+dimensions (``rb.extend(td.reshape(20, 2))`` into ``LazyTensorStorage(20)``). Every reader
+and writer here goes through one flat index: transition ``i`` is element ``i`` of
+``storage[:].reshape(-1)`` (row-major over the filled storage dimensions, then the rows'
+own dimensions). ``("ccil", "source_index")`` is that index.
 """
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Iterator
 
@@ -28,6 +36,9 @@ __all__ = [
     "TransitionError",
     "check_episode_boundaries",
     "iter_storage_chunks",
+    "num_transitions",
+    "read_transitions",
+    "storage_layout",
     "storage_of",
     "usable_rows",
     "validate_transitions",
@@ -197,26 +208,68 @@ def storage_of(rb) -> object:
     return storage
 
 
+def storage_layout(storage) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """``(filled storage dims, each row's own batch dims)`` of a non-empty storage.
+
+    ``LazyTensorStorage(100, ndim=2)`` holding 20 transitions as ``[2, 10]``: ``((2, 10), ())``;
+    ``LazyTensorStorage(20)`` extended with ``[10, 2]`` rows: ``((10,), (2,))``.
+    """
+    storage = storage_of(storage)
+    shape = tuple(getattr(storage, "shape", (len(storage),)))
+    inner = getattr(storage, "_storage", None)
+    extra = tuple(inner.batch_size[len(shape):]) if isinstance(inner, TensorDictBase) else ()
+    return shape, extra
+
+
+def num_transitions(storage) -> int:
+    """How many transitions a storage holds, whatever its layout (see the module doc)."""
+    storage = storage_of(storage)
+    if len(storage) == 0:
+        return 0
+    shape, extra = storage_layout(storage)
+    return math.prod(shape) * math.prod(extra)
+
+
+def read_transitions(storage, index: torch.Tensor) -> TensorDictBase:
+    """The transitions at flat ``index`` (see the module doc) as a TensorDict ``[len(index)]``."""
+    storage = storage_of(storage)
+    shape, extra = storage_layout(storage)
+    index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+    if len(shape) == 1 and not extra:
+        td = storage[index]
+    else:
+        parts = torch.unravel_index(index, shape + extra)
+        lead = parts[: len(shape)]
+        td = storage[lead[0]] if len(shape) == 1 else storage[tuple(lead)]
+        if extra:
+            td = td[(torch.arange(index.numel()), *parts[len(shape):])]
+    return td.reshape(-1) if td.batch_dims != 1 else td
+
+
 def iter_storage_chunks(
     rb, chunk_size: int, *, start: int = 0, stop: int | None = None
 ) -> Iterator[tuple[int, TensorDictBase]]:
-    """Yield ``(offset, rows)`` chunks of the *raw* storage (transforms are skipped).
+    """Yield ``(offset, transitions)`` chunks of the *raw* storage (transforms are skipped).
 
-    Memory stays bounded by ``chunk_size`` rows, so this works on memmap storages larger
-    than RAM. Each chunk is a copy, so callers may edit it.
+    ``offset`` is the flat index (see the module doc) of the chunk's first transition, for
+    every storage layout; ``start``/``stop`` are flat indices too. Memory stays bounded by
+    about ``chunk_size`` transitions, so this works on memmap storages larger than RAM.
+    Each chunk is a copy, so callers may edit it.
     """
     storage = storage_of(rb)
-    n = len(storage)
-    if n == 0:
+    if len(storage) == 0:
         raise TransitionError(
             "the replay buffer is empty: extend it with expert transitions before CCIL."
         )
     if chunk_size <= 0:
         raise ValueError(f"chunk_size must be positive, got {chunk_size}.")
+    shape, extra = storage_layout(storage)
+    n = math.prod(shape) * math.prod(extra)
     stop = n if stop is None else min(stop, n)
-    for lo in range(start, stop, chunk_size):
+    if len(shape) == 1 and not extra:  # one transition per storage row: plain slices
+        for lo in range(start, stop, chunk_size):
+            yield lo, storage[lo : min(lo + chunk_size, stop)].clone()
+        return
+    for lo in range(start, stop, chunk_size):  # any other layout: gather by flat index
         hi = min(lo + chunk_size, stop)
-        rows = storage[lo:hi]
-        if rows.batch_dims != 1:
-            rows = rows.reshape(-1)
-        yield lo, rows.clone()
+        yield lo, read_transitions(storage, torch.arange(lo, hi)).clone()

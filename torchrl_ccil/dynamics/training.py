@@ -19,6 +19,8 @@ from ..data.transitions import (
     OBS_KEY,
     TransitionError,
     iter_storage_chunks,
+    num_transitions,
+    read_transitions,
     storage_of,
     usable_rows,
     validate_transitions,
@@ -167,9 +169,7 @@ class StorageTransitions(TransitionTensors):
         return self._device
 
     def _read(self, rows: torch.Tensor):
-        td = self.storage[rows]
-        if td.batch_dims != 1:
-            td = td.reshape(-1)
+        td = read_transitions(self.storage, rows)  # flat indices, any storage layout
         td = td.select(OBS_KEY, ACTION_KEY, NEXT_OBS_KEY).to(self._device)
         return tuple(td.get(k).to(torch.float32) for k in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY))
 
@@ -214,7 +214,7 @@ def load_transitions(
         rows = validate_transitions(rows, where=f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}")
         if offset == 0 and storage is not None:
             row_bytes = sum(rows.get(k)[:1].numel() * 4 for k in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY))
-            keep_data = row_bytes * len(storage) <= max_in_memory_bytes
+            keep_data = row_bytes * num_transitions(storage) <= max_in_memory_bytes
         keep = usable_rows(rows)
         indices.append(torch.arange(offset, offset + rows.batch_size[0])[keep])
         if keep_data:

@@ -450,6 +450,12 @@ class CCILAugment(Transform):
             )
         if tensordict.batch_size[0] == 0:
             raise TransitionError("CCILAugment got an empty batch: the replay buffer is empty.")
+        if CORRECTIVE_KEY in tensordict.keys() or "ccil" in tensordict.keys():
+            raise TransitionError(
+                "CCILAugment got a batch that already holds CCIL fields ('is_corrective' / 'ccil'): this buffer "
+                "was written by write_labels (or augmented twice). Sample it without the transform: its rows "
+                "already carry their labels and mask, and relabelling would overwrite them."
+            )
         k = self.label_ratio
         b = tensordict.batch_size[0]
         constants = self._ready()
@@ -471,9 +477,36 @@ class CCILAugment(Transform):
             labels = {key: torch.cat([p_[key] for p_ in parts], 0) for key in parts[0]}
         if labels["observation"].device != tensordict.device and tensordict.device is not None:
             labels = {key: v.to(tensordict.device) for key, v in labels.items()}
+        labels, tally = self._fit_buffer_dtypes(tensordict, labels, tally)
         self._sample_generated += m
         self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
         return self._assemble(tensordict, labels, k, constants.epsilon)
+
+    @staticmethod
+    def _fit_buffer_dtypes(td: TensorDictBase, labels: dict, tally: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """Reject labels that do not fit the buffer's dtypes (float16 overflows to inf), counted as nonfinite.
+
+        Labels are solved in float32; a batch sampled from a float16/bfloat16 buffer gets
+        them cast back, and a value past that range would become ``inf`` in a row marked
+        valid. Float32 buffers (the usual case) skip this entirely.
+        """
+        fits = None
+        for key, name in ((OBS_KEY, "observation"), (ACTION_KEY, "action"), (NEXT_OBS_KEY, "next_observation")):
+            if key not in td.keys(True) or name not in labels:
+                continue
+            dtype = td.get(key).dtype
+            if dtype == labels[name].dtype:
+                continue
+            ok = torch.isfinite(labels[name].to(dtype)).reshape(labels[name].shape[0], -1).all(-1)
+            fits = ok if fits is None else fits & ok
+        if fits is None:
+            return labels, tally
+        lost = (labels["accepted"] & ~fits).sum()
+        labels = dict(labels, accepted=labels["accepted"] & fits)
+        # move them from `accepted` (index 0) to `nonfinite` (index 3) in the tally
+        shift = torch.zeros_like(tally)
+        shift[0], shift[3] = -lost, lost
+        return labels, tally + shift
 
     @staticmethod
     def _assemble(td: TensorDictBase, labels: dict[str, torch.Tensor], k: int, epsilon: float) -> TensorDictBase:

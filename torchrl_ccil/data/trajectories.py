@@ -35,7 +35,14 @@ def _as_f32(x, name: str, index: int) -> torch.Tensor:
         t = t.unsqueeze(-1)
     if t.ndim != 2:
         raise TransitionError(f"trajectory {index}: '{name}' must be [T, dim], got {tuple(t.shape)}.")
-    return t.to(torch.float32)
+    out = t.to(torch.float32)
+    overflow = torch.isfinite(t) & ~torch.isfinite(out)
+    if bool(overflow.any()):
+        raise TransitionError(
+            f"trajectory {index}: '{name}' holds {int(overflow.sum())} value(s) beyond float32's range "
+            f"(|x| > 3.4e38, e.g. {t[overflow][0].item():.3g}); they would become inf. Rescale or clean the data."
+        )
+    return out
 
 
 def trajectories_to_tensordict(

@@ -111,6 +111,8 @@ def validate_transitions(
                 f"{where}: {_key_str(key)} must be a floating-point tensor, got {value.dtype}."
             )
         if value.dtype != torch.float32:
+            if not cast:
+                td = td.copy()  # shallow: the caller's TensorDict and tensors stay as they were
             cast.append(_key_str(key))
             td.set(key, value.to(torch.float32))
     if cast:

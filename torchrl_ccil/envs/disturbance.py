@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numbers
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded
@@ -43,10 +45,13 @@ class Disturbance(Transform):
     ) -> None:
         if mode not in DISTURBANCE_MODES:
             raise ValueError(f"mode must be one of {DISTURBANCE_MODES}, got {mode!r}.")
-        if obs_noise < 0 or act_noise < 0 or (mode == "mix" and max(obs_noise, act_noise) > 1):
-            raise ValueError(
-                f"noise sizes must be >= 0 (and <= 1 for mode='mix'), got {obs_noise}, {act_noise}."
-            )
+        high = 1.0 if mode == "mix" else float("inf")
+        for name, n in (("obs_noise", obs_noise), ("act_noise", act_noise)):
+            # `not (0 <= n <= high)` also rejects NaN, which every comparison lets through
+            if isinstance(n, bool) or not isinstance(n, numbers.Real) or not (0 <= n <= high) or n == float("inf"):
+                raise ValueError(
+                    f"{name} must be a finite number >= 0 (and <= 1 for mode='mix'), got {n!r}."
+                )
         super().__init__(
             in_keys=[obs_key] if obs_noise else [],
             out_keys=[obs_key] if obs_noise else [],

@@ -10,6 +10,9 @@ disturbed (Eq.2)   ``a_t + Δ``       ``s_{t+1}``  ``s_{t+1}``             ‖s_
 
 from __future__ import annotations
 
+import math
+import numbers
+
 from dataclasses import asdict, dataclass, fields
 
 import torch
@@ -22,6 +25,11 @@ from .solvers import SOLVERS, solve
 __all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels", "label_tensors"]
 
 TECHNIQUES = ("backtrack", "disturbed_action")
+
+
+def _real(x) -> bool:
+    """A real number (Python or NumPy), not a bool; NaN passes here and fails the range checks."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 @dataclass
@@ -60,13 +68,13 @@ class LabelConfig:
             raise ValueError(f"technique must be one of {TECHNIQUES}, got {self.technique!r}.")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}.")
-        if self.epsilon is not None and not self.epsilon > 0:
-            raise ValueError(f"epsilon must be positive or None, got {self.epsilon}.")
+        if self.epsilon is not None and not (_real(self.epsilon) and 0 < self.epsilon < math.inf):
+            raise ValueError(f"epsilon must be a finite positive number or None, got {self.epsilon!r}.")
         if self.num_labels < 1:
             raise ValueError(f"num_labels must be >= 1, got {self.num_labels}.")
-        if not self.delta >= 0:
-            raise ValueError(f"delta must be >= 0, got {self.delta}.")
-        if not self.tol > 0 or self.max_iter < 1:
+        if not (_real(self.delta) and 0 <= self.delta < math.inf):
+            raise ValueError(f"delta must be a finite number >= 0, got {self.delta!r}.")
+        if not 0 < self.tol < math.inf or self.max_iter < 1:
             raise ValueError("tol must be positive and max_iter >= 1.")
         if self.bound_lipschitz not in ("report", "exact"):
             raise ValueError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
@@ -167,7 +175,7 @@ def label_tensors(
         tol=config.tol, max_iter=config.max_iter, compute_residual=config.compute_residual,
     )
     x = sol.x
-    finite = torch.isfinite(x).all(-1)
+    finite = torch.isfinite(x).all(-1) & torch.isfinite(act).all(-1)
     if config.solver != "one_step" or config.compute_residual:
         finite &= torch.isfinite(sol.residual)
     distance = (x - ref).norm(dim=-1)

@@ -1,0 +1,113 @@
+"""Regression tests for the silent corruptions found by the input campaign (findings 3-6).
+
+Findings 1-2 (storage layouts) are in test_storage_layouts.py.
+"""
+
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from conftest import linear_dynamics, linear_transitions
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
+from torchrl_ccil.data import TransitionError, load_pickle_trajectories
+from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics, measure_dynamics
+from torchrl_ccil.envs import make_env
+
+
+@pytest.mark.parametrize("delta", [float("inf"), float("nan"), -1.0])
+def test_non_finite_delta_is_refused(delta):
+    with pytest.raises(ValueError, match="delta"):
+        CCILAugment("disturbed_action", delta=delta)
+
+
+@pytest.mark.parametrize("epsilon", [float("inf"), float("nan"), 0.0, "0.5"])
+def test_bad_epsilon_is_refused(epsilon):
+    with pytest.raises(ValueError, match="epsilon"):
+        CCILAugment("backtrack", epsilon=epsilon)
+
+
+def test_numpy_scalars_are_accepted():
+    aug = CCILAugment("disturbed_action", delta=np.float32(0.1), epsilon=np.float64(1.0))
+    assert aug.label_config.delta == pytest.approx(0.1)
+
+
+def test_huge_delta_labels_are_never_valid():
+    """delta = 1e300 makes a + δ·z overflow: such labels are counted nonfinite, never written."""
+    td, A, B = linear_transitions(n=64, d=3, k=1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=16)
+    rb.extend(td)
+    aug = CCILAugment("disturbed_action", epsilon=None, num_labels=2, delta=1e300, dynamics=linear_dynamics(A, B),
+                      progress=False).fit(rb)
+    labels = aug.generate(rb)
+    assert torch.isfinite(labels["action"]).all() and torch.isfinite(labels["observation"]).all()
+    assert aug.counts.nonfinite > 0
+    c = aug.counts
+    assert c.generated == c.accepted + c.rejected + c.unconverged + c.nonfinite + c.unusable + c.discontinuous
+
+
+@pytest.mark.parametrize("noise", [float("nan"), float("inf"), -0.1, 1.5, "0.1", True])
+def test_bad_env_noise_is_refused(noise):
+    with pytest.raises(ValueError, match="noise"):
+        make_env("pendulum", obs_noise=noise)
+
+
+def test_float16_overflow_never_reaches_a_valid_row():
+    n = 256
+    g = torch.Generator().manual_seed(0)
+    s, a = 1000 * torch.randn(n, 3, generator=g), torch.randn(n, 1, generator=g)
+    td = TensorDict(observation=s.half(), action=a.half(), batch_size=[n],
+                    next=TensorDict(observation=(s + 0.01 * a).half(), batch_size=[n]))
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=128)
+    rb.extend(td)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        aug = CCILAugment("disturbed_action", epsilon=None, delta=30000.0, hidden_sizes=(16,), epochs=1,
+                          progress=False).fit(rb)
+    rb.append_transform(aug)
+    batch = rb.sample()
+    valid = batch.get(CCIL_MASK_KEY)
+    for key in ("observation", "action", ("next", "observation")):
+        assert torch.isfinite(batch[key][valid].float()).all()
+    c = aug.sample_counts
+    assert c.nonfinite > 0 and c.accepted + c.nonfinite + c.rejected == c.generated
+
+
+def test_pickle_overflow_is_an_error_naming_the_value(tmp_path):
+    path = tmp_path / "big.pkl"
+    with open(path, "wb") as f:
+        pickle.dump([{"observations": np.full((3, 2), 1e300), "actions": np.zeros((3, 1))}], f)
+    with pytest.raises(TransitionError, match="float32"):
+        load_pickle_trajectories(path, allow_pickle=True)
+
+
+def test_transform_refuses_a_buffer_that_already_holds_labels():
+    td, A, B = linear_transitions(n=64, d=3, k=1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=16)
+    rb.extend(td)
+    aug = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False).fit(rb)
+    written = aug.write_labels(rb, include_expert=True)
+    before = written.storage[:].clone()
+    written.append_transform(aug)
+    with pytest.raises(TransitionError, match="write_labels"):
+        written.sample()
+    assert (written.storage[:] == before).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16])
+def test_fitting_never_casts_the_callers_tensors(dtype):
+    td, _, _ = linear_transitions(n=64, d=3, k=1)
+    td = td.to(dtype)
+    ids = {k: td.get(k).data_ptr() for k in td.keys(True, True)}
+    cfg = DynamicsConfig(hidden_sizes=(8,), epochs=1, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model, _ = fit_dynamics(td, cfg)
+        measure_dynamics(model, td)
+        CCILAugment("backtrack", hidden_sizes=(8,), epochs=1, progress=False).fit(td)
+    for k in td.keys(True, True):
+        assert td.get(k).dtype == dtype and td.get(k).data_ptr() == ids[k]

@@ -69,7 +69,7 @@ from torchrl_ccil.envs import TASKS, make_env, task_spec  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import make_expert  # noqa: E402
 from torchrl_ccil.labels import LabelConfig  # noqa: E402
-from torchrl_ccil.report import atomic_write_json, audit_labels, cell_line  # noqa: E402
+from torchrl_ccil.report import atomic_write_json, audit_labels, cell_line, label_scatter  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
@@ -357,8 +357,8 @@ def run_eval(cfg: Config, policy, seed: int, episodes: int) -> dict:
 class Seed:
     """Everything one seed's cells share: the held-out split, the labels (built once), the models."""
 
-    def __init__(self, cfg: Config, seed: int, expert: TensorDict, run_dir: Path):
-        self.cfg, self.seed, self.expert, self.run_dir = cfg, seed, expert, run_dir
+    def __init__(self, cfg: Config, seed: int, expert: TensorDict, run_dir: Path, figure_dir: Path):
+        self.cfg, self.seed, self.expert, self.run_dir, self.figure_dir = cfg, seed, expert, run_dir, figure_dir
         n = expert.shape[0]
         perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
         self.is_val = torch.zeros(n, dtype=torch.bool)
@@ -410,6 +410,10 @@ class Seed:
             info = {"dynamics": {k: v for k, v in aug.report.to_dict().items() if k != "history"},
                     "label_counts": aug.counts.to_dict(), "label_seconds": time.perf_counter() - t0}
             info["audit"] = audit_labels(self.cfg.task, labels, self.expert, self.cfg.audit_rows, seed=self.seed)
+            figure = self.figure_dir / f"labels_{kind}.png"
+            if not figure.exists():  # one picture per task and model (the first seed to get there), beside the cells
+                label_scatter(self.cfg.task, self.expert, labels, figure,
+                              title=f"{self.cfg.task} seed {self.seed}: {kind} model's labels (cf. Fig. 3b)")
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")
             torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info)}, tmp)
@@ -490,7 +494,7 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
             if path.exists():
                 cell = json.loads(path.read_text())
             else:
-                seed = seeds.setdefault(s, Seed(cfg, s, expert, run_dir))
+                seed = seeds.setdefault(s, Seed(cfg, s, expert, run_dir, select_dir.parent))
                 logger = CSVLogger(f"select_{method}_{name}_s{s}", log_dir=str(run_dir / "logs"))
                 policy, rec = seed.run(method, hidden, logger)
                 cell = {"task": cfg.task, "seed": s, "method": method, "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes),
@@ -543,7 +547,7 @@ def main(argv=None) -> list[dict]:
             widths[method] = select_width(cfg, method, seeds, expert, run_dir, cells_dir.parent / "select")
         hidden, selection = widths[method]
         t0 = time.perf_counter()
-        state = seeds.setdefault(seed, Seed(cfg, seed, expert, run_dir))
+        state = seeds.setdefault(seed, Seed(cfg, seed, expert, run_dir, cells_dir.parent))
         logger = CSVLogger(f"{method}_s{seed}", log_dir=str(run_dir / "logs"))
         policy, rec = state.run(method, hidden, logger)
         cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,

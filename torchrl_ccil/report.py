@@ -13,7 +13,7 @@ Example:
     >>> expert = TensorDict(observation=s, action=a, batch_size=[8],
     ...                     next=TensorDict(observation=pendulum.transition(s, a), batch_size=[8]))
     >>> labels = expert.clone()
-    >>> labels.set(("ccil", "bound"), torch.full((8,), 0.1)); labels.set(("ccil", "distance"), torch.zeros(8))
+    >>> labels["ccil", "bound"], labels["ccil", "distance"] = torch.full((8,), 0.1), torch.zeros(8)
     >>> audit = audit_labels("pendulum", labels, expert)
     >>> audit["within_bound"], audit["gap_mean"] < 1e-6
     (1.0, True)
@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 
 from .envs import task_spec
 
-__all__ = ["atomic_write_json", "audit_labels", "cell_line"]
+__all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_scatter"]
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> None:
@@ -113,3 +113,49 @@ def cell_line(cell: dict) -> str:
     width = "x".join(map(str, bc.get("hidden", [])))
     return (f"  {cell['task']} s{cell['seed']} {cell['method']:>15}: " + ", ".join(parts)
             + f" [bc {width}, {bc.get('best_step', '?')} steps] ({cell.get('seconds', 0):.0f}s)")
+
+
+def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, path: str | os.PathLike,
+                  *, max_points: int = 5000, title: str = "") -> bool:
+    """Expert states and generated label states on the task's two plot axes (the paper's Fig. 3b).
+
+    The axes come from the task registry (``TaskSpec.scatter``); returns ``False`` (and
+    writes nothing) without matplotlib or for a task without plot axes.
+    """
+    spec = task_spec(task)
+    if spec.scatter is None:
+        return False
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    g = torch.Generator().manual_seed(0)
+
+    def pick(td):
+        n = td.shape[0]
+        return td[torch.randperm(n, generator=g)[:max_points]] if n > max_points else td
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    ex = pick(expert)
+    x, y = spec.scatter(ex["observation"])
+    axes[0].scatter(x, y, s=1, c="tab:blue", label="expert states")
+    if labels.numel():
+        lab = pick(labels)
+        x, y = spec.scatter(lab["observation"])
+        axes[0].scatter(x, y, s=1, c="tab:red", alpha=0.5, label="label states")
+        axes[1].hist(lab["ccil", "distance"].reshape(-1).numpy(), bins=60)
+        axes[1].set_yscale("log")
+    axes[0].set_xlabel(spec.scatter_labels[0])
+    axes[0].set_ylabel(spec.scatter_labels[1])
+    axes[0].legend(markerscale=8)
+    axes[0].set_title(title or f"{task}: labels (cf. the paper's Fig. 3b)")
+    axes[1].set_xlabel("‖s_G − s_t‖")
+    axes[1].set_title("label distances")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True

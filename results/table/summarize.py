@@ -157,8 +157,32 @@ def task_section(task, s) -> list[str]:
     return lines
 
 
+def estimate_lines() -> list[str]:
+    path = HERE / "estimate.json"
+    if not path.exists():
+        return []
+    est = json.loads(path.read_text())
+    lines = ["## What the campaign costs per task (measured, `results/table/estimate.py`)", "",
+             f"Command: `{est['command']}`; machine: {est['machine']}. Upper bounds (dynamics at the config's full "
+             "epoch count; it usually stops early).", "",
+             "| task | transitions | dynamics per seed (min) | BC s/cell | eval steps/s (batch 100) | eval s/cell | "
+             "one seed (min) | 10 seeds + width selection (h) |", "|---|---|---|---|---|---|---|---|"]
+    total = 0.0
+    for task in TABLE1 + REST:
+        r = est["rows"].get(task)
+        if r is None:
+            continue
+        total += r["campaign_s"]
+        lines.append(f"| {task} | {r['transitions']} | {r['dyn_s_per_seed_upper'] / 60:.1f} | {r['bc_s_per_cell']:.0f} | "
+                     f"{r['eval_steps_per_s']:,.0f} | {r['eval_s_per_cell']:.0f} | {r['seed_s'] / 60:.1f} | "
+                     f"{r['campaign_s'] / 3600:.1f} |")
+    lines += ["", f"All measured tasks: about {total / 3600:.0f} CPU-hours on one core; with both cores (two campaign "
+              f"workers) about {total / 7200:.0f} hours of wall time.", ""]
+    return lines
+
+
 def cost_lines(summaries) -> list[str]:
-    lines = ["## Campaign cost (measured here, one core of 2, `nice`)", "",
+    lines = ["## Campaign progress (cells' own measured time, one core of 2, `nice`)", "",
              "| task | cells done | of | mean s/cell | estimated remaining CPU-hours |", "|---|---|---|---|---|"]
     total = 0.0
     for task, s in summaries.items():
@@ -257,7 +281,7 @@ def main() -> None:
         "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch).",
         "",
     ]
-    lines += cost_lines(summaries)
+    lines += estimate_lines() + cost_lines(summaries)
     lines += figures(summaries) + [""]
     for fam, tasks in FAMILIES.items():
         lines += [f"## {fam}", ""]

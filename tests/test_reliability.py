@@ -17,17 +17,18 @@ from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
 from torchrl_ccil.data import TransitionError, load_pickle_trajectories
 from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics, measure_dynamics
 from torchrl_ccil.envs import make_env
+from torchrl_ccil.validation import CCILError, OptionError, OptionTypeError
 
 
 @pytest.mark.parametrize("delta", [float("inf"), float("nan"), -1.0])
 def test_non_finite_delta_is_refused(delta):
-    with pytest.raises(ValueError, match="delta"):
+    with pytest.raises(CCILError, match="delta"):
         CCILAugment("disturbed_action", delta=delta)
 
 
 @pytest.mark.parametrize("epsilon", [float("inf"), float("nan"), 0.0, "0.5"])
 def test_bad_epsilon_is_refused(epsilon):
-    with pytest.raises(ValueError, match="epsilon"):
+    with pytest.raises(CCILError, match="epsilon"):
         CCILAugment("backtrack", epsilon=epsilon)
 
 
@@ -111,3 +112,20 @@ def test_fitting_never_casts_the_callers_tensors(dtype):
         CCILAugment("backtrack", hidden_sizes=(8,), epochs=1, progress=False).fit(td)
     for k in td.keys(True, True):
         assert td.get(k).dtype == dtype and td.get(k).data_ptr() == ids[k]
+
+
+@pytest.mark.parametrize("option, exc", [
+    (dict(epsilon="0.5"), OptionTypeError), (dict(num_labels=None), OptionTypeError),
+    (dict(hidden_sizes=32), OptionTypeError), (dict(seed=None), OptionTypeError),
+    (dict(label_ratio=float("nan")), OptionTypeError), (dict(num_labels=2.5), OptionTypeError),
+    (dict(epochs=1.5), OptionTypeError), (dict(batch_size=2.5), OptionTypeError),
+    (dict(bound_percentile=95.0), OptionTypeError), (dict(hidden_sizes=(-1,)), OptionError),
+    (dict(activation=None), OptionError), (dict(dynamics="model"), OptionTypeError),
+    (dict(lipschitz=3), OptionTypeError), (dict(L="2"), OptionTypeError), (dict(lr=0.0), OptionError),
+])
+def test_bad_options_name_the_argument(option, exc):
+    """Each bad option fails at construction with the project's error naming it (TypeError/ValueError too)."""
+    name = next(iter(option))
+    with pytest.raises(exc, match=name.split("_")[0]) as info:
+        CCILAugment("disturbed_action", **option)
+    assert isinstance(info.value, (TypeError, ValueError))

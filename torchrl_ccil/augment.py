@@ -41,6 +41,7 @@ from .dynamics.model import DynamicsModel
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels.bounds import BoundConstants
 from .labels.generate import LabelConfig, LabelCounts, corrective_labels, label_tensors
+from .validation import OptionTypeError, check_bool, check_float, check_int
 
 __all__ = ["CCIL_MASK_KEY", "CORRECTIVE_KEY", "CCILAugment"]
 
@@ -136,8 +137,19 @@ class CCILAugment(Transform):
             bound_lipschitz=bound_lipschitz,
             bound_percentile=bound_percentile,
         )
-        if int(label_ratio) != label_ratio or label_ratio < 1:
-            raise ValueError(f"label_ratio must be a positive integer, got {label_ratio}.")
+        label_ratio = check_int("label_ratio", label_ratio, minimum=1)
+        chunk_size = check_int("chunk_size", chunk_size, minimum=1)
+        seed = check_int("seed", seed)
+        check_bool("progress", progress)
+        check_bool("cache_labels", cache_labels)
+        slack_threshold = check_float("slack_threshold", slack_threshold, allow_none=True)
+        if dynamics is not None and not isinstance(dynamics, torch.nn.Module):
+            raise OptionTypeError(
+                f"dynamics must be a TensorDictModule (observation, action -> ('next', 'observation')) or None "
+                f"to train one in fit(), got {type(dynamics).__name__}."
+            )
+        if not isinstance(device, (str, torch.device)):
+            raise OptionTypeError(f"device must be a string such as 'cpu' or 'cuda', or a torch.device, got {device!r}.")
         if technique == "backtrack" and label_ratio != 1:
             raise ValueError(
                 "backtrack labels are deterministic (one per expert row): use label_ratio=1, or "

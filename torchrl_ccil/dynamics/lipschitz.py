@@ -17,6 +17,7 @@ from torch.nn.utils import parametrize
 from torch.nn.utils.parametrizations import _SpectralNorm
 from torchrl.modules import MLP
 
+from ..validation import check_float, check_int, check_sizes
 from .functional import batched_jacobian
 
 __all__ = [
@@ -76,13 +77,12 @@ class LipschitzParams:
 
     def __post_init__(self) -> None:
         for name in ("L", "sigma", "beta"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
-        if self.lam < 0 or self.slack_weight < 0 or self.slack_baseline < 0:
-            raise ValueError("lam, slack_weight and slack_baseline must be non-negative.")
-        if self.n_samples < 1 or self.jacobian_rows < 1:
-            raise ValueError("n_samples and jacobian_rows must be >= 1.")
-        self.slack_hidden = tuple(int(h) for h in self.slack_hidden)
+            setattr(self, name, check_float(name, getattr(self, name), minimum=0.0, strict_minimum=True))
+        for name in ("lam", "slack_weight", "slack_baseline"):
+            setattr(self, name, check_float(name, getattr(self, name), minimum=0.0))
+        for name in ("n_samples", "jacobian_rows"):
+            setattr(self, name, check_int(name, getattr(self, name), minimum=1))
+        self.slack_hidden = check_sizes("slack_hidden", self.slack_hidden)
 
     def lipschitz_params(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(LipschitzParams)}

@@ -27,7 +27,8 @@ from ..data.transitions import (
 )
 from .functional import ResidualFunction, as_residual_function
 from .lipschitz import LipschitzConfig, LipschitzParams, SpectralClamp, make_regularizer, resolve_lipschitz_name
-from .model import DynamicsModel, ResidualMLP
+from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_sizes
+from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
 
 __all__ = [
     "DynamicsConfig",
@@ -74,15 +75,20 @@ class DynamicsConfig(LipschitzParams):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not isinstance(self.lipschitz, str):
+            raise OptionTypeError(f"lipschitz must be an option name such as 'sampled', got {self.lipschitz!r}.")
         self.lipschitz = resolve_lipschitz_name(self.lipschitz)
-        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
-        if not self.hidden_sizes:
-            raise ValueError("hidden_sizes must name at least one hidden layer.")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
-        for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        self.hidden_sizes = check_sizes("hidden_sizes", self.hidden_sizes)
+        check_choice("activation", self.activation, ACTIVATIONS)
+        self.val_fraction = check_float("val_fraction", self.val_fraction, minimum=0.0)
+        if not self.val_fraction < 1.0:
+            raise OptionError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
+        for name in ("lr", "weight_decay"):
+            setattr(self, name, check_float(name, getattr(self, name), minimum=0.0, strict_minimum=name == "lr"))
+        for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size", "max_in_memory_bytes"):
+            setattr(self, name, check_int(name, getattr(self, name), minimum=1))
+        self.seed = check_int("seed", self.seed)
+        check_bool("progress", self.progress)
 
     def lipschitz_config(self) -> LipschitzConfig:
         return LipschitzConfig(kind=self.lipschitz, **self.lipschitz_params())

@@ -10,7 +10,6 @@ disturbed (Eq.2)   ``a_t + Δ``       ``s_{t+1}``  ``s_{t+1}``             ‖s_
 
 from __future__ import annotations
 
-import math
 import numbers
 
 from dataclasses import asdict, dataclass, fields
@@ -19,17 +18,13 @@ import torch
 from tensordict import TensorDict
 
 from ..dynamics.functional import ResidualFunction
+from ..validation import OptionTypeError, check_bool, check_choice, check_float, check_int
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
 from .solvers import SOLVERS, solve
 
 __all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels", "label_tensors"]
 
 TECHNIQUES = ("backtrack", "disturbed_action")
-
-
-def _real(x) -> bool:
-    """A real number (Python or NumPy), not a bool; NaN passes here and fails the range checks."""
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 @dataclass
@@ -64,18 +59,19 @@ class LabelConfig:
     bound_percentile: int = 95
 
     def __post_init__(self) -> None:
-        if self.technique not in TECHNIQUES:
-            raise ValueError(f"technique must be one of {TECHNIQUES}, got {self.technique!r}.")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}.")
-        if self.epsilon is not None and not (_real(self.epsilon) and 0 < self.epsilon < math.inf):
-            raise ValueError(f"epsilon must be a finite positive number or None, got {self.epsilon!r}.")
+        check_choice("technique", self.technique, TECHNIQUES)
+        check_choice("solver", self.solver, SOLVERS)
+        self.num_labels = check_int("num_labels", self.num_labels, minimum=1)
+        self.max_iter = check_int("max_iter", self.max_iter, minimum=1)
+        check_bool("compute_residual", self.compute_residual)
+        if isinstance(self.bound_percentile, bool) or not isinstance(self.bound_percentile, numbers.Integral):
+            raise OptionTypeError(f"bound_percentile must be one of 50, 90, 95, 99, 100 (an int), got "
+                                  f"{self.bound_percentile!r}.")
+        self.epsilon = check_float("epsilon", self.epsilon, minimum=0.0, strict_minimum=True, allow_none=True)
         if self.num_labels < 1:
             raise ValueError(f"num_labels must be >= 1, got {self.num_labels}.")
-        if not (_real(self.delta) and 0 <= self.delta < math.inf):
-            raise ValueError(f"delta must be a finite number >= 0, got {self.delta!r}.")
-        if not 0 < self.tol < math.inf or self.max_iter < 1:
-            raise ValueError("tol must be positive and max_iter >= 1.")
+        self.delta = check_float("delta", self.delta, minimum=0.0)
+        self.tol = check_float("tol", self.tol, minimum=0.0, strict_minimum=True)
         if self.bound_lipschitz not in ("report", "exact"):
             raise ValueError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
         if self.bound_percentile not in (50, 90, 95, 99, 100):

@@ -41,7 +41,7 @@ from .dynamics.model import DynamicsModel
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels.bounds import BoundConstants
 from .labels.generate import LabelConfig, LabelCounts, corrective_labels, label_tensors
-from .validation import OptionTypeError, check_bool, check_float, check_int
+from .validation import OptionError, OptionTypeError, check_bool, check_float, check_int
 
 __all__ = ["CCIL_MASK_KEY", "CORRECTIVE_KEY", "CCILAugment"]
 
@@ -151,21 +151,21 @@ class CCILAugment(Transform):
         if not isinstance(device, (str, torch.device)):
             raise OptionTypeError(f"device must be a string such as 'cpu' or 'cuda', or a torch.device, got {device!r}.")
         if technique == "backtrack" and label_ratio != 1:
-            raise ValueError(
+            raise OptionError(
                 "backtrack labels are deterministic (one per expert row): use label_ratio=1, or "
                 "technique='disturbed_action' for several labels per row."
             )
         if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+            raise OptionError(f"chunk_size must be >= 1, got {chunk_size}.")
         if cache_labels and technique != "backtrack":
-            raise ValueError(
+            raise OptionError(
                 "cache_labels=True needs technique='backtrack' (its labels are a function of the row); "
                 "disturbed-action labels draw fresh noise at every sample."
             )
         valid = DynamicsConfig.option_names() - {"device", "seed", "progress", "chunk_size"}
         unknown = set(model_and_training_options) - valid
         if unknown:
-            raise TypeError(
+            raise OptionTypeError(
                 f"CCILAugment got unknown option(s) {sorted(unknown)}; model and training options are "
                 f"{sorted(valid)}."
             )
@@ -173,7 +173,7 @@ class CCILAugment(Transform):
             device=str(device), seed=seed, progress=progress, **model_and_training_options
         )
         if slack_threshold is not None and not 0 <= slack_threshold <= 2:
-            raise ValueError(f"slack_threshold must be in [0, 2] (slack lies in [0, 2λ̄]), got {slack_threshold}.")
+            raise OptionError(f"slack_threshold must be in [0, 2] (slack lies in [0, 2λ̄]), got {slack_threshold}.")
         self.slack_threshold = slack_threshold
         self.label_ratio = int(label_ratio)
         self.chunk_size = int(chunk_size)
@@ -224,7 +224,7 @@ class CCILAugment(Transform):
         never used. Memory: about ``4·(2·obs_dim + action_dim + 5)`` bytes per row on ``device``.
         """
         if self.label_config.technique != "backtrack":
-            raise ValueError("build_label_cache needs technique='backtrack'.")
+            raise OptionError("build_label_cache needs technique='backtrack'.")
         self._ready()
         storage = storage_of(rb)
         gen = torch.Generator(device=self.device).manual_seed(self.seed)
@@ -266,11 +266,39 @@ class CCILAugment(Transform):
         tally = torch.nn.functional.one_hot(c["fate"][safe].long(), 6).sum(0)
         return labels, tally
 
+    def _check_user_model(self, rb) -> None:
+        """Run a given model once on a few rows: right key, shape, dtype and finite values, or a clear error."""
+        _, rows = next(iter_storage_chunks(rb, 64)) if not isinstance(rb, TensorDictBase) else (0, rb[:64])
+        rows = validate_transitions(rows, where="the data passed to fit")
+        obs = rows.get(OBS_KEY).to(self.device)
+        act = rows.get(ACTION_KEY).to(self.device)
+        try:
+            with torch.no_grad():
+                out = self.dynamics(TensorDict(observation=obs, action=act, batch_size=obs.shape[:1]))
+        except Exception as e:  # the user's code: say that it is, and what it was given
+            raise OptionError(
+                f"the dynamics model failed on a batch of {obs.shape[0]} rows (observation {tuple(obs.shape)}, action "
+                f"{tuple(act.shape)}): {type(e).__name__}: {e}"
+            ) from e
+        pred = out.get(NEXT_OBS_KEY, None) if isinstance(out, TensorDictBase) else None
+        if pred is None:
+            raise OptionError("the dynamics model must write ('next', 'observation') into its output TensorDict.")
+        if pred.shape != obs.shape:
+            raise OptionError(
+                f"the dynamics model returned ('next', 'observation') of shape {tuple(pred.shape)} for observations "
+                f"of shape {tuple(obs.shape)}: it must predict the next state, one row per row."
+            )
+        if pred.dtype != torch.float32:
+            raise OptionError(f"the dynamics model returned {pred.dtype}; return float32 (e.g. `.float()`).")
+        if not bool(torch.isfinite(pred).all()):
+            raise OptionError("the dynamics model returned NaN/inf on the expert data: fix the model before CCIL.")
+
     def calibrate(self, rb) -> "CCILAugment":
         """Measure the current model's ε and local constants on ``rb`` (cached in ``report``)."""
         if self.dynamics is None:
             raise RuntimeError("no dynamics model to calibrate: pass dynamics=... or call fit(rb).")
         self._cache = None  # a new model invalidates cached labels
+        self._check_user_model(rb)
         self.report = measure_dynamics(
             self.dynamics,
             rb,

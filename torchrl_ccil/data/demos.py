@@ -15,6 +15,7 @@ from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplay
 from .external import EXTERNAL_SOURCES, load_external_dataset
 from .trajectories import load_pickle_trajectories
 from .transitions import check_episode_boundaries
+from ..validation import OptionError
 
 __all__ = ["REFERENCE_SUBSETS", "default_cache_dir", "load_demos", "reference_data_dir"]
 
@@ -111,14 +112,14 @@ def _load_reference(task: str, num_trajectories: int, allow_pickle: bool) -> Ten
             f"$TORCHRL_CCIL_REFERENCE_DATA, or pass source='expert' to collect with make_expert('{task}')."
         )
     if not allow_pickle:
-        raise ValueError(
+        raise OptionError(
             f"load_demos({task!r}) reads {path}, a pickle, which can run code when loaded. Pass "
             f"allow_pickle=True if you trust it (the converted cache is memmap and needs no opt-in afterwards)."
         )
     td = load_pickle_trajectories(path, allow_pickle=True)
     available = int(td.get("episode").max()) + 1
     if num_trajectories > available:
-        raise ValueError(f"the {task} subset holds {available} trajectories, {num_trajectories} requested.")
+        raise OptionError(f"the {task} subset holds {available} trajectories, {num_trajectories} requested.")
     return td[td.get("episode") < num_trajectories]
 
 
@@ -183,15 +184,15 @@ def load_demos(
         spec = task_spec(task)
         n = num_trajectories or spec.num_trajectories
         if source not in ("auto", "expert", "reference"):
-            raise ValueError(f"source must be 'auto', 'expert' or 'reference', got {source!r}.")
+            raise OptionError(f"source must be 'auto', 'expert' or 'reference', got {source!r}.")
         if source == "reference" and task not in REFERENCE_SUBSETS:
-            raise ValueError(f"only {sorted(REFERENCE_SUBSETS)} have reference subsets, not {task!r}.")
+            raise OptionError(f"only {sorted(REFERENCE_SUBSETS)} have reference subsets, not {task!r}.")
         src = "reference" if (source == "reference" or (source == "auto" and task in AUTO_REFERENCE)) else "expert"
         # batched envs with fixed-length episodes: one Collector batch holds them all
         batched = task in ("pendulum", "pendulum-wall", "f1tenth") or task.startswith("drone-")
         name = task
     if n is not None and n < 1:
-        raise ValueError(f"num_trajectories must be >= 1, got {n}.")
+        raise OptionError(f"num_trajectories must be >= 1, got {n}.")
     # the pendulum caches keep their v1 names (results/pendulum.md was produced with them)
     suffix = "" if task in ("pendulum", "pendulum-wall") else f"-{src}"
     path = Path(cache_dir or default_cache_dir()) / f"{name}-n{n or 'all'}-seed{seed}{suffix}-{CACHE_VERSION}"

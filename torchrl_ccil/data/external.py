@@ -33,6 +33,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from .transitions import TransitionError, check_episode_boundaries
+from ..validation import OptionError
 
 __all__ = ["EXTERNAL_SOURCES", "convert_offline_dataset", "load_external_dataset"]
 
@@ -59,7 +60,7 @@ def convert_offline_dataset(td: TensorDictBase, source: str) -> TensorDict:
         step_count}``, float32 floats, in the original row order.
     """
     if source not in EXTERNAL_SOURCES:
-        raise ValueError(f"source must be one of {EXTERNAL_SOURCES}, got {source!r}.")
+        raise OptionError(f"source must be one of {EXTERNAL_SOURCES}, got {source!r}.")
     for key in ("observation", "action", ("next", "observation")):
         if key not in td.keys(include_nested=True):
             raise TransitionError(f"{source} dataset has no {key!r} (keys: {sorted(map(str, td.keys(True, True)))}).")
@@ -124,7 +125,7 @@ def load_external_dataset(
     """
     source, _, dataset_id = name.partition(":")
     if source not in EXTERNAL_SOURCES or not dataset_id:
-        raise ValueError(f"expected 'd4rl:<dataset id>' or 'minari:<dataset id>', got {name!r}.")
+        raise OptionError(f"expected 'd4rl:<dataset id>' or 'minari:<dataset id>', got {name!r}.")
     kwargs = {} if root is None else {"root": str(Path(root))}
     if source == "d4rl":
         from torchrl.data.datasets import D4RLExperienceReplay

@@ -18,6 +18,7 @@ from torchrl.data import (
 )
 
 from .transitions import TransitionError
+from ..validation import OptionError, OptionTypeError
 
 __all__ = [
     "load_pickle_trajectories",
@@ -28,7 +29,13 @@ __all__ = [
 
 
 def _as_f32(x, name: str, index: int) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x))
+    try:
+        arr = np.asarray(x)
+        if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+            raise OptionTypeError(f"dtype {arr.dtype}")
+        t = torch.as_tensor(arr)
+    except (TypeError, ValueError) as e:  # ragged lists, strings, objects
+        raise TransitionError(f"trajectory {index}: '{name}' is not a numeric [T, dim] array ({e}).") from None
     if not torch.is_floating_point(t):
         t = t.to(torch.float32)
     if t.ndim == 1:
@@ -75,6 +82,9 @@ def trajectories_to_tensordict(
         raise TransitionError("no trajectories given: pass at least one with 'observations' and 'actions'.")
     parts = []
     for i, traj in enumerate(trajectories):
+        if not isinstance(traj, Mapping):
+            raise TransitionError(f"trajectory {i}: expected a dict with 'observations' and 'actions', got "
+                                  f"{type(traj).__name__}.")
         for k in ("observations", "actions"):
             if k not in traj:
                 raise TransitionError(f"trajectory {i}: missing '{k}' (has {sorted(traj)}).")
@@ -221,13 +231,19 @@ def load_pickle_trajectories(path: str | os.PathLike, *, allow_pickle: bool = Fa
         )
     if not path.exists():
         raise FileNotFoundError(f"no such pickle: {path}")
-    with path.open("rb") as fh:
-        obj = pickle.load(fh)  # noqa: S301 -- explicit opt-in above
+    try:
+        with path.open("rb") as fh:
+            obj = pickle.load(fh)  # noqa: S301 -- explicit opt-in above
+    except Exception as e:  # truncated, corrupt or not a pickle: say which file and why
+        raise TransitionError(f"{path}: not a readable pickle ({type(e).__name__}: {e}).") from e
     if isinstance(obj, Mapping):
         obj = [obj]
-    if not isinstance(obj, Sequence):
+    if not isinstance(obj, Sequence) or isinstance(obj, (str, bytes)):
         raise TransitionError(f"{path}: expected a list of trajectory dicts, got {type(obj).__name__}.")
-    return trajectories_to_tensordict(obj)
+    try:
+        return trajectories_to_tensordict(obj)
+    except TransitionError as e:
+        raise TransitionError(f"{path}: {e}") from None
 
 
 def make_replay_buffer(
@@ -261,7 +277,7 @@ def make_replay_buffer(
     elif storage == "memmap":
         st = LazyMemmapStorage(cap, scratch_dir=scratch_dir, device=device, existsok=True)
     else:
-        raise ValueError(f"storage must be 'tensor' or 'memmap', got {storage!r}.")
+        raise OptionError(f"storage must be 'tensor' or 'memmap', got {storage!r}.")
     rb = TensorDictReplayBuffer(storage=st, sampler=sampler or RandomSampler(), batch_size=batch_size)
     rb.extend(data)
     return rb

@@ -21,6 +21,8 @@ from collections.abc import Iterator
 import torch
 from tensordict import TensorDictBase
 
+from ..validation import CCILError, OptionError, OptionTypeError
+
 OBS_KEY = "observation"
 ACTION_KEY = "action"
 NEXT_OBS_KEY = ("next", "observation")
@@ -45,7 +47,7 @@ __all__ = [
 ]
 
 
-class TransitionError(ValueError):
+class TransitionError(CCILError, ValueError):
     """Raised when transition data is malformed (keys, shapes, dtypes, values)."""
 
 
@@ -204,7 +206,7 @@ def storage_of(rb) -> object:
     """The storage of a TorchRL replay buffer (or a storage itself), with a clear error."""
     storage = getattr(rb, "storage", rb)
     if not hasattr(storage, "__getitem__") or not hasattr(storage, "__len__"):
-        raise TypeError(
+        raise OptionTypeError(
             f"expected a TorchRL ReplayBuffer or Storage, got {type(rb).__name__}."
         )
     return storage
@@ -264,7 +266,7 @@ def iter_storage_chunks(
             "the replay buffer is empty: extend it with expert transitions before CCIL."
         )
     if chunk_size <= 0:
-        raise ValueError(f"chunk_size must be positive, got {chunk_size}.")
+        raise OptionError(f"chunk_size must be positive, got {chunk_size}.")
     shape, extra = storage_layout(storage)
     n = math.prod(shape) * math.prod(extra)
     stop = n if stop is None else min(stop, n)

@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from .model import DynamicsModel, ResidualMLP
+from ..validation import OptionError, OptionTypeError
 
 __all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian"]
 
@@ -104,12 +105,12 @@ def as_residual_function(dynamics: nn.Module) -> ResidualFunction:
     if isinstance(dynamics, TensorDictModuleBase):
         out_keys = [k if isinstance(k, str) else tuple(k) for k in dynamics.out_keys]
         if ("next", "observation") not in out_keys:
-            raise ValueError(
+            raise OptionError(
                 f"the dynamics module must write ('next', 'observation'); its out_keys are {out_keys}."
             )
         missing = {"observation", "action"} - set(dynamics.in_keys)
         if missing:
-            raise ValueError(
+            raise OptionError(
                 f"the dynamics module must read 'observation' and 'action'; it lacks {sorted(missing)}."
             )
 
@@ -118,7 +119,7 @@ def as_residual_function(dynamics: nn.Module) -> ResidualFunction:
             return dynamics(td).get(("next", "observation")) - obs
 
         return ResidualFunction(fn, dynamics)
-    raise TypeError(
+    raise OptionTypeError(
         f"dynamics must be a TensorDictModule reading observation/action and writing "
         f"('next', 'observation'); got {type(dynamics).__name__}."
     )

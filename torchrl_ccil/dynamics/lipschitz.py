@@ -17,7 +17,7 @@ from torch.nn.utils import parametrize
 from torch.nn.utils.parametrizations import _SpectralNorm
 from torchrl.modules import MLP
 
-from ..validation import check_float, check_int, check_sizes
+from ..validation import OptionError, check_float, check_int, check_sizes
 from .functional import batched_jacobian
 
 __all__ = [
@@ -91,7 +91,7 @@ class LipschitzParams:
 def resolve_lipschitz_name(name: str) -> str:
     """Canonical option name (the authors' names are accepted as aliases)."""
     if name not in ALIASES:
-        raise ValueError(f"unknown Lipschitz option {name!r}; choose one of {LIPSCHITZ_OPTIONS}.")
+        raise OptionError(f"unknown Lipschitz option {name!r}; choose one of {LIPSCHITZ_OPTIONS}.")
     return ALIASES[name]
 
 

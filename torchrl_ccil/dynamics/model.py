@@ -8,6 +8,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
+from ..validation import OptionError
 
 __all__ = ["ACTIVATIONS", "DynamicsModel", "ResidualMLP"]
 
@@ -58,10 +59,10 @@ class ResidualMLP(nn.Module):
     ) -> None:
         super().__init__()
         if obs_dim < 1 or action_dim < 1:
-            raise ValueError(f"obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}.")
+            raise OptionError(f"obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}.")
         if isinstance(activation, str):
             if activation not in ACTIVATIONS:
-                raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}.")
+                raise OptionError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}.")
             activation = ACTIVATIONS[activation]
         self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)

@@ -18,6 +18,7 @@ from . import pendulum
 from .gym_tasks import LOCOMOTION, METAWORLD, make_gym_task
 from .disturbance import DISTURBANCE_MODES, Disturbance
 from .pendulum import PendulumEnv
+from ..validation import OptionError, OptionTypeError, check_int
 
 __all__ = ["DISTURBANCE_MODES", "LOCOMOTION", "METAWORLD", "TASKS", "Disturbance", "PendulumEnv", "TaskSpec", "make_env", "task_spec"]
 
@@ -183,9 +184,21 @@ for _task in METAWORLD:
 
 
 def task_spec(task: str) -> TaskSpec:
+    if not isinstance(task, str):
+        raise OptionTypeError(f"task must be a task name (a string), got {task!r}; known tasks: {sorted(TASKS)}.")
     if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known tasks: {sorted(TASKS)}.")
+        raise OptionError(f"unknown task {task!r}; known tasks: {sorted(TASKS)}.")
     return TASKS[task]
+
+
+def _check_batch_size(batch_size) -> torch.Size:
+    if isinstance(batch_size, bool):
+        raise OptionTypeError(f"batch_size must be () or a list of positive ints such as [100], got {batch_size!r}.")
+    if isinstance(batch_size, int):
+        batch_size = [batch_size]
+    if isinstance(batch_size, (str, bytes)) or not hasattr(batch_size, "__iter__"):
+        raise OptionTypeError(f"batch_size must be () or a list of positive ints such as [100], got {batch_size!r}.")
+    return torch.Size([check_int("batch_size entry", b, minimum=1) for b in batch_size])
 
 
 def make_env(
@@ -218,13 +231,16 @@ def make_env(
             ``full_scan``, ``lidar_noise``, ``start_noise``).
     """
     spec = task_spec(task)
+    batch_size = _check_batch_size(batch_size)
+    if seed is not None:
+        seed = check_int("seed", seed)
     if spec.reusable:
         options["reuse"] = bool(reuse)
     try:
         base = spec.make_base(batch_size=batch_size, device=device, seed=seed, **options)
     except TypeError as e:
         if options and "unexpected keyword" in str(e):
-            raise ValueError(f"task {task!r} does not take the option(s) {sorted(options)}: {e}") from e
+            raise OptionError(f"task {task!r} does not take the option(s) {sorted(options)}: {e}") from e
         raise
     transforms = [StepCounter(max_steps or spec.max_steps), InitTracker(), RewardSum()]
     if obs_noise or act_noise:

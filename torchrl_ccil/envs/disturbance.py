@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded
 from torchrl.envs.transforms import Transform
+from ..validation import OptionError
 
 __all__ = ["DISTURBANCE_MODES", "Disturbance"]
 
@@ -44,12 +45,12 @@ class Disturbance(Transform):
         seed: int | None = None,
     ) -> None:
         if mode not in DISTURBANCE_MODES:
-            raise ValueError(f"mode must be one of {DISTURBANCE_MODES}, got {mode!r}.")
+            raise OptionError(f"mode must be one of {DISTURBANCE_MODES}, got {mode!r}.")
         high = 1.0 if mode == "mix" else float("inf")
         for name, n in (("obs_noise", obs_noise), ("act_noise", act_noise)):
             # `not (0 <= n <= high)` also rejects NaN, which every comparison lets through
             if isinstance(n, bool) or not isinstance(n, numbers.Real) or not (0 <= n <= high) or n == float("inf"):
-                raise ValueError(
+                raise OptionError(
                     f"{name} must be a finite number >= 0 (and <= 1 for mode='mix'), got {n!r}."
                 )
         super().__init__(

@@ -42,6 +42,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from ..validation import OptionError
 
 __all__ = [
     "DRONE_TASKS",
@@ -101,7 +102,7 @@ class DroneEnv(EnvBase):
     def __init__(self, task: str = "drone-hover", *, batch_size=(), device="cpu", seed: int | None = None,
                  hover_z: float = 0.7) -> None:
         if task not in DRONE_TASKS:
-            raise ValueError(f"unknown drone task {task!r}; choose one of {DRONE_TASKS}.")
+            raise OptionError(f"unknown drone task {task!r}; choose one of {DRONE_TASKS}.")
         try:
             import mujoco
         except ImportError as e:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from ..validation import OptionError
 
 __all__ = ["MujocoGroundTruth"]
 
@@ -37,7 +38,7 @@ class MujocoGroundTruth:
         from .gym_tasks import LOCOMOTION, _make_gymnasium
 
         if task not in LOCOMOTION:
-            raise ValueError(f"no MuJoCo ground truth for {task!r}; locomotion tasks: {sorted(LOCOMOTION)}.")
+            raise OptionError(f"no MuJoCo ground truth for {task!r}; locomotion tasks: {sorted(LOCOMOTION)}.")
         inner = _make_gymnasium(task, None).unwrapped
         self.task, self.chunk_size = task, int(chunk_size)
         self.model, self.frame_skip = inner.model, int(inner.frame_skip)
@@ -63,7 +64,7 @@ class MujocoGroundTruth:
 
     def __call__(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         if observation.shape[-1] != self.obs_dim:
-            raise ValueError(f"{self.task}: observations have {self.obs_dim} entries, got {tuple(observation.shape)}.")
+            raise OptionError(f"{self.task}: observations have {self.obs_dim} entries, got {tuple(observation.shape)}.")
         obs = observation.detach().reshape(-1, self.obs_dim).cpu().double().numpy()
         act = action.detach().reshape(obs.shape[0], -1).cpu().double().numpy()
         k, out = self.model.nq - self.hidden, []

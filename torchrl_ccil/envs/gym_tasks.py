@@ -27,6 +27,7 @@ import torch
 from torchrl.data import Categorical
 from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
+from ..validation import OptionError
 
 __all__ = ["LOCOMOTION", "METAWORLD", "make_gym_task"]
 
@@ -140,10 +141,10 @@ def make_gym_task(
     way share their simulators, so never step them at the same time.
     """
     if task not in LOCOMOTION and task not in METAWORLD:
-        raise ValueError(f"{task!r} is neither a locomotion task {sorted(LOCOMOTION)} nor a MetaWorld task {list(METAWORLD)}.")
+        raise OptionError(f"{task!r} is neither a locomotion task {sorted(LOCOMOTION)} nor a MetaWorld task {list(METAWORLD)}.")
     batch_size = tuple(torch.Size(batch_size))
     if len(batch_size) > 1:
-        raise ValueError(f"gym tasks support a 1-dim batch at most, got batch_size={batch_size}.")
+        raise OptionError(f"gym tasks support a 1-dim batch at most, got batch_size={batch_size}.")
     if not batch_size:
         return _make_single(task, seed, device)
     n = batch_size[0]

@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from ..validation import OptionError
 
 __all__ = [
     "DT",
@@ -92,7 +93,7 @@ def transition(observation: torch.Tensor, action: torch.Tensor, wall: bool = Fal
         tensor([[0., 1., 0.]])
     """
     if observation.shape[-1] != 3 or action.shape[-1] != 1:
-        raise ValueError(
+        raise OptionError(
             f"pendulum transition expects observation [..., 3] and action [..., 1], got "
             f"{tuple(observation.shape)} and {tuple(action.shape)}."
         )

@@ -22,6 +22,7 @@ from pathlib import Path
 from tensordict.nn import TensorDictModule
 
 from .pendulum import pendulum_expert, pendulum_expert_action
+from ..validation import OptionError
 
 __all__ = ["NEURAL_EXPERTS", "WEIGHTS_DIR", "expert_weights_path", "make_expert", "pendulum_expert", "pendulum_expert_action"]
 
@@ -56,4 +57,4 @@ def make_expert(task: str) -> TensorDictModule:
         from .sac import load_expert_file
 
         return load_expert_file(expert_weights_path(task))
-    raise ValueError(f"no expert for task {task!r}; tasks with experts: {sorted(TASKS)}.")
+    raise OptionError(f"no expert for task {task!r}; tasks with experts: {sorted(TASKS)}.")

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from ..validation import OptionError
 
 __all__ = ["ScriptedMetaWorldPolicy", "metaworld_expert", "metaworld_policy_name"]
 
@@ -37,7 +38,7 @@ class ScriptedMetaWorldPolicy(nn.Module):
             raise ImportError("MetaWorld experts need metaworld==3.1.1: pip install 'torchrl_ccil[envs]'.") from e
         name = metaworld_policy_name(task)
         if not hasattr(policies, name):
-            raise ValueError(f"metaworld has no scripted policy {name} for task {task!r}.")
+            raise OptionError(f"metaworld has no scripted policy {name} for task {task!r}.")
         self.task, self.policy = task, getattr(policies, name)()
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:

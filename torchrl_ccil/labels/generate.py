@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from ..dynamics.functional import ResidualFunction
-from ..validation import OptionTypeError, check_bool, check_choice, check_float, check_int
+from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
 from .solvers import SOLVERS, solve
 
@@ -69,13 +69,13 @@ class LabelConfig:
                                   f"{self.bound_percentile!r}.")
         self.epsilon = check_float("epsilon", self.epsilon, minimum=0.0, strict_minimum=True, allow_none=True)
         if self.num_labels < 1:
-            raise ValueError(f"num_labels must be >= 1, got {self.num_labels}.")
+            raise OptionError(f"num_labels must be >= 1, got {self.num_labels}.")
         self.delta = check_float("delta", self.delta, minimum=0.0)
         self.tol = check_float("tol", self.tol, minimum=0.0, strict_minimum=True)
         if self.bound_lipschitz not in ("report", "exact"):
-            raise ValueError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
+            raise OptionError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
         if self.bound_percentile not in (50, 90, 95, 99, 100):
-            raise ValueError("bound_percentile must be one of 50, 90, 95, 99, 100.")
+            raise OptionError("bound_percentile must be one of 50, 90, 95, 99, 100.")
 
 
 @dataclass
@@ -154,7 +154,7 @@ def label_tensors(
         delta_norm = torch.zeros(n, device=dev)
     else:
         if next_obs is None:
-            raise ValueError("disturbed_action labels need ('next', 'observation').")
+            raise OptionError("disturbed_action labels need ('next', 'observation').")
         k = draws or config.num_labels
         ref = obs.repeat_interleave(k, 0)
         target = next_obs.repeat_interleave(k, 0)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from ..dynamics.functional import ResidualFunction
+from ..validation import OptionError
 
 __all__ = ["SOLVERS", "SolverResult", "solve", "solve_fixed_point", "solve_newton", "solve_one_step"]
 
@@ -273,4 +274,4 @@ def solve(
         return solve_newton(f, target, action, x0, tol=tol, max_iter=max_iter)
     if solver == "fixed_point":
         return solve_fixed_point(f, target, action, x0, tol=tol, max_iter=max_iter)
-    raise ValueError(f"unknown solver {solver!r}; choose one of {SOLVERS}.")
+    raise OptionError(f"unknown solver {solver!r}; choose one of {SOLVERS}.")

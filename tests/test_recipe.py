@@ -125,3 +125,46 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
 
     expert = load_expert_file(tmp_path / "expert.pt")
     assert expert.in_keys == ["observation"]
+
+
+def test_bc_ccil_survives_sigkill_and_resumes_to_the_same_cells(tmp_path):
+    """Kill the recipe (SIGKILL) while it fits the dynamics model, resume: the cells equal an uninterrupted run's."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = dict(os.environ, TORCHRL_CCIL_CACHE=str(tmp_path / "cache"), RL_LOGGING_LEVEL="WARNING")
+
+    def cmd(name, *extra):
+        return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "bc", "noisebc", "ccil",
+                "ccil-states", "--dynamics.epochs", "40", "--threads", "1", "--no-progress",
+                "--run-dir", str(tmp_path / name / "run"), "--cells-dir", str(tmp_path / name / "cells"), *extra]
+
+    whole = subprocess.run(cmd("whole"), env=env, capture_output=True, text=True, timeout=300)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    proc = subprocess.Popen(cmd("killed"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cells = tmp_path / "killed" / "cells"
+    deadline = time.time() + 240
+    while not (cells / "pendulum_s40_noisebc.json").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # inside the ccil dynamics fit (40 epochs)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = sorted(p.name for p in cells.glob("*.json"))
+    assert "pendulum_s40_ccil-states.json" not in done_before  # it really was cut short
+    assert not list(cells.glob("*.tmp"))  # atomic writes: no half-written cell
+    resumed = subprocess.run(cmd("killed", "--resume"), env=env, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+
+    def content(name):
+        out = {}
+        for p in sorted((tmp_path / name / "cells").glob("*.json")):
+            cell = json.loads(p.read_text())
+            cell.pop("seconds")
+            cell.pop("label_seconds", None)
+            out[p.name] = cell
+        return out
+
+    assert content("killed") == content("whole")  # bit-identical: same seeds, one thread

@@ -129,3 +129,20 @@ def test_bad_options_name_the_argument(option, exc):
     with pytest.raises(exc, match=name.split("_")[0]) as info:
         CCILAugment("disturbed_action", **option)
     assert isinstance(info.value, (TypeError, ValueError))
+
+
+def test_missing_mujoco_names_the_project_extra(monkeypatch):
+    """With gymnasium but no mujoco, the error names torchrl_ccil[envs], not gymnasium's unpinned extra."""
+    pytest.importorskip("gymnasium")
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_mujoco(name, *args, **kwargs):
+        if name == "mujoco" or name.startswith("mujoco."):
+            raise ImportError("No module named 'mujoco'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_mujoco)
+    with pytest.raises(ImportError, match=r"torchrl_ccil\[envs\]"):
+        make_env("hopper")

@@ -54,10 +54,17 @@ def _import_gym():
 
 def _make_gymnasium(task: str, seed: int | None):
     gym = _import_gym()
-    warnings.filterwarnings("ignore", message=".*is out of date.*")  # -v4 on purpose (see module doc)
+    try:  # before gym.make: its own hint installs an unpinned MuJoCo, which breaks MetaWorld
+        import mujoco  # noqa: F401
+    except ImportError as e:
+        raise ImportError(
+            f"the {task!r} task needs MuJoCo (mujoco==3.3.0, pinned for MetaWorld): pip install 'torchrl_ccil[envs]'."
+        ) from e
     if task in LOCOMOTION:
         env_id, kwargs = LOCOMOTION[task]
-        return gym.make(env_id, **kwargs)
+        with warnings.catch_warnings():  # local, not a global filter: -v4 on purpose (see the module doc)
+            warnings.filterwarnings("ignore", message=".*is out of date.*")
+            return gym.make(env_id, **kwargs)
     try:
         import metaworld  # noqa: F401  (registers Meta-World/MT1)
     except ImportError as e:

@@ -424,7 +424,7 @@ class Seed:
     def label_rows(self, kind: str, states_only: bool = False) -> dict:
         """Expert rows plus labels, split by the source row's held-out flag."""
         labels, _ = self.labels(kind)
-        if labels.numel() == 0:
+        if labels.shape[0] == 0:
             rows = self.expert_rows()
             return rows
         lab = bc_rows(labels)
@@ -453,7 +453,7 @@ class Seed:
                         return x + cfg.bc.noisebc_scale * torch.randn(x.shape, generator=g) * std
             elif method == "noisebc-matched":  # mean ‖noise‖ = this seed's mean CCIL label distance
                 labels, _ = self.labels("reg")
-                dist = float(labels["ccil", "distance"].mean()) if labels.numel() else 0.0
+                dist = float(labels["ccil", "distance"].mean()) if labels.shape[0] else 0.0
                 scale = dist / gaussian_mean_norm(self.expert["observation"].shape[-1])
                 extra["noise_std"], extra["matched_distance"] = scale, dist
 

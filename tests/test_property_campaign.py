@@ -178,11 +178,11 @@ def test_buffers(case, technique, solver, epsilon):
         assert labels.shape[0] == c.accepted
         for key in ("observation", "action", ("next", "observation")):
             assert torch.isfinite(labels[key]).all(), "a non-finite label was written"
-        if epsilon is not None and labels.numel():
+        if epsilon is not None and labels.shape[0]:
             assert (labels["ccil", "distance"] <= epsilon + 1e-6).all()
         src = labels["ccil", "source_index"]
         assert ((src >= 0) & (src < flat.shape[0])).all()
-        if labels.numel():
+        if labels.shape[0]:
             target = flat["observation"] if technique == "backtrack" else flat["next", "observation"]
             assert torch.equal(labels["next", "observation"], target[src].to(torch.float32)), "source_index is wrong"
         written = out.storage[:] if len(out) else None

@@ -146,3 +146,24 @@ def test_missing_mujoco_names_the_project_extra(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_mujoco)
     with pytest.raises(ImportError, match=r"torchrl_ccil\[envs\]"):
         make_env("hopper")
+
+
+def test_write_labels_with_a_chunk_of_only_zeroed_rows():
+    """A chunk whose rows are all D4RL-zeroed writes nothing (it crashed extending an empty TensorDict)."""
+    td, A, B = linear_transitions(n=16, d=2, k=1)
+    done = torch.zeros(16, 1, dtype=torch.bool)
+    done[:8] = True
+    td.set(("next", "done"), done)
+    nxt = td.get(("next", "observation")).clone()
+    nxt[:8] = 0.0
+    td.set(("next", "observation"), nxt)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(16), batch_size=4)
+    rb.extend(td)
+    aug = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), chunk_size=8, progress=False).fit(rb)
+    out = aug.write_labels(rb, include_expert=True)
+    assert len(out) == 16 and aug.counts.unusable == 8  # 8 usable expert rows + their 8 labels
+
+
+def test_empty_tensordicts_are_recognised():
+    """TensorDict.numel() is 1 for batch [0] in tensordict 0.15: the code tests shape[0] instead."""
+    assert TensorDict({}, batch_size=[0]).shape[0] == 0

@@ -443,7 +443,8 @@ class CCILAugment(Transform):
         ``rb`` (memmap stays memmap). With ``include_expert=True`` it holds one fixed
         augmented dataset: expert rows (``is_corrective=False``, bit-identical
         ``observation``/``action``/``("next", "observation")``) then their labels, chunk
-        by chunk, in the label key layout. Returns ``out``.
+        by chunk, in the label key layout. Rows without a real next state (D4RL's zeroed
+        ``done`` rows, counted as ``unusable``) are left out of both parts. Returns ``out``.
         """
         storage = storage_of(rb)
         if out is None:
@@ -457,8 +458,10 @@ class CCILAugment(Transform):
                 if bound_eps is None:
                     bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
                 expert = self._expert_layout(rows, offset, bound_eps)
-                out.extend(torch.cat([expert, labels.to(expert.device)], 0) if labels.numel() else expert)
-            elif labels.numel():
+                chunk = torch.cat([expert, labels.to(expert.device)], 0) if labels.shape[0] else expert
+                if chunk.shape[0]:  # a chunk of only D4RL-zeroed rows writes nothing
+                    out.extend(chunk)
+            elif labels.shape[0]:
                 out.extend(labels)
         return out
 

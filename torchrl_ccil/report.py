@@ -88,7 +88,7 @@ def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_
     floor, kept = gaps(ex)
     out |= {f"floor_{k}": v for k, v in _stats(floor).items()}
     out["floor_rows"] = int(kept.sum())
-    if labels.numel() == 0:
+    if labels.shape[0] == 0:
         return out | {"labels": 0}
     lab = sample(labels)
     gap, kept = gaps(lab)
@@ -142,7 +142,7 @@ def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, pat
     ex = pick(expert)
     x, y = spec.scatter(ex["observation"])
     axes[0].scatter(x, y, s=1, c="tab:blue", label="expert states")
-    if labels.numel():
+    if labels.shape[0]:
         lab = pick(labels)
         x, y = spec.scatter(lab["observation"])
         axes[0].scatter(x, y, s=1, c="tab:red", alpha=0.5, label="label states")

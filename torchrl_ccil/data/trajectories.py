@@ -114,7 +114,10 @@ def trajectories_to_tensordict(
         if np.ndim(terminal) == 0:
             term[-1] = bool(terminal)
         else:
-            term[:, 0] = torch.as_tensor(np.asarray(terminal)[:T], dtype=torch.bool)
+            flags = np.asarray(terminal).reshape(-1)
+            if flags.shape[0] < T:
+                raise TransitionError(f"trajectory {i}: {flags.shape[0]} terminal flags for {T} transitions.")
+            term[:, 0] = torch.as_tensor(flags[:T].astype(bool), dtype=torch.bool)
         if term[:-1].any():
             raise TransitionError(
                 f"trajectory {i}: terminal flag set before its last step; split it into episodes first."

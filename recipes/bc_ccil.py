@@ -215,12 +215,17 @@ def _flag(argv: list[str], name: str, default: str) -> str:
 
 # ============================================================================ pieces
 class Standardize(nn.Module):
-    """Fixed observation standardization inside the policy (fitted on the expert data)."""
+    """Fixed observation standardization inside the policy: ``(x − mean)/(std + 1e-3)`` (d3rlpy's, the authors').
+
+    The 1e-3 matters: MetaWorld observations hold dims that are constant in the demos (unused
+    object slots); with ``std`` clamped at 1e-6 instead, a disturbance of n = 3e-4 moved them
+    by hundreds of standard deviations and BC fell from 100 % to 0 % success (measured).
+    """
 
     def __init__(self, mean: torch.Tensor, std: torch.Tensor):
         super().__init__()
         self.register_buffer("mean", mean)
-        self.register_buffer("std", std.clamp_min(1e-6))
+        self.register_buffer("std", std + 1e-3)
 
     def forward(self, x):
         return (x - self.mean) / self.std

@@ -184,7 +184,8 @@ def test_buffers(case, technique, solver, epsilon):
         assert ((src >= 0) & (src < flat.shape[0])).all()
         if labels.shape[0]:
             target = flat["observation"] if technique == "backtrack" else flat["next", "observation"]
-            assert torch.equal(labels["next", "observation"], target[src].to(torch.float32)), "source_index is wrong"
+            got = labels["next", "observation"]
+            assert torch.equal(got, target[src].to(got.dtype)), "source_index is wrong"
         written = out.storage[:] if len(out) else None
         per = 2 if technique == "disturbed_action" else 1
         assert len(out) <= flat.shape[0] * (1 + per), "written past the allocation"

@@ -406,7 +406,10 @@ class CCILAugment(Transform):
                 acc = labels.get(("ccil", "accepted"))
                 out = labels[acc].exclude(("ccil", "accepted"))
                 out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
-                out = out.to(rows.device)
+                out, lost = _in_buffer_dtypes(out.to(rows.device), rows)
+                if lost:  # did not fit the buffer's dtype (float16 overflow): never written, counted
+                    self.counts.accepted -= lost
+                    self.counts.nonfinite += lost
                 bar.update(rows.batch_size[0])
                 yield offset, rows, out
         finally:
@@ -540,7 +543,7 @@ class CCILAugment(Transform):
             dtype = td.get(key).dtype
             if dtype == labels[name].dtype:
                 continue
-            ok = torch.isfinite(labels[name].to(dtype)).reshape(labels[name].shape[0], -1).all(-1)
+            ok = torch.isfinite(labels[name].to(dtype)).flatten(1).all(-1)
             fits = ok if fits is None else fits & ok
         if fits is None:
             return labels, tally
@@ -606,6 +609,29 @@ class CCILAugment(Transform):
             f"num_labels={c.num_labels}, delta={c.delta}, label_ratio={self.label_ratio}, "
             f"fitted={self.report is not None})"
         )
+
+
+def _in_buffer_dtypes(labels: TensorDictBase, rows: TensorDictBase) -> tuple[TensorDictBase, int]:
+    """Labels in the dtypes of the buffer's own keys (solved in float32), minus those that do not fit.
+
+    Float32 buffers pass through untouched. Returns the labels and how many were dropped.
+    """
+    fits, cast = None, {}
+    for key in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY):
+        if key not in rows.keys(True) or key not in labels.keys(True):
+            continue
+        dtype = rows.get(key).dtype
+        if dtype == labels.get(key).dtype:
+            continue
+        cast[key] = labels.get(key).to(dtype)
+        ok = torch.isfinite(cast[key]).flatten(1).all(-1)
+        fits = ok if fits is None else fits & ok
+    if not cast:
+        return labels, 0
+    for key, value in cast.items():
+        labels.set(key, value)
+    lost = int((~fits).sum())
+    return (labels[fits] if lost else labels), lost
 
 
 def _expert_ccil_fields(n: int, source: torch.Tensor, epsilon: float, dev) -> TensorDict:

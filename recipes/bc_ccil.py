@@ -1,6 +1,6 @@
 """BC vs NoiseBC vs CCIL, with controls, on any task of the suite.
 
-    python recipes/bc_ccil.py                                   # quick: pendulum, one seed, minutes on 2 cores
+    python recipes/bc_ccil.py                                   # quick: pendulum, one seed, bc/ccil/ccil-states, minutes
     python recipes/bc_ccil.py --task hopper --preset quick      # any task end to end in minutes
     python recipes/bc_ccil.py --task hopper --preset paper --resume   # the table's protocol, seeds 40-49
     python recipes/bc_ccil.py --task drawer-close --preset paper --seeds 40 --methods bc ccil
@@ -151,8 +151,10 @@ class Config:
 
 PRESETS: dict[str, dict] = {
     "paper": {},
-    "quick": {"seeds": (40,), "methods": ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states"),
-              "bc": {"hidden_candidates": ("256x256",), "max_steps": 10_000},
+    # minutes on 2 cores: BC vs CCIL and the control that tells pairing from smoothing; 20k BC
+    # steps (at 10k the pendulum BC was undertrained: 6 % success at n = 0, 94 % at 30k)
+    "quick": {"seeds": (40,), "methods": ("bc", "ccil", "ccil-states"),
+              "bc": {"hidden_candidates": ("256x256",), "max_steps": 20_000},
               "dynamics": {"epochs": 20}, "eval": {"episodes": 50}},
     "tiny": {"seeds": (40,), "bc": {"hidden_candidates": ("32x32",), "max_steps": 200, "eval_every": 100},
              "dynamics": {"epochs": 1, "hidden_sizes": (32, 32)}, "eval": {"episodes": 2, "noise": (0.0,)},
@@ -527,6 +529,10 @@ def main(argv=None) -> list[dict]:
     atomic_write_json(cells_dir.parent / "config.json", dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
     print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {list(cfg.seeds)}, methods {list(cfg.methods)}; "
           f"cells in {cells_dir}", flush=True)
+    if cfg.preset != "paper":
+        print(f"[bc_ccil] {cfg.preset} preset: BC trains {cfg.bc.max_steps} steps and {cfg.eval.episodes} episodes per "
+              f"level; the table's protocol (--preset paper: 30,000 steps, width selected per method) trains BC to its "
+              f"best, see results/table.md", flush=True)
     spec = task_spec(cfg.task)
     rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True,
                     progress=cfg.progress)

@@ -23,26 +23,32 @@ TABLE1 = ("hopper", "walker2d", "ant", "halfcheetah", "coffee-pull", "button-pre
 REST = ("pendulum", "pendulum-wall", "f1tenth", "drone-hover", "drone-circle", "drone-gate",
         "drawer-open", "window-close", "push", "soccer")
 
-p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST))
-p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
-p.add_argument("--threads", type=int, default=1)
-p.add_argument("--dry-run", action="store_true")
-args = p.parse_args()
 
-log = ROOT / "runs" / "table" / "campaign.log"
-log.parent.mkdir(parents=True, exist_ok=True)
-for seed in args.seeds:
-    for task in args.tasks:
-        cmd = [sys.executable, "recipes/bc_ccil.py", "--task", task, "--preset", "paper", "--seeds", str(seed),
-               "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
-        print(" ".join(cmd), flush=True)
-        if args.dry_run:
-            continue
-        t0 = time.time()
-        with log.open("a") as f:
-            f.write(f"# {time.strftime('%F %T')} {' '.join(cmd)}\n")
-            f.flush()
-            rc = subprocess.call(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
-            f.write(f"# rc {rc} after {time.time() - t0:.0f}s\n")
-        print(f"  rc {rc} after {time.time() - t0:.0f}s", flush=True)
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST))
+    p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--dry-run", action="store_true")
+    args = p.parse_args()
+
+    log = ROOT / "runs" / "table" / "campaign.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    for seed in args.seeds:
+        for task in args.tasks:
+            cmd = [sys.executable, "recipes/bc_ccil.py", "--task", task, "--preset", "paper", "--seeds", str(seed),
+                   "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
+            print(" ".join(cmd), flush=True)
+            if args.dry_run:
+                continue
+            t0 = time.time()
+            with log.open("a") as f:
+                f.write(f"# {time.strftime('%F %T')} {' '.join(cmd)}\n")
+                f.flush()
+                rc = subprocess.call(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
+                f.write(f"# rc {rc} after {time.time() - t0:.0f}s\n")
+            print(f"  rc {rc} after {time.time() - t0:.0f}s", flush=True)
+
+
+if __name__ == "__main__":
+    main()

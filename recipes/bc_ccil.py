@@ -65,7 +65,7 @@ from tqdm.auto import tqdm  # noqa: E402
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig  # noqa: E402
-from torchrl_ccil.envs import TASKS, make_env, task_spec  # noqa: E402
+from torchrl_ccil.envs import TASKS, make_env  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import make_expert  # noqa: E402
 from torchrl_ccil.labels import LabelConfig  # noqa: E402
@@ -533,7 +533,6 @@ def main(argv=None) -> list[dict]:
         print(f"[bc_ccil] {cfg.preset} preset: BC trains {cfg.bc.max_steps} steps and {cfg.eval.episodes} episodes per "
               f"level; the table's protocol (--preset paper: 30,000 steps, width selected per method) trains BC to its "
               f"best, see results/table.md", flush=True)
-    spec = task_spec(cfg.task)
     rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True,
                     progress=cfg.progress)
     expert = rb.storage[: len(rb.storage)]

@@ -8,9 +8,10 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.modules import MLP, Actor
 from torchrl.objectives import BCLoss
 
-from conftest import jump_transitions, linear_dynamics, linear_transitions
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
+
+from conftest import jump_transitions, linear_dynamics, linear_transitions
 
 FAST = dict(hidden_sizes=(32, 32), epochs=5, progress=False)
 LABEL_KEYS = {"observation", "action", ("next", "observation"), "is_corrective"}

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REFERENCE_DATA, linear_transitions
 from torchrl_ccil.data import (
     TransitionError,
     load_pickle_trajectories,
@@ -16,6 +15,8 @@ from torchrl_ccil.data import (
     usable_rows,
     validate_transitions,
 )
+
+from conftest import REFERENCE_DATA, linear_transitions
 
 
 def trajs(lengths=(6, 4), obs_extra=1, d=3):

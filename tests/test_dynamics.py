@@ -5,7 +5,6 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from conftest import jump_transitions, linear_transitions
 from torchrl_ccil.data import TransitionError, make_replay_buffer
 from torchrl_ccil.dynamics import (
     DynamicsConfig,
@@ -16,6 +15,8 @@ from torchrl_ccil.dynamics import (
     fit_dynamics,
     measure_dynamics,
 )
+
+from conftest import jump_transitions, linear_transitions
 
 SMALL = dict(hidden_sizes=(64, 64), progress=False)
 

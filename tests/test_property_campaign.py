@@ -35,11 +35,12 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
 
-from conftest import linear_dynamics  # noqa: E402
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.data import load_pickle_trajectories  # noqa: E402
 from torchrl_ccil.envs import make_env  # noqa: E402
 from torchrl_ccil.validation import CCILError  # noqa: E402
+
+from conftest import linear_dynamics  # noqa: E402
 
 SCALE = 10 if os.environ.get("HYPOTHESIS_PROFILE") == "long" else 1
 # CI (CI=true) explores the same inputs every run, so a landing never hinges on a new random draw;

@@ -12,12 +12,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from conftest import linear_dynamics, linear_transitions
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
 from torchrl_ccil.data import TransitionError, load_pickle_trajectories
 from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics, measure_dynamics
 from torchrl_ccil.envs import make_env
 from torchrl_ccil.validation import CCILError, OptionError, OptionTypeError
+
+from conftest import linear_dynamics, linear_transitions
 
 
 @pytest.mark.parametrize("delta", [float("inf"), float("nan"), -1.0])

@@ -3,10 +3,11 @@
 import torch
 from torch import nn
 
-from conftest import linear_dynamics, linear_transitions
 from torchrl_ccil.dynamics import as_residual_function
 from torchrl_ccil.dynamics.functional import ResidualFunction
 from torchrl_ccil.labels import solve_newton, solve_one_step
+
+from conftest import linear_dynamics, linear_transitions
 
 
 def test_newton_reaches_exact_linear_root():

@@ -10,9 +10,10 @@ import pytest
 import torch
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-from conftest import linear_dynamics, linear_transitions
 from torchrl_ccil import CCILAugment
 from torchrl_ccil.data import iter_storage_chunks, num_transitions, read_transitions, storage_layout
+
+from conftest import linear_dynamics, linear_transitions
 
 LAYOUTS = ["flat", "ndim2", "row-batch"]
 

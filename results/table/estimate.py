@@ -32,12 +32,12 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(HERE))
-import bc_ccil  # noqa: E402
-from campaign import REST, TABLE1  # noqa: E402
-
 from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics  # noqa: E402
 from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
+
+import bc_ccil  # noqa: E402
+from campaign import REST, TABLE1  # noqa: E402
 
 
 def timed(fn, warmup=1):
@@ -116,7 +116,7 @@ def main() -> None:
         row = measure(task, args.dyn_batches, args.bc_steps, args.eval_steps)
         out["rows"][task] = row
         out["machine"] = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-                          f"{args.threads} thread(s), measured while the campaign ran on the other core")
+                          f"{args.threads} thread(s), measured while the two campaign workers ran (3 processes on 2 cores: upper bounds)")
         out["command"] = "nice -n 10 python results/table/estimate.py " + " ".join(sys.argv[1:])
         bc_ccil.atomic_write_json(out_path, out)
         print(f"{task:22s} {row['transitions']:7d} rows: seed {row['seed_s'] / 60:6.1f} min "

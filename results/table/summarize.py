@@ -118,7 +118,7 @@ def task_section(task, s) -> list[str]:
         lines.append(f"| {m} | {nseeds} | " + " | ".join(row) + " |")
     if task in PAPER:
         p = PAPER[task]
-        lines.append(f"| *paper (its noise level)* | 10? | expert {p['expert']:.0f}; BC {p['bc'][0]:.0f} ± {p['bc'][1]:.0f}; "
+        lines.append(f"| *paper, Table 1 (its noise level)* | – | expert {p['expert']:.0f}; BC {p['bc'][0]:.0f} ± {p['bc'][1]:.0f}; "
                      f"NoiseBC {p['noisebc'][0]:.0f} ± {p['noisebc'][1]:.0f}; CCIL {p['ccil'][0]:.0f} ± {p['ccil'][1]:.0f} |"
                      + " |" * (len(noises) - 1))
     if task == "f1tenth":

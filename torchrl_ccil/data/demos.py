@@ -7,15 +7,15 @@ import shutil
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplayBuffer, TensorStorage
+from tqdm.auto import tqdm
 
+from ..validation import OptionError
 from .external import EXTERNAL_SOURCES, load_external_dataset
 from .trajectories import load_pickle_trajectories
 from .transitions import check_episode_boundaries
-from ..validation import OptionError
 
 __all__ = ["REFERENCE_SUBSETS", "default_cache_dir", "load_demos", "reference_data_dir"]
 

@@ -32,8 +32,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .transitions import TransitionError, check_episode_boundaries
 from ..validation import OptionError
+from .transitions import TransitionError, check_episode_boundaries
 
 __all__ = ["EXTERNAL_SOURCES", "convert_offline_dataset", "load_external_dataset"]
 

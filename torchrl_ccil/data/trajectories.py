@@ -17,8 +17,8 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-from .transitions import TransitionError
 from ..validation import OptionError, OptionTypeError
+from .transitions import TransitionError
 
 __all__ = [
     "load_pickle_trajectories",

@@ -14,8 +14,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from .model import DynamicsModel, ResidualMLP
 from ..validation import OptionError, OptionTypeError
+from .model import DynamicsModel, ResidualMLP
 
 __all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian"]
 

@@ -8,6 +8,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
+
 from ..validation import OptionError
 
 __all__ = ["ACTIVATIONS", "DynamicsModel", "ResidualMLP"]

@@ -25,9 +25,9 @@ from ..data.transitions import (
     usable_rows,
     validate_transitions,
 )
+from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_sizes
 from .functional import ResidualFunction, as_residual_function
 from .lipschitz import LipschitzConfig, LipschitzParams, SpectralClamp, make_regularizer, resolve_lipschitz_name
-from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_sizes
 from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
 
 __all__ = [

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 import torch
 from torchrl.envs import Compose, EnvBase, InitTracker, RewardSum, StepCounter, TransformedEnv
 
-from . import pendulum
-from .gym_tasks import LOCOMOTION, METAWORLD, make_gym_task
-from .disturbance import DISTURBANCE_MODES, Disturbance
-from .pendulum import PendulumEnv
 from ..validation import OptionError, OptionTypeError, check_int
+from . import pendulum
+from .disturbance import DISTURBANCE_MODES, Disturbance
+from .gym_tasks import LOCOMOTION, METAWORLD, make_gym_task
+from .pendulum import PendulumEnv
 
 __all__ = ["DISTURBANCE_MODES", "LOCOMOTION", "METAWORLD", "TASKS", "Disturbance", "PendulumEnv", "TaskSpec", "make_env", "task_spec"]
 

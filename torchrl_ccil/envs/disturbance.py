@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded
 from torchrl.envs.transforms import Transform
+
 from ..validation import OptionError
 
 __all__ = ["DISTURBANCE_MODES", "Disturbance"]

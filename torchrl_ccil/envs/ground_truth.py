@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+
 from ..validation import OptionError
 
 __all__ = ["MujocoGroundTruth"]

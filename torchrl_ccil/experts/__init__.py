@@ -21,8 +21,8 @@ from pathlib import Path
 
 from tensordict.nn import TensorDictModule
 
-from .pendulum import pendulum_expert, pendulum_expert_action
 from ..validation import OptionError
+from .pendulum import pendulum_expert, pendulum_expert_action
 
 __all__ = ["NEURAL_EXPERTS", "WEIGHTS_DIR", "expert_weights_path", "make_expert", "pendulum_expert", "pendulum_expert_action"]
 

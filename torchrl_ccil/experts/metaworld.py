@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+
 from ..validation import OptionError
 
 __all__ = ["ScriptedMetaWorldPolicy", "metaworld_expert", "metaworld_policy_name"]

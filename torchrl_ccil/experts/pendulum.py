@@ -7,7 +7,7 @@ import math
 import torch
 from tensordict.nn import TensorDictModule
 
-from ..envs.pendulum import G, MAX_TORQUE, angle
+from ..envs.pendulum import MAX_TORQUE, G, angle
 
 __all__ = ["pendulum_expert", "pendulum_expert_action"]
 

@@ -11,7 +11,6 @@ disturbed (Eq.2)   ``a_t + Δ``       ``s_{t+1}``  ``s_{t+1}``             ‖s_
 from __future__ import annotations
 
 import numbers
-
 from dataclasses import asdict, dataclass, fields
 
 import torch

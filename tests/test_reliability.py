@@ -168,3 +168,9 @@ def test_write_labels_with_a_chunk_of_only_zeroed_rows():
 def test_empty_tensordicts_are_recognised():
     """TensorDict.numel() is 1 for batch [0] in tensordict 0.15: the code tests shape[0] instead."""
     assert TensorDict({}, batch_size=[0]).shape[0] == 0
+
+
+def test_val_fraction_that_leaves_no_training_row_is_a_clear_error():
+    td, _, _ = linear_transitions(n=20)
+    with pytest.raises(OptionError, match="val_fraction"):
+        CCILAugment("backtrack", hidden_sizes=(8,), epochs=1, val_fraction=0.99, progress=False).fit(td)

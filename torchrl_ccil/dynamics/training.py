@@ -369,6 +369,11 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
     g = torch.Generator().manual_seed(cfg.seed)
     perm = torch.randperm(n, generator=g).to(data.device)
     n_val = int(round(cfg.val_fraction * n)) if n >= 10 else 0
+    if n_val >= n:
+        raise OptionError(
+            f"val_fraction={cfg.val_fraction} holds out {n_val} of the {n} usable transitions, leaving none to train "
+            f"on; use a smaller val_fraction (the default is 0.1)."
+        )
     val, train = data.subset(perm[:n_val]), data.subset(perm[n_val:])
 
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):

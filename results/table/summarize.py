@@ -218,7 +218,7 @@ def figures(summaries) -> list[str]:
         has_success = {t: any(c["eval"][n].get("success_rate") is not None for c in summaries[t]["cells"]
                               for n in c["eval"]) for t in tasks}
         rows = 2 if any(has_success.values()) else 1
-        fig, axes = plt.subplots(rows, len(tasks), figsize=(3.6 * len(tasks), 3.2 * rows), squeeze=False)
+        fig, axes = plt.subplots(rows, len(tasks), figsize=(max(3.6 * len(tasks), 5.0), 3.2 * rows), squeeze=False)
         for j, t in enumerate(tasks):
             s = summaries[t]
             noises = sorted({n for m in s["per"].values() for n in m}, key=float)
@@ -249,7 +249,7 @@ def figures(summaries) -> list[str]:
                 if not has_success[t]:
                     axes[1, j].axis("off")
         axes[0, -1].legend(fontsize=6, loc="best")
-        fig.suptitle(f"{fam}: CCIL vs baselines under disturbance", fontsize=10)
+        fig.suptitle(f"{fam} (mean ± std over seeds; dashed: expert)", fontsize=9)
         fig.tight_layout()
         name = "fig_" + fam.split()[0].lower() + ".png"
         fig.savefig(HERE / name, dpi=110)

@@ -150,7 +150,12 @@ def task_section(task, s) -> list[str]:
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
-    first = s["cells"][0]["audit"] if s["cells"] and "audit" in s["cells"][0] else None
+    scatters = [f"![{task} {kind} labels](table/{task}/labels_{kind}.png)" for kind in ("reg", "unreg")
+                if (HERE / task / f"labels_{kind}.png").exists()]
+    if scatters:
+        lines += ["", "Label states against expert states (the paper's Fig. 3b, on the task registry's axes):", ""]
+        lines += scatters
+    first = next((c["audit"] for c in s["cells"] if "audit" in c), None)
     if first is not None and not first.get("available", True):
         lines += ["", f"No label audit: {first['reason']}."]
     lines.append("")

@@ -553,6 +553,16 @@ def main(argv=None) -> list[dict]:
         if cfg.resume and path.exists():
             cells.append(json.loads(path.read_text()))
             continue
+        twin = cells_dir / f"{cfg.task}_s{seed}_ccil.json"
+        if method == "ccil-states" and cfg.labels.technique == "backtrack" and twin.exists():
+            # a backtrack label already carries its source row's expert action: the states-only
+            # control trains on exactly ccil's rows (measured bit-identical on Hopper), so reuse it
+            cell = json.loads(twin.read_text()) | {"method": method, "identical_to": "ccil",
+                                                   "why": "backtrack labels carry the source row's expert action"}
+            atomic_write_json(path, cell)
+            cells.append(cell)
+            print(cell_line(cell) + " (= ccil: backtrack labels carry the expert action)", flush=True)
+            continue
         if method not in widths:
             widths[method] = select_width(cfg, method, seeds, expert, run_dir, cells_dir.parent / "select")
         hidden, selection = widths[method]

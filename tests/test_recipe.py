@@ -58,6 +58,10 @@ def test_bc_ccil_recipe_smoke_mujoco_and_metaworld(tmp_path, monkeypatch, task):
     cells = bc_ccil.main(_tiny(tmp_path, task, "--methods", "bc", "ccil", "ccil-states"))
     by = {c["method"]: c for c in cells}
     assert set(by) == {"bc", "ccil", "ccil-states"}
+    if task == "drawer-close":  # backtrack: the states-only control is ccil itself, reused and said so
+        assert by["ccil-states"]["identical_to"] == "ccil" and by["ccil-states"]["eval"] == by["ccil"]["eval"]
+    else:  # disturbed action: a control of its own
+        assert "identical_to" not in by["ccil-states"]
     audit = by["ccil"]["audit"]
     if task == "halfcheetah":  # the simulator's state is set from the observation: a real audit
         assert audit["available"] and audit["labels"] > 0 and audit["floor_p50"] < 1e-3

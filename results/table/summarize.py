@@ -150,6 +150,10 @@ def task_section(task, s) -> list[str]:
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
+    if any(c.get("identical_to") == "ccil" for c in s["cells"] if c["method"] == "ccil-states"):
+        lines += ["", "`ccil-states` = `ccil` here by construction: backtrack labels already carry their source row's "
+                  "expert action (measured bit-identical on Hopper), so on this task the matched noise is the control "
+                  "that tells correction from smoothing."]
     scatters = [f"![{task} {kind} labels](table/{task}/labels_{kind}.png)" for kind in ("reg", "unreg")
                 if (HERE / task / f"labels_{kind}.png").exists()]
     if scatters:

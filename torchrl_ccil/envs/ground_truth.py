@@ -43,12 +43,11 @@ class MujocoGroundTruth:
         inner = _make_gymnasium(task, None).unwrapped
         self.task, self.chunk_size = task, int(chunk_size)
         self.model, self.frame_skip = inner.model, int(inner.frame_skip)
-        self._rollout, self._mj = rollout.rollout, mujoco
+        self._rollout = rollout.rollout
         self._data = mujoco.MjData(self.model)
         self.hidden = 2 if task == "ant" else 1  # unobserved leading qpos entries (x, or x and y)
         self.clip = 10.0 if task in ("hopper", "walker2d") else None  # -v4 clips observed qvel
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        self._spec = spec
         mujoco.mj_resetData(self.model, self._data)
         self._template = np.zeros(mujoco.mj_stateSize(self.model, spec))
         mujoco.mj_getState(self.model, self._data, self._template, spec)

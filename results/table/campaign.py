@@ -20,6 +20,7 @@ deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import time
@@ -37,13 +38,17 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--root", type=Path, default=ROOT,
+                   help="checkout whose code runs (e.g. a `git worktree` frozen at one commit, so edits to the "
+                        "working tree never change a campaign mid-way); cells and runs/ still land in ./")
     args = p.parse_args()
+    env = {**os.environ, "PYTHONPATH": str(args.root.resolve())}
 
     log = ROOT / "runs" / "table" / "campaign.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         for task in args.tasks:
-            cmd = [sys.executable, "recipes/bc_ccil.py", "--task", task, "--preset", "paper", "--seeds", str(seed),
+            cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper", "--seeds", str(seed),
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
             print(" ".join(cmd), flush=True)
             if args.dry_run:
@@ -52,7 +57,7 @@ def main() -> None:
             with log.open("a") as f:
                 f.write(f"# {time.strftime('%F %T')} {' '.join(cmd)}\n")
                 f.flush()
-                rc = subprocess.call(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
+                rc = subprocess.call(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
                 f.write(f"# rc {rc} after {time.time() - t0:.0f}s\n")
             print(f"  rc {rc} after {time.time() - t0:.0f}s", flush=True)
 

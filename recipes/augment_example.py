@@ -1,6 +1,6 @@
 """CCIL augmentation on a TorchRL replay buffer, end to end, on synthetic Hopper-sized data.
 
-The quickstart's main job until the Pendulum recipe lands:
+A self-contained example of the library on a system whose true dynamics are known:
 
     python recipes/augment_example.py            # ~1 minute on 2 CPU cores
     python recipes/augment_example.py --quick    # a few seconds
@@ -16,33 +16,42 @@ Q1 measure). Results go to ``results/augment_example.md`` (``--out`` to change).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 from torchrl_ccil import CCILAugment  # noqa: E402
 from torchrl_ccil.data import make_replay_buffer, trajectories_to_tensordict  # noqa: E402
 
+
 # ---------------------------------------------------------------- config
-p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-p.add_argument("--quick", action="store_true", help="tiny model and few epochs")
-p.add_argument("--trajectories", type=int, default=25)
-p.add_argument("--steps", type=int, default=1000)
-p.add_argument("--hidden", type=int, default=512)
-p.add_argument("--epochs", type=int, default=20)
-p.add_argument("--seed", type=int, default=0)
-p.add_argument("--epsilon", type=float, default=0.125, help="rejection radius (the median expert step is ~0.12)")
-p.add_argument("--out", type=str, default="results/augment_example.md")
-args = p.parse_args()
+@dataclass
+class Config:
+    quick: bool = False
+    """tiny model and few epochs (a few seconds)"""
+    trajectories: int = 25
+    steps: int = 1000
+    """steps per trajectory"""
+    hidden: int = 512
+    """dynamics model width (two layers)"""
+    epochs: int = 20
+    seed: int = 0
+    epsilon: float = 0.125
+    """rejection radius (the median expert step is ~0.12)"""
+    out: str = "results/augment_example.md"
+
+
+args = tyro.cli(Config, description=__doc__)
 if args.quick:
     args.hidden, args.epochs, args.trajectories = 64, 3, 5
 OBS_DIM, ACT_DIM, DT = 11, 3, 0.02

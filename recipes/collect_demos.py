@@ -2,8 +2,8 @@
 
     python recipes/collect_demos.py --task coffee-pull
     python recipes/collect_demos.py --task hopper                  # the paper's D4RL subset (pickle, opted in here)
-    python recipes/collect_demos.py --task halfcheetah --refresh true
-    python recipes/collect_demos.py --all true                     # every task whose expert is available
+    python recipes/collect_demos.py --task halfcheetah --refresh
+    python recipes/collect_demos.py --all                          # every task whose expert is available
 
 For each task: ``load_demos`` (Collector + cache, or the reference subset), the dataset's
 size and per-episode returns/success, and the expert's own evaluation over 10 noise-free
@@ -13,21 +13,22 @@ is rebuilt from every JSON present.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
+import tyro  # noqa: E402
 
 from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.data.demos import AUTO_REFERENCE  # noqa: E402
-from torchrl_ccil.envs import METAWORLD, task_spec  # noqa: E402
+from torchrl_ccil.envs import METAWORLD, TASKS, task_spec  # noqa: E402
 from torchrl_ccil.envs.drone import DRONE_TASKS  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import NEURAL_EXPERTS, expert_weights_path, make_expert  # noqa: E402
@@ -40,18 +41,28 @@ PAPER_EXPERT = {"hopper": 3234.30, "walker2d": 4592.30, "ant": 3879.70, "halfche
 ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD, "f1tenth", *DRONE_TASKS]
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="coffee-pull")
-    p.add_argument("--all", type=lambda s: s.lower() in ("1", "true", "yes"), default=False)
-    p.add_argument("--num_trajectories", type=int, default=0, help="0: the paper's Table 4 count")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval_episodes", type=int, default=10)
-    p.add_argument("--refresh", type=lambda s: s.lower() in ("1", "true", "yes"), default=False)
-    return p.parse_args(argv)
+@dataclass
+class Config:
+    task: str = "coffee-pull"
+    """one of the suite's tasks"""
+    all: bool = False
+    """every task whose expert is available (ignores --task)"""
+    num_trajectories: int = 0
+    """0: the paper's Table 4 count"""
+    seed: int = 0
+    eval_episodes: int = 10
+    refresh: bool = False
+    """recollect even if the cache holds these demonstrations"""
 
 
-def report(task: str, args) -> dict:
+def parse_args(argv=None) -> Config:
+    cfg = tyro.cli(Config, args=argv, description=__doc__)
+    if cfg.task not in TASKS:
+        raise SystemExit(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)}")
+    return cfg
+
+
+def report(task: str, args: Config) -> dict:
     t0 = time.perf_counter()
     rb = load_demos(task, args.num_trajectories or None, seed=args.seed, allow_pickle=True, refresh=args.refresh)
     td = rb.storage[:]
@@ -94,18 +105,18 @@ NOTES = """
   Gymnasium `-v4`: Hopper 3440 ± 429, Walker2d 3764 ± 1738 (7 of 10 episodes at ~4900, 3 falls). It is
   only used to regenerate extra demonstrations, never as the paper's data.
 - **HalfCheetah, Ant**: SAC experts trained by `recipes/train_expert.py` (TorchRL `SACLoss`, `Collector`,
-  replay buffer, UTD 1, batch 256, 256×256; checkpoints in `results/experts/<task>/`, resumable across
+  replay buffer, UTD 1, batch 256, 256×256; checkpoints in `runs/experts/<task>/` (not committed), resumable across
   sessions; learning curves `results/experts/<task>/curve.csv` / `curve.png`). HalfCheetah: 150k frames
   (about 1.3 h of one core at 30–40 frames/s), `python recipes/train_expert.py --task halfcheetah
-  --eval_only true` gives 6652 ± 85 over 10 noise-free episodes (seeds 0..9; target ≥ 6000; the paper's
+  --eval-only` gives 6652 ± 85 over 10 noise-free episodes (seeds 0..9; target ≥ 6000; the paper's
   D4RL expert: 12135). The weights kept are the best selection evaluation (seeds 10,000+, never 0..9).
   Ant: 725k frames over two sessions (225k at 50 frames/s on one core, 1.25 h; then 500k at 68 frames/s
   on two cores with fused Adam, 2 h; the resume refills the replay buffer with 10k policy frames). The
   deterministic policy stood still (~900) until ~350k frames, then learned to walk (2049 at 400k, 4193 at
   500k; `results/experts/ant/curve.png`). Its five-episode selection scores swing with occasional falls, so the
-  kept weights were re-selected with `python recipes/train_expert.py --task ant --reselect true
+  kept weights were re-selected with `python recipes/train_expert.py --task ant --reselect
   --candidates <checkpoints at 500k, 600k, 675k, 700k from git history>` on 20 further selection
-  episodes (seeds 20,000+): the 675k policy, 5176 ± 73 (725k: 5107 ± 1090). `--eval_only true` gives
+  episodes (seeds 20,000+): the 675k policy, 5176 ± 73 (725k: 5107 ± 1090). `--eval-only` gives
   5029 ± 318 over 10 noise-free episodes (seeds 0..9; target ≥ 3000; the paper's D4RL expert: 3880). The
   table's expert column runs the 10 episodes in one `SerialEnv` (`evaluation.evaluate`, sub-envs seeded
   0..9), whose first episodes start from other states of the same seeds: 5047 ± 577 (HalfCheetah 6640 ± 64).
@@ -162,7 +173,7 @@ def write_table() -> None:
     (ROOT / "results" / "experts.md").write_text("\n".join(lines) + "\n" + NOTES)
 
 
-def main(args) -> None:
+def main(args: Config) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     tasks = ORDER if args.all else [args.task]
     for task in tasks:

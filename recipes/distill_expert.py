@@ -16,17 +16,17 @@ evaluation seeds.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
+import tyro  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 from torchrl.objectives import BCLoss  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
@@ -42,28 +42,21 @@ ROOT = Path(__file__).resolve().parents[1]
 # ============================================================================ config
 @dataclass
 class Config:
-    task: str = "hopper"
+    task: Literal["hopper", "walker2d"] = "hopper"
     seed: int = 0
     steps: int = 30_000
     batch_size: int = 256
     lr: float = 1e-3
     hidden_sizes: tuple[int, ...] = (256, 256)
     eval_episodes: int = 10
-    weights_out: str = ""  # default: torchrl_ccil/experts/weights/<task>.pt
-    progress: bool = True
+    weights_out: str = ""
+    """default: torchrl_ccil/experts/weights/<task>.pt"""
+    progress: bool = sys.stderr.isatty()
+    """progress bar (default: on a terminal)"""
 
 
 def parse_config(argv=None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Config):
-        if isinstance(f.default, bool):
-            parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=f.default)
-        elif isinstance(f.default, tuple):
-            parser.add_argument(f"--{f.name}", type=int, nargs="+", default=list(f.default))
-        else:
-            parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
-    cfg = Config(**vars(parser.parse_args(argv)))
-    cfg.hidden_sizes = tuple(cfg.hidden_sizes)
+    cfg = tyro.cli(Config, args=argv, description=__doc__)
     cfg.weights_out = cfg.weights_out or str(expert_weights_path(cfg.task))
     return cfg
 

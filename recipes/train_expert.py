@@ -1,42 +1,43 @@
 """Train a MuJoCo locomotion expert with TorchRL's SAC, resumable across stopped sessions.
 
     python recipes/train_expert.py --task halfcheetah                  # trains, checkpoints, resumes by default
-    python recipes/train_expert.py --task ant --total_frames 1000000
-    python recipes/train_expert.py --task halfcheetah --eval_only true # 10 noise-free episodes of the saved expert
-    python recipes/train_expert.py --task ant --reselect true          # saved expert vs latest checkpoint, 20 episodes
+    python recipes/train_expert.py --task ant --total-frames 1000000
+    python recipes/train_expert.py --task halfcheetah --eval-only      # 10 noise-free episodes of the saved expert
+    python recipes/train_expert.py --task ant --reselect               # saved expert vs latest checkpoint, 20 episodes
 
 TorchRL pieces: ``GymEnv`` + ``Collector`` (exploration with the stochastic actor),
 ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``SACLoss`` + ``SoftUpdate``,
 ``CSVLogger``. The expert is the deterministic policy ``tanh(loc)``; its trunk
 ``state_dict`` is written to ``torchrl_ccil/experts/weights/<task>.pt`` whenever the
 selection evaluation improves (selection episodes use seeds 10_000+, never the seeds of
-the reported evaluation, which ``--eval_only`` runs on seeds 0..9). Five selection episodes
+the reported evaluation, which ``--eval-only`` runs on seeds 0..9). Five selection episodes
 are noisy on tasks that can fall (Ant); ``--reselect`` compares the saved expert with the
 latest checkpoint (or any ``--candidates``, e.g. earlier checkpoints from git history) on
 ``reselect_episodes`` further selection episodes (seeds 20,000+) and keeps the best.
 
 Checkpoints (networks, optimizers, alpha, frame count, RNG states) go to
-``results/experts/<task>/checkpoint.pt`` every ``checkpoint_every`` frames, small
-enough to commit. The replay buffer is not saved (hundreds of MB): on resume it is
+``runs/experts/<task>/checkpoint.pt`` every ``checkpoint_every`` frames, with the CSV logs
+(resume state, ignored by git); the learning curve and the config go to
+``results/experts/<task>/``. The replay buffer is not saved (hundreds of MB): on resume it is
 refilled with ``refill_frames`` frames of the current policy before updates restart.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
 import sys
 import time
-import typing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+import tyro  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
 from torchrl.envs import ExplorationType, set_exploration_type  # noqa: E402
@@ -59,13 +60,17 @@ ROOT = Path(__file__).resolve().parents[1]
 # ============================================================================ config
 @dataclass
 class Config:
-    task: str = "halfcheetah"
+    task: Literal["hopper", "walker2d", "halfcheetah", "ant"] = "halfcheetah"
+    """a MuJoCo locomotion task of the suite"""
     seed: int = 0
     total_frames: int = 1_000_000
     init_random_frames: int = 10_000
-    refill_frames: int = 10_000  # after a resume: policy frames collected before updates restart
+    """uniformly random frames before the first update (a fresh run only)"""
+    refill_frames: int = 10_000
+    """after a resume: frames of the current policy collected before updates restart"""
     frames_per_batch: int = 1000
-    utd_ratio: float = 1.0  # gradient updates per collected frame
+    utd_ratio: float = 1.0
+    """gradient updates per collected frame"""
     batch_size: int = 256
     buffer_size: int = 1_000_000
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -73,33 +78,32 @@ class Config:
     gamma: float = 0.99
     tau: float = 0.005
     eval_every: int = 25_000
+    """frames between selection evaluations (seeds 10,000+, never the reported 0..9)"""
     eval_episodes: int = 5
     checkpoint_every: int = 25_000
-    run_dir: str = ""  # default: results/experts/<task>
-    weights_out: str = ""  # default: torchrl_ccil/experts/weights/<task>.pt
+    run_dir: str = ""
+    """resume state and logs (ignored by git); default: runs/experts/<task>"""
+    results_dir: str = ""
+    """the committed learning curve (curve.csv/png) and config; default: results/experts/<task>"""
+    weights_out: str = ""
+    """the shipped expert; default: torchrl_ccil/experts/weights/<task>.pt"""
     resume: bool = True
     eval_only: bool = False
+    """only evaluate the saved expert over 10 noise-free episodes (seeds 0..9)"""
     reselect: bool = False
+    """compare the saved expert with checkpoints on further selection episodes and keep the best"""
     reselect_episodes: int = 20
-    candidates: tuple[str, ...] = ()  # checkpoint files for --reselect; default: the run's checkpoint.pt
+    candidates: tuple[str, ...] = ()
+    """checkpoint files for --reselect; default: the run's checkpoint.pt"""
     threads: int = 1
-    progress: bool = True
+    progress: bool = sys.stderr.isatty()
+    """progress bar (default: on a terminal)"""
 
 
 def parse_config(argv=None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    hints = typing.get_type_hints(Config)
-    for f in dataclasses.fields(Config):
-        default = f.default
-        if isinstance(default, bool):
-            parser.add_argument(f"--{f.name}", type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
-        elif isinstance(default, tuple):  # tuple[int, ...] / tuple[str, ...]
-            parser.add_argument(f"--{f.name}", type=typing.get_args(hints[f.name])[0], nargs="*", default=list(default))
-        else:
-            parser.add_argument(f"--{f.name}", type=type(default), default=default)
-    cfg = Config(**vars(parser.parse_args(argv)))
-    cfg.hidden_sizes, cfg.candidates = tuple(cfg.hidden_sizes), tuple(cfg.candidates)
-    cfg.run_dir = cfg.run_dir or str(ROOT / "results" / "experts" / cfg.task)
+    cfg = tyro.cli(Config, args=argv, description=__doc__)
+    cfg.run_dir = cfg.run_dir or str(ROOT / "runs" / "experts" / cfg.task)
+    cfg.results_dir = cfg.results_dir or str(ROOT / "results" / "experts" / cfg.task)
     cfg.weights_out = cfg.weights_out or str(ROOT / "torchrl_ccil" / "experts" / "weights" / f"{cfg.task}.pt")
     return cfg
 
@@ -145,8 +149,9 @@ def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    run_dir, weights_out = Path(cfg.run_dir), Path(cfg.weights_out)
+    run_dir, results_dir, weights_out = Path(cfg.run_dir), Path(cfg.results_dir), Path(cfg.weights_out)
     run_dir.mkdir(parents=True, exist_ok=True)
+    results_dir.mkdir(parents=True, exist_ok=True)
     weights_out.parent.mkdir(parents=True, exist_ok=True)
 
     # ------------------------------------------------------------------ env, networks, loss
@@ -207,7 +212,7 @@ def main(cfg: Config) -> None:
         return
 
     # ------------------------------------------------------------------ resume
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))  # training runs only
+    (results_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))  # training runs only
     ckpt_path = run_dir / "checkpoint.pt"
     frames, best, updates = 0, -float("inf"), 0
     if cfg.resume and ckpt_path.exists():
@@ -241,7 +246,7 @@ def main(cfg: Config) -> None:
     )
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
     logger = CSVLogger(exp_name="sac", log_dir=str(run_dir / "logs"))
-    curve_path = run_dir / "curve.csv"
+    curve_path = results_dir / "curve.csv"
     if not curve_path.exists():
         curve_path.write_text("frames,updates,selection_return_mean,selection_return_std,train_episode_return,alpha,fps\n")
     bar = tqdm(total=cfg.total_frames, initial=frames, disable=not cfg.progress, desc=f"SAC {cfg.task}")

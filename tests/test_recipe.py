@@ -95,26 +95,27 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(RECIPES))
     import train_expert
 
-    common = ["--task", "halfcheetah", "--init_random_frames", "200", "--refill_frames", "100",
-              "--frames_per_batch", "100", "--eval_every", "300", "--eval_episodes", "1", "--checkpoint_every", "300",
-              "--batch_size", "32", "--hidden_sizes", "16", "16", "--run_dir", str(tmp_path / "run"),
-              "--weights_out", str(tmp_path / "expert.pt"), "--progress", "false"]
-    train_expert.main(train_expert.parse_config(common + ["--total_frames", "300"]))
+    common = ["--task", "halfcheetah", "--init-random-frames", "200", "--refill-frames", "100",
+              "--frames-per-batch", "100", "--eval-every", "300", "--eval-episodes", "1", "--checkpoint-every", "300",
+              "--batch-size", "32", "--hidden-sizes", "16", "16", "--run-dir", str(tmp_path / "run"),
+              "--results-dir", str(tmp_path / "results"), "--weights-out", str(tmp_path / "expert.pt"),
+              "--no-progress"]
+    train_expert.main(train_expert.parse_config(common + ["--total-frames", "300"]))
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     # one update per frame from the batch that completes the 200 warm-up (random) frames on
     assert ck["frames"] == 300 and ck["updates"] == 200
     blob = torch.load(tmp_path / "expert.pt", weights_only=True)
     assert blob["meta"]["frames"] == 300
-    train_expert.main(train_expert.parse_config(common + ["--total_frames", "600"]))  # resumes at 300
+    train_expert.main(train_expert.parse_config(common + ["--total-frames", "600"]))  # resumes at 300
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ck["frames"] == 600 and ck["updates"] == 500  # the 100 refill frames complete the warm-up at once
-    rows = (tmp_path / "run" / "curve.csv").read_text().strip().splitlines()
+    rows = (tmp_path / "results" / "curve.csv").read_text().strip().splitlines()  # committed curve apart from resume state
     assert [r.split(",")[0] for r in rows[1:]] == ["300", "600"]
     # --reselect: the saved expert and the given checkpoints on the same fresh selection seeds; the best is kept
     import shutil
 
     shutil.copy(tmp_path / "run" / "checkpoint.pt", tmp_path / "ck600.pt")
-    train_expert.main(train_expert.parse_config(common + ["--reselect", "true", "--reselect_episodes", "1",
+    train_expert.main(train_expert.parse_config(common + ["--reselect", "--reselect-episodes", "1",
                                                           "--candidates", str(tmp_path / "ck600.pt")]))
     kept = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert len(kept) == 3 and kept["kept"] in kept  # saved + one candidate, and the name of the one kept
@@ -172,3 +173,46 @@ def test_bc_ccil_survives_sigkill_and_resumes_to_the_same_cells(tmp_path):
         return out
 
     assert content("killed") == content("whole")  # bit-identical: same seeds, one thread
+
+
+def _documented_commands():
+    """Every ``python recipes/<name>.py ...`` line of the recipes' docstrings and of the README."""
+    import re
+    import shlex
+
+    root = RECIPES.parent
+    sources = [*sorted(RECIPES.glob("*.py")), root / "README.md"]
+    found = []
+    for src in sources:
+        for line in src.read_text().splitlines():
+            m = re.search(r"python (recipes/\w+\.py)([^`#&\"{<]*)", line)
+            if m and line[m.end():m.end() + 1] not in ("{", "<"):  # templates such as --task {task} are not commands
+                args = shlex.split(m.group(2))
+                found.append(pytest.param(m.group(1), args, id=f"{src.name}:{m.group(1)} {' '.join(args)}"))
+    return found
+
+
+@pytest.mark.parametrize("recipe,args", _documented_commands())
+def test_every_documented_recipe_command_parses(recipe, args, monkeypatch):
+    """The commands in the recipes' docstrings and the README are valid as written (parsed, not run)."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    path = RECIPES.parent / recipe
+    if path.stem == "augment_example":  # a top-to-bottom script: its parser runs at import
+        out = subprocess.run([sys.executable, str(path), *args, "--help"], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return
+    monkeypatch.syspath_prepend(str(RECIPES))
+    spec = importlib.util.spec_from_file_location(f"_doc_{path.stem}", path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, mod)  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(mod)
+    parse = getattr(mod, "parse_config", None) or getattr(mod, "parse_args")
+    if args == ["--help"]:
+        with pytest.raises(SystemExit) as e:
+            parse(args)
+        assert e.value.code == 0
+    else:
+        parse(args)

@@ -224,3 +224,35 @@ def test_out_of_core_training_reads_the_storage_per_batch(tmp_path):
     for v1, v2 in zip(m_mem.state_dict().values(), m_disk.state_dict().values()):
         torch.testing.assert_close(v1, v2, atol=1e-4, rtol=1e-4)
     assert r_disk.val_error["p95"] == pytest.approx(r_mem.val_error["p95"], rel=1e-3)
+
+
+@pytest.mark.parametrize("shape", [(20, 30), (30, 20), (1, 7), (64, 64)])
+def test_spectral_clamp_power_iteration_matches_the_exact_norm(shape):
+    """The clamp's own power iteration (no private torch API) converges to ‖W‖₂ and clamps at L."""
+    import torch
+    from torch.nn.utils import parametrize
+
+    from torchrl_ccil.dynamics.lipschitz import SpectralClamp
+
+    g = torch.Generator().manual_seed(0)
+    W = 3.0 * torch.randn(*shape, generator=g)
+    exact = torch.linalg.matrix_norm(W, ord=2)
+    clamp = SpectralClamp(W, L=1.0)
+    for _ in range(200):
+        clamp(W)  # training mode: one iteration per call
+    assert torch.allclose(torch.vdot(clamp.u, W @ clamp.v), exact, rtol=1e-4)
+    assert set(dict(clamp.named_buffers())) == {"u", "v"}
+    # as a parametrization: the layer's effective norm is min(‖W‖₂, L); eval mode freezes u, v
+    for L in (0.5 * exact.item(), 2.0 * exact.item()):
+        layer = torch.nn.Linear(shape[1], shape[0])
+        with torch.no_grad():
+            layer.weight.copy_(W)
+        parametrize.register_parametrization(layer, "weight", SpectralClamp(layer.weight, L=L))
+        for _ in range(200):
+            layer.weight  # noqa: B018 - each read runs one power iteration in training mode
+        eff = torch.linalg.matrix_norm(layer.weight.detach(), ord=2)
+        assert torch.allclose(eff, torch.as_tensor(min(L, exact.item())), rtol=1e-3)
+        layer.eval()
+        u0 = layer.parametrizations.weight[0].u.clone()
+        layer.weight  # noqa: B018
+        assert torch.equal(layer.parametrizations.weight[0].u, u0)

@@ -14,7 +14,6 @@ from dataclasses import dataclass, fields
 import torch
 from torch import nn
 from torch.nn.utils import parametrize
-from torch.nn.utils.parametrizations import _SpectralNorm
 from torchrl.modules import MLP
 
 from ..validation import OptionError, check_float, check_int, check_sizes
@@ -141,27 +140,52 @@ class NoRegularizer(LipschitzRegularizer):
 
 
 class SpectralClamp(nn.Module):
-    """Parametrization ``W -> W / max(‖W‖₂ / L, 1)`` (Eq. 6).
+    """Parametrization ``W -> W / max(‖W‖₂ / L, 1)`` (Eq. 6), for a 2-D (linear) weight.
 
-    torch's ``spectral_norm`` divides by σ exactly (‖W‖₂ = 1); the paper clamps at ``L``
-    instead. This reuses torch's power iteration (``_SpectralNorm``: persistent ``u``/``v``,
-    updated in training mode), reads σ = uᵀWv as torch does, then applies the clamp.
+    torch's ``spectral_norm`` divides by σ exactly (‖W‖₂ = 1) and offers no clamp, so the
+    power iteration is written out here (a few lines; torch's own lives in a private
+    class). It follows torch's: persistent unit vectors ``u``/``v`` (buffers, so they
+    are in the state dict), 15 warm-up iterations at construction, ``n_power_iterations``
+    per forward in training mode, σ read as ``uᵀWv``.
+
+    Example:
+        >>> import torch
+        >>> from torch.nn.utils import parametrize
+        >>> layer = torch.nn.Linear(8, 8)
+        >>> with torch.no_grad():
+        ...     _ = layer.weight.mul_(10.0)
+        >>> _ = parametrize.register_parametrization(layer, "weight", SpectralClamp(layer.weight, L=2.0))
+        >>> _ = [layer(torch.zeros(1, 8)) for _ in range(50)]  # training mode: the iteration converges
+        >>> round(torch.linalg.matrix_norm(layer.weight.detach(), ord=2).item(), 3)
+        2.0
     """
+
+    eps = 1e-12
 
     def __init__(self, weight: torch.Tensor, L: float, n_power_iterations: int = 1) -> None:
         super().__init__()
+        if weight.ndim != 2:
+            raise OptionError(f"SpectralClamp expects a 2-D weight (a linear layer), got shape {tuple(weight.shape)}.")
         self.L = float(L)
-        self.sn = _SpectralNorm(weight, n_power_iterations=n_power_iterations)
+        self.n_power_iterations = check_int("n_power_iterations", n_power_iterations, minimum=1)
+        h, w = weight.shape
+        self.register_buffer("u", nn.functional.normalize(weight.new_empty(h).normal_(0, 1), dim=0, eps=self.eps))
+        self.register_buffer("v", nn.functional.normalize(weight.new_empty(w).normal_(0, 1), dim=0, eps=self.eps))
+        self._power_iteration(weight.detach(), 15)
+
+    @torch.no_grad()
+    def _power_iteration(self, mat: torch.Tensor, iterations: int) -> None:
+        for _ in range(iterations):  # in place: the buffers stay the same tensors (state dict, DDP)
+            nn.functional.normalize(torch.mv(mat, self.v), dim=0, eps=self.eps, out=self.u)
+            nn.functional.normalize(torch.mv(mat.H, self.u), dim=0, eps=self.eps, out=self.v)
 
     def forward(self, weight: torch.Tensor) -> torch.Tensor:
-        sn = self.sn
-        mat = sn._reshape_weight_to_matrix(weight)
-        if self.training:  # torch's power iteration, updating the persistent u, v in place
-            sn._power_method(mat, sn.n_power_iterations)
-        u, v = sn._u.clone(memory_format=torch.contiguous_format), sn._v.clone(memory_format=torch.contiguous_format)
+        if self.training:
+            self._power_iteration(weight.detach(), self.n_power_iterations)
+        u, v = self.u.clone(memory_format=torch.contiguous_format), self.v.clone(memory_format=torch.contiguous_format)
         # σ = uᵀWv read from u, v directly: one mat-vec, where W/σ then two Frobenius norms
         # would cost three extra passes over W (measured by benchmarks/train_speed.py)
-        sigma = torch.vdot(u, torch.mv(mat, v))
+        sigma = torch.vdot(u, torch.mv(weight, v))
         return weight / torch.clamp(sigma / self.L, min=1.0)
 
 

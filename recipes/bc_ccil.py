@@ -63,13 +63,17 @@ from torchrl.record.loggers import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
-from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig  # noqa: E402
-from torchrl_ccil.envs import TASKS, make_env  # noqa: E402
-from torchrl_ccil.evaluation import evaluate  # noqa: E402
-from torchrl_ccil.experts import make_expert  # noqa: E402
 from torchrl_ccil.labels import LabelConfig  # noqa: E402
-from torchrl_ccil.report import atomic_write_json, audit_labels, cell_line, label_scatter  # noqa: E402
+from torchrl_ccil.suite import (  # noqa: E402
+    TASKS,
+    evaluate,  # noqa: E402
+    load_demos,  # noqa: E402
+    make_env,
+    make_expert,  # noqa: E402
+    task_spec,
+)
+from torchrl_ccil.suite.report import atomic_write_json, audit_labels, cell_line, label_scatter  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
@@ -108,8 +112,8 @@ class EvalConfig:
     """Evaluation under disturbance (the paper: 100 episodes per seed)."""
 
     episodes: int = 100
-    noise: tuple[float, ...] = (0.0,)
-    """disturbance sizes n: the paper's level for the task and one larger level per task family"""
+    noise: tuple[float, ...] = ()
+    """disturbance sizes n (empty: the task's levels from the registry: n = 0, the paper's, one larger)"""
     noise_mode: Literal["mix", "gaussian"] = "mix"
     """mix: (1-n)·x + n·u on sensors and actuators (the authors')"""
     select_episodes: int = 30
@@ -191,8 +195,10 @@ def parse_config(argv=None) -> Config:
     task_file = CONFIG_DIR / f"{task}.json"
     if not task_file.exists():
         raise SystemExit(f"no config for task {task!r} in {CONFIG_DIR}")
-    # defaults → the task's file → the preset → the command line, resolved here and saved
-    base = _merge(Config(task=task, preset=preset), json.loads(task_file.read_text()))
+    # defaults → the task's registry record → the task's file → the preset → the command line, resolved here
+    # and saved beside the cells
+    base = _merge(Config(task=task, preset=preset), {"eval": {"noise": task_spec(task).eval_noise}})
+    base = _merge(base, json.loads(task_file.read_text()))
     base = _merge(base, PRESETS[preset])
     cfg = tyro.cli(Config, args=argv, default=base, description=__doc__.split("\n")[0] + "\n\n" + epilog)
     bad = set(cfg.methods) - set(METHODS)

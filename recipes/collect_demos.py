@@ -27,11 +27,11 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 
 from torchrl_ccil.data import load_demos  # noqa: E402
-from torchrl_ccil.data.demos import AUTO_REFERENCE  # noqa: E402
 from torchrl_ccil.envs import METAWORLD, TASKS, task_spec  # noqa: E402
 from torchrl_ccil.envs.drone import DRONE_TASKS  # noqa: E402
 from torchrl_ccil.evaluation import evaluate  # noqa: E402
 from torchrl_ccil.experts import NEURAL_EXPERTS, expert_weights_path, make_expert  # noqa: E402
+from torchrl_ccil.suite import reference_tasks  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results" / "experts"
@@ -73,7 +73,7 @@ def report(task: str, args: Config) -> dict:
     row = {
         "task": task,
         "description": task_spec(task).description,
-        "source": "the paper's D4RL expert-v2 subset" if task in AUTO_REFERENCE else "Collector + make_expert",
+        "source": "the paper's D4RL expert-v2 subset" if task in reference_tasks(by_default=True) else "Collector + make_expert",
         "trajectories": n_ep,
         "transitions": td.batch_size[0],
         "collect_or_load_s": round(collect_s, 1),

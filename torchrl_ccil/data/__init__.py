@@ -1,6 +1,11 @@
-"""Transition data in TorchRL's layout: builders, loaders, validation, chunked access."""
+"""Transition data in TorchRL's layout: builders, loaders, validation, chunked access.
 
-from .demos import default_cache_dir, load_demos, reference_data_dir
+Part of the core: it knows no task. ``load_demos`` (demonstrations by task name) and
+``reference_data_dir`` belong to the task suite and are re-exported from
+:mod:`torchrl_ccil.suite` on first use, for compatibility.
+"""
+
+from .cache import default_cache_dir, memmap_cached
 from .external import convert_offline_dataset, load_external_dataset
 from .trajectories import (
     load_pickle_trajectories,
@@ -41,6 +46,7 @@ __all__ = [
     "load_external_dataset",
     "load_pickle_trajectories",
     "make_replay_buffer",
+    "memmap_cached",
     "reference_data_dir",
     "storage_of",
     "trajectories_to_tensordict",
@@ -48,3 +54,12 @@ __all__ = [
     "usable_rows",
     "validate_transitions",
 ]
+
+
+def __getattr__(name: str):
+    # compatibility: these read the task registry, which the core never imports eagerly
+    if name in ("load_demos", "reference_data_dir"):
+        from .. import suite
+
+        return getattr(suite, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -46,6 +46,7 @@ from torchrl.envs import EnvBase
 from ..validation import OptionError
 
 __all__ = [
+    "drone_success",
     "DRONE_TASKS",
     "DroneEnv",
     "HOVER_RPM",
@@ -64,6 +65,32 @@ DAMPING = 0.04  # Bullet's btMultiBody default linear and angular damping (K1 = 
 FREQ, EPISODE_SEC, TRAJ_STEPS = 240, 20, 4800
 EPISODE_STEPS = 4802
 DRONE_TASKS = ("drone-hover", "drone-circle", "drone-gate")
+
+
+# success thresholds (the original defines none): hover within 5 cm of the goal for the last
+# second; circle tracking error under 5 cm after the first second; gate crossed inside the opening
+SUCCESS_RADIUS = 0.05
+GATE_OPENING = {"half_width": 0.275, "z_low": 0.0, "z_high": 0.49, "y": -1.0}
+
+
+def drone_success(task: str):
+    """``rollout [E, T] -> bool [E]`` for a drone task (thresholds above, 240 steps = 1 s)."""
+
+    def success(rollout: TensorDictBase) -> torch.Tensor:
+        pos, target = rollout.get(("next", "observation"))[..., :3], rollout.get("target")
+        if task == "drone-hover":
+            return ((pos[..., -240:, :] - target[..., -240:, :]).norm(dim=-1) < SUCCESS_RADIUS).all(-1)
+        if task == "drone-circle":
+            return (pos[..., 240:, :] - target[..., 240:, :]).norm(dim=-1).mean(-1) < SUCCESS_RADIUS
+        g = GATE_OPENING
+        y = pos[..., 1]
+        cross = (y[..., :-1] > g["y"]) & (y[..., 1:] <= g["y"])
+        x, z = pos[..., 1:, 0], pos[..., 1:, 2]
+        inside = cross & (x.abs() < g["half_width"]) & (z > g["z_low"]) & (z < g["z_high"])
+        touched = rollout.get(("next", "contact")).reshape(*rollout.shape, -1).any(-1).any(-1)
+        return inside.any(-1) & ~touched
+
+    return success
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:

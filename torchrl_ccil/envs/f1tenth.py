@@ -47,6 +47,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 __all__ = [
+    "success",
     "F1TenthEnv",
     "Track",
     "VehicleParams",
@@ -85,6 +86,11 @@ class VehicleParams:
     v_max: float = 20.0
     width: float = 0.31
     length: float = 0.58
+
+
+def success(rollout: TensorDictBase) -> torch.Tensor:
+    """Survived all 800 control steps: no collision (the paper's Table 2 success), ``[E]``."""
+    return ~rollout.get(("next", "collision")).reshape(*rollout.shape, -1).any(-1).any(-1)
 
 
 def f1tenth_data_dir() -> Path:

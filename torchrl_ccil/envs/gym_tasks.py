@@ -30,7 +30,7 @@ from torchrl.envs.libs.gym import default_info_dict_reader
 
 from ..validation import OptionError
 
-__all__ = ["LOCOMOTION", "METAWORLD", "make_gym_task"]
+__all__ = ["LOCOMOTION", "METAWORLD", "make_gym_task", "metaworld_success"]
 
 # task -> (gymnasium id, gym.make kwargs)
 LOCOMOTION: dict[str, tuple[str, dict]] = {
@@ -43,6 +43,11 @@ METAWORLD: tuple[str, ...] = (
     "coffee-pull", "button-press-topdown", "coffee-push", "drawer-close",  # the paper's Table 1
     "drawer-open", "window-close", "push", "soccer",  # the other tasks it names
 )
+
+
+def metaworld_success(rollout) -> torch.Tensor:
+    """MetaWorld's ``info["success"]`` at any step of the episode (the usual MetaWorld metric), ``[E]``."""
+    return rollout.get(("next", "success")).reshape(*rollout.shape, -1).any(-1).any(-1)
 
 
 def _import_gym():

@@ -33,6 +33,8 @@ from torchrl.envs import EnvBase
 from ..validation import OptionError
 
 __all__ = [
+    "scatter_axes",
+    "success",
     "DT",
     "G",
     "LENGTH",
@@ -123,6 +125,16 @@ def reward(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 def upright(observation: torch.Tensor) -> torch.Tensor:
     """Whether the pendulum is within 0.1 rad of upright, ``[...]`` bool."""
     return (angle(observation) - math.pi).abs() < UPRIGHT_TOL
+
+
+def success(rollout: TensorDictBase) -> torch.Tensor:
+    """Upright (|θ − π| < 0.1) for each of the last 100 steps (2 s) of the episode, ``[E]``."""
+    return rollout.get(("next", "upright")).squeeze(-1)[..., -100:].all(-1)
+
+
+def scatter_axes(observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(θ, θ̇): the axes of the paper's Fig. 3b label scatter."""
+    return angle(observation), observation[..., 2]
 
 
 def reset_states(shape: torch.Size, generator: torch.Generator | None = None, device=None) -> torch.Tensor:

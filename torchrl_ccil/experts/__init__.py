@@ -19,9 +19,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tensordict.nn import TensorDictModule
-
-from ..validation import OptionError
 from .pendulum import pendulum_expert, pendulum_expert_action
 
 __all__ = ["NEURAL_EXPERTS", "WEIGHTS_DIR", "expert_weights_path", "make_expert", "pendulum_expert", "pendulum_expert_action"]
@@ -35,26 +32,10 @@ def expert_weights_path(task: str) -> Path:
     return WEIGHTS_DIR / f"{task}.pt"
 
 
-def make_expert(task: str) -> TensorDictModule:
-    """The expert policy of a task (``observation`` → ``action``)."""
-    from ..envs import METAWORLD, TASKS
+def __getattr__(name: str):
+    # ``make_expert`` reads the task registry (torchrl_ccil.suite), which imports this package
+    if name == "make_expert":
+        from ..suite import make_expert
 
-    if task in ("pendulum", "pendulum-wall"):
-        return pendulum_expert()
-    if task.startswith("drone-"):
-        from .drone import drone_expert
-
-        return drone_expert()
-    if task == "f1tenth":
-        from .f1tenth import f1tenth_expert
-
-        return f1tenth_expert()
-    if task in METAWORLD:
-        from .metaworld import metaworld_expert
-
-        return metaworld_expert(task)
-    if task in NEURAL_EXPERTS:
-        from .sac import load_expert_file
-
-        return load_expert_file(expert_weights_path(task))
-    raise OptionError(f"no expert for task {task!r}; tasks with experts: {sorted(TASKS)}.")
+        return make_expert
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-from .envs import task_spec
+from .registry import task_spec
 
 __all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_scatter"]
 

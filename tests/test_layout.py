@@ -1,0 +1,72 @@
+"""The package's shape: a core that knows no task, and a suite that adds tasks by records."""
+
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+
+
+def test_importing_the_core_pulls_in_no_suite_collector_or_simulator():
+    """``import torchrl_ccil`` loads neither the suite nor collectors, gymnasium, mujoco or metaworld.
+
+    TorchRL's own ``torchrl.envs`` imports mujoco when it is installed, so the check is on
+    what ``torchrl_ccil`` adds on top of the TorchRL modules it builds on.
+    """
+    code = (
+        "import sys; import tensordict, torchrl.data, torchrl.envs, torchrl.modules, torchrl.objectives\n"
+        "before = set(sys.modules)\n"
+        "import torchrl_ccil\n"
+        "new = sorted(set(sys.modules) - before)\n"
+        "bad = [m for m in new if m.split('.')[0] in ('gymnasium', 'mujoco', 'metaworld', 'dm_control') or "
+        "m.startswith(('torchrl.collectors', 'torchrl_ccil.envs', 'torchrl_ccil.experts', 'torchrl_ccil.suite'))]\n"
+        "print(bad)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_public_names_of_the_suite_are_re_exported_where_they_used_to_be():
+    from torchrl_ccil import suite
+    from torchrl_ccil.data import load_demos
+    from torchrl_ccil.envs import TASKS, make_env, task_spec
+    from torchrl_ccil.envs.pendulum import transition  # noqa: F401
+    from torchrl_ccil.evaluation import evaluate
+    from torchrl_ccil.experts import make_expert
+
+    assert make_env is suite.make_env and TASKS is suite.TASKS and task_spec is suite.task_spec
+    assert make_expert is suite.make_expert and load_demos is suite.load_demos and evaluate is suite.evaluate
+    assert len(TASKS) == 18
+
+
+def test_every_record_is_complete():
+    from torchrl_ccil.suite import TASKS
+
+    for name, spec in TASKS.items():
+        assert spec.name == name and spec.max_steps > 0 and spec.num_trajectories > 0
+        assert callable(spec.make_base) and callable(spec.make_expert)
+        assert spec.eval_noise[0] == 0.0 and len(spec.eval_noise) >= 2, name
+        assert (spec.ground_truth is None) == bool(spec.no_ground_truth_reason), name  # a step, or why not
+        assert spec.demo_collection in ("batched", "sequential")
+
+
+def test_a_task_is_one_record(tmp_path):
+    """A registered variant works through make_env, make_expert, load_demos and evaluate unchanged."""
+    from torchrl_ccil.suite import TASKS, evaluate, load_demos, make_env, make_expert, register_task, task_spec
+
+    spec = replace(task_spec("pendulum"), name="pendulum-short", max_steps=120, num_trajectories=3)
+    register_task(spec)
+    try:
+        with pytest.raises(Exception, match="already registered"):
+            register_task(spec)
+        env = make_env("pendulum-short", batch_size=[2], seed=0)
+        assert env.rollout(500, policy=make_expert("pendulum-short")).shape == (2, 120)  # the record's length
+        rb = load_demos("pendulum-short", cache_dir=tmp_path)
+        assert len(rb) == 3 * 120
+        res = evaluate(make_expert("pendulum-short"), "pendulum-short", episodes=2, seed=0)
+        assert res.returns.shape == (2,)
+    finally:
+        TASKS.pop("pendulum-short")
+    with pytest.raises(Exception, match="unknown task 'pendulum-short'; known tasks"):
+        task_spec("pendulum-short")

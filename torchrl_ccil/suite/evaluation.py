@@ -1,0 +1,104 @@
+"""Policy evaluation under disturbance: E episodes per seed, batched in one env."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from .environments import make_env
+from .registry import task_spec
+
+__all__ = ["EvalResult", "evaluate", "expert_mean_return", "normalized_score"]
+
+
+@dataclass
+class EvalResult:
+    """Per-episode returns and success flags of one evaluation (one seed)."""
+
+    returns: torch.Tensor
+    success: torch.Tensor | None
+
+    @property
+    def mean(self) -> float:
+        return self.returns.mean().item()
+
+    @property
+    def std(self) -> float:
+        return self.returns.std(unbiased=False).item() if self.returns.numel() > 1 else 0.0
+
+    @property
+    def success_rate(self) -> float | None:
+        return None if self.success is None else self.success.float().mean().item()
+
+    def to_dict(self) -> dict:
+        return {"return_mean": self.mean, "return_std": self.std, "success_rate": self.success_rate,
+                "episodes": self.returns.numel()}
+
+
+@torch.no_grad()
+def evaluate(
+    policy,
+    task: str,
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    obs_noise: float = 0.0,
+    act_noise: float = 0.0,
+    noise_mode: str = "mix",
+    device: str | torch.device = "cpu",
+) -> EvalResult:
+    """Run ``episodes`` full episodes of ``policy`` (deterministic) on ``task``.
+
+    All episodes run in one batched env, seeded by ``seed`` (reset states and noise),
+    each counted up to its first ``done`` (a terminated episode's env is reset and ignored),
+    with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`).
+    Gymnasium tasks reuse their simulators across calls (``make_env(..., reuse=True)``):
+    the result depends only on the arguments, not on what ran before.
+
+    Example:
+        >>> from torchrl_ccil.suite import make_expert
+        >>> res = evaluate(make_expert("pendulum"), "pendulum", episodes=4, seed=0)
+        >>> res.success_rate
+        1.0
+    """
+    spec = task_spec(task)
+    env = make_env(
+        task, batch_size=[episodes], seed=seed, obs_noise=obs_noise, act_noise=act_noise,
+        noise_mode=noise_mode, device=device, reuse=True,
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(spec.max_steps, policy=policy, break_when_any_done=False, auto_reset=True)
+    # envs that end early (a fallen Hopper) are reset and run on: count each env's first episode only
+    done = rollout.get(("next", "done")).reshape(*rollout.shape, -1).any(-1)
+    first_episode = (done.cumsum(-1) - done.to(torch.long)) == 0
+    reward = rollout.get(("next", "reward")).reshape(*rollout.shape, -1).sum(-1)
+    returns = (reward * first_episode).sum(-1).cpu()
+    success = spec.success(rollout).cpu() if spec.success is not None else None
+    return EvalResult(returns, success)
+
+
+@lru_cache(maxsize=16)
+def expert_mean_return(task: str, episodes: int = 100, seed: int = 0) -> float:
+    """The task expert's mean return over ``episodes`` noise-free episodes (cached per process)."""
+    from .experts import make_expert
+
+    return evaluate(make_expert(task), task, episodes=episodes, seed=seed).mean
+
+
+def normalized_score(result: EvalResult, task: str, *, expert_episodes: int = 100, expert_seed: int = 0) -> float:
+    """The paper's racing "Avg. Score": each episode's return ÷ the expert's mean return, averaged.
+
+    The expert is recorded over ``expert_episodes`` random starts (``expert_seed``), so the
+    expert's own score is 1.00 by construction.
+
+    Example:
+        >>> from torchrl_ccil.suite import make_expert
+        >>> res = evaluate(make_expert("pendulum"), "pendulum", episodes=4, seed=1)
+        >>> 0.9 < normalized_score(res, "pendulum", expert_episodes=4, expert_seed=1) < 1.1
+        True
+    """
+    ref = expert_mean_return(task, expert_episodes, expert_seed)
+    return (result.returns / ref).mean().item()

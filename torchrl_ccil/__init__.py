@@ -4,13 +4,15 @@
 >>> aug = CCILAugment("backtrack", solver="one_step", epsilon=0.5)
 """
 
-from .augment import CCIL_MASK_KEY, CORRECTIVE_KEY, CCILAugment
+from .augment import CCIL_LABELS_KEY, CCILAugment
+from .data import TransitionKeys
 from .dynamics import DynamicsConfig, DynamicsModel, DynamicsReport, ResidualMLP, fit_dynamics, measure_dynamics
-from .labels import LabelConfig, LabelCounts
+from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "CCIL_LABELS_KEY",
     "CCIL_MASK_KEY",
     "CORRECTIVE_KEY",
     "CCILAugment",
@@ -20,6 +22,7 @@ __all__ = [
     "LabelConfig",
     "LabelCounts",
     "ResidualMLP",
+    "TransitionKeys",
     "fit_dynamics",
     "measure_dynamics",
 ]

@@ -13,21 +13,19 @@ Two ways to use it, both on the same fitted object:
 
 from __future__ import annotations
 
-import math
+import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 from tqdm.auto import tqdm
 
 from .data.transitions import (
-    ACTION_KEY,
-    NEXT_OBS_KEY,
     NEXT_STEP_COUNT_KEY,
-    OBS_KEY,
     STEP_COUNT_KEY,
     TransitionError,
+    TransitionKeys,
     iter_storage_chunks,
     num_transitions,
     storage_layout,
@@ -36,18 +34,29 @@ from .data.transitions import (
     validate_transitions,
 )
 from .dynamics.functional import as_residual_function
-from .dynamics.lipschitz import SlackPenalty
-from .dynamics.model import DynamicsModel
+from .dynamics.lipschitz import LipschitzConfig, SlackPenalty, make_regularizer
+from .dynamics.model import ACTIVATIONS, DynamicsModel, ResidualMLP
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels.bounds import BoundConstants
-from .labels.generate import LabelConfig, LabelCounts, corrective_labels, label_tensors
-from .validation import OptionError, OptionTypeError, check_bool, check_float, check_int
+from .labels.cache import LabelCache
+from .labels.generate import LabelConfig, LabelCounts, label_tensordict, label_tensors
+from .labels.layout import (
+    CCIL_KEY,
+    CCIL_MASK_KEY,
+    CORRECTIVE_KEY,
+    LABEL_FIELDS,
+    NUM_FATES,
+    dtypes_of,
+    expert_fields,
+    reject_unrepresentable,
+)
+from .validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
 
-__all__ = ["CCIL_MASK_KEY", "CORRECTIVE_KEY", "CCILAugment"]
+__all__ = ["CCIL_LABELS_KEY", "CCIL_MASK_KEY", "CORRECTIVE_KEY", "LAYOUTS", "CCILAugment"]
 
-CORRECTIVE_KEY = "is_corrective"
-CCIL_MASK_KEY = ("ccil", "valid")
-_LABEL_FIELDS = ("distance", "residual", "bound", "converged", "source_index", "iterations")
+LAYOUTS = ("columns", "beside")
+CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batch [B], as [B, label_ratio]
+
 
 
 class CCILAugment(Transform):
@@ -65,6 +74,12 @@ class CCILAugment(Transform):
         dynamics: a fitted dynamics TensorDictModule (reads ``observation``/``action``,
             writes ``("next", "observation")``); ``None`` to train one in :meth:`fit`.
         label_ratio: labels per expert row in each sampled batch (transform path).
+        layout: how a sampled batch ``[B]`` carries its labels (transform path).
+            ``"columns"``: ``[B, 1 + label_ratio]``, column 0 the expert rows (what
+            ``BCLoss`` trains on directly). ``"beside"``: the batch stays ``[B]`` and
+            untouched, its labels ``[B, label_ratio]`` under :data:`CCIL_LABELS_KEY`; for
+            ``SliceSampler`` (a slice stays a contiguous piece of one trajectory, and TorchRL
+            can write the sampler's ``[B, 1]`` metadata) and for ``ndim=2`` storages.
         tol, max_iter: Newton's tolerance on the residual norm and its step budget.
         compute_residual: report the residual of one-step labels (one more model call).
         bound_lipschitz, bound_percentile: see :class:`~torchrl_ccil.labels.LabelConfig`.
@@ -77,6 +92,11 @@ class CCILAugment(Transform):
         device: where the model runs (``"cpu"``, ``"cuda"``); data moves there per chunk.
         progress: tqdm bars for training and generation.
         logger: a TorchRL logger for dynamics training.
+        cache_labels: backtrack only: solve every row once at ``fit`` and serve sampled
+            batches from the cache (see :meth:`build_label_cache`).
+        observation_key, action_key, next_observation_key, done_key: where the data keeps
+            them (TorchRL's names by default; nested keys such as ``("robot", "state")``
+            work). Labels are written under the same keys; see also :meth:`set_keys`.
         **model_and_training_options: any field of
             :class:`~torchrl_ccil.dynamics.DynamicsConfig` (``hidden_sizes``,
             ``lipschitz``, ``L``, ``lam``, ``sigma``, ``epochs``, ``batch_size``, ...).
@@ -110,6 +130,7 @@ class CCILAugment(Transform):
         dynamics: torch.nn.Module | None = None,
         *,
         label_ratio: int = 1,
+        layout: str = "columns",
         tol: float = 1e-5,
         max_iter: int = 50,
         compute_residual: bool = True,
@@ -122,9 +143,15 @@ class CCILAugment(Transform):
         progress: bool = True,
         logger=None,
         cache_labels: bool = False,
+        observation_key: str | tuple[str, ...] = "observation",
+        action_key: str | tuple[str, ...] = "action",
+        next_observation_key: str | tuple[str, ...] = ("next", "observation"),
+        done_key: str | tuple[str, ...] = ("next", "done"),
         **model_and_training_options,
     ) -> None:
-        super().__init__(in_keys=[OBS_KEY, ACTION_KEY], out_keys=[OBS_KEY, ACTION_KEY])
+        keys = TransitionKeys(observation_key, action_key, next_observation_key, done_key)
+        super().__init__(in_keys=[keys.observation, keys.action], out_keys=[keys.observation, keys.action])
+        self.keys = keys
         self.label_config = LabelConfig(
             technique=technique,
             solver=solver,
@@ -138,6 +165,7 @@ class CCILAugment(Transform):
             bound_percentile=bound_percentile,
         )
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
+        self.layout = check_choice("layout", layout, LAYOUTS)
         chunk_size = check_int("chunk_size", chunk_size, minimum=1)
         seed = check_int("seed", seed)
         check_bool("progress", progress)
@@ -185,7 +213,7 @@ class CCILAugment(Transform):
         self.report: DynamicsReport | None = None
         self.counts = LabelCounts()
         self.cache_labels = bool(cache_labels)
-        self._cache: dict[str, torch.Tensor] | None = None
+        self._cache: LabelCache | None = None
         self.reset_sample_counts()
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
 
@@ -200,92 +228,94 @@ class CCILAugment(Transform):
     def reset_sample_counts(self) -> None:
         """Zero :attr:`sample_counts`."""
         self._sample_generated = 0
-        self._sample_tally = torch.zeros(6, dtype=torch.int64, device=self.device)
+        self._sample_tally = torch.zeros(NUM_FATES, dtype=torch.int64, device=self.device)
+
+    def set_keys(self, **keys) -> "CCILAugment":
+        """Rename the data keys, as ``BCLoss.set_keys``: ``observation``, ``action``,
+        ``next_observation``, ``done`` (e.g. ``aug.set_keys(observation="state")``)."""
+        unknown = set(keys) - {"observation", "action", "next_observation", "done"}
+        if unknown:
+            raise OptionTypeError(f"set_keys got unknown key name(s) {sorted(unknown)}; use observation, action, "
+                                  f"next_observation, done.")
+        self.keys = self.keys.replace(**keys)
+        self.in_keys = [self.keys.observation, self.keys.action]
+        self.out_keys = list(self.in_keys)
+        if isinstance(self.dynamics, DynamicsModel):  # our own model: it reads and writes the new keys too
+            self.dynamics = DynamicsModel(self.dynamics.residual_net, keys=self.keys)
+        return self
 
     # ------------------------------------------------------------------ fitting
     def fit(self, rb) -> "CCILAugment":
         """Train the dynamics model on ``rb``'s expert transitions (or, if a model was
         passed in, measure its ε and local Lipschitz constants on them) and return ``self``."""
+        self._check_layout(rb)
         if self.dynamics is None:
-            self.dynamics, self.report = fit_dynamics(rb, self.dynamics_config, logger=self.logger)
+            self.dynamics, self.report = fit_dynamics(rb, self.dynamics_config, logger=self.logger, keys=self.keys)
             if self.cache_labels:
                 self.build_label_cache(rb)
         else:
             self.calibrate(rb)
         return self
 
+    def _check_layout(self, rb) -> None:
+        """Warn where TorchRL could not write the sampler's metadata into a ``[B, 1 + k]`` batch."""
+        if self.layout != "columns" or isinstance(rb, TensorDictBase):
+            return
+        sampler = getattr(rb, "_sampler", None)
+        ndim = len(getattr(storage_of(rb), "shape", ()) or ()) if len(storage_of(rb)) else 1
+        if isinstance(sampler, SliceSampler) or ndim > 1:
+            what = "a SliceSampler" if isinstance(sampler, SliceSampler) else f"an ndim={ndim} storage"
+            warnings.warn(
+                f"this buffer has {what}: TorchRL writes its sampling metadata into each batch after the "
+                f"transform, which the [B, 1 + label_ratio] layout cannot take (or takes wrongly). Use "
+                f"CCILAugment(..., layout='beside') to sample through it.", stacklevel=3,
+            )
+
     def build_label_cache(self, rb) -> "CCILAugment":
         """Solve every row of ``rb`` once and keep the results for the transform path.
 
         Backtrack labels are a function of their row, so with the cache a sampled batch
         costs a gather by its ``index`` instead of a model call. Each sampled row is checked
-        against the cached one (its ``observation`` and ``action`` must be bit-identical);
-        a batch with any changed, new or index-less row is solved afresh, so a stale cache is
-        never used. Memory: about ``4·(2·obs_dim + action_dim + 5)`` bytes per row on ``device``.
+        against the cached one (its observation and action must be bit-identical); a batch
+        with any changed, new or index-less row is solved afresh, so a stale cache is never
+        used. Memory: about ``4·(2·obs_dim + action_dim + 5)`` bytes per row on ``device``.
         """
         if self.label_config.technique != "backtrack":
             raise OptionError("build_label_cache needs technique='backtrack'.")
         self._ready()
         storage = storage_of(rb)
         gen = torch.Generator(device=self.device).manual_seed(self.seed)
-        parts = []
-        for offset, rows in iter_storage_chunks(storage, self.chunk_size):
-            where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
-            labels, _ = self._label_rows(rows, offset, gen, 1, where, as_tensors=True)
-            parts.append(labels)
-        keys = ("observation", "action", "next_observation", *_LABEL_FIELDS, "accepted", "fate")
-        self._cache = {k: torch.cat([p_[k] for p_ in parts], 0) for k in keys}
-        self._cache_layout = storage_layout(storage)
-        self._cache["source_index"] = torch.full_like(self._cache["source_index"], -1)  # as sampled labels
-        return self
 
-    def _cached_labels(self, tensordict: TensorDictBase) -> tuple[dict[str, torch.Tensor], torch.Tensor] | None:
-        """The cached labels of a sampled batch, or ``None`` if any row is not in the cache as is."""
-        c = self._cache
-        if c is None or "index" not in tensordict.keys():
-            return None
-        idx = tensordict.get("index").to(self.device, torch.int64)
-        shape, extra = self._cache_layout
-        if extra:  # rows with their own batch dims are never sampled as flat transitions
-            return None
-        if idx.dim() == 2 and idx.shape[-1] == len(shape) > 1:  # an ndim>1 storage's [B, ndim] index
-            strides = torch.tensor([math.prod(shape[k + 1:]) for k in range(len(shape))], device=idx.device)
-            idx = (idx * strides).sum(-1)
-        elif idx.dim() != 1:
-            return None
-        n = c["observation"].shape[0]
-        safe = idx.clamp(0, n - 1)
-        obs = tensordict.get(OBS_KEY).to(self.device)
-        act = tensordict.get(ACTION_KEY).to(self.device)
-        same = (idx >= 0) & (idx < n)
-        same &= (c["next_observation"][safe] == obs.to(c["next_observation"].dtype)).reshape(idx.shape[0], -1).all(-1)
-        same &= (c["action"][safe] == act.to(c["action"].dtype)).reshape(idx.shape[0], -1).all(-1)
-        if not bool(same.all()):  # the only host sync of the cached path
-            return None
-        labels = {k: v[safe] for k, v in c.items() if k != "fate"}
-        tally = torch.nn.functional.one_hot(c["fate"][safe].long(), 6).sum(0)
-        return labels, tally
+        def solve(rows, offset):
+            return self._label_rows(rows, offset, gen, 1, f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}")
+
+        self._cache = LabelCache.build(iter_storage_chunks(storage, self.chunk_size), solve, storage_layout(storage))
+        return self
 
     def _check_user_model(self, rb) -> None:
         """Run a given model once on a few rows: right key, shape, dtype and finite values, or a clear error."""
         _, rows = next(iter_storage_chunks(rb, 64)) if not isinstance(rb, TensorDictBase) else (0, rb[:64])
-        rows = validate_transitions(rows, where="the data passed to fit")
-        obs = rows.get(OBS_KEY).to(self.device)
-        act = rows.get(ACTION_KEY).to(self.device)
+        k = self.keys
+        rows = validate_transitions(rows, where="the data passed to fit", keys=k)
+        obs = rows.get(k.observation).to(self.device)
+        act = rows.get(k.action).to(self.device)
+        td = TensorDict(batch_size=obs.shape[:1], device=self.device)
+        td.set(k.observation, obs)
+        td.set(k.action, act)
         try:
             with torch.no_grad():
-                out = self.dynamics(TensorDict(observation=obs, action=act, batch_size=obs.shape[:1]))
+                out = self.dynamics(td)
         except Exception as e:  # the user's code: say that it is, and what it was given
             raise OptionError(
                 f"the dynamics model failed on a batch of {obs.shape[0]} rows (observation {tuple(obs.shape)}, action "
                 f"{tuple(act.shape)}): {type(e).__name__}: {e}"
             ) from e
-        pred = out.get(NEXT_OBS_KEY, None) if isinstance(out, TensorDictBase) else None
+        pred = out.get(k.next_observation, None) if isinstance(out, TensorDictBase) else None
         if pred is None:
-            raise OptionError("the dynamics model must write ('next', 'observation') into its output TensorDict.")
+            raise OptionError(f"the dynamics model must write {k.next_observation!r} into its output TensorDict.")
         if pred.shape != obs.shape:
             raise OptionError(
-                f"the dynamics model returned ('next', 'observation') of shape {tuple(pred.shape)} for observations "
+                f"the dynamics model returned {k.next_observation!r} of shape {tuple(pred.shape)} for observations "
                 f"of shape {tuple(obs.shape)}: it must predict the next state, one row per row."
             )
         if pred.dtype != torch.float32:
@@ -306,6 +336,7 @@ class CCILAugment(Transform):
             chunk_size=self.chunk_size,
             seed=self.seed,
             device=self.device,
+            keys=self.keys,
         )
         if self.cache_labels:
             self.build_label_cache(rb)
@@ -326,24 +357,22 @@ class CCILAugment(Transform):
 
     # --------------------------------------------------------------- labelling
     def _label_rows(
-        self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str,
-        as_tensors: bool = False,
-    ) -> tuple[TensorDict | dict[str, torch.Tensor], LabelCounts | tuple[int, torch.Tensor]]:
+        self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Candidate labels of ``rows`` as solver tensors, and their fate tally (see ``label_tensors``)."""
         constants = self._ready()
+        k = self.keys
         disturbed = self.label_config.technique == "disturbed_action"
         obs_dim, act_dim = self._dims
         present = set(rows.keys(include_nested=True, leaves_only=True))
-        keys = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if disturbed or NEXT_OBS_KEY in present else [])
+        keys = [k.observation, k.action] + ([k.next_observation] if disturbed or k.next_observation in present else [])
         # the step counters travel with the selection: validation checks episode boundaries too
-        keys += [k for k in (STEP_COUNT_KEY, NEXT_STEP_COUNT_KEY) if k in present]
+        keys += [key for key in (STEP_COUNT_KEY, NEXT_STEP_COUNT_KEY) if key in present]
         sel = validate_transitions(
-            rows.select(*keys).clone(False),
-            require_next=disturbed,
-            obs_dim=obs_dim,
-            action_dim=act_dim,
-            where=where,
+            rows.select(*keys).clone(False), require_next=disturbed, obs_dim=obs_dim, action_dim=act_dim,
+            where=where, keys=k,
         )
-        usable = usable_rows(rows).to(self.device)
+        usable = usable_rows(rows, k).to(self.device)
         sel = sel.to(self.device)
         n = rows.batch_size[0]
         source = (
@@ -351,26 +380,16 @@ class CCILAugment(Transform):
             if offset is not None
             else torch.full((n,), -1, dtype=torch.int64, device=self.device)
         )
-        f = as_residual_function(self.dynamics)
+        f = as_residual_function(self.dynamics, k)
         was_training = self.dynamics.training
         if was_training:  # eval() walks every submodule: skip it on the hot path when already in eval
             self.dynamics.eval()
         try:
-            trusted = self._trusted_rows(sel.get(OBS_KEY), sel.get(ACTION_KEY))
-            extra = {"sync_counts": False} if as_tensors else {}
-            return (label_tensors if as_tensors else corrective_labels)(
-                f,
-                sel.get(OBS_KEY),
-                sel.get(ACTION_KEY),
-                sel.get(NEXT_OBS_KEY) if disturbed else None,
-                self.label_config,
-                constants,
-                usable=usable,
-                trusted=trusted,
-                source_index=source,
-                draws=draws,
+            obs, act = sel.get(k.observation), sel.get(k.action)
+            return label_tensors(
+                f, obs, act, sel.get(k.next_observation) if disturbed else None, self.label_config, constants,
+                usable=usable, trusted=self._trusted_rows(obs, act), source_index=source, draws=draws,
                 generator=generator,
-                **extra,
             )
         finally:
             if was_training:
@@ -401,15 +420,18 @@ class CCILAugment(Transform):
         try:
             for offset, rows in iter_storage_chunks(storage, rows_per_chunk):
                 where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
-                labels, counts = self._label_rows(rows, offset, gen, per_row, where)
-                self.counts += counts
-                acc = labels.get(("ccil", "accepted"))
-                out = labels[acc].exclude(("ccil", "accepted"))
+                t, tally = self._label_rows(rows, offset, gen, per_row, where)
+                # labels that do not fit the buffer's dtype (float16 overflow): never written, counted
+                dtypes = dtypes_of(rows, self.keys)
+                t, tally = reject_unrepresentable(t, dtypes, tally)
+                self.counts += LabelCounts.from_tally(t["observation"].shape[0], tally)
+                out = label_tensordict(t, keys=self.keys)[t["accepted"]]
                 out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
-                out, lost = _in_buffer_dtypes(out.to(rows.device), rows)
-                if lost:  # did not fit the buffer's dtype (float16 overflow): never written, counted
-                    self.counts.accepted -= lost
-                    self.counts.nonfinite += lost
+                out = out.to(rows.device)
+                for name, key in (("observation", self.keys.observation), ("action", self.keys.action),
+                                  ("next_observation", self.keys.next_observation)):
+                    if name in dtypes and out.get(key).dtype != dtypes[name]:
+                        out.set(key, out.get(key).to(dtypes[name]))
                 bar.update(rows.batch_size[0])
                 yield offset, rows, out
         finally:
@@ -460,7 +482,7 @@ class CCILAugment(Transform):
             if include_expert:
                 if bound_eps is None:
                     bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
-                expert = self._expert_layout(rows, offset, bound_eps)
+                expert = self._expert_layout(rows, offset, bound_eps, self.keys)
                 chunk = torch.cat([expert, labels.to(expert.device)], 0) if labels.shape[0] else expert
                 if chunk.shape[0]:  # a chunk of only D4RL-zeroed rows writes nothing
                     out.extend(chunk)
@@ -469,26 +491,92 @@ class CCILAugment(Transform):
         return out
 
     @staticmethod
-    def _expert_layout(rows: TensorDictBase, offset: int, epsilon: float) -> TensorDict:
+    def _expert_layout(rows: TensorDictBase, offset: int, epsilon: float, keys: TransitionKeys) -> TensorDict:
         n = rows.batch_size[0]
-        keep = usable_rows(rows)
+        keep = usable_rows(rows, keys)
         rows = rows[keep]
         n_keep = rows.batch_size[0]
         dev = rows.device
-        return TensorDict(
-            observation=rows.get(OBS_KEY),
-            action=rows.get(ACTION_KEY),
-            next=TensorDict(observation=rows.get(NEXT_OBS_KEY), batch_size=[n_keep]),
-            is_corrective=torch.zeros(n_keep, dtype=torch.bool, device=dev),
-            ccil=_expert_ccil_fields(
-                n_keep, torch.arange(offset, offset + n, device=dev)[keep], epsilon, dev
-            ),
+        source = torch.arange(offset, offset + n, device=dev)[keep]
+        out = TensorDict(
+            {CORRECTIVE_KEY: torch.zeros(n_keep, dtype=torch.bool, device=dev),
+             CCIL_KEY: TensorDict(expert_fields(n_keep, epsilon, dev, source=source), batch_size=[n_keep])},
             batch_size=[n_keep],
         )
+        for key in (keys.observation, keys.action, keys.next_observation):
+            out.set(key, rows.get(key))
+        return out
+
+    # ------------------------------------------------------------------ state
+    # ``state_dict()`` holds the model's tensors (``dynamics.*``) and, through torch's extra-state
+    # hook, everything else fit produced: the model's architecture (so an unfitted augmenter
+    # can rebuild it), the report, the slack model, the label cache and the generators. All of
+    # it is tensors, numbers, strings and lists: ``torch.load(..., weights_only=True)`` reads it.
+    def get_extra_state(self) -> dict:
+        state = {
+            "version": 1,
+            "generator": self._generator.get_state(),
+            "counts": self.counts.to_dict(),
+            "sample_generated": int(self._sample_generated),
+            "sample_tally": self._sample_tally.detach().cpu(),
+        }
+        if isinstance(self.dynamics, DynamicsModel):
+            net = self.dynamics.residual_net
+            activation = next((k for k, v in ACTIVATIONS.items() if v is net.activation_class), None)
+            state["model"] = {"obs_dim": net.obs_dim, "action_dim": net.action_dim,
+                              "hidden_sizes": list(net.hidden_sizes), "activation": activation}
+        if self.report is not None:
+            state["report"] = self.report.to_dict()
+            reg = self.report.regularizer
+            if isinstance(reg, SlackPenalty):  # the only regularizer with state that labelling reads
+                cfg = reg.config
+                state["regularizer"] = {
+                    "config": {**cfg.lipschitz_params(), "kind": cfg.kind, "slack_hidden": list(cfg.slack_hidden)},
+                    "in_features": reg.slack_net[0].in_features,
+                    "tensors": {k: v.detach().cpu() for k, v in reg.state_dict().items()},
+                }
+        if self._cache is not None:
+            state["label_cache"] = self._cache.state()
+        return state
+
+    def set_extra_state(self, state: dict) -> None:
+        if not isinstance(state, dict) or state.get("version") != 1:
+            raise OptionError("not a CCILAugment state (or one from another version of torchrl_ccil).")
+        self._generator.set_state(state["generator"])
+        self.counts = LabelCounts(**state["counts"])
+        self._sample_generated = int(state["sample_generated"])
+        self._sample_tally = state["sample_tally"].to(self.device)
+        report = state.get("report")
+        if report is None:
+            self.report = None
+        else:
+            regularizer = None
+            if "regularizer" in state:
+                r = state["regularizer"]
+                regularizer = make_regularizer(LipschitzConfig(**r["config"]), r["in_features"])
+                regularizer.load_state_dict(r["tensors"])
+                regularizer.to(self.device)
+            self.report = DynamicsReport(**report, regularizer=regularizer)
+        self._cache = LabelCache.from_state(state["label_cache"], self.device) if "label_cache" in state else None
+        if self.dynamics is not None:
+            self.dynamics.eval()
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs) -> None:
+        # an unfitted augmenter rebuilds the fitted model's architecture before torch loads its tensors
+        extra = state_dict.get(prefix + "_extra_state")
+        if self.dynamics is None and isinstance(extra, dict) and "model" in extra:
+            m = extra["model"]
+            net = ResidualMLP(m["obs_dim"], m["action_dim"], hidden_sizes=m["hidden_sizes"],
+                              activation=m["activation"] or "relu")
+            self.dynamics = DynamicsModel(net, keys=self.keys).to(self.device)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
 
     # ------------------------------------------------------------ transform path
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Sample-time augmentation: ``[B] -> [B, 1 + label_ratio]`` (see the class docstring)."""
+        """Sample-time augmentation: ``[B] -> [B, 1 + label_ratio]`` (``layout="columns"``), or the
+        batch ``[B]`` with its labels ``[B, label_ratio]`` under ``"ccil_labels"`` (``"beside"``)."""
         if tensordict.batch_dims != 1:
             raise TransitionError(
                 f"CCILAugment expects sampled batches of shape [B], got {tuple(tensordict.batch_size)}; "
@@ -496,7 +584,7 @@ class CCILAugment(Transform):
             )
         if tensordict.batch_size[0] == 0:
             raise TransitionError("CCILAugment got an empty batch: the replay buffer is empty.")
-        if CORRECTIVE_KEY in tensordict.keys() or "ccil" in tensordict.keys():
+        if CORRECTIVE_KEY in tensordict.keys() or CCIL_KEY in tensordict.keys() or CCIL_LABELS_KEY in tensordict.keys():
             raise TransitionError(
                 "CCILAugment got a batch that already holds CCIL fields ('is_corrective' / 'ccil'): this buffer "
                 "was written by write_labels (or augmented twice). Sample it without the transform: its rows "
@@ -506,65 +594,49 @@ class CCILAugment(Transform):
         b = tensordict.batch_size[0]
         constants = self._ready()
         rows_per_chunk = max(1, self.chunk_size // k)
-        cached = self._cached_labels(tensordict) if self._cache is not None else None
-        if cached is not None:  # backtrack with cache_labels: a gather, no model call
+        cached = None
+        if self._cache is not None:  # backtrack with cache_labels: a gather, no model call
+            cached = self._cache.lookup(tensordict, tensordict.get(self.keys.observation),
+                                        tensordict.get(self.keys.action))
+        if cached is not None:
             labels, tally = cached
-            m = b
         elif b <= rows_per_chunk:  # the usual case: one sampled batch, one solve
-            labels, (m, tally) = self._label_rows(tensordict, None, self._generator, k, "sampled batch", as_tensors=True)
+            labels, tally = self._label_rows(tensordict, None, self._generator, k, "sampled batch")
         else:
-            parts, m, tally = [], 0, 0
+            parts, tally = [], 0
             for lo in range(0, b, rows_per_chunk):
-                part, (m_i, t_i) = self._label_rows(
-                    tensordict[lo : lo + rows_per_chunk], None, self._generator, k, "sampled batch", as_tensors=True
-                )
+                part, t_i = self._label_rows(tensordict[lo : lo + rows_per_chunk], None, self._generator, k,
+                                             "sampled batch")
                 parts.append(part)
-                m, tally = m + m_i, tally + t_i
+                tally = tally + t_i
             labels = {key: torch.cat([p_[key] for p_ in parts], 0) for key in parts[0]}
         if labels["observation"].device != tensordict.device and tensordict.device is not None:
             labels = {key: v.to(tensordict.device) for key, v in labels.items()}
-        labels, tally = self._fit_buffer_dtypes(tensordict, labels, tally)
-        self._sample_generated += m
+        labels, tally = reject_unrepresentable(labels, dtypes_of(tensordict, self.keys), tally)
+        self._sample_generated += labels["observation"].shape[0]
         self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
-        return self._assemble(tensordict, labels, k, constants.epsilon)
+        out = self._assemble(tensordict, labels, k, constants.epsilon, self.keys)
+        if self.layout == "columns":
+            return out
+        # beside: the sampled rows stay as they were; only the label columns, in the label layout
+        kept = [key for key in (self.keys.observation, self.keys.action, self.keys.next_observation)
+                if key in out.keys(True)]
+        tensordict.set(CCIL_LABELS_KEY, out[:, 1:].select(*kept, CORRECTIVE_KEY, CCIL_KEY))
+        return tensordict
 
     @staticmethod
-    def _fit_buffer_dtypes(td: TensorDictBase, labels: dict, tally: torch.Tensor) -> tuple[dict, torch.Tensor]:
-        """Reject labels that do not fit the buffer's dtypes (float16 overflows to inf), counted as nonfinite.
-
-        Labels are solved in float32; a batch sampled from a float16/bfloat16 buffer gets
-        them cast back, and a value past that range would become ``inf`` in a row marked
-        valid. Float32 buffers (the usual case) skip this entirely.
-        """
-        fits = None
-        for key, name in ((OBS_KEY, "observation"), (ACTION_KEY, "action"), (NEXT_OBS_KEY, "next_observation")):
-            if key not in td.keys(True) or name not in labels:
-                continue
-            dtype = td.get(key).dtype
-            if dtype == labels[name].dtype:
-                continue
-            ok = torch.isfinite(labels[name].to(dtype)).flatten(1).all(-1)
-            fits = ok if fits is None else fits & ok
-        if fits is None:
-            return labels, tally
-        lost = (labels["accepted"] & ~fits).sum()
-        labels = dict(labels, accepted=labels["accepted"] & fits)
-        # move them from `accepted` (index 0) to `nonfinite` (index 3) in the tally
-        shift = torch.zeros_like(tally)
-        shift[0], shift[3] = -lost, lost
-        return labels, tally + shift
-
-    @staticmethod
-    def _assemble(td: TensorDictBase, labels: dict[str, torch.Tensor], k: int, epsilon: float) -> TensorDictBase:
+    def _assemble(
+        td: TensorDictBase, labels: dict[str, torch.Tensor], k: int, epsilon: float, keys: TransitionKeys
+    ) -> TensorDictBase:
         # Built leaf by leaf (one where/cat per key) rather than with TensorDict indexing and
         # stacking: at a few hundred rows per sampled batch the per-op overhead of the latter
         # cost more than the model call itself (benchmarks/augment_speed.py measures it).
         b, dev = td.batch_size[0], td.device
         acc = labels["accepted"].reshape(b, k)
         present = set(td.keys(include_nested=True, leaves_only=True))
-        layout = {OBS_KEY: "observation", ACTION_KEY: "action"}
-        if NEXT_OBS_KEY in present:
-            layout[NEXT_OBS_KEY] = "next_observation"
+        layout = {keys.observation: "observation", keys.action: "action"}
+        if keys.next_observation in present:
+            layout[keys.next_observation] = "next_observation"
 
         def merge(key, leaf: torch.Tensor) -> torch.Tensor:
             key = key if isinstance(key, str) else tuple(key)
@@ -580,18 +652,12 @@ class CCILAugment(Transform):
         out = td.named_apply(merge, nested_keys=True, batch_size=[b, 1 + k])
         out.set(CORRECTIVE_KEY, torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=dev),
                                            torch.ones(b, k, dtype=torch.bool, device=dev)], 1))
-        expert_vals = {
-            "distance": torch.zeros(b, 1, device=dev), "residual": torch.zeros(b, 1, device=dev),
-            "bound": torch.full((b, 1), float(epsilon), device=dev),
-            "converged": torch.ones(b, 1, dtype=torch.bool, device=dev),
-            "source_index": torch.full((b, 1), -1, dtype=torch.int64, device=dev),
-            "iterations": torch.zeros(b, 1, dtype=torch.int32, device=dev),
-        }
+        expert = expert_fields((b, 1), epsilon, dev)  # column 0: the expert rows
         fields = {
-            name: torch.cat([val, labels[name].to(val.dtype).reshape(b, k)], 1) for name, val in expert_vals.items()
+            f.name: torch.cat([expert[f.name], labels[f.name].to(f.dtype).reshape(b, k)], 1) for f in LABEL_FIELDS
         }
-        fields["valid"] = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=dev), acc], 1)
-        out.set("ccil", TensorDict(fields, batch_size=[b, 1 + k], device=td.device))
+        fields["valid"] = torch.cat([expert["valid"], acc], 1)
+        out.set(CCIL_KEY, TensorDict(fields, batch_size=[b, 1 + k], device=td.device))
         return out
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -606,44 +672,6 @@ class CCILAugment(Transform):
         c = self.label_config
         return (
             f"{type(self).__name__}(technique={c.technique!r}, solver={c.solver!r}, epsilon={c.epsilon}, "
-            f"num_labels={c.num_labels}, delta={c.delta}, label_ratio={self.label_ratio}, "
+            f"num_labels={c.num_labels}, delta={c.delta}, label_ratio={self.label_ratio}, layout={self.layout!r}, "
             f"fitted={self.report is not None})"
         )
-
-
-def _in_buffer_dtypes(labels: TensorDictBase, rows: TensorDictBase) -> tuple[TensorDictBase, int]:
-    """Labels in the dtypes of the buffer's own keys (solved in float32), minus those that do not fit.
-
-    Float32 buffers pass through untouched. Returns the labels and how many were dropped.
-    """
-    fits, cast = None, {}
-    for key in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY):
-        if key not in rows.keys(True) or key not in labels.keys(True):
-            continue
-        dtype = rows.get(key).dtype
-        if dtype == labels.get(key).dtype:
-            continue
-        cast[key] = labels.get(key).to(dtype)
-        ok = torch.isfinite(cast[key]).flatten(1).all(-1)
-        fits = ok if fits is None else fits & ok
-    if not cast:
-        return labels, 0
-    for key, value in cast.items():
-        labels.set(key, value)
-    lost = int((~fits).sum())
-    return (labels[fits] if lost else labels), lost
-
-
-def _expert_ccil_fields(n: int, source: torch.Tensor, epsilon: float, dev) -> TensorDict:
-    """``ccil`` fields of an expert row: distance/residual 0, bound ε (the fitted error)."""
-    return TensorDict(
-        distance=torch.zeros(n, device=dev),
-        residual=torch.zeros(n, device=dev),
-        bound=torch.full((n,), float(epsilon), device=dev),
-        converged=torch.ones(n, dtype=torch.bool, device=dev),
-        source_index=source.to(torch.int64),
-        iterations=torch.zeros(n, dtype=torch.int32, device=dev),
-        valid=torch.ones(n, dtype=torch.bool, device=dev),
-        batch_size=[n],
-    )
-

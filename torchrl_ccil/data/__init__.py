@@ -15,10 +15,12 @@ from .trajectories import (
 )
 from .transitions import (
     ACTION_KEY,
+    DEFAULT_KEYS,
     NEXT_DONE_KEY,
     NEXT_OBS_KEY,
     OBS_KEY,
     TransitionError,
+    TransitionKeys,
     check_episode_boundaries,
     iter_storage_chunks,
     num_transitions,
@@ -30,11 +32,13 @@ from .transitions import (
 )
 
 __all__ = [
+    "DEFAULT_KEYS",
     "ACTION_KEY",
     "NEXT_DONE_KEY",
     "NEXT_OBS_KEY",
     "OBS_KEY",
     "TransitionError",
+    "TransitionKeys",
     "check_episode_boundaries",
     "convert_offline_dataset",
     "default_cache_dir",

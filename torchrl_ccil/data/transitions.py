@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Iterator
+from dataclasses import dataclass, fields, replace
 
 import torch
 from tensordict import TensorDictBase
@@ -31,11 +32,13 @@ STEP_COUNT_KEY = "step_count"
 NEXT_STEP_COUNT_KEY = ("next", "step_count")
 
 __all__ = [
+    "DEFAULT_KEYS",
     "ACTION_KEY",
     "NEXT_DONE_KEY",
     "NEXT_OBS_KEY",
     "OBS_KEY",
     "TransitionError",
+    "TransitionKeys",
     "check_episode_boundaries",
     "iter_storage_chunks",
     "num_transitions",
@@ -55,6 +58,56 @@ def _key_str(key) -> str:
     return str(key) if isinstance(key, str) else str(tuple(key))
 
 
+def _nested_key(name: str, key) -> str | tuple[str, ...]:
+    if isinstance(key, list):
+        key = tuple(key)
+    if isinstance(key, tuple) and len(key) == 1:
+        key = key[0]
+    ok = (isinstance(key, str) and key) or (isinstance(key, tuple) and key and all(isinstance(k, str) and k for k in key))
+    if not ok:
+        raise OptionTypeError(f"{name} must be a TensorDict key: a string or a tuple of strings, got {key!r}.")
+    return key
+
+
+@dataclass(frozen=True)
+class TransitionKeys:
+    """Where a transition's fields live in a TensorDict (TorchRL's names by default).
+
+    Like ``BCLoss.set_keys``: data keyed ``"state"``, or nested keys such as
+    ``("robot", "proprio")``, are read and written where they are. Labels written by
+    :class:`~torchrl_ccil.CCILAugment` use the same keys; the label fields stay under
+    ``"ccil"`` and ``"is_corrective"``.
+
+    Example:
+        >>> keys = TransitionKeys(observation="state", next_observation=("next", "state"))
+        >>> keys.observation, keys.action, keys.next_observation
+        ('state', 'action', ('next', 'state'))
+    """
+
+    observation: str | tuple[str, ...] = OBS_KEY
+    action: str | tuple[str, ...] = ACTION_KEY
+    next_observation: str | tuple[str, ...] = NEXT_OBS_KEY
+    done: str | tuple[str, ...] = NEXT_DONE_KEY
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            object.__setattr__(self, f.name, _nested_key(f"{f.name}_key", getattr(self, f.name)))
+        main = (self.observation, self.action, self.next_observation)
+        if len(set(main)) != 3:
+            raise OptionError(f"observation, action and next observation keys must differ, got {main}.")
+
+    def replace(self, **keys) -> "TransitionKeys":
+        """A copy with some keys changed (``None`` values are ignored)."""
+        return replace(self, **{k: v for k, v in keys.items() if v is not None})
+
+    @property
+    def is_default(self) -> bool:
+        return self == DEFAULT_KEYS
+
+
+DEFAULT_KEYS = TransitionKeys()
+
+
 def validate_transitions(
     td: TensorDictBase,
     *,
@@ -62,6 +115,7 @@ def validate_transitions(
     obs_dim: int | None = None,
     action_dim: int | None = None,
     where: str = "data",
+    keys: TransitionKeys = DEFAULT_KEYS,
 ) -> TensorDictBase:
     """Check a batch of transitions and return it with float32 observation/action keys.
 
@@ -75,6 +129,7 @@ def validate_transitions(
         require_next: whether ``("next", "observation")`` must be present.
         obs_dim, action_dim: expected trailing sizes (e.g. a model's), if known.
         where: a name for the data used in error messages.
+        keys: where observation, action and next observation live (:class:`TransitionKeys`).
 
     Example:
         >>> import torch
@@ -92,14 +147,18 @@ def validate_transitions(
             f"{where}: expected one batch dimension [N] (one transition per row), got batch_size "
             f"{tuple(td.batch_size)}. Flatten it first, e.g. td.reshape(-1)."
         )
-    keys = [OBS_KEY, ACTION_KEY] + ([NEXT_OBS_KEY] if require_next else [])
+    names = keys
+    keys = [names.observation, names.action] + ([names.next_observation] if require_next else [])
     present = set(td.keys(include_nested=True, leaves_only=True))
     missing = [k for k in keys if k not in present]
     if missing:
+        hint = ("build it with torchrl_ccil.data.trajectories_to_tensordict, or name your keys with "
+                "observation_key=/action_key=/next_observation_key=" if names.is_default else
+                "check the observation_key/action_key/next_observation_key you passed")
         raise TransitionError(
             f"{where}: missing key(s) {', '.join(_key_str(k) for k in missing)}. CCIL needs "
-            f"'observation', 'action' and ('next', 'observation') in TorchRL's layout "
-            f"(one transition per row); build it with torchrl_ccil.data.trajectories_to_tensordict."
+            f"{', '.join(_key_str(k) for k in (names.observation, names.action, names.next_observation))} "
+            f"(one transition per row); {hint}."
         )
     cast = []
     for key in keys:
@@ -122,11 +181,11 @@ def validate_transitions(
             f"{where}: casting {', '.join(cast)} to float32 (dynamics models are float32).",
             stacklevel=2,
         )
-    obs, act = td.get(OBS_KEY), td.get(ACTION_KEY)
-    if require_next and td.get(NEXT_OBS_KEY).shape != obs.shape:
+    obs, act = td.get(names.observation), td.get(names.action)
+    if require_next and td.get(names.next_observation).shape != obs.shape:
         raise TransitionError(
-            f"{where}: ('next', 'observation') has shape {tuple(td.get(NEXT_OBS_KEY).shape)} but "
-            f"'observation' has {tuple(obs.shape)}."
+            f"{where}: {_key_str(names.next_observation)} has shape {tuple(td.get(names.next_observation).shape)} "
+            f"but {_key_str(names.observation)} has {tuple(obs.shape)}."
         )
     if obs_dim is not None and obs.shape[-1] != obs_dim:
         raise TransitionError(
@@ -178,7 +237,7 @@ def check_episode_boundaries(td: TensorDictBase, where: str = "data") -> None:
             )
 
 
-def usable_rows(td: TensorDictBase) -> torch.Tensor:
+def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torch.Tensor:
     """Bool mask of rows usable as dynamics targets.
 
     D4RL-style data zeroes ``("next", "observation")`` on ``("next", "done")`` rows; such a
@@ -195,10 +254,10 @@ def usable_rows(td: TensorDictBase) -> torch.Tensor:
     """
     n = td.batch_size[0]
     present = set(td.keys(include_nested=True, leaves_only=True))
-    if NEXT_DONE_KEY not in present or NEXT_OBS_KEY not in present:
+    if keys.done not in present or keys.next_observation not in present:
         return torch.ones(n, dtype=torch.bool, device=td.device)
-    done = td.get(NEXT_DONE_KEY).reshape(n, -1).any(-1)
-    zeroed = (td.get(NEXT_OBS_KEY) == 0).all(-1)
+    done = td.get(keys.done).reshape(n, -1).any(-1)
+    zeroed = (td.get(keys.next_observation) == 0).all(-1)
     return ~(done & zeroed)
 
 

@@ -90,33 +90,44 @@ class ResidualFunction:
         return torch.device("cpu")
 
 
-def as_residual_function(dynamics: nn.Module) -> ResidualFunction:
+def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
     """Adapt a dynamics module to :class:`ResidualFunction`.
 
     Accepts a :class:`DynamicsModel`, a bare :class:`ResidualMLP`, or any
-    ``TensorDictModuleBase`` that maps ``observation``/``action`` to
-    ``("next", "observation")``.
+    ``TensorDictModuleBase`` that maps the observation and action keys to the next
+    observation key (``keys``: a :class:`~torchrl_ccil.data.TransitionKeys`; default
+    ``observation``, ``action`` → ``("next", "observation")``).
     """
+    from ..data.transitions import DEFAULT_KEYS
+
+    keys = keys or DEFAULT_KEYS
     if isinstance(dynamics, DynamicsModel):
         dynamics = dynamics.residual_net
     if isinstance(dynamics, ResidualMLP):
         jac = dynamics.residual_jacobian if dynamics.has_closed_form_jacobian else None
         return ResidualFunction(dynamics.residual, dynamics, jac)
     if isinstance(dynamics, TensorDictModuleBase):
-        out_keys = [k if isinstance(k, str) else tuple(k) for k in dynamics.out_keys]
-        if ("next", "observation") not in out_keys:
+        def norm(k):
+            return k if isinstance(k, str) else tuple(k)
+
+        out_keys = [norm(k) for k in dynamics.out_keys]
+        if keys.next_observation not in out_keys:
             raise OptionError(
-                f"the dynamics module must write ('next', 'observation'); its out_keys are {out_keys}."
+                f"the dynamics module must write {keys.next_observation!r}; its out_keys are {out_keys} (pass "
+                f"next_observation_key= if your data names it otherwise)."
             )
-        missing = {"observation", "action"} - set(dynamics.in_keys)
+        missing = [k for k in (keys.observation, keys.action) if k not in {norm(k_) for k_ in dynamics.in_keys}]
         if missing:
             raise OptionError(
-                f"the dynamics module must read 'observation' and 'action'; it lacks {sorted(missing)}."
+                f"the dynamics module must read {keys.observation!r} and {keys.action!r}; it lacks {missing} (pass "
+                f"observation_key=/action_key= if your data names them otherwise)."
             )
 
         def fn(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-            td = TensorDict(observation=obs, action=action, batch_size=obs.shape[:1])
-            return dynamics(td).get(("next", "observation")) - obs
+            td = TensorDict(batch_size=obs.shape[:1], device=obs.device)
+            td.set(keys.observation, obs)
+            td.set(keys.action, action)
+            return dynamics(td).get(keys.next_observation) - obs
 
         return ResidualFunction(fn, dynamics)
     raise OptionTypeError(

@@ -173,12 +173,11 @@ class DynamicsModel(TensorDictModule):
         torch.Size([4, 3])
     """
 
-    def __init__(self, residual_net: ResidualMLP) -> None:
-        super().__init__(
-            residual_net,
-            in_keys=["observation", "action"],
-            out_keys=[("next", "observation")],
-        )
+    def __init__(self, residual_net: ResidualMLP, *, keys=None) -> None:
+        from ..data.transitions import DEFAULT_KEYS  # data/ imports nothing from dynamics/
+
+        keys = keys or DEFAULT_KEYS
+        super().__init__(residual_net, in_keys=[keys.observation, keys.action], out_keys=[keys.next_observation])
 
     @property
     def residual_net(self) -> ResidualMLP:

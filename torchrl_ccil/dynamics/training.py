@@ -14,10 +14,9 @@ from torch.nn.utils import parametrize
 from tqdm.auto import tqdm
 
 from ..data.transitions import (
-    ACTION_KEY,
-    NEXT_OBS_KEY,
-    OBS_KEY,
+    DEFAULT_KEYS,
     TransitionError,
+    TransitionKeys,
     iter_storage_chunks,
     num_transitions,
     read_transitions,
@@ -164,8 +163,8 @@ class StorageTransitions(TransitionTensors):
     (8 bytes per row) stay in RAM; each minibatch or chunk is read from the storage.
     """
 
-    def __init__(self, storage, index: torch.Tensor, device: torch.device):
-        self.storage, self.index, self._device = storage, index, torch.device(device)
+    def __init__(self, storage, index: torch.Tensor, device: torch.device, keys: TransitionKeys = DEFAULT_KEYS):
+        self.storage, self.index, self._device, self.keys = storage, index, torch.device(device), keys
 
     def __len__(self) -> int:
         return self.index.numel()
@@ -175,9 +174,10 @@ class StorageTransitions(TransitionTensors):
         return self._device
 
     def _read(self, rows: torch.Tensor):
+        k = self.keys
         td = read_transitions(self.storage, rows)  # flat indices, any storage layout
-        td = td.select(OBS_KEY, ACTION_KEY, NEXT_OBS_KEY).to(self._device)
-        return tuple(td.get(k).to(torch.float32) for k in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY))
+        td = td.select(k.observation, k.action, k.next_observation).to(self._device)
+        return tuple(td.get(key).to(torch.float32) for key in (k.observation, k.action, k.next_observation))
 
     def get(self, pos: torch.Tensor):
         # rows are independent: reading them in storage order keeps memmap access sequential
@@ -185,7 +185,7 @@ class StorageTransitions(TransitionTensors):
         return self._read(rows)
 
     def subset(self, pos: torch.Tensor) -> "StorageTransitions":
-        return StorageTransitions(self.storage, self.index[pos.cpu()], self._device)
+        return StorageTransitions(self.storage, self.index[pos.cpu()], self._device, self.keys)
 
     @property
     def obs(self):  # pragma: no cover - guard against accidental full loads
@@ -203,6 +203,7 @@ def load_transitions(
     device: str | torch.device = "cpu",
     where: str = "replay buffer",
     max_in_memory_bytes: int = 4 << 30,
+    keys: TransitionKeys = DEFAULT_KEYS,
 ) -> TransitionTensors:
     """Validate the transitions of a buffer, storage or TensorDict and index the usable ones.
 
@@ -216,20 +217,21 @@ def load_transitions(
     chunks = [(0, source)] if in_memory else iter_storage_chunks(source, chunk_size)
     storage = None if in_memory else storage_of(source)
     parts, indices, keep_data = [], [], True
+    names = (keys.observation, keys.action, keys.next_observation)
     for offset, rows in chunks:
-        rows = validate_transitions(rows, where=f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}")
+        rows = validate_transitions(rows, where=f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}", keys=keys)
         if offset == 0 and storage is not None:
-            row_bytes = sum(rows.get(k)[:1].numel() * 4 for k in (OBS_KEY, ACTION_KEY, NEXT_OBS_KEY))
+            row_bytes = sum(rows.get(k)[:1].numel() * 4 for k in names)
             keep_data = row_bytes * num_transitions(storage) <= max_in_memory_bytes
-        keep = usable_rows(rows)
+        keep = usable_rows(rows, keys)
         indices.append(torch.arange(offset, offset + rows.batch_size[0])[keep])
         if keep_data:
-            parts.append((rows.get(OBS_KEY)[keep], rows.get(ACTION_KEY)[keep], rows.get(NEXT_OBS_KEY)[keep]))
+            parts.append(tuple(rows.get(k)[keep] for k in names))
     index = torch.cat(indices) if indices else torch.zeros(0, dtype=torch.int64)
     if index.numel() == 0:
         raise TransitionError(f"{where}: no usable transitions (empty, or every next state is zeroed at done).")
     if not keep_data:
-        return StorageTransitions(storage, index, torch.device(device))
+        return StorageTransitions(storage, index, torch.device(device), keys)
     obs, act, nxt = (torch.cat(x, 0).to(device) for x in zip(*parts))
     return TransitionTensors(obs, act, nxt, index)
 
@@ -271,8 +273,12 @@ def measure_dynamics(
     chunk_size: int = 65536,
     seed: int = 0,
     device: str | torch.device | None = None,
+    keys: TransitionKeys = DEFAULT_KEYS,
 ) -> DynamicsReport:
     """Measure ε and local Lipschitz constants of any dynamics module on a buffer's data.
+
+    ``keys``: where the data's observation, action and next observation live (a user
+    TensorDictModule is called with its observation and action under those keys).
 
     Example:
         >>> import torch
@@ -284,9 +290,9 @@ def measure_dynamics(
         >>> sorted(rep.lipschitz_state)[:2]
         ['mean', 'p100']
     """
-    f = as_residual_function(dynamics)
+    f = as_residual_function(dynamics, keys)
     dev = device or f.device
-    data = load_transitions(source, chunk_size=chunk_size, device=dev)
+    data = load_transitions(source, chunk_size=chunk_size, device=dev, keys=keys)
     was_training = dynamics.training
     dynamics.eval()
     try:
@@ -340,7 +346,9 @@ def _normalization(data: TransitionTensors, chunk: int) -> tuple[torch.Tensor, .
     return tuple(t.float() for t in (in_shift, dev[0] / n, out_shift, dev[1] / n))
 
 
-def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -> tuple[DynamicsModel, DynamicsReport]:
+def fit_dynamics(
+    source, config: DynamicsConfig | None = None, *, logger=None, keys: TransitionKeys = DEFAULT_KEYS
+) -> tuple[DynamicsModel, DynamicsReport]:
     """Train a residual dynamics model on the expert transitions of ``source``.
 
     ``source`` is a TorchRL replay buffer (``LazyTensorStorage`` or ``LazyMemmapStorage``),
@@ -350,7 +358,9 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
     epochs, and the best model is returned with its :class:`DynamicsReport`.
 
     ``logger``: any TorchRL logger (``torchrl.record.loggers``); scalars are logged under
-    ``dynamics/``.
+    ``dynamics/``. ``keys``: where observation, action and next observation live in the
+    data (:class:`~torchrl_ccil.data.TransitionKeys`); the returned module reads and writes
+    the same keys.
 
     Example:
         >>> import torch
@@ -364,7 +374,8 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
     """
     cfg = config or DynamicsConfig()
     device = torch.device(cfg.device)
-    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes)
+    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes,
+                            keys=keys)
     n = len(data)
     g = torch.Generator().manual_seed(cfg.seed)
     perm = torch.randperm(n, generator=g).to(data.device)
@@ -442,7 +453,7 @@ def fit_dynamics(source, config: DynamicsConfig | None = None, *, logger=None) -
             val_err_all = _prediction_errors(f, val, cfg.chunk_size) if len(val) else train_err
         ks, ka = _local_lipschitz(f, data, cfg.lipschitz_rows, cfg.seed)
     bake_parametrizations(net)
-    model = DynamicsModel(net)
+    model = DynamicsModel(net, keys=keys)
     model.eval()
     report = DynamicsReport(
         train_error=_percentiles(train_err),

@@ -1,19 +1,31 @@
 """Corrective labels: batched solvers, rejection, and the paper's error bounds."""
 
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
-from .generate import TECHNIQUES, LabelConfig, LabelCounts, corrective_labels
+from .cache import LabelCache
+from .generate import TECHNIQUES, LabelConfig, LabelCounts, corrective_labels, label_tensordict, label_tensors
+from .layout import CCIL_KEY, CCIL_MASK_KEY, CORRECTIVE_KEY, FATES, LABEL_FIELDS, NUM_FATES, LabelField
 from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newton, solve_one_step
 
 __all__ = [
+    "CCIL_KEY",
+    "CCIL_MASK_KEY",
+    "CORRECTIVE_KEY",
+    "FATES",
+    "LABEL_FIELDS",
+    "NUM_FATES",
     "SOLVERS",
     "TECHNIQUES",
     "BoundConstants",
     "LabelConfig",
+    "LabelCache",
     "LabelCounts",
+    "LabelField",
     "SolverResult",
     "backtrack_bound",
     "corrective_labels",
     "disturbed_action_bound",
+    "label_tensordict",
+    "label_tensors",
     "solve",
     "solve_fixed_point",
     "solve_newton",

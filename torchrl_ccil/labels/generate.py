@@ -19,9 +19,10 @@ from tensordict import TensorDict
 from ..dynamics.functional import ResidualFunction
 from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
+from .layout import CCIL_KEY, CORRECTIVE_KEY, FATES, label_field_names
 from .solvers import SOLVERS, solve
 
-__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels", "label_tensors"]
+__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels", "label_tensordict", "label_tensors"]
 
 TECHNIQUES = ("backtrack", "disturbed_action")
 
@@ -103,7 +104,7 @@ class LabelCounts:
 
     @classmethod
     def from_tally(cls, generated: int, tally: torch.Tensor) -> "LabelCounts":
-        """From ``generated`` and a tensor ``[accepted, rejected, unconverged, nonfinite, unusable, discontinuous]``."""
+        """From ``generated`` and a tally ``[NUM_FATES]`` in :data:`~torchrl_ccil.labels.layout.FATES` order."""
         return cls(int(generated), *(int(v) for v in tally.tolist()))
 
     @property
@@ -112,6 +113,10 @@ class LabelCounts:
 
     def to_dict(self) -> dict[str, int]:
         return asdict(self)
+
+
+# the tally's order is the schema's fate order (labels/layout.py): one definition, checked here
+assert tuple(f.name for f in fields(LabelCounts))[1:] == FATES
 
 
 def label_tensors(
@@ -127,17 +132,15 @@ def label_tensors(
     source_index: torch.Tensor | None = None,
     draws: int | None = None,
     generator: torch.Generator | None = None,
-    sync_counts: bool = True,
-) -> tuple[dict[str, torch.Tensor], LabelCounts]:
-    """Candidate labels as plain tensors ``[M, ...]`` (see :func:`corrective_labels`).
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Candidate labels as plain tensors ``[M, ...]`` (see :func:`corrective_labels`), and their tally.
 
-    Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target),
-    ``distance``, ``residual``, ``bound``, ``converged``, ``source_index``, ``accepted``,
-    ``iterations`` and ``fate`` (int8: 0 accepted, 1 rejected, 2 unconverged, 3 nonfinite,
-    4 unusable, 5 discontinuous). The transform path assembles these directly, without an
-    intermediate TensorDict. With ``sync_counts=False`` the counts come back as
-    ``(generated, tally)``, ``tally`` a device tensor (see :meth:`LabelCounts.from_tally`),
-    so no host sync happens here.
+    Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target), the
+    schema's per-label fields (:data:`~torchrl_ccil.labels.layout.LABEL_FIELDS`),
+    ``accepted`` and ``fate`` (int8 codes in :data:`~torchrl_ccil.labels.layout.FATES`
+    order). The tally is an int64 device tensor ``[NUM_FATES]`` (no host sync here; see
+    :meth:`LabelCounts.from_tally`). The transform path assembles these directly, without
+    an intermediate TensorDict.
     """
     n, d = obs.shape
     dev = obs.device
@@ -188,55 +191,64 @@ def label_tensors(
         res = torch.nan_to_num(sol.residual, nan=0.0)
         bound = disturbed_action_bound(k_a, k_s, delta_norm, distance, res)
 
-    m = x.shape[0]
     # each candidate counts once, under the first reason in this order
     unusable = ~usable
     discontinuous = usable & ~trusted
     considered = usable & trusted
     # each candidate's fate as a code (the LabelCounts order after `generated`), and all counts
     # in one device tensor: read (one host sync) only when asked
-    fates = torch.stack([
-        accepted,
-        considered & finite & converged & ~within,
-        considered & finite & ~converged,
-        considered & ~finite,
-        unusable,
-        discontinuous,
-    ])
+    by_fate = {
+        "accepted": accepted,
+        "rejected": considered & finite & converged & ~within,
+        "unconverged": considered & finite & ~converged,
+        "nonfinite": considered & ~finite,
+        "unusable": unusable,
+        "discontinuous": discontinuous,
+    }
+    fates = torch.stack([by_fate[name] for name in FATES])
     tally = fates.sum(1)
     fate = fates.to(torch.int8).argmax(0).to(torch.int8)  # exactly one row of `fates` is set per candidate
-    counts = LabelCounts.from_tally(m, tally) if sync_counts else (m, tally)
     out = {
         "observation": x, "action": act, "next_observation": target, "distance": distance,
         "residual": sol.residual, "bound": bound, "converged": converged,
         "source_index": source_index.to(torch.int64), "accepted": accepted, "iterations": sol.iterations,
         "fate": fate,
     }
-    return out, counts
+    return out, tally
 
 
 def corrective_labels(*args, **kwargs) -> tuple[TensorDict, LabelCounts]:
     """Candidate labels for a batch of transitions, with per-label diagnostics.
 
     Same arguments as :func:`label_tensors`. Returns every candidate (accepted or not) as a
-    TensorDict ``[M]`` in the buffer's key layout, plus ``("ccil", "accepted")``; ``M = N``
-    for backtrack and ``N·draws`` for disturbed action (``draws`` defaults to
-    ``config.num_labels``), ordered row-major (all draws of row 0 first).
+    TensorDict ``[M]`` in the label layout (:func:`label_tensordict`), plus
+    ``("ccil", "accepted")``; ``M = N`` for backtrack and ``N·draws`` for disturbed action
+    (``draws`` defaults to ``config.num_labels``), ordered row-major (all draws of row 0 first).
     """
-    t, counts = label_tensors(*args, **kwargs)
+    t, tally = label_tensors(*args, **kwargs)
+    return label_tensordict(t, accepted=True), LabelCounts.from_tally(t["observation"].shape[0], tally)
+
+
+def label_tensordict(t: dict[str, torch.Tensor], *, keys=None, accepted: bool = False) -> TensorDict:
+    """Solver tensors (:func:`label_tensors`) as labels in the buffer's layout, ``[M]``.
+
+    ``keys``: a :class:`~torchrl_ccil.data.TransitionKeys` naming where observation, action
+    and next observation go (default: TorchRL's). ``accepted``: keep ``("ccil", "accepted")``.
+    """
+    from ..data.transitions import DEFAULT_KEYS
+
+    keys = keys or DEFAULT_KEYS
     m = t["observation"].shape[0]
-    labels = TensorDict(
-        observation=t["observation"],
-        action=t["action"],
-        next=TensorDict(observation=t["next_observation"], batch_size=[m]),
-        is_corrective=torch.ones(m, dtype=torch.bool, device=t["observation"].device),
-        ccil=TensorDict(
-            {k: t[k] for k in ("distance", "residual", "bound", "converged", "source_index", "accepted", "iterations")},
-            batch_size=[m],
-        ),
+    names = label_field_names() + (("accepted",) if accepted else ())
+    out = TensorDict(
+        {CORRECTIVE_KEY: torch.ones(m, dtype=torch.bool, device=t["observation"].device),
+         CCIL_KEY: TensorDict({k: t[k] for k in names}, batch_size=[m])},
         batch_size=[m],
     )
-    return labels, counts
+    out.set(keys.observation, t["observation"])
+    out.set(keys.action, t["action"])
+    out.set(keys.next_observation, t["next_observation"])
+    return out
 
 
 def _exact_constants(f: ResidualFunction, x: torch.Tensor, a: torch.Tensor, chunk: int = 4096):

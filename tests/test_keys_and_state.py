@@ -1,0 +1,138 @@
+"""Configurable keys (TorchRL style) and a fitted augmenter's state that round-trips."""
+
+import io
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.objectives import BCLoss
+
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, TransitionKeys
+from torchrl_ccil.data import TransitionError
+
+from conftest import jump_transitions, linear_transitions
+
+LAYOUTS = {
+    "state": ("state", "action", ("next", "state")),
+    "nested": (("robot", "state"), ("robot", "command"), ("next", "robot", "state")),
+}
+OPTS = dict(hidden_sizes=(16,), epochs=2, progress=False, seed=3)
+
+
+def _rekey(td, obs, act, nxt):
+    out = TensorDict(batch_size=td.batch_size)
+    out.set(obs, td["observation"])
+    out.set(act, td["action"])
+    out.set(nxt, td["next", "observation"])
+    out.set(("next", "done"), torch.zeros(td.shape[0], 1, dtype=torch.bool))
+    return out
+
+
+def _buffer(td, storage=LazyTensorStorage):
+    rb = TensorDictReplayBuffer(storage=storage(td.shape[0]), batch_size=64)
+    rb.extend(td)
+    return rb
+
+
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+@pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
+def test_custom_keys_give_the_labels_of_the_default_layout(layout, technique):
+    obs_k, act_k, nxt_k = LAYOUTS[layout]
+    td, _, _ = linear_transitions(512)
+    labelled = {}
+    for name, (o, a, n) in {"default": ("observation", "action", ("next", "observation")), layout: LAYOUTS[layout]}.items():
+        rb = _buffer(_rekey(td, o, a, n))
+        kw = dict(epsilon=1.0, num_labels=3, delta=0.1) if technique == "disturbed_action" else {}
+        aug = CCILAugment(technique, observation_key=o, action_key=a, next_observation_key=n, **kw, **OPTS).fit(rb)
+        assert aug.dynamics.in_keys == [o, a] and aug.dynamics.out_keys == [n]  # the fitted module reads the data's keys
+        lab = aug.generate(rb)
+        out = aug.write_labels(rb, include_expert=True)
+        labelled[name] = (lab.get(o), lab.get(a), lab.get(n), lab["ccil", "bound"], out.storage[:].get(o))
+        rb.append_transform(aug)
+        batch = rb.sample()
+        assert batch.shape == (64, 2) and batch.get(o).shape == (64, 2, 3) and batch.get(CCIL_MASK_KEY).shape == (64, 2)
+        # labels train as they are, with BCLoss keyed the same way
+        actor = torch.nn.Linear(3, 1)
+        from tensordict.nn import TensorDictModule
+
+        loss = BCLoss(TensorDictModule(actor, in_keys=[o], out_keys=[a]))
+        loss.loss_mask_key = CCIL_MASK_KEY
+        loss.set_keys(action=a)
+        assert torch.isfinite(loss(batch.reshape(-1))["loss_bc"])
+    for x, y in zip(labelled["default"], labelled[layout]):
+        assert torch.equal(x, y)  # bit-identical: the keys change where data lives, nothing else
+
+
+def test_set_keys_and_key_errors_name_the_keys():
+    td = _rekey(linear_transitions(256)[0], *LAYOUTS["state"])
+    rb = _buffer(td)
+    with pytest.raises(TransitionError, match="missing key.*observation"):
+        CCILAugment(**OPTS).fit(rb)  # the default keys are not in this data
+    aug = CCILAugment(**OPTS).set_keys(observation="state", next_observation=("next", "state"))
+    assert aug.keys == TransitionKeys("state", "action", ("next", "state"))
+    aug.fit(rb)
+    assert aug.generate(rb).get("state").shape[1] == 3
+    with pytest.raises(TypeError, match="unknown key name"):
+        aug.set_keys(obs="state")
+    with pytest.raises(Exception, match="must differ"):
+        CCILAugment(observation_key="x", action_key="x")
+    with pytest.raises(TypeError, match="a string or a tuple of strings"):
+        CCILAugment(observation_key=3)
+
+
+CASES = {
+    "disturbed": (dict(technique="disturbed_action", epsilon=1.0, num_labels=3, delta=0.1), lambda: linear_transitions(512)[0]),
+    "backtrack-slack-cache": (dict(technique="backtrack", lipschitz="slack", cache_labels=True), lambda: jump_transitions(600)),
+    "spectral-newton": (dict(technique="backtrack", solver="newton", lipschitz="spectral", L=2.0), lambda: linear_transitions(300)[0]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_state_dict_round_trips_into_an_unfitted_augmenter(case):
+    kw, data = CASES[case]
+    rb = _buffer(data())
+    aug = CCILAugment(**kw, **OPTS).fit(rb)
+    buf = io.BytesIO()
+    torch.save(aug.state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)  # plain tensors and numbers: no pickle opt-in
+    fresh = CCILAugment(**kw, **OPTS)
+    fresh.load_state_dict(state)  # no refit
+    a, b = aug.generate(rb), fresh.generate(rb)
+    assert (a == b).all() and a.shape == b.shape
+    assert fresh.report.to_dict() == aug.report.to_dict()
+    assert (fresh._cache is None) == (aug._cache is None)
+    if kw.get("lipschitz") == "slack":
+        assert type(fresh.report.regularizer).__name__ == "SlackPenalty"
+    # the sample-time stream continues where the original's was
+    rb.append_transform(aug)
+    rb2 = _buffer(data())
+    rb2.append_transform(fresh)
+    torch.manual_seed(0)
+    x = rb.sample()
+    torch.manual_seed(0)
+    y = rb2.sample()
+    assert (x == y).all()
+
+
+@pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
+def test_replay_buffer_dumps_and_loads_with_the_transform_attached(tmp_path, storage):
+    rb = _buffer(linear_transitions(400)[0], storage)
+    kw = dict(technique="disturbed_action", epsilon=1.0, num_labels=2, delta=0.1, label_ratio=2)
+    rb.append_transform(CCILAugment(**kw, **OPTS).fit(rb))
+    rb.dumps(tmp_path / "rb")
+    rb2 = TensorDictReplayBuffer(storage=storage(400), batch_size=64)
+    rb2.append_transform(CCILAugment(**kw, **OPTS))
+    rb2.loads(tmp_path / "rb")
+    torch.manual_seed(1)
+    x = rb.sample()
+    torch.manual_seed(1)
+    y = rb2.sample()
+    assert x.shape == (64, 3) and (x == y).all()
+
+
+def test_loading_a_state_that_is_not_ccil_is_a_clear_error():
+    aug = CCILAugment(**OPTS)
+    with pytest.raises(Exception, match="not a CCILAugment state"):
+        aug.load_state_dict({"_extra_state": {"version": 99}})

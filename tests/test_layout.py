@@ -70,3 +70,35 @@ def test_a_task_is_one_record(tmp_path):
         TASKS.pop("pendulum-short")
     with pytest.raises(Exception, match="unknown task 'pendulum-short'; known tasks"):
         task_spec("pendulum-short")
+
+
+def test_torchrl_load_dataset_reaches_the_suite_and_external_sources(tmp_path, monkeypatch):
+    """``load_dataset("ccil:<task>")`` gives the suite's demos; d4rl:/minari: go through TorchRL's registry."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.data.datasets import load_dataset
+    from torchrl.data.datasets import utils as dataset_utils
+
+    import torchrl_ccil.suite  # noqa: F401  (registers the prefix)
+    from torchrl_ccil.data import load_external_dataset
+
+    rb = load_dataset("ccil:pendulum", num_trajectories=2, cache_dir=tmp_path)
+    assert len(rb) == 1000 and rb.storage[:]["episode"].unique().numel() == 2
+
+    calls = {}
+
+    class FakeD4RL:  # what TorchRL's D4RLExperienceReplay stores: next obs zeroed on the done row
+        def __init__(self, dataset_id, **kwargs):
+            calls.update(dataset_id=dataset_id, **kwargs)
+            T = 4
+            obs = torch.arange(T * 2.0).reshape(T, 2).double()
+            nxt = torch.cat([obs[1:], torch.zeros(1, 2, dtype=torch.float64)])
+            done = torch.tensor([[False]] * 3 + [[True]])
+            self.storage = TensorDict(observation=obs, action=torch.zeros(T, 1), next=TensorDict(
+                observation=nxt, reward=torch.zeros(T, 1), done=done, terminated=done,
+                truncated=torch.zeros(T, 1, dtype=torch.bool), batch_size=[T]), batch_size=[T])
+
+    monkeypatch.setitem(dataset_utils._DATASET_REGISTRY, "d4rl", FakeD4RL)
+    td = load_external_dataset("d4rl:hopper-expert-v2", root=tmp_path, download=False)
+    assert calls["dataset_id"] == "hopper-expert-v2" and calls["download"] is False and calls["direct_download"]
+    assert td.batch_size == (3,) and td["observation"].dtype == torch.float32  # the zeroed done row dropped

@@ -5,6 +5,7 @@ Part of the core: it knows no task. ``load_demos`` (demonstrations by task name)
 :mod:`torchrl_ccil.suite` on first use, for compatibility.
 """
 
+from . import transitions as _transitions
 from .cache import default_cache_dir, memmap_cached
 from .external import convert_offline_dataset, load_external_dataset
 from .trajectories import (
@@ -13,50 +14,18 @@ from .trajectories import (
     trajectories_to_tensordict,
     transitions_from_flat,
 )
-from .transitions import (
-    ACTION_KEY,
-    DEFAULT_KEYS,
-    NEXT_DONE_KEY,
-    NEXT_OBS_KEY,
-    OBS_KEY,
-    TransitionError,
-    TransitionKeys,
-    check_episode_boundaries,
-    iter_storage_chunks,
-    num_transitions,
-    read_transitions,
-    storage_layout,
-    storage_of,
-    usable_rows,
-    validate_transitions,
-)
+from .transitions import *  # noqa: F403  (its __all__: keys, validation, chunked storage access)
 
 __all__ = [
-    "DEFAULT_KEYS",
-    "ACTION_KEY",
-    "NEXT_DONE_KEY",
-    "NEXT_OBS_KEY",
-    "OBS_KEY",
-    "TransitionError",
-    "TransitionKeys",
-    "check_episode_boundaries",
+    *_transitions.__all__,
     "convert_offline_dataset",
     "default_cache_dir",
-    "iter_storage_chunks",
-    "num_transitions",
-    "read_transitions",
-    "storage_layout",
-    "load_demos",
     "load_external_dataset",
     "load_pickle_trajectories",
     "make_replay_buffer",
     "memmap_cached",
-    "reference_data_dir",
-    "storage_of",
     "trajectories_to_tensordict",
     "transitions_from_flat",
-    "usable_rows",
-    "validate_transitions",
 ]
 
 

@@ -118,7 +118,7 @@ def convert_offline_dataset(td: TensorDictBase, source: str) -> TensorDict:
 def load_external_dataset(
     name: str, *, root: str | os.PathLike | None = None, download: bool = True
 ) -> TensorDict:
-    """``"d4rl:<id>"`` / ``"minari:<id>"`` through TorchRL's dataset classes, converted.
+    """``"d4rl:<id>"`` / ``"minari:<id>"`` through ``torchrl.data.datasets.load_dataset``, converted.
 
     ``root`` is TorchRL's dataset root (default ``~/.cache/torchrl/{d4rl,minari}``); a
     dataset already processed there loads offline (``download=False``).
@@ -128,11 +128,8 @@ def load_external_dataset(
         raise OptionError(f"expected 'd4rl:<dataset id>' or 'minari:<dataset id>', got {name!r}.")
     kwargs = {} if root is None else {"root": str(Path(root))}
     if source == "d4rl":
-        from torchrl.data.datasets import D4RLExperienceReplay
+        kwargs["direct_download"] = True  # D4RL's own files, without the d4rl package
+    from torchrl.data.datasets import load_dataset  # TorchRL's registry of dataset prefixes
 
-        rb = D4RLExperienceReplay(dataset_id, batch_size=1, download=download, direct_download=True, **kwargs)
-    else:
-        from torchrl.data.datasets import MinariExperienceReplay
-
-        rb = MinariExperienceReplay(dataset_id, batch_size=1, download=download, **kwargs)
+    rb = load_dataset(name, batch_size=1, download=download, **kwargs)
     return convert_offline_dataset(rb.storage[:], source)

@@ -11,6 +11,10 @@ policies in :mod:`torchrl_ccil.experts`. Arrows go from the suite to the core, n
 >>> env = make_env("pendulum", batch_size=[2], seed=0)
 >>> env.rollout(5, policy=make_expert("pendulum"))["action"].shape
 torch.Size([2, 5, 1])
+
+The suite's demonstrations are also a TorchRL dataset prefix:
+``torchrl.data.datasets.load_dataset("ccil:hopper", allow_pickle=True)`` is
+``load_demos("hopper", allow_pickle=True)``.
 """
 
 from . import tasks as _tasks  # noqa: F401  (registers the suite's tasks)
@@ -19,6 +23,16 @@ from .environments import make_env
 from .evaluation import EvalResult, evaluate, expert_mean_return, normalized_score
 from .experts import make_expert
 from .registry import TASKS, TaskSpec, deferred, register_task, task_spec
+
+
+def _register_with_torchrl() -> None:
+    """``torchrl.data.datasets.load_dataset("ccil:<task>", ...)`` → :func:`load_demos` (TorchRL's extension point)."""
+    from torchrl.data.datasets import register_dataset
+
+    register_dataset("ccil", "torchrl_ccil.suite.demos:load_demos", replace=True)
+
+
+_register_with_torchrl()
 
 __all__ = [
     "TASKS",

@@ -8,7 +8,6 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplayBuffer, TensorStorage
-from tqdm.auto import tqdm
 
 from ..data.cache import default_cache_dir, memmap_cached
 from ..data.external import EXTERNAL_SOURCES, load_external_dataset
@@ -49,33 +48,25 @@ def _collect_batched(spec: TaskSpec, num_trajectories: int, seed: int, device) -
     return td
 
 
-def _collect_sequential(spec: TaskSpec, num_trajectories: int, seed: int, device, progress: bool) -> TensorDict:
-    """Episodes of a single (Gymnasium) env, which may end early: collect until n have ended."""
+def _collect_sequential(spec: TaskSpec, num_trajectories: int, seed: int, device) -> TensorDict:
+    """Complete episodes of a single (Gymnasium) env, which may end early.
+
+    ``Collector(trajs_per_batch=n, traj_format="cat")`` yields exactly ``n`` whole,
+    done-terminated trajectories, contiguous; episodes are numbered 0..n-1 in collection order.
+    """
     from torchrl.collectors import Collector
 
     collector = Collector(
         lambda: make_env(spec.name, seed=seed, device=device, **spec.demo_options),
         policy=make_expert(spec.name), frames_per_batch=spec.max_steps, total_frames=-1,
+        trajs_per_batch=num_trajectories, traj_format="cat",
     )
-    parts, ended = [], 0
-    bar = tqdm(total=num_trajectories, desc=f"demos {spec.name}", unit="traj", disable=not progress)
     try:
-        for batch in collector:
-            parts.append(batch.to("cpu"))
-            n_done = int(batch.get(("next", "done")).sum())
-            bar.update(min(n_done, num_trajectories - ended))
-            ended += n_done
-            if ended >= num_trajectories:
-                break
+        td = next(iter(collector)).to("cpu")
     finally:
         collector.shutdown()
-        bar.close()
-    td = torch.cat(parts, 0)
     traj = td.get(("collector", "traj_ids")).reshape(-1)
-    finished = traj[td.get(("next", "done")).reshape(-1)].unique(sorted=True)[:num_trajectories]
-    td = td[torch.isin(traj, finished)]
-    # episodes numbered 0..n-1 in collection order
-    td.set("episode", torch.searchsorted(finished, td.get(("collector", "traj_ids")).reshape(-1)).to(torch.int64))
+    td.set("episode", torch.searchsorted(traj.unique(sorted=True), traj).to(torch.int64))
     return td
 
 
@@ -143,6 +134,7 @@ def load_demos(
         source: ``"auto"``, ``"expert"`` or ``"reference"`` (the published demonstrations).
         allow_pickle: explicit opt-in for reading the reference pickles.
         download: for d4rl/minari: allow TorchRL to download (else its local copy only).
+        progress: unused (kept for compatibility: a collection is one ``Collector`` batch).
 
     Example:
         >>> import tempfile
@@ -179,7 +171,7 @@ def load_demos(
             elif spec.demo_collection == "batched":
                 data = _collect_batched(spec, n, seed, device)
             else:
-                data = _collect_sequential(spec, n, seed, device, progress)
+                data = _collect_sequential(spec, n, seed, device)
             return data.exclude(*spec.demo_exclude) if spec.demo_exclude else data
 
         cache_name = f"{task}-n{n}-seed{seed}-{'reference' if use_reference else 'expert'}-{CACHE_VERSION}"

@@ -151,8 +151,8 @@ if dev.type == "cpu":
         ("backtrack", "one_step"): (lambda: ref.backtrack_one_step(cpu(obs), cpu(act)), m),
         ("disturbed_action", "one_step"): (lambda: ref.disturbed_one_step(cpu(nxt), cpu(act), 20, 1e-4, g), 20 * m),
         ("backtrack", "newton"): (lambda: ref.backtrack_newton(cpu(obs)[: m // 4], cpu(act)[: m // 4]), m // 4),
-        ("disturbed_action", "newton"): (lambda: ref.disturbed_newton(cpu(obs)[: m // 20 or 1], cpu(nxt)[: m // 20 or 1],
-                                                                      cpu(act)[: m // 20 or 1], 20, 1e-4, g),
+        ("disturbed_action", "newton"): (lambda: ref.disturbed_newton(
+            cpu(obs)[: m // 20 or 1], cpu(nxt)[: m // 20 or 1], cpu(act)[: m // 20 or 1], 20, 1e-4, g),
                                          20 * (m // 20 or 1)),
     }
     for (technique, solver), (fn, count) in baseline.items():
@@ -168,17 +168,20 @@ for r in rows:
     if r["impl"] != "baseline loop" and key in base:
         r["ratio_to_baseline"] = r["labels_per_s"] / base[key]
 
-machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads, device {dev}"
+machine = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+           f"{torch.get_num_threads()} threads, device {dev}")
 print(f"data: {source}; {N} transitions; model 512x512 residual MLP ({report.epochs_run} epochs)")
 print(f"machine: {machine}")
 print(f"bare forward: {forward_rate:,.0f} rows/s")
-print(f"{'impl':<18} {'technique':<17} {'solver':<12} {'labels/s':>12} {'x forward':>10} {'x baseline':>11} {'iters':>6} {'accept':>7}")
+print(f"{'impl':<18} {'technique':<17} {'solver':<12} {'labels/s':>12} {'x forward':>10} {'x baseline':>11} "
+      f"{'iters':>6} {'accept':>7}")
 for r in rows:
     print(f"{r['impl']:<18} {r['technique']:<17} {r['solver']:<12} {r['labels_per_s']:>12,.0f} "
           f"{r['ratio_to_forward']:>10.2f} {r.get('ratio_to_baseline', float('nan')):>11.1f} "
           f"{r.get('mean_iterations', float('nan')):>6.2f} {r.get('acceptance', float('nan')):>7.3f}"
-          + (f"  (batch {r['batch_size']}: {r['ms_per_batch']:.2f} ms/batch, {r['ratio_to_plain_plus_forward']:.2f}x plain "
-             f"sample + forward, adds {r['added_cost_in_forwards']:.2f} forwards)" if "ms_per_batch" in r else ""))
+          + (f"  (batch {r['batch_size']}: {r['ms_per_batch']:.2f} ms/batch, "
+             f"{r['ratio_to_plain_plus_forward']:.2f}x plain sample + forward, "
+             f"adds {r['added_cost_in_forwards']:.2f} forwards)" if "ms_per_batch" in r else ""))
 if args.json:
     print(json.dumps({"source": source, "machine": machine, "transitions": N, "forward_rows_per_s": forward_rate,
                       "quick": args.quick, "rows": rows}))

@@ -1,4 +1,5 @@
-"""The benchmarks' data: the paper's D4RL Hopper subset when ``../shared`` is present, else synthetic data of its size."""
+"""The benchmarks' data: the paper's D4RL Hopper subset when ``../shared`` is present, else synthetic data
+of its size."""
 
 from __future__ import annotations
 

@@ -54,8 +54,9 @@ def update_step(fused: bool):
             torch.optim.Adam([loss.log_alpha], lr=3e-4)]
     b = args.batch_size
     flags = {k: torch.zeros(b, 1, dtype=torch.bool) for k in ("done", "terminated", "truncated")}
+    nxt = {"observation": torch.randn(b, args.obs_dim), "reward": torch.randn(b, 1), **flags}
     batch = TensorDict({"observation": torch.randn(b, args.obs_dim), "action": torch.rand(b, args.act_dim) * 2 - 1,
-                        "next": {"observation": torch.randn(b, args.obs_dim), "reward": torch.randn(b, 1), **flags}}, [b])
+                        "next": nxt}, [b])
 
     def step():
         out = loss(batch)

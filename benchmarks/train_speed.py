@@ -92,7 +92,8 @@ def plain_epochs(option: str, epochs: int) -> list[float]:
     layers = [nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
     us = [nn.functional.normalize(torch.randn(lyr.out_features), dim=0).to(dev) for lyr in layers]
     net = nn.Sequential(*[m for lyr in layers for m in (lyr, nn.ReLU())][:-1]).to(dev)
-    slack_net = nn.Sequential(nn.Linear(x.shape[-1], 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1)).to(dev)
+    slack_net = nn.Sequential(nn.Linear(x.shape[-1], 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(),
+                              nn.Linear(64, 1)).to(dev)
     params = list(net.parameters()) + (list(slack_net.parameters()) if option == "slack" else [])
     optim = torch.optim.Adam(params, lr=LR, weight_decay=WD)
 
@@ -169,7 +170,8 @@ for option in args.options:  # library and plain alternate, so slow drifts of th
     plain = per_epoch(plain_epochs, option)
     rows.append({"option": option, "library_s_per_epoch": lib, "plain_s_per_epoch": plain, "ratio": lib / plain})
 
-machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads, device {dev}"
+machine = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+           f"{torch.get_num_threads()} threads, device {dev}")
 print(f"data: {source}; {data.batch_size[0]} transitions; model 512x512 residual MLP, batch {BATCH}")
 print(f"machine: {machine}")
 print(f"{'option':10s} {'library s/epoch':>16s} {'plain s/epoch':>14s} {'ratio':>6s}")

@@ -103,11 +103,13 @@ print(
 
 rows = []
 for technique, solver in [
-    ("backtrack", "one_step"), ("disturbed_action", "one_step"), ("backtrack", "newton"), ("disturbed_action", "newton"),
+    ("backtrack", "one_step"), ("disturbed_action", "one_step"),
+    ("backtrack", "newton"), ("disturbed_action", "newton"),
     ("backtrack", "fixed_point"), ("disturbed_action", "fixed_point"),
 ]:
     aug = CCILAugment(
-        technique, solver=solver, epsilon=args.epsilon, num_labels=20, delta=0.05, dynamics=base.dynamics, progress=False,
+        technique, solver=solver, epsilon=args.epsilon, num_labels=20, delta=0.05, dynamics=base.dynamics,
+        progress=False,
     )
     aug.report = rep  # same model: reuse its measured ε and constants
     aug.generate(rb)  # warm-up

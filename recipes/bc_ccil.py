@@ -1,6 +1,6 @@
 """BC vs NoiseBC vs CCIL, with controls, on any task of the suite.
 
-    python recipes/bc_ccil.py                                   # quick: pendulum, one seed, bc/ccil/ccil-states, minutes
+    python recipes/bc_ccil.py                                   # quick: pendulum, 1 seed, bc/ccil/ccil-states
     python recipes/bc_ccil.py --task hopper --preset quick      # any task end to end in minutes
     python recipes/bc_ccil.py --task hopper --preset paper --resume   # the table's protocol, seeds 40-49
     python recipes/bc_ccil.py --task drawer-close --preset paper --seeds 40 --methods bc ccil
@@ -27,9 +27,9 @@ seeds) by mean return over the evaluation noise levels; every policy squashes it
 into the env's box (tanh) and trains ``bc.max_steps`` steps on a cosine schedule (the
 recipe that distilled a 3440-return Hopper expert from the same data); a held-out slice of
 each method's own training rows (the same expert rows for every method, with the labels
-made from them) gives the validation loss (``bc.early_stopping`` stops on it). The per-task files in ``recipes/configs/`` hold the
-authors' settings (``../shared/docs/reference-facts.md`` §4); presets apply on top; the
-command line last. The resolved config is saved beside the cells.
+made from them) gives the validation loss (``bc.early_stopping`` stops on it). The per-task
+files in ``recipes/configs/`` hold the authors' settings (``../shared/docs/reference-facts.md``
+§4); presets apply on top; the command line last. The resolved config is saved beside the cells.
 
 Outputs: one JSON per (task, seed, method) in ``cells_dir`` (``--preset paper``:
 ``results/table/<task>/cells``, what ``results/table/summarize.py`` reads); logs, label
@@ -311,7 +311,8 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     train = data["train"]
     if cfg.bc.balanced and "is_corrective" in train.keys():
         corrective = train["is_corrective"]
-        pools = [rows_buffer(bc_rows(train[~corrective]), bs // 2), rows_buffer(bc_rows(train[corrective]), bs - bs // 2)]
+        pools = [rows_buffer(bc_rows(train[~corrective]), bs // 2),
+                 rows_buffer(bc_rows(train[corrective]), bs - bs // 2)]
     elif online is None:
         pools = [rows_buffer(bc_rows(train), bs)]
     val = data["val"]
@@ -448,7 +449,8 @@ class Seed:
         e = bc_rows(self.expert)
         e.set("is_corrective", torch.zeros(e.shape, dtype=torch.bool))
         val_lab = self.is_val[src]
-        return {"train": torch.cat([e[~self.is_val], lab[~val_lab]], 0), "val": torch.cat([e[self.is_val], lab[val_lab]], 0)}
+        return {"train": torch.cat([e[~self.is_val], lab[~val_lab]], 0),
+                "val": torch.cat([e[self.is_val], lab[val_lab]], 0)}
 
     def run(self, method: str, hidden, logger):
         """Train one method's policy; returns (policy, record)."""
@@ -510,8 +512,10 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
                 seed = seeds.setdefault(s, Seed(cfg, s, expert, run_dir, select_dir.parent))
                 logger = CSVLogger(f"select_{method}_{name}_s{s}", log_dir=str(run_dir / "logs"))
                 policy, rec = seed.run(method, hidden, logger)
-                cell = {"task": cfg.task, "seed": s, "method": method, "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes),
-                        "bc": {k: v for k, v in rec.items() if k in ("hidden", "steps_run", "best_step", "best_val_loss")}}
+                kept = ("hidden", "steps_run", "best_step", "best_val_loss")
+                cell = {"task": cfg.task, "seed": s, "method": method,
+                        "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes),
+                        "bc": {k: v for k, v in rec.items() if k in kept}}
                 atomic_write_json(path, cell)
             vals.append(sum(v["return_mean"] for v in cell["eval"].values()) / len(cell["eval"]))
         scores[name] = sum(vals) / len(vals)
@@ -528,7 +532,8 @@ def main(argv=None) -> list[dict]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
-    cells_dir = Path(cfg.cells_dir or (f"results/table/{cfg.task}/cells" if cfg.preset == "paper" else run_dir / "cells"))
+    default_cells = f"results/table/{cfg.task}/cells" if cfg.preset == "paper" else run_dir / "cells"
+    cells_dir = Path(cfg.cells_dir or default_cells)
     run_dir.mkdir(parents=True, exist_ok=True)
     cells_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))

@@ -73,7 +73,8 @@ def report(task: str, args: Config) -> dict:
     row = {
         "task": task,
         "description": task_spec(task).description,
-        "source": "the paper's D4RL expert-v2 subset" if task in reference_tasks(by_default=True) else "Collector + make_expert",
+        "source": ("the paper's D4RL expert-v2 subset" if task in reference_tasks(by_default=True)
+                   else "Collector + make_expert"),
         "trajectories": n_ep,
         "transitions": td.batch_size[0],
         "collect_or_load_s": round(collect_s, 1),
@@ -159,17 +160,20 @@ def write_table() -> None:
         "the expert is evaluated noise-free over 10 episodes (env seeds 0..9), mean ± std of returns.",
         "Demonstrations are regenerated from the committed experts, never committed.",
         "",
-        "| task | source of the demos | trajectories | transitions | demo return | demo success | expert return (10 ep.) | expert success | paper's expert |",
+        "| task | source of the demos | trajectories | transitions | demo return | demo success "
+        "| expert return (10 ep.) | expert success | paper's expert |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ev = r["expert_eval"]
-        demo_ret = f"{r['data_return_mean']:.1f} ± {r['data_return_std']:.1f}" if "data_return_mean" in r else "(no rewards stored)"
+        demo_ret = (f"{r['data_return_mean']:.1f} ± {r['data_return_std']:.1f}" if "data_return_mean" in r
+                    else "(no rewards stored)")
         demo_succ = f"{100 * r['data_success_rate']:.0f} %" if "data_success_rate" in r else "–"
         succ = f"{100 * ev['success_rate']:.0f} %" if ev.get("success_rate") is not None else "–"
         src = r["source"] + (f"; expert: {r['expert_source']}" if r.get("expert_source") else "")
         lines.append(f"| {r['task']} | {src} | {r['trajectories']} | {r['transitions']} | {demo_ret} | {demo_succ} | "
-                     f"{ev['return_mean']:.1f} ± {ev['return_std']:.1f} | {succ} | {PAPER_EXPERT.get(r['task'], '–')} |")
+                     f"{ev['return_mean']:.1f} ± {ev['return_std']:.1f} | {succ} | "
+                     f"{PAPER_EXPERT.get(r['task'], '–')} |")
     (ROOT / "results" / "experts.md").write_text("\n".join(lines) + "\n" + NOTES)
 
 

@@ -95,8 +95,9 @@ def main(cfg: Config) -> None:
     torch.save({"policy": policy.state_dict(), "meta": meta}, out)
     with torch.no_grad():
         res = evaluate(actor, cfg.task, episodes=cfg.eval_episodes, seed=0)
-    print(json.dumps({"task": cfg.task, "weights": str(out.relative_to(ROOT)) if out.is_relative_to(ROOT) else str(out),
-                      "return_mean": res.mean, "return_std": res.std, "returns": [round(r, 1) for r in res.returns.tolist()]}))
+    weights = str(out.relative_to(ROOT)) if out.is_relative_to(ROOT) else str(out)
+    print(json.dumps({"task": cfg.task, "weights": weights, "return_mean": res.mean, "return_std": res.std,
+                      "returns": [round(r, 1) for r in res.returns.tolist()]}))
 
 
 if __name__ == "__main__":

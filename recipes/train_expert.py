@@ -180,7 +180,8 @@ def main(cfg: Config) -> None:
         tmp = weights_out.with_suffix(".tmp")
         torch.save({"policy": policy.state_dict(),
                     "meta": {"obs_dim": obs_dim, "act_dim": act_dim, "out_features": 2 * act_dim,
-                             "hidden_sizes": list(cfg.hidden_sizes), "source": "SAC (recipes/train_expert.py)", **meta}},
+                             "hidden_sizes": list(cfg.hidden_sizes), "source": "SAC (recipes/train_expert.py)",
+                             **meta}},
                    tmp)
         tmp.replace(weights_out)
 
@@ -229,7 +230,8 @@ def main(cfg: Config) -> None:
 
     def save_checkpoint() -> None:
         tmp = ckpt_path.with_suffix(".tmp")
-        torch.save({"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(), "opt_critic": opt_critic.state_dict(),
+        torch.save({"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
+                    "opt_critic": opt_critic.state_dict(),
                     "opt_alpha": opt_alpha.state_dict(), "frames": frames, "best": best, "updates": updates,
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(ckpt_path)
@@ -280,7 +282,8 @@ def main(cfg: Config) -> None:
             alpha = loss.log_alpha.exp().item()
             with curve_path.open("a") as f:
                 f.write(f"{frames},{updates},{rets.mean():.2f},{rets.std():.2f},{train_ret:.2f},{alpha:.4f},{fps:.1f}\n")
-            for k, v in (("selection_return", rets.mean()), ("train_return", train_ret), ("alpha", alpha), ("fps", fps)):
+            scalars = (("selection_return", rets.mean()), ("train_return", train_ret), ("alpha", alpha), ("fps", fps))
+            for k, v in scalars:
                 logger.log_scalar(k, float(v), step=frames)
             if rets.mean() > best:
                 best = float(rets.mean())

@@ -50,7 +50,9 @@ class LinearResidual(nn.Module):
 
 
 def linear_dynamics(A, B, c=None) -> TensorDictModule:
-    return TensorDictModule(LinearResidual(A, B, c), in_keys=["observation", "action"], out_keys=[("next", "observation")])
+    return TensorDictModule(
+        LinearResidual(A, B, c), in_keys=["observation", "action"], out_keys=[("next", "observation")]
+    )
 
 
 @pytest.fixture

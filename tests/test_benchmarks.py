@@ -11,7 +11,10 @@ import pytest
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-@pytest.mark.parametrize("script", ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py"])
+SCRIPTS = ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py"]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_benchmark_quick_json(script, tmp_path):
     env = dict(os.environ, RL_LOGGING_LEVEL="WARNING")
     out = subprocess.run(

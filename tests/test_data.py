@@ -76,7 +76,8 @@ def test_pickle_loader_needs_explicit_opt_in(tmp_path):
     assert td.batch_size == (8,)
 
 
-@pytest.mark.skipif(not (REFERENCE_DATA / "hopper-expert-v2_25.pkl").exists(), reason="../shared/data/ccil-reference not present")
+@pytest.mark.skipif(not (REFERENCE_DATA / "hopper-expert-v2_25.pkl").exists(),
+                    reason="../shared/data/ccil-reference not present")
 def test_paper_hopper_subset_loads():
     td = load_pickle_trajectories(REFERENCE_DATA / "hopper-expert-v2_25.pkl", allow_pickle=True)
     assert td["observation"].shape[-1] == 11 and td["action"].shape[-1] == 3

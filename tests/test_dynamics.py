@@ -176,7 +176,10 @@ def test_jacobian_helper_matches_vmap_jacrev():
     f = as_residual_function(model)
     s, a = torch.randn(7, 4), torch.randn(7, 2)
     Js, Ja = f.jacobians(s, a)
-    ref = torch.func.vmap(torch.func.jacrev(lambda x, u: model.residual_net.residual(x[None], u[None])[0], argnums=(0, 1)))(s, a)
+    def one(x, u):
+        return model.residual_net.residual(x[None], u[None])[0]
+
+    ref = torch.func.vmap(torch.func.jacrev(one, argnums=(0, 1)))(s, a)
     torch.testing.assert_close(Js, ref[0])
     torch.testing.assert_close(Ja, ref[1])
 

@@ -139,7 +139,8 @@ def test_demos_are_deterministic_cached_and_episode_safe(tmp_path):
     rb = load_demos("pendulum", num_trajectories=4, seed=7, cache_dir=tmp_path)
     td = rb.storage[:]
     assert len(rb) == 2000 and td["episode"].unique().numel() == 4
-    validate_transitions(td.select("observation", "action", ("next", "observation"), "step_count", ("next", "step_count")).clone())
+    keys = ("observation", "action", ("next", "observation"), "step_count", ("next", "step_count"))
+    validate_transitions(td.select(*keys).clone())
     assert torch.allclose(td["next", "observation"], P.transition(td["observation"], td["action"]), atol=1e-6)
     again = load_demos("pendulum", num_trajectories=4, seed=7, cache_dir=tmp_path / "other")
     assert (again.storage[:]["observation"] == td["observation"]).all()

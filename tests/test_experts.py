@@ -156,8 +156,11 @@ def test_minari_conversion_offline(tmp_path):
     dataset_id = "mujoco/fake/expert-v0"
     root = tmp_path / "torchrl"
     raw.memmap(root / dataset_id)
-    box = lambda d: {"type": "Box", "low": [-float("inf")] * d, "high": [float("inf")] * d, "shape": [d], "dtype": "float64"}  # noqa: E731
-    (root / dataset_id / "env_metadata.json").write_text(json.dumps({"observation_space": box(4), "action_space": box(2)}))
+    def box(d):
+        return {"type": "Box", "low": [-float("inf")] * d, "high": [float("inf")] * d, "shape": [d], "dtype": "float64"}
+
+    spaces = {"observation_space": box(4), "action_space": box(2)}
+    (root / dataset_id / "env_metadata.json").write_text(json.dumps(spaces))
     td = load_demos(f"minari:{dataset_id}", cache_dir=tmp_path, download=False).storage[:]
     assert td.batch_size[0] == 18 and td["observation"].dtype == torch.float32
     assert td["next", "done"].sum() == 3 and td["next", "terminated"].sum() == 1  # episode 0 terminated

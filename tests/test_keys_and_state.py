@@ -41,11 +41,12 @@ def test_custom_keys_give_the_labels_of_the_default_layout(layout, technique):
     obs_k, act_k, nxt_k = LAYOUTS[layout]
     td, _, _ = linear_transitions(512)
     labelled = {}
-    for name, (o, a, n) in {"default": ("observation", "action", ("next", "observation")), layout: LAYOUTS[layout]}.items():
+    layouts = {"default": ("observation", "action", ("next", "observation")), layout: LAYOUTS[layout]}
+    for name, (o, a, n) in layouts.items():
         rb = _buffer(_rekey(td, o, a, n))
         kw = dict(epsilon=1.0, num_labels=3, delta=0.1) if technique == "disturbed_action" else {}
         aug = CCILAugment(technique, observation_key=o, action_key=a, next_observation_key=n, **kw, **OPTS).fit(rb)
-        assert aug.dynamics.in_keys == [o, a] and aug.dynamics.out_keys == [n]  # the fitted module reads the data's keys
+        assert aug.dynamics.in_keys == [o, a] and aug.dynamics.out_keys == [n]  # the fitted module: the data's keys
         lab = aug.generate(rb)
         out = aug.write_labels(rb, include_expert=True)
         labelled[name] = (lab.get(o), lab.get(a), lab.get(n), lab["ccil", "bound"], out.storage[:].get(o))
@@ -82,9 +83,12 @@ def test_set_keys_and_key_errors_name_the_keys():
 
 
 CASES = {
-    "disturbed": (dict(technique="disturbed_action", epsilon=1.0, num_labels=3, delta=0.1), lambda: linear_transitions(512)[0]),
-    "backtrack-slack-cache": (dict(technique="backtrack", lipschitz="slack", cache_labels=True), lambda: jump_transitions(600)),
-    "spectral-newton": (dict(technique="backtrack", solver="newton", lipschitz="spectral", L=2.0), lambda: linear_transitions(300)[0]),
+    "disturbed": (dict(technique="disturbed_action", epsilon=1.0, num_labels=3, delta=0.1),
+                  lambda: linear_transitions(512)[0]),
+    "backtrack-slack-cache": (dict(technique="backtrack", lipschitz="slack", cache_labels=True),
+                              lambda: jump_transitions(600)),
+    "spectral-newton": (dict(technique="backtrack", solver="newton", lipschitz="spectral", L=2.0),
+                        lambda: linear_transitions(300)[0]),
 }
 
 

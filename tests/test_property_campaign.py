@@ -46,6 +46,7 @@ SCALE = 10 if os.environ.get("HYPOTHESIS_PROFILE") == "long" else 1
 # CI (CI=true) explores the same inputs every run, so a landing never hinges on a new random draw;
 # locally every run draws afresh
 FIXED = bool(os.environ.get("CI"))
+CAMPAIGN = dict(deadline=None, suppress_health_check=list(HealthCheck), database=None, derandomize=FIXED)
 CLEAR = (CCILError, PermissionError, FileNotFoundError)
 TALLY: Counter = Counter()
 
@@ -150,7 +151,7 @@ def make_rb(td, storage, ndim, tmp):
     return rb
 
 
-@settings(max_examples=500 * SCALE, deadline=None, suppress_health_check=list(HealthCheck), database=None, derandomize=FIXED)
+@settings(max_examples=500 * SCALE, **CAMPAIGN)
 @given(buffers(), st.sampled_from(["backtrack", "disturbed_action"]), st.sampled_from(["one_step", "newton"]),
        st.sampled_from([None, 0.05, 1.0]))
 def test_buffers(case, technique, solver, epsilon):
@@ -217,7 +218,7 @@ OPTIONS = ["technique", "solver", "epsilon", "num_labels", "delta", "label_ratio
            "L", "lam", "sigma", "epochs", "batch_size", "lr", "val_fraction", "patience", "cache_labels"]
 
 
-@settings(max_examples=300 * SCALE, deadline=None, suppress_health_check=list(HealthCheck), database=None, derandomize=FIXED)
+@settings(max_examples=300 * SCALE, **CAMPAIGN)
 @given(st.sampled_from(OPTIONS), OPTION_VALUES)
 def test_options(name, value):
     def run():
@@ -256,7 +257,7 @@ class UserModel(torch.nn.Module):
         return out
 
 
-@settings(max_examples=100 * SCALE, deadline=None, suppress_health_check=list(HealthCheck), database=None, derandomize=FIXED)
+@settings(max_examples=100 * SCALE, **CAMPAIGN)
 @given(st.sampled_from(["ok", "shape", "float64", "nan", "batch", "wrong_key"]), st.integers(2, 3))
 def test_user_models(kind, d):
     from tensordict.nn import TensorDictModule
@@ -293,7 +294,7 @@ TRAJ = st.one_of(
 )
 
 
-@settings(max_examples=150 * SCALE, deadline=None, suppress_health_check=list(HealthCheck), database=None, derandomize=FIXED)
+@settings(max_examples=150 * SCALE, **CAMPAIGN)
 @given(st.one_of(st.lists(TRAJ, max_size=3), TRAJ, st.just(b"not a pickle"), st.just(b"\x80\x04")),
        st.booleans())
 def test_pickles(obj, allow):
@@ -313,7 +314,7 @@ def test_pickles(obj, allow):
 
 
 # ------------------------------------------------------------------ env factories
-@settings(max_examples=100 * SCALE, deadline=None, suppress_health_check=list(HealthCheck), database=None, derandomize=FIXED)
+@settings(max_examples=100 * SCALE, **CAMPAIGN)
 @given(st.sampled_from(["pendulum", "pendulum-wall", "nosuch", ["pendulum"], None]),
        st.sampled_from([(), [3], [-1], "abc", [2.5], 2, [2, 2]]),
        st.sampled_from([None, 0, 7, "x", 1.5]), st.sampled_from([0.0, 0.01, float("nan"), -1.0, 2.0]))

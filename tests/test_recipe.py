@@ -109,7 +109,8 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     train_expert.main(train_expert.parse_config(common + ["--total-frames", "600"]))  # resumes at 300
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ck["frames"] == 600 and ck["updates"] == 500  # the 100 refill frames complete the warm-up at once
-    rows = (tmp_path / "results" / "curve.csv").read_text().strip().splitlines()  # committed curve apart from resume state
+    # the committed curve lives apart from the resume state
+    rows = (tmp_path / "results" / "curve.csv").read_text().strip().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["300", "600"]
     # --reselect: the saved expert and the given checkpoints on the same fresh selection seeds; the best is kept
     import shutil

@@ -177,7 +177,9 @@ class CCILAugment(Transform):
                 f"to train one in fit(), got {type(dynamics).__name__}."
             )
         if not isinstance(device, (str, torch.device)):
-            raise OptionTypeError(f"device must be a string such as 'cpu' or 'cuda', or a torch.device, got {device!r}.")
+            raise OptionTypeError(
+                f"device must be a string such as 'cpu' or 'cuda', or a torch.device, got {device!r}."
+            )
         if technique == "backtrack" and label_ratio != 1:
             raise OptionError(
                 "backtrack labels are deterministic (one per expert row): use label_ratio=1, or "
@@ -287,7 +289,8 @@ class CCILAugment(Transform):
         gen = torch.Generator(device=self.device).manual_seed(self.seed)
 
         def solve(rows, offset):
-            return self._label_rows(rows, offset, gen, 1, f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}")
+            where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
+            return self._label_rows(rows, offset, gen, 1, where)
 
         self._cache = LabelCache.build(iter_storage_chunks(storage, self.chunk_size), solve, storage_layout(storage))
         return self
@@ -415,7 +418,8 @@ class CCILAugment(Transform):
         gen = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
         total = num_transitions(storage)
         show = self.progress if progress is None else progress
-        bar = tqdm(total=total, desc="ccil labels", unit="row", disable=not show or total <= rows_per_chunk, leave=False)
+        bar = tqdm(total=total, desc="ccil labels", unit="row", disable=not show or total <= rows_per_chunk,
+                   leave=False)
         self.counts = LabelCounts()
         try:
             for offset, rows in iter_storage_chunks(storage, rows_per_chunk):

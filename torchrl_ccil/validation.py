@@ -53,7 +53,8 @@ def _show(value) -> str:
 def check_int(name: str, value, *, minimum: int | None = None, maximum: int | None = None) -> int:
     """An integer (Python or NumPy, not bool, not a float) within ``[minimum, maximum]``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        hint = f" Pass a whole number such as {int(value)}." if isinstance(value, float) and math.isfinite(value) else ""
+        whole = isinstance(value, float) and math.isfinite(value)
+        hint = f" Pass a whole number such as {int(value)}." if whole else ""
         raise OptionTypeError(f"{name} must be an integer, got {_show(value)}.{hint}")
     value = int(value)
     if minimum is not None and value < minimum:

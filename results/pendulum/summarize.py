@@ -18,7 +18,8 @@ RECIPE_COMMIT = "28f099a"
 _old = ROOT / "runs" / f"bc_ccil_{RECIPE_COMMIT}.py"
 if not _old.exists():
     _old.parent.mkdir(parents=True, exist_ok=True)
-    _old.write_text(subprocess.check_output(["git", "show", f"{RECIPE_COMMIT}:recipes/bc_ccil.py"], cwd=ROOT, text=True))
+    source = subprocess.check_output(["git", "show", f"{RECIPE_COMMIT}:recipes/bc_ccil.py"], cwd=ROOT, text=True)
+    _old.write_text(source)
 _spec = importlib.util.spec_from_file_location("bc_ccil_v0", _old)
 bc_ccil = importlib.util.module_from_spec(_spec)
 sys.modules["bc_ccil_v0"] = bc_ccil  # dataclasses resolve their module while the file executes

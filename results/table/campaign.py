@@ -11,7 +11,8 @@ campaign mid-way (cells and runs/ still land in this checkout):
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks hopper walker2d ant \
         halfcheetah pendulum pendulum-wall f1tenth drone-hover drone-circle drone-gate > runs/table/worker_a.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks coffee-pull \
-        button-press-topdown coffee-push drawer-close drawer-open window-close push soccer > runs/table/worker_b.out 2>&1 &
+        button-press-topdown coffee-push drawer-close drawer-open window-close push soccer \
+        > runs/table/worker_b.out 2>&1 &
 
 Order: one seed of every task before the next seed (the table fills across before it
 deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe run with
@@ -30,7 +31,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-TABLE1 = ("hopper", "walker2d", "ant", "halfcheetah", "coffee-pull", "button-press-topdown", "coffee-push", "drawer-close")
+TABLE1 = ("hopper", "walker2d", "ant", "halfcheetah",
+          "coffee-pull", "button-press-topdown", "coffee-push", "drawer-close")
 REST = ("pendulum", "pendulum-wall", "f1tenth", "drone-hover", "drone-circle", "drone-gate",
         "drawer-open", "window-close", "push", "soccer")
 
@@ -51,7 +53,8 @@ def main() -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         for task in args.tasks:
-            cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper", "--seeds", str(seed),
+            cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
+                   "--seeds", str(seed),
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
             print(" ".join(cmd), flush=True)
             if args.dry_run:

@@ -116,7 +116,8 @@ def main() -> None:
         row = measure(task, args.dyn_batches, args.bc_steps, args.eval_steps)
         out["rows"][task] = row
         out["machine"] = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-                          f"{args.threads} thread(s), measured while the two campaign workers ran (3 processes on 2 cores: upper bounds)")
+                          f"{args.threads} thread(s), measured while the two campaign workers ran "
+                          f"(3 processes on 2 cores: upper bounds)")
         out["command"] = "nice -n 10 python results/table/estimate.py " + " ".join(sys.argv[1:])
         bc_ccil.atomic_write_json(out_path, out)
         print(f"{task:22s} {row['transitions']:7d} rows: seed {row['seed_s'] / 60:6.1f} min "

@@ -38,11 +38,14 @@ PAPER = {
     "hopper": {"expert": 3234.30, "bc": (1983.98, 672.66), "noisebc": (1563.56, 1012.02), "ccil": (2631.25, 303.86)},
     "walker2d": {"expert": 4592.30, "bc": (1922.55, 1410.09), "noisebc": (2893.21, 1076.89), "ccil": (3538.48, 573.23)},
     "ant": {"expert": 3879.70, "bc": (2965.20, 202.71), "noisebc": (3776.65, 442.13), "ccil": (3338.35, 474.17)},
-    "halfcheetah": {"expert": 12135.00, "bc": (1798.98, 791.89), "noisebc": (2044.24, 291.59), "ccil": (8893.81, 472.70)},
-    "coffee-pull": {"expert": 4409.95, "bc": (3552.59, 233.41), "noisebc": (3072.86, 785.91), "ccil": (4168.46, 192.98)},
+    "halfcheetah": {"expert": 12135.00, "bc": (1798.98, 791.89), "noisebc": (2044.24, 291.59),
+                    "ccil": (8893.81, 472.70)},
+    "coffee-pull": {"expert": 4409.95, "bc": (3552.59, 233.41), "noisebc": (3072.86, 785.91),
+                    "ccil": (4168.46, 192.98)},
     "button-press-topdown": {"expert": 3895.82, "bc": (3693.02, 104.99), "noisebc": (3663.44, 63.10),
                              "ccil": (3775.22, 91.24)},
-    "coffee-push": {"expert": 4488.29, "bc": (1288.19, 746.37), "noisebc": (2551.11, 857.79), "ccil": (2484.19, 976.03)},
+    "coffee-push": {"expert": 4488.29, "bc": (1288.19, 746.37), "noisebc": (2551.11, 857.79),
+                    "ccil": (2484.19, 976.03)},
     "drawer-close": {"expert": 4329.34, "bc": (3247.06, 468.73), "noisebc": (4226.71, 18.90), "ccil": (4145.45, 76.23)},
 }
 PAPER_RACING_SUCCESS = {"expert": 1.0, "bc": 0.319, "noisebc": 0.392, "ccil": 0.564}
@@ -118,8 +121,9 @@ def task_section(task, s) -> list[str]:
         lines.append(f"| {m} | {nseeds} | " + " | ".join(row) + " |")
     if task in PAPER:
         p = PAPER[task]
-        lines.append(f"| *paper, Table 1 (its noise level)* | – | expert {p['expert']:.0f}; BC {p['bc'][0]:.0f} ± {p['bc'][1]:.0f}; "
-                     f"NoiseBC {p['noisebc'][0]:.0f} ± {p['noisebc'][1]:.0f}; CCIL {p['ccil'][0]:.0f} ± {p['ccil'][1]:.0f} |"
+        lines.append(f"| *paper, Table 1 (its noise level)* | – | expert {p['expert']:.0f}; "
+                     f"BC {p['bc'][0]:.0f} ± {p['bc'][1]:.0f}; NoiseBC {p['noisebc'][0]:.0f} ± {p['noisebc'][1]:.0f}; "
+                     f"CCIL {p['ccil'][0]:.0f} ± {p['ccil'][1]:.0f} |"
                      + " |" * (len(noises) - 1))
     if task == "f1tenth":
         lines.append("| *paper (Table 2)* | 10 | success: expert 100 %, BC 31.9 %, NoiseBC 39.2 %, CCIL 56.4 % |"
@@ -135,7 +139,8 @@ def task_section(task, s) -> list[str]:
             r = paired_bootstrap(a, b)
             if r:
                 verdict = "CCIL better" if r[1] > 0 else ("CCIL worse" if r[2] < 0 else "no difference resolved")
-                diffs.append(f"ccil − {base} at n = {n}: {r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}] over {r[3]} seeds ({verdict})")
+                diffs.append(f"ccil − {base} at n = {n}: {r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}] over {r[3]} seeds "
+                             f"({verdict})")
     if diffs:
         lines += ["", "Paired differences of per-seed mean returns, 95 % bootstrap interval over seeds:", ""]
         lines += [f"- {d}" for d in diffs]
@@ -146,7 +151,8 @@ def task_section(task, s) -> list[str]:
             vals = [r[k] for r in rows if r.get(k) is not None]
             return float(np.mean(vals)) if vals else None
         lines += ["", f"Label audit ({m}, {len(rows)} seeds, true simulator): accepted {100 * avg('accept'):.1f} %, "
-                  f"gap mean {avg('gap_mean'):.3g} / p90 {avg('gap_p90'):.3g}, within bound {100 * avg('within_bound'):.1f} %, "
+                  f"gap mean {avg('gap_mean'):.3g} / p90 {avg('gap_p90'):.3g}, "
+                  f"within bound {100 * avg('within_bound'):.1f} %, "
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
@@ -182,7 +188,8 @@ def estimate_lines() -> list[str]:
         if r is None:
             continue
         total += r["campaign_s"]
-        lines.append(f"| {task} | {r['transitions']} | {r['dyn_s_per_seed_upper'] / 60:.1f} | {r['bc_s_per_cell']:.0f} | "
+        lines.append(f"| {task} | {r['transitions']} | {r['dyn_s_per_seed_upper'] / 60:.1f} | "
+                     f"{r['bc_s_per_cell']:.0f} | "
                      f"{r['eval_steps_per_s']:,.0f} | {r['eval_s_per_cell']:.0f} | {r['seed_s'] / 60:.1f} | "
                      f"{r['campaign_s'] / 3600:.1f} |")
     lines += ["", f"All measured tasks: about {total / 3600:.0f} CPU-hours on one core; with both cores (two campaign "

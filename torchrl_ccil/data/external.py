@@ -17,7 +17,8 @@ give differs in two ways that matter to CCIL, fixed by :func:`convert_offline_da
 >>> raw = TensorDict(observation=torch.arange(T * 2.).reshape(T, 2).double(), action=torch.zeros(T, 1),
 ...     next=TensorDict(observation=torch.cat([torch.arange(2, T * 2.).reshape(T - 1, 2), torch.zeros(1, 2)]).double(),
 ...                     reward=torch.zeros(T, 1), done=torch.tensor([[False]] * 3 + [[True]]),
-...                     terminated=torch.tensor([[False]] * 3 + [[True]]), truncated=torch.zeros(T, 1, dtype=torch.bool),
+...                     terminated=torch.tensor([[False]] * 3 + [[True]]),
+...                     truncated=torch.zeros(T, 1, dtype=torch.bool),
 ...                     batch_size=[T]), batch_size=[T])
 >>> td = convert_offline_dataset(raw, "d4rl")
 >>> td.batch_size, td["observation"].dtype, td["next", "done"].squeeze(-1).tolist()

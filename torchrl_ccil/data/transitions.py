@@ -63,7 +63,9 @@ def _nested_key(name: str, key) -> str | tuple[str, ...]:
         key = tuple(key)
     if isinstance(key, tuple) and len(key) == 1:
         key = key[0]
-    ok = (isinstance(key, str) and key) or (isinstance(key, tuple) and key and all(isinstance(k, str) and k for k in key))
+    ok = (isinstance(key, str) and key) or (
+        isinstance(key, tuple) and key and all(isinstance(k, str) and k for k in key)
+    )
     if not ok:
         raise OptionTypeError(f"{name} must be a TensorDict key: a string or a tuple of strings, got {key!r}.")
     return key

@@ -241,7 +241,10 @@ def _percentiles(x: torch.Tensor) -> dict[str, float]:
     out = {"mean": x.mean().item()}
     qs = torch.quantile(x, torch.tensor([p / 100 for p in PERCENTILES])) if x.numel() <= 16_000_000 else None
     for i, p in enumerate(PERCENTILES):
-        out[f"p{p}"] = qs[i].item() if qs is not None else x.kthvalue(max(1, math.ceil(p / 100 * x.numel()))).values.item()
+        if qs is not None:
+            out[f"p{p}"] = qs[i].item()
+        else:
+            out[f"p{p}"] = x.kthvalue(max(1, math.ceil(p / 100 * x.numel()))).values.item()
     return out
 
 
@@ -374,8 +377,9 @@ def fit_dynamics(
     """
     cfg = config or DynamicsConfig()
     device = torch.device(cfg.device)
-    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes,
-                            keys=keys)
+    data = load_transitions(
+        source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes, keys=keys
+    )
     n = len(data)
     g = torch.Generator().manual_seed(cfg.seed)
     perm = torch.randperm(n, generator=g).to(data.device)

@@ -140,7 +140,8 @@ class DroneEnv(EnvBase):
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self._mj, self._rollout = mujoco, mj_rollout.rollout
         self.task, self.hover_z = task, float(hover_z)
-        self.model = mujoco.MjModel.from_xml_path(str(ASSETS / ("cf2x_gate.xml" if task == "drone-gate" else "cf2x.xml")))
+        xml = "cf2x_gate.xml" if task == "drone-gate" else "cf2x.xml"
+        self.model = mujoco.MjModel.from_xml_path(str(ASSETS / xml))
         self.n = int(np.prod(self.batch_size)) if len(self.batch_size) else 1
         self.body = self.model.body("drone").id
         self._mj_state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS

@@ -140,7 +140,8 @@ def load_track(name: str = "map0", folder: str | None = None) -> Track:
             meta[k.strip()] = v.strip()
     resolution = float(meta["resolution"])
     origin = tuple(float(x) for x in meta["origin"].strip("[] ").split(","))
-    img = np.array(Image.open(root / meta.get("image", f"{name}.png")).transpose(Image.FLIP_TOP_BOTTOM)).astype(np.float64)
+    img = Image.open(root / meta.get("image", f"{name}.png")).transpose(Image.FLIP_TOP_BOTTOM)
+    img = np.array(img).astype(np.float64)
     if img.ndim == 3:
         img = img[..., 0]
     img[img <= 128.0] = 0.0
@@ -353,7 +354,8 @@ class F1TenthEnv(EnvBase):
             shape=shape,
         )
         self.action_spec = Bounded(
-            low=torch.tensor([p.s_min, p.v_min]).expand(*shape, 2), high=torch.tensor([p.s_max, p.v_max]).expand(*shape, 2),
+            low=torch.tensor([p.s_min, p.v_min]).expand(*shape, 2),
+            high=torch.tensor([p.s_max, p.v_max]).expand(*shape, 2),
             shape=(*shape, 2), dtype=torch.float32, device=self.device,
         )
         self.reward_spec = Unbounded(shape=(*shape, 1), dtype=torch.float32, device=self.device)

@@ -110,7 +110,8 @@ def _make_gymnasium(task: str, seed: int | None):
 def _make_single(task: str, seed: int | None, device) -> EnvBase:
     env = GymWrapper(_make_gymnasium(task, seed), device=device)
     if task in METAWORLD:
-        env.set_info_dict_reader(default_info_dict_reader(["success"], spec={"success": Categorical(2, (), dtype=torch.bool)}))
+        success_spec = {"success": Categorical(2, (), dtype=torch.bool)}
+        env.set_info_dict_reader(default_info_dict_reader(["success"], spec=success_spec))
     if seed is not None:
         env.set_seed(seed)
     return TransformedEnv(env, DoubleToFloat())
@@ -154,7 +155,9 @@ def make_gym_task(
     way share their simulators, so never step them at the same time.
     """
     if task not in LOCOMOTION and task not in METAWORLD:
-        raise OptionError(f"{task!r} is neither a locomotion task {sorted(LOCOMOTION)} nor a MetaWorld task {list(METAWORLD)}.")
+        raise OptionError(
+            f"{task!r} is neither a locomotion task {sorted(LOCOMOTION)} nor a MetaWorld task {list(METAWORLD)}."
+        )
     batch_size = tuple(torch.Size(batch_size))
     if len(batch_size) > 1:
         raise OptionError(f"gym tasks support a 1-dim batch at most, got batch_size={batch_size}.")

@@ -21,7 +21,9 @@ from pathlib import Path
 
 from .pendulum import pendulum_expert, pendulum_expert_action
 
-__all__ = ["NEURAL_EXPERTS", "WEIGHTS_DIR", "expert_weights_path", "make_expert", "pendulum_expert", "pendulum_expert_action"]
+__all__ = [
+    "NEURAL_EXPERTS", "WEIGHTS_DIR", "expert_weights_path", "make_expert", "pendulum_expert", "pendulum_expert_action",
+]
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 NEURAL_EXPERTS = ("hopper", "walker2d", "halfcheetah", "ant")

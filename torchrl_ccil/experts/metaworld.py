@@ -13,6 +13,8 @@ env's box [-1, 1], which the env applies too: the recorded action is the execute
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
@@ -45,8 +47,11 @@ class ScriptedMetaWorldPolicy(nn.Module):
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         obs = observation.detach().cpu().to(torch.float64).numpy()
         flat = obs.reshape(-1, obs.shape[-1])
-        # row by row: the scripted policies take one observation (see module doc)
-        acts = np.stack([self.policy.get_action(o) for o in flat]).astype(np.float32)
+        # row by row: the scripted policies take one observation (see module doc). Their
+        # "Constant(s) may be too high" warning is about the clip below, which is intended.
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+            acts = np.stack([self.policy.get_action(o) for o in flat]).astype(np.float32)
         acts = np.clip(acts, -1.0, 1.0).reshape(*obs.shape[:-1], acts.shape[-1])
         return torch.from_numpy(acts).to(observation.device)
 

@@ -108,7 +108,8 @@ class DeterministicTanhPolicy(nn.Module):
 
 def expert_from_state_dict(state: dict[str, torch.Tensor], meta: dict) -> TensorDictModule:
     """Rebuild a frozen expert module from a policy ``state_dict`` and its ``meta`` dims."""
-    backbone = mlp_backbone(meta["obs_dim"], meta.get("out_features", 2 * meta["act_dim"]), meta.get("hidden_sizes", (256, 256)))
+    out_features = meta.get("out_features", 2 * meta["act_dim"])
+    backbone = mlp_backbone(meta["obs_dim"], out_features, meta.get("hidden_sizes", (256, 256)))
     policy = DeterministicTanhPolicy(backbone, meta["act_dim"])
     policy.load_state_dict(state)
     policy.eval()

@@ -98,7 +98,8 @@ def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_
     out["bound_mean"] = float(bound.double().mean()) if bound.numel() else float("nan")
     out["within_bound"] = float((gap <= bound).double().mean()) if bound.numel() else float("nan")
     out["tightness"] = out["bound_mean"] / out["gap_mean"] if out["gap_mean"] > 0 else None
-    out["gap_over_floor_p50"] = out["gap_p50"] / out["floor_p50"] if out["floor_p50"] > 0 else None  # exact simulator: no floor
+    # an exact simulator (no floor): no ratio
+    out["gap_over_floor_p50"] = out["gap_p50"] / out["floor_p50"] if out["floor_p50"] > 0 else None
     out["distance_mean"] = float(lab["ccil", "distance"].reshape(-1)[kept].double().mean())
     return out
 

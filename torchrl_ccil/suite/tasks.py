@@ -60,6 +60,15 @@ def _make_gym(task: str):
     return make
 
 
+def _make_drone(task: str):
+    def make(batch_size=(), device="cpu", seed=None, **options):
+        from ..envs.drone import DroneEnv  # MuJoCo: imported when a drone task is built
+
+        return DroneEnv(task, batch_size=batch_size, device=device, seed=seed, **options)
+
+    return make
+
+
 def _neural_expert(task: str):
     return lambda: deferred("torchrl_ccil.experts.sac", "load_expert_file")(expert_weights_path(task))
 
@@ -68,7 +77,8 @@ def _neural_expert(task: str):
 for _name, _wall, _n, _what in (("pendulum", False, 50, "pendulum swing-up (App. E.7)"),
                                 ("pendulum-wall", True, 500, "discontinuous pendulum: elastic wall at θ = π/3")):
     register_task(TaskSpec(
-        _name, pendulum.MAX_STEPS, _n, _make_pendulum(_wall), deferred("torchrl_ccil.experts.pendulum", "pendulum_expert"),
+        _name, pendulum.MAX_STEPS, _n, _make_pendulum(_wall),
+        deferred("torchrl_ccil.experts.pendulum", "pendulum_expert"),
         pendulum.success, _what, demo_collection="batched", eval_noise=(0.0, 0.01, 0.03),
         ground_truth=_pendulum_truth(_wall), scatter=pendulum.scatter_axes,
         scatter_labels=("θ (rad, π = upright)", "θ̇ (rad/s)"),
@@ -108,8 +118,7 @@ for _name, _what in (("drone-hover", "hover at (0, 0, 0.7)"), ("drone-circle", "
                      ("drone-gate", "fly through the gate")):
     register_task(TaskSpec(
         _name, 4802, 50,
-        (lambda batch_size=(), device="cpu", seed=None, _t=_name, **options:
-         deferred("torchrl_ccil.envs.drone", "DroneEnv")(_t, batch_size=batch_size, device=device, seed=seed, **options)),
+        _make_drone(_name),
         deferred("torchrl_ccil.experts.drone", "drone_expert"),
         deferred("torchrl_ccil.envs.drone", "drone_success", _name), f"Crazyflie in MuJoCo, 240 Hz: {_what}",
         # the executed action is the PID's + 0.1·N(0, 1) RPM, the recorded one is clean

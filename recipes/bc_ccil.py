@@ -73,7 +73,13 @@ from torchrl_ccil.suite import (  # noqa: E402
     make_expert,  # noqa: E402
     task_spec,
 )
-from torchrl_ccil.suite.report import atomic_write_json, audit_labels, cell_line, label_scatter  # noqa: E402
+from torchrl_ccil.suite.report import (  # noqa: E402
+    atomic_write_json,
+    audit_labels,
+    cell_line,
+    label_geometry,
+    label_scatter,
+)
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
@@ -432,6 +438,7 @@ class Seed:
             tmp = path.with_suffix(".tmp")
             torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info)}, tmp)
             os.replace(tmp, path)
+        info.setdefault("geometry", label_geometry(labels, self.expert))  # also for caches written before it existed
         self._labels[kind] = (labels, info)
         return labels, info
 

@@ -79,14 +79,20 @@ def summarize_task(task):
     per = defaultdict(lambda: defaultdict(dict))  # method -> noise -> seed -> (return, success)
     seconds = defaultdict(list)
     audits = defaultdict(list)
+    geometry = defaultdict(list)
     for c in cells:
         seconds[c["method"]].append(c.get("seconds", 0.0))
         for n, ev in c["eval"].items():
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
+        if c.get("identical_to"):  # the same labels as the cell it copies: counted once
+            continue
+        if c.get("geometry"):
+            geometry[c["method"]].append(c["geometry"])
         if c.get("audit", {}).get("labels"):
             audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
                                                      max(c["label_counts"]["generated"], 1)})
-    return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds, "audits": audits}
+    return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds, "audits": audits,
+            "geometry": geometry}
 
 
 def task_section(task, s) -> list[str]:
@@ -156,6 +162,12 @@ def task_section(task, s) -> list[str]:
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
+    for m, rows in s["geometry"].items():
+        g = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        lines += ["", f"Label geometry ({m}, {len(rows)} seeds): mean ‖s_G − s_t‖ {g['distance_mean']:.3g} against the "
+                  f"expert's mean step {g['step_mean']:.3g}; median cosine of s_G − s_t with the backward step "
+                  f"−(s_t+1 − s_t) {g['cos_backward_p50']:.3f} (1: the trajectory shifted back, not beside it); "
+                  f"{100 * g['top3_share_p50']:.0f} % of the displacement in its three largest dimensions (median)."]
     if any(c.get("identical_to") == "ccil" for c in s["cells"] if c["method"] == "ccil-states"):
         lines += ["", "`ccil-states` = `ccil` here by construction: backtrack labels already carry their source row's "
                   "expert action (measured bit-identical on Hopper), so on this task the matched noise is the control "
@@ -306,6 +318,9 @@ def main() -> None:
                 lines += task_section(t, summaries[t])
             else:
                 lines += [f"### {t}", "", "No cells yet.", ""]
+    reading = HERE / "reading.md"  # the hand-written reading of the numbers above, kept apart from derived text
+    if reading.exists():
+        lines += [reading.read_text().rstrip(), ""]
     (ROOT / "results" / "table.md").write_text("\n".join(lines) + "\n")
     print(f"wrote results/table.md ({sum(len(s['cells']) for s in summaries.values())} cells)")
 

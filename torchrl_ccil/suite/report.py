@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 
 from .registry import task_spec
 
-__all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_scatter"]
+__all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_geometry", "label_scatter"]
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> None:
@@ -102,6 +102,41 @@ def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_
     out["gap_over_floor_p50"] = out["gap_p50"] / out["floor_p50"] if out["floor_p50"] > 0 else None
     out["distance_mean"] = float(lab["ccil", "distance"].reshape(-1)[kept].double().mean())
     return out
+
+
+@torch.no_grad()
+def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
+    """Where accepted labels lie relative to the expert's own motion (no simulator needed).
+
+    For each label, the displacement ``s_G − s_t`` from its source row's state against that
+    row's step ``s_{t+1} − s_t``: ``distance_mean`` and ``step_mean`` (their mean norms),
+    ``cos_backward_p50`` (median cosine with ``−(s_{t+1} − s_t)``: 1 means the label is the
+    trajectory shifted back, not a state beside it) and ``top3_share_p50`` (median share of
+    the displacement's squared norm in its three largest dimensions).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> s = torch.zeros(4, 5); nxt = s + torch.tensor([1.0, 0, 0, 0, 0])
+        >>> expert = TensorDict(observation=s, next=TensorDict(observation=nxt, batch_size=[4]), batch_size=[4])
+        >>> labels = TensorDict(observation=s - torch.tensor([1.0, 0, 0, 0, 0]), batch_size=[4])
+        >>> labels["ccil", "source_index"] = torch.arange(4)
+        >>> g = label_geometry(labels, expert)
+        >>> g["cos_backward_p50"], g["top3_share_p50"]
+        (1.0, 1.0)
+    """
+    if labels.shape[0] == 0:
+        return {}
+    src = labels.get(("ccil", "source_index"))
+    s = expert.get("observation")[src].float()
+    disp = labels.get("observation").float() - s
+    step = expert.get(("next", "observation"))[src].float() - s
+    cos = torch.nn.functional.cosine_similarity(disp, -step, dim=-1)
+    sq = disp.pow(2)
+    k = min(3, sq.shape[-1])
+    share = sq.topk(k, dim=-1).values.sum(-1) / sq.sum(-1).clamp_min(1e-12)
+    return {"distance_mean": disp.norm(dim=-1).mean().item(), "step_mean": step.norm(dim=-1).mean().item(),
+            "cos_backward_p50": cos.median().item(), "top3_share_p50": share.median().item()}
 
 
 def cell_line(cell: dict) -> str:

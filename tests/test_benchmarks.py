@@ -11,7 +11,8 @@ import pytest
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-SCRIPTS = ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py"]
+SCRIPTS = ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py",
+           "ensemble_speed.py"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -32,5 +33,7 @@ def test_benchmark_quick_json(script, tmp_path):
         elif script == "train_speed.py":
             # per-epoch times are differences of two runs: well-formed numbers, sign not asserted (no timing tests)
             assert all(isinstance(row[k], float) for k in ("library_s_per_epoch", "plain_s_per_epoch", "ratio"))
+        elif script == "ensemble_speed.py":
+            assert row["ensemble"] >= 2 and row["epoch_s_ensemble"] > 0 and row["labels_per_s_ensemble"] > 0
         else:
             assert row["labels_per_s"] > 0

@@ -13,6 +13,7 @@ Two ways to use it, both on the same fitted object:
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import torch
@@ -33,6 +34,7 @@ from .data.transitions import (
     usable_rows,
     validate_transitions,
 )
+from .dynamics.ensemble import EnsembleResidualMLP
 from .dynamics.functional import as_residual_function
 from .dynamics.lipschitz import LipschitzConfig, SlackPenalty, make_regularizer
 from .dynamics.model import ACTIVATIONS, DynamicsModel, ResidualMLP
@@ -83,6 +85,11 @@ class CCILAugment(Transform):
         tol, max_iter: Newton's tolerance on the residual norm and its step budget.
         compute_residual: report the residual of one-step labels (one more model call).
         bound_lipschitz, bound_percentile: see :class:`~torchrl_ccil.labels.LabelConfig`.
+        max_disagreement: with ``ensemble=K`` (K ≥ 2 models, see ``DynamicsConfig``), reject
+            labels where the members' spread exceeds this, counted as ``uncertain``: a number
+            (normalized units, see ``("ccil", "disagreement")``) or ``"p50"``/``"p90"``/
+            ``"p95"``/``"p99"``/``"p100"``: that percentile of the spread at the expert rows
+            themselves (``aug.report.disagreement``). ``None``: record, do not filter.
         slack_threshold: with a model trained with ``lipschitz="slack"``, labels are not
             made from rows whose slack ``λ_j`` fell below ``slack_threshold · λ̄``: the
             model found the dynamics discontinuous there (the paper discards those
@@ -131,6 +138,7 @@ class CCILAugment(Transform):
         *,
         label_ratio: int = 1,
         layout: str = "columns",
+        max_disagreement: float | str | None = None,
         tol: float = 1e-5,
         max_iter: int = 50,
         compute_residual: bool = True,
@@ -166,6 +174,12 @@ class CCILAugment(Transform):
         )
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
         self.layout = check_choice("layout", layout, LAYOUTS)
+        if isinstance(max_disagreement, str):
+            check_choice("max_disagreement", max_disagreement, ("p50", "p90", "p95", "p99", "p100"))
+        else:
+            max_disagreement = check_float("max_disagreement", max_disagreement, minimum=0.0, strict_minimum=True,
+                                           allow_none=True)
+        self.max_disagreement = max_disagreement
         chunk_size = check_int("chunk_size", chunk_size, minimum=1)
         seed = check_int("seed", seed)
         check_bool("progress", progress)
@@ -353,6 +367,20 @@ class CCILAugment(Transform):
             )
         return BoundConstants.from_report(self.report, self.label_config.bound_percentile)
 
+    def _solving_config(self) -> LabelConfig:
+        """The label config with ``max_disagreement`` resolved against the fitted model's own spread."""
+        limit = self.max_disagreement
+        if limit is None:
+            return self.label_config
+        if not self.report.disagreement:
+            raise OptionError(
+                "max_disagreement needs an ensemble dynamics model: pass ensemble=K (K >= 2) to train one, "
+                "or drop max_disagreement."
+            )
+        if isinstance(limit, str):
+            limit = self.report.disagreement[limit]
+        return dataclasses.replace(self.label_config, max_disagreement=float(limit))
+
     @property
     def _dims(self) -> tuple[int | None, int | None]:
         dyn = self.dynamics
@@ -390,7 +418,7 @@ class CCILAugment(Transform):
         try:
             obs, act = sel.get(k.observation), sel.get(k.action)
             return label_tensors(
-                f, obs, act, sel.get(k.next_observation) if disturbed else None, self.label_config, constants,
+                f, obs, act, sel.get(k.next_observation) if disturbed else None, self._solving_config(), constants,
                 usable=usable, trusted=self._trusted_rows(obs, act), source_index=source, draws=draws,
                 generator=generator,
             )
@@ -486,7 +514,7 @@ class CCILAugment(Transform):
             if include_expert:
                 if bound_eps is None:
                     bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
-                expert = self._expert_layout(rows, offset, bound_eps, self.keys)
+                expert = self._expert_layout(rows, offset, bound_eps, self.keys, set(labels.get(CCIL_KEY).keys()))
                 chunk = torch.cat([expert, labels.to(expert.device)], 0) if labels.shape[0] else expert
                 if chunk.shape[0]:  # a chunk of only D4RL-zeroed rows writes nothing
                     out.extend(chunk)
@@ -495,7 +523,9 @@ class CCILAugment(Transform):
         return out
 
     @staticmethod
-    def _expert_layout(rows: TensorDictBase, offset: int, epsilon: float, keys: TransitionKeys) -> TensorDict:
+    def _expert_layout(
+        rows: TensorDictBase, offset: int, epsilon: float, keys: TransitionKeys, present=None
+    ) -> TensorDict:
         n = rows.batch_size[0]
         keep = usable_rows(rows, keys)
         rows = rows[keep]
@@ -504,7 +534,8 @@ class CCILAugment(Transform):
         source = torch.arange(offset, offset + n, device=dev)[keep]
         out = TensorDict(
             {CORRECTIVE_KEY: torch.zeros(n_keep, dtype=torch.bool, device=dev),
-             CCIL_KEY: TensorDict(expert_fields(n_keep, epsilon, dev, source=source), batch_size=[n_keep])},
+             CCIL_KEY: TensorDict(expert_fields(n_keep, epsilon, dev, source=source, present=present),
+                                  batch_size=[n_keep])},
             batch_size=[n_keep],
         )
         for key in (keys.observation, keys.action, keys.next_observation):
@@ -528,7 +559,8 @@ class CCILAugment(Transform):
             net = self.dynamics.residual_net
             activation = next((k for k, v in ACTIVATIONS.items() if v is net.activation_class), None)
             state["model"] = {"obs_dim": net.obs_dim, "action_dim": net.action_dim,
-                              "hidden_sizes": list(net.hidden_sizes), "activation": activation}
+                              "hidden_sizes": list(net.hidden_sizes), "activation": activation,
+                              "ensemble": getattr(net, "size", 1)}
         if self.report is not None:
             state["report"] = self.report.to_dict()
             reg = self.report.regularizer
@@ -571,8 +603,10 @@ class CCILAugment(Transform):
         extra = state_dict.get(prefix + "_extra_state")
         if self.dynamics is None and isinstance(extra, dict) and "model" in extra:
             m = extra["model"]
-            net = ResidualMLP(m["obs_dim"], m["action_dim"], hidden_sizes=m["hidden_sizes"],
-                              activation=m["activation"] or "relu")
+            arch = dict(hidden_sizes=m["hidden_sizes"], activation=m["activation"] or "relu")
+            k = m.get("ensemble", 1)
+            net = (EnsembleResidualMLP(m["obs_dim"], m["action_dim"], size=k, **arch) if k > 1
+                   else ResidualMLP(m["obs_dim"], m["action_dim"], **arch))
             self.dynamics = DynamicsModel(net, keys=self.keys).to(self.device)
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                                       error_msgs)
@@ -656,9 +690,10 @@ class CCILAugment(Transform):
         out = td.named_apply(merge, nested_keys=True, batch_size=[b, 1 + k])
         out.set(CORRECTIVE_KEY, torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=dev),
                                            torch.ones(b, k, dtype=torch.bool, device=dev)], 1))
-        expert = expert_fields((b, 1), epsilon, dev)  # column 0: the expert rows
+        expert = expert_fields((b, 1), epsilon, dev, present=labels)  # column 0: the expert rows
         fields = {
-            f.name: torch.cat([expert[f.name], labels[f.name].to(f.dtype).reshape(b, k)], 1) for f in LABEL_FIELDS
+            f.name: torch.cat([expert[f.name], labels[f.name].to(f.dtype).reshape(b, k)], 1)
+            for f in LABEL_FIELDS if f.name in expert
         }
         fields["valid"] = torch.cat([expert["valid"], acc], 1)
         out.set(CCIL_KEY, TensorDict(fields, batch_size=[b, 1 + k], device=td.device))

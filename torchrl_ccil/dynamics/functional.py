@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from ..validation import OptionError, OptionTypeError
+from .ensemble import EnsembleResidualMLP
 from .model import DynamicsModel, ResidualMLP
 
 __all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian"]
@@ -59,9 +60,12 @@ class ResidualFunction:
         fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
         module: nn.Module,
         jacobian_fn: Callable[..., torch.Tensor] | None = None,
+        disagreement: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     ):
         self._fn = fn
         self.module = module
+        # an ensemble's spread at (s, a), [B] (``None``: one model, no estimate of its own error)
+        self.disagreement = disagreement
         # closed-form Jacobian (``jacobian_fn(s, a, wrt="state"|"all")``) where the model has one
         self._jacobian_fn = jacobian_fn
 
@@ -103,6 +107,8 @@ def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
     keys = keys or DEFAULT_KEYS
     if isinstance(dynamics, DynamicsModel):
         dynamics = dynamics.residual_net
+    if isinstance(dynamics, EnsembleResidualMLP):
+        return ResidualFunction(dynamics.residual, dynamics, None, disagreement=dynamics.disagreement)
     if isinstance(dynamics, ResidualMLP):
         jac = dynamics.residual_jacobian if dynamics.has_closed_form_jacobian else None
         return ResidualFunction(dynamics.residual, dynamics, jac)

@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from torch.func import functional_call, vmap
 from torch.nn.utils import parametrize
 from tqdm.auto import tqdm
 
@@ -25,6 +26,7 @@ from ..data.transitions import (
     validate_transitions,
 )
 from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_sizes
+from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function
 from .lipschitz import LipschitzConfig, LipschitzParams, SpectralClamp, make_regularizer, resolve_lipschitz_name
 from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
@@ -69,6 +71,10 @@ class DynamicsConfig(LipschitzParams):
     device: str = "cpu"
     progress: bool = True
     lipschitz_rows: int = 4096
+    ensemble: int = 1
+    """K > 1: K models (independent initializations, each on its own bootstrap resample of the
+    training rows) trained in one batched pass; labels use their mean, and their spread
+    (``disagreement``) can filter labels (``CCILAugment(max_disagreement=...)``)"""
     chunk_size: int = 65536
     max_in_memory_bytes: int = 4 << 30
 
@@ -84,7 +90,13 @@ class DynamicsConfig(LipschitzParams):
             raise OptionError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
         for name in ("lr", "weight_decay"):
             setattr(self, name, check_float(name, getattr(self, name), minimum=0.0, strict_minimum=name == "lr"))
-        for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size", "max_in_memory_bytes"):
+        if self.ensemble != 1 and self.lipschitz in ("spectral", "slack"):
+            raise OptionError(
+                f"ensemble={self.ensemble} supports lipschitz 'none', 'sampled' and 'jacobian'; a {self.lipschitz!r} "
+                f"ensemble is not implemented (its layer parametrization / slack network are per model)."
+            )
+        for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size", "max_in_memory_bytes",
+                     "ensemble"):
             setattr(self, name, check_int(name, getattr(self, name), minimum=1))
         self.seed = check_int("seed", self.seed)
         check_bool("progress", self.progress)
@@ -116,6 +128,8 @@ class DynamicsReport:
     epochs_run: int = 0
     best_epoch: int = 0
     history: list[dict[str, float]] = field(default_factory=list)
+    disagreement: dict[str, float] = field(default_factory=dict)
+    """Ensembles: percentiles of the members' spread at the data's own rows (empty for one model)."""
     regularizer: Any = field(default=None, repr=False, compare=False)
     """The trained regularizer (e.g. the slack network of ``slack``); not serialized."""
 
@@ -301,10 +315,17 @@ def measure_dynamics(
     try:
         errs = _prediction_errors(f, data, chunk_size)
         ks, ka = _local_lipschitz(f, data, lipschitz_rows, seed)
+        spread = _disagreement(f, data, chunk_size) if f.disagreement is not None else {}
     finally:
         dynamics.train(was_training)
     stats = _percentiles(errs)
-    return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0)
+    return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0, disagreement=spread)
+
+
+@torch.no_grad()
+def _disagreement(net, data: TransitionTensors, chunk: int) -> dict[str, float]:
+    """Percentiles of an ensemble's spread at the data's own rows (what ``max_disagreement="p95"`` reads)."""
+    return _percentiles(torch.cat([net.disagreement(obs, act) for obs, act, _ in data.chunks(chunk)]))
 
 
 def bake_parametrizations(net: torch.nn.Module) -> torch.nn.Module:
@@ -397,9 +418,17 @@ def fit_dynamics(
         obs0, act0, _ = data.get(perm[:1])
         obs_dim, act_dim = obs0.shape[-1], act0.shape[-1]
         reg = make_regularizer(lip_cfg, obs_dim + act_dim)
-        net = ResidualMLP(
-            obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation, layer_class=reg.layer_class()
-        )
+        K = cfg.ensemble
+        if K > 1:
+            net = EnsembleResidualMLP(obs_dim, act_dim, size=K, hidden_sizes=cfg.hidden_sizes,
+                                      activation=cfg.activation)
+            # each member's bootstrap resample of the training rows, drawn once
+            boot = torch.randint(len(train), (K, len(train)), generator=g).to(data.device)
+        else:
+            net = ResidualMLP(
+                obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation,
+                layer_class=reg.layer_class(),
+            )
         net.set_normalization(*_normalization(train, cfg.chunk_size))
         net.to(device)
         reg.to(device)
@@ -407,8 +436,22 @@ def fit_dynamics(
         optim = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
         def normalized(pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            if pos.dim() == 2:  # [K, B]: one minibatch per ensemble member (gathered per member: reads keep order)
+                parts = [normalized(p) for p in pos]
+                return torch.stack([z for z, _ in parts]), torch.stack([y for _, y in parts])
             obs, act, nxt = train.get(pos)
             return net.normalize_input(obs, act), (nxt - obs - net.out_shift) / net.out_scale * net.out_mask
+
+        def step_loss(z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            if K == 1:
+                return reg(net.normalized_net, z, y)[0]
+            template, mask = net._template[0], net.out_mask
+
+            def member(params, z_k, y_k):
+                return reg(lambda x: functional_call(template, params, (x,)) * mask, z_k, y_k)[0]
+
+            # every member's loss in one batched pass; their sum gives each member its own gradient
+            return vmap(member, randomness="different")(net._params(), z, y).sum()
 
         best_state, best_val, best_epoch, bad_epochs = None, math.inf, 0, 0
         history: list[dict[str, float]] = []
@@ -418,15 +461,18 @@ def fit_dynamics(
         for epoch in bar:
             t_epoch = time.perf_counter()
             net.train()
-            order = torch.randperm(len(train), device=train.device)
+            if K == 1:
+                order = torch.randperm(len(train), device=train.device)
+            else:  # a fresh order of each member's bootstrap sample
+                order = torch.gather(boot, 1, torch.rand(K, len(train), device=boot.device).argsort(1))
             total, batches = torch.zeros((), device=device), 0
             for lo in range(0, len(train), cfg.batch_size):
-                z, y = normalized(order[lo : lo + cfg.batch_size])
-                loss, info = reg(net.normalized_net, z, y)
+                z, y = normalized(order[..., lo : lo + cfg.batch_size])
+                loss = step_loss(z, y)
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 optim.step()
-                total += loss.detach()  # summed on device: no host sync per step
+                total += loss.detach() / K  # summed on device: no host sync per step (mean over members)
                 batches += 1
             total = total.item()
             net.eval()
@@ -456,6 +502,7 @@ def fit_dynamics(
             train_err = _prediction_errors(f, train, cfg.chunk_size)
             val_err_all = _prediction_errors(f, val, cfg.chunk_size) if len(val) else train_err
         ks, ka = _local_lipschitz(f, data, cfg.lipschitz_rows, cfg.seed)
+        spread = _disagreement(net, data, cfg.chunk_size) if K > 1 else {}
     bake_parametrizations(net)
     model = DynamicsModel(net, keys=keys)
     model.eval()
@@ -469,6 +516,7 @@ def fit_dynamics(
         epochs_run=epoch + 1,
         best_epoch=best_epoch,
         history=history,
+        disagreement=spread,
         regularizer=reg,
     )
     if logger is not None:

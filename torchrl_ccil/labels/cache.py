@@ -18,7 +18,6 @@ from .layout import NUM_FATES, label_field_names
 
 __all__ = ["LabelCache"]
 
-_KEYS = ("observation", "action", "next_observation", *label_field_names(), "accepted", "fate")
 
 
 class LabelCache:
@@ -40,7 +39,8 @@ class LabelCache:
     ) -> "LabelCache":
         """Solve every ``(offset, rows)`` chunk with ``solve(rows, offset)`` and keep the results."""
         parts = [solve(rows, offset)[0] for offset, rows in chunks]
-        tensors = {k: torch.cat([p[k] for p in parts], 0) for k in _KEYS}
+        keys = ("observation", "action", "next_observation", *label_field_names(parts[0]), "accepted", "fate")
+        tensors = {k: torch.cat([p[k] for p in parts], 0) for k in keys}
         tensors["source_index"] = torch.full_like(tensors["source_index"], -1)  # as sampled labels
         return cls(tensors, *layout)
 

@@ -45,6 +45,8 @@ class LabelConfig:
         bound_lipschitz: ``report`` (the model report's percentile constants) or ``exact``
             (per-label Jacobian norms at ``(s_G, a)``; about ten forward passes per label).
         bound_percentile: which percentile of the report's ε and constants the bounds use.
+        max_disagreement: with an ensemble model, reject labels where its members' spread
+            (normalized units) exceeds this (``None``: no test; counted as ``uncertain``).
     """
 
     technique: str = "backtrack"
@@ -57,6 +59,7 @@ class LabelConfig:
     compute_residual: bool = True
     bound_lipschitz: str = "report"
     bound_percentile: int = 95
+    max_disagreement: float | None = None
 
     def __post_init__(self) -> None:
         check_choice("technique", self.technique, TECHNIQUES)
@@ -71,6 +74,8 @@ class LabelConfig:
         if self.num_labels < 1:
             raise OptionError(f"num_labels must be >= 1, got {self.num_labels}.")
         self.delta = check_float("delta", self.delta, minimum=0.0)
+        self.max_disagreement = check_float("max_disagreement", self.max_disagreement, minimum=0.0,
+                                            strict_minimum=True, allow_none=True)
         self.tol = check_float("tol", self.tol, minimum=0.0, strict_minimum=True)
         if self.bound_lipschitz not in ("report", "exact"):
             raise OptionError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
@@ -86,7 +91,8 @@ class LabelCounts:
     solver did not reach its tolerance. ``nonfinite``: a step produced NaN/inf.
     ``unusable``: the source row has no real next state (D4RL's zeroed done rows).
     ``discontinuous``: the source row lies where the slack model found the dynamics
-    discontinuous (Eq. 8), so the model is not trusted around it.
+    discontinuous (Eq. 8), so the model is not trusted around it. ``uncertain``: an
+    ensemble's members disagree at the label by more than ``max_disagreement``.
     """
 
     generated: int = 0
@@ -96,6 +102,7 @@ class LabelCounts:
     nonfinite: int = 0
     unusable: int = 0
     discontinuous: int = 0
+    uncertain: int = 0
 
     def __iadd__(self, other: "LabelCounts") -> "LabelCounts":
         for f in fields(self):  # not asdict(): this runs on every sampled batch
@@ -179,7 +186,17 @@ def label_tensors(
     distance = (x - ref).norm(dim=-1)
     within = torch.ones_like(finite) if config.epsilon is None else distance <= config.epsilon
     converged = sol.converged & finite
-    accepted = finite & converged & within & usable & trusted
+    spread = getattr(f, "disagreement", None)
+    disagreement = None  # an optional field: only an ensemble has an estimate of its own error
+    if spread is not None:  # its members' spread at the label (at s_t where the solve diverged)
+        disagreement = spread(torch.where(finite[:, None], x, ref), torch.nan_to_num(act))
+    if config.max_disagreement is None:
+        certain = torch.ones_like(finite)
+    else:
+        if spread is None:
+            raise OptionError("max_disagreement needs an ensemble dynamics model (ensemble=K with K >= 2).")
+        certain = disagreement <= config.max_disagreement
+    accepted = finite & converged & within & usable & trusted & certain
 
     if config.bound_lipschitz == "exact":
         k_s, k_a = _exact_constants(f, torch.where(finite[:, None], x, ref), act)
@@ -204,6 +221,7 @@ def label_tensors(
         "nonfinite": considered & ~finite,
         "unusable": unusable,
         "discontinuous": discontinuous,
+        "uncertain": considered & finite & converged & within & ~certain,
     }
     fates = torch.stack([by_fate[name] for name in FATES])
     tally = fates.sum(1)
@@ -214,6 +232,8 @@ def label_tensors(
         "source_index": source_index.to(torch.int64), "accepted": accepted, "iterations": sol.iterations,
         "fate": fate,
     }
+    if disagreement is not None:
+        out["disagreement"] = disagreement
     return out, tally
 
 
@@ -239,7 +259,7 @@ def label_tensordict(t: dict[str, torch.Tensor], *, keys=None, accepted: bool = 
 
     keys = keys or DEFAULT_KEYS
     m = t["observation"].shape[0]
-    names = label_field_names() + (("accepted",) if accepted else ())
+    names = label_field_names(t) + (("accepted",) if accepted else ())
     out = TensorDict(
         {CORRECTIVE_KEY: torch.ones(m, dtype=torch.bool, device=t["observation"].device),
          CCIL_KEY: TensorDict({k: t[k] for k in names}, batch_size=[m])},

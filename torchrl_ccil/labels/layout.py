@@ -15,7 +15,7 @@ Example:
     >>> sorted(fields), fields["bound"].tolist()
     (['bound', 'converged', 'distance', 'iterations', 'residual', 'source_index', 'valid'], [0.5, 0.5])
     >>> FATES[FATE["rejected"]], NUM_FATES
-    ('rejected', 6)
+    ('rejected', 7)
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ CCIL_MASK_KEY = (CCIL_KEY, "valid")
 
 # Why a candidate label was or was not written, in :class:`~torchrl_ccil.labels.LabelCounts` order
 # (after ``generated``); each candidate has exactly one fate, the first that applies.
-FATES = ("accepted", "rejected", "unconverged", "nonfinite", "unusable", "discontinuous")
+FATES = ("accepted", "rejected", "unconverged", "nonfinite", "unusable", "discontinuous", "uncertain")
 FATE = {name: code for code, name in enumerate(FATES)}
 NUM_FATES = len(FATES)
 
@@ -55,13 +55,15 @@ class LabelField:
     """One per-label diagnostic under ``"ccil"``: its dtype and the value an expert row carries.
 
     ``expert`` is a number, or ``"epsilon"`` (the model's fitted error: an expert row's bound),
-    or ``"source"`` (the row's own storage index, or -1 where unknown).
+    or ``"source"`` (the row's own storage index, or -1 where unknown). An ``optional`` field
+    is present only where the model produces it (``disagreement``: ensembles).
     """
 
     name: str
     dtype: torch.dtype
     expert: float | int | bool | str
     doc: str
+    optional: bool = False
 
 
 LABEL_FIELDS: tuple[LabelField, ...] = (
@@ -71,23 +73,31 @@ LABEL_FIELDS: tuple[LabelField, ...] = (
     LabelField("converged", torch.bool, True, "the solver reached its tolerance"),
     LabelField("source_index", torch.int64, "source", "the storage row the label was made from (-1: a sampled row)"),
     LabelField("iterations", torch.int32, 0, "solver iterations"),
+    LabelField("disagreement", torch.float32, 0.0,
+               "an ensemble's spread at the label, normalized units (0 for expert rows: data, not a prediction)",
+               optional=True),
 )
 
 
-def label_field_names() -> tuple[str, ...]:
-    return tuple(f.name for f in LABEL_FIELDS)
+def label_field_names(present=None) -> tuple[str, ...]:
+    """The per-label field names; with ``present`` (names produced), the optional ones only if among them."""
+    return tuple(f.name for f in LABEL_FIELDS if not f.optional or (present is not None and f.name in present))
 
 
 def expert_fields(
-    shape: int | tuple[int, ...], epsilon: float, device, source: torch.Tensor | None = None
+    shape: int | tuple[int, ...], epsilon: float, device, source: torch.Tensor | None = None, present=None
 ) -> dict[str, torch.Tensor]:
     """The ``"ccil"`` fields of expert rows (plus ``valid=True``), each of ``shape``.
 
-    ``source``: their storage indices (default -1, as for sampled rows).
+    ``source``: their storage indices (default -1, as for sampled rows). ``present``: the
+    label fields produced beside them (the optional ones are included only if there).
     """
+    names = label_field_names(present)
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
     out = {}
     for f in LABEL_FIELDS:
+        if f.name not in names:
+            continue
         if f.expert == "source":
             out[f.name] = (torch.full(shape, -1, dtype=f.dtype, device=device) if source is None
                            else source.to(device=device, dtype=f.dtype).reshape(shape))

@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 
 from .registry import task_spec
 
-__all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_geometry", "label_scatter"]
+__all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_gaps", "label_geometry", "label_scatter"]
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> None:
@@ -56,6 +56,18 @@ def _stats(x: torch.Tensor) -> dict[str, float]:
 
 
 @torch.no_grad()
+def label_gaps(step, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-row ``‖step(s, a) − s_target‖`` in the true simulator, and which rows it covers.
+
+    ``step`` is a task's ground truth (``TaskSpec.ground_truth()``); rows whose state the
+    observation does not determine (``step.unclipped`` False) are left out: the mask says which.
+    """
+    obs, act = td["observation"], td["action"]
+    keep = step.unclipped(obs) if hasattr(step, "unclipped") else torch.ones(obs.shape[0], dtype=torch.bool)
+    landed = step(obs[keep], act[keep])
+    return (landed - td["next", "observation"][keep]).norm(dim=-1), keep
+
+
 def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_rows: int = 20_000,
                  *, seed: int = 0) -> dict:
     """Execute accepted labels in the task's true simulator: gap to the intended state, bound, floor.
@@ -79,10 +91,7 @@ def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_
         return td[torch.randperm(n, generator=g)[:max_rows]] if n > max_rows else td
 
     def gaps(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        obs, act = td["observation"], td["action"]
-        keep = step.unclipped(obs) if hasattr(step, "unclipped") else torch.ones(obs.shape[0], dtype=torch.bool)
-        landed = step(obs[keep], act[keep])
-        return (landed - td["next", "observation"][keep]).norm(dim=-1), keep
+        return label_gaps(step, td)
 
     ex = sample(expert)
     floor, kept = gaps(ex)

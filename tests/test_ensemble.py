@@ -1,0 +1,112 @@
+"""Ensembles of dynamics models: one batched pass, disagreement that tracks the true error, label filtering."""
+
+import io
+
+import pytest
+import torch
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_ccil import CCILAugment, DynamicsConfig, fit_dynamics
+from torchrl_ccil.dynamics import DynamicsModel
+from torchrl_ccil.dynamics.ensemble import EnsembleResidualMLP
+from torchrl_ccil.labels import FATES
+
+from conftest import linear_transitions
+
+OPTS = dict(hidden_sizes=(32, 32), epochs=15, progress=False, lipschitz="sampled")
+
+
+def _buffer(td, storage=LazyTensorStorage):
+    rb = TensorDictReplayBuffer(storage=storage(td.shape[0]), batch_size=64)
+    rb.extend(td)
+    return rb
+
+
+def test_members_are_independent_and_run_batched():
+    torch.manual_seed(0)
+    net = EnsembleResidualMLP(3, 1, size=4, hidden_sizes=(8,))
+    assert all(p.shape[0] == 4 for p in net.stacked)  # stacked parameters, no per-member modules
+    z = torch.randn(4, 10, 4)
+    out = net.member_outputs(z)
+    assert out.shape == (4, 10, 3)
+    assert not torch.allclose(out[0], out[1])  # different initializations
+    # member k's output is an ordinary MLP's with member k's weights
+    from torch.func import functional_call
+
+    params_k = {n: p[2] for n, p in zip(net._names, net.stacked)}
+    ref = functional_call(net._template[0], params_k, (z[2],))
+    assert torch.allclose(out[2], ref * net.out_mask, atol=1e-6)
+
+
+def test_disagreement_is_low_on_the_data_high_off_it_and_tracks_the_true_error():
+    td, A, B = linear_transitions(3000, d=3, k=1, seed=1)
+    model, report = fit_dynamics(td, DynamicsConfig(ensemble=5, **OPTS))
+    assert isinstance(model.residual_net, EnsembleResidualMLP) and report.disagreement["p95"] > 0
+    net = model.residual_net
+    g = torch.Generator().manual_seed(2)
+
+    def true_error(s, a):
+        return (net.residual(s, a) - (s @ A.T + a @ B.T)).norm(dim=-1)
+
+    s_on, a_on = td["observation"][:1000], td["action"][:1000]
+    s_off = 4.0 + torch.randn(1000, 3, generator=g)  # far outside the data (N(0, 1))
+    a_off = torch.randn(1000, 1, generator=g)
+    with torch.no_grad():
+        d_on, d_off = net.disagreement(s_on, a_on), net.disagreement(s_off, a_off)
+        e_on, e_off = true_error(s_on, a_on), true_error(s_off, a_off)
+    assert e_off.mean() > 2 * e_on.mean()  # the model is wrong off the data...
+    assert d_off.mean() > 3 * d_on.mean()  # ...and the members say so
+    d, e = torch.cat([d_on, d_off]), torch.cat([e_on, e_off])
+    rank = lambda x: x.argsort().argsort().float()  # noqa: E731
+    spearman = torch.corrcoef(torch.stack([rank(d), rank(e)]))[0, 1]
+    assert spearman > 0.5
+
+
+@pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
+@pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
+def test_filtering_counts_add_up_on_both_paths(storage, technique):
+    td, _, _ = linear_transitions(1500)
+    rb = _buffer(td, storage)
+    kw = dict(epsilon=2.0, num_labels=4, delta=0.3) if technique == "disturbed_action" else {}
+    aug = CCILAugment(technique, ensemble=4, max_disagreement="p50", **kw, **OPTS).fit(rb)
+    labels = aug.generate(rb)
+    c = aug.counts
+    assert c.generated == sum(getattr(c, f) for f in FATES)  # every candidate has exactly one fate
+    assert c.uncertain > 0 and c.accepted == labels.shape[0]
+    limit = aug.report.disagreement["p50"]
+    assert (labels["ccil", "disagreement"] <= limit).all()  # nothing above the limit is ever written
+    # the sampling path: the same rule, counted the same way
+    rb.append_transform(aug)
+    batch = rb.sample()
+    lab = batch[:, 1:]
+    valid = lab["ccil", "valid"]
+    assert (lab["ccil", "disagreement"][valid] <= limit).all()
+    s = aug.sample_counts
+    assert s.generated == sum(getattr(s, f) for f in FATES) and s.uncertain == int((~valid).sum())
+    assert (batch[:, 0]["ccil", "disagreement"] == 0).all()  # expert rows: data, not a model's prediction
+    written = aug.write_labels(rb, include_expert=True).storage[:]
+    expert = written[~written["is_corrective"]]
+    assert (expert["ccil", "disagreement"] == 0).all() and torch.equal(expert["observation"], td["observation"])
+    # an absolute limit below every spread rejects everything, as uncertain
+    strict = CCILAugment(technique, dynamics=aug.dynamics, max_disagreement=1e-9, **kw, progress=False).fit(rb)
+    assert strict.generate(rb).shape[0] == 0 and strict.counts.uncertain == strict.counts.generated
+
+
+def test_ensemble_state_round_trips_and_single_models_refuse_filtering():
+    td, _, _ = linear_transitions(800)
+    rb = _buffer(td)
+    aug = CCILAugment("backtrack", ensemble=3, max_disagreement="p90", **OPTS).fit(rb)
+    buf = io.BytesIO()
+    torch.save(aug.state_dict(), buf)
+    buf.seek(0)
+    fresh = CCILAugment("backtrack", ensemble=3, max_disagreement="p90", **OPTS)
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
+    assert isinstance(fresh.dynamics, DynamicsModel) and isinstance(fresh.dynamics.residual_net, EnsembleResidualMLP)
+    assert (fresh.generate(rb) == aug.generate(rb)).all()
+    single = CCILAugment("backtrack", max_disagreement="p95", **OPTS).fit(rb)
+    with pytest.raises(Exception, match="needs an ensemble"):
+        single.generate(rb)
+    with pytest.raises(Exception, match="not implemented"):
+        CCILAugment(ensemble=2, lipschitz="spectral")
+    with pytest.raises(Exception, match="max_disagreement must be one of"):
+        CCILAugment(max_disagreement="q95")

@@ -1,0 +1,99 @@
+"""An ensemble of K residual dynamics models evaluated in one batched pass.
+
+The K members are ordinary :class:`~torchrl_ccil.dynamics.ResidualMLP` networks
+(independent initializations) whose parameters are stacked with
+``torch.func.stack_module_state`` and run with ``functional_call`` under ``vmap``: one
+batched matmul per layer for all members, not a Python loop over models. They share the
+data normalization. Labels are solved with the members' mean; the members' spread at a
+label, :meth:`EnsembleResidualMLP.disagreement`, estimates how far the model can be trusted
+there.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.func import functional_call, stack_module_state, vmap
+
+from ..validation import OptionError, check_int
+from .model import ResidualMLP
+
+__all__ = ["EnsembleResidualMLP"]
+
+
+class EnsembleResidualMLP(nn.Module):
+    """``K`` residual MLPs with stacked parameters; :meth:`residual` is their mean.
+
+    Example:
+        >>> import torch
+        >>> f = EnsembleResidualMLP(3, 1, size=4, hidden_sizes=(16,))
+        >>> s, a = torch.zeros(5, 3), torch.zeros(5, 1)
+        >>> f.residual(s, a).shape, f.disagreement(s, a).shape
+        (torch.Size([5, 3]), torch.Size([5]))
+    """
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, *, size: int, hidden_sizes: Sequence[int] = (512, 512),
+        activation: str | type[nn.Module] = "relu",
+    ) -> None:
+        super().__init__()
+        self.size = check_int("ensemble", size, minimum=2)
+        members = [ResidualMLP(obs_dim, action_dim, hidden_sizes=hidden_sizes, activation=activation)
+                   for _ in range(self.size)]
+        first = members[0]
+        self.obs_dim, self.action_dim = first.obs_dim, first.action_dim
+        self.hidden_sizes, self.activation_class = first.hidden_sizes, first.activation_class
+        params, buffers = stack_module_state([m.net for m in members])
+        if buffers:
+            raise OptionError("ensemble members must be plain MLPs (no buffers inside the network).")
+        # names with dots cannot be attribute names: keep them in order beside a ParameterList
+        self._names = list(params)
+        self.stacked = nn.ParameterList([nn.Parameter(params[n].detach().clone()) for n in self._names])
+        # the network's structure only, no storage: functional_call supplies each member's weights
+        self._template = [copy.deepcopy(first.net).to("meta")]
+        for name in ("in_shift", "in_scale", "out_shift", "out_scale", "out_mask"):
+            self.register_buffer(name, getattr(first, name).clone())
+
+    # the normalization is the single model's, shared by every member
+    set_normalization = ResidualMLP.set_normalization
+    normalize_input = ResidualMLP.normalize_input
+    has_closed_form_jacobian = False
+
+    def _params(self) -> dict[str, torch.Tensor]:
+        return dict(zip(self._names, self.stacked))
+
+    def member_outputs(self, z: torch.Tensor) -> torch.Tensor:
+        """Each member's masked network output in normalized space: ``[K, B, d_in] -> [K, B, d]``."""
+        template = self._template[0]
+
+        def one(params, x):
+            return functional_call(template, params, (x,))
+
+        return vmap(one)(self._params(), z) * self.out_mask
+
+    def normalized_net(self, z: torch.Tensor) -> torch.Tensor:
+        """The members' mean in normalized space, ``[B, d_in] -> [B, d]``."""
+        return self.member_outputs(z.unsqueeze(0).expand(self.size, *z.shape)).mean(0)
+
+    def residual(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The ensemble's ``f(s, a) = s' − s`` in data units (the members' mean)."""
+        return self.out_shift + self.out_scale * self.normalized_net(self.normalize_input(obs, action))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return obs + self.residual(obs, action)
+
+    @torch.no_grad()
+    def disagreement(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The members' spread at ``(s, a)`` in the model's normalized output space, ``[B]``.
+
+        The root mean square over the predicted (unmasked) dimensions of the members'
+        standard deviation: in units of the data's typical residual, so one threshold
+        means the same on every dimension and task.
+        """
+        z = self.normalize_input(obs, action)
+        outs = self.member_outputs(z.unsqueeze(0).expand(self.size, *z.shape))
+        dims = self.out_mask.sum().clamp_min(1.0)
+        return (outs.var(0, unbiased=False).sum(-1) / dims).sqrt()

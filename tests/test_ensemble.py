@@ -110,3 +110,29 @@ def test_ensemble_state_round_trips_and_single_models_refuse_filtering():
         CCILAugment(ensemble=2, lipschitz="spectral")
     with pytest.raises(Exception, match="max_disagreement must be one of"):
         CCILAugment(max_disagreement="q95")
+
+
+def test_selection_by_the_bound_picks_the_model_the_bound_prefers():
+    """Two candidates on a known linear system: an underfit one (1 epoch, 4 units) and a good one."""
+    from torchrl_ccil.dynamics import bound_objective, paper_grid, select_dynamics
+
+    td, _, _ = linear_transitions(2000, seed=3)
+    bad = {"hidden_sizes": (4,), "epochs": 1, "lipschitz": "none", "lr": 1e-4}
+    good = {"hidden_sizes": (32, 32), "epochs": 30, "lipschitz": "sampled", "L": 2.0}
+    res = select_dynamics(td, [bad, good], technique="backtrack", base=DynamicsConfig(progress=False), progress=False)
+    assert res.best == 1 and res.table[0]["epsilon"] > 3 * res.table[1]["epsilon"]
+    for row in res.table:  # the score is the stated objective of the measured numbers
+        assert row["objective"] == pytest.approx(bound_objective("backtrack", row["epsilon"], row["lipschitz"],
+                                                                 res.step))
+    assert res.step == pytest.approx(float((td["next", "observation"] - td["observation"]).norm(dim=-1).mean()),
+                                     rel=1e-5)
+    assert "★" in res.to_markdown().splitlines()[3]
+    assert bound_objective("disturbed_action", 0.1, 4.0, 1.0) == pytest.approx(0.001 * 4 + 5 * 0.1)
+    assert len(paper_grid()) == 25
+    # the same through the augmenter
+    rb = _buffer(td)
+    aug = CCILAugment("backtrack", dynamics="select", candidates=[bad, good], progress=False).fit(rb)
+    assert aug.selection.best == 1 and aug.report is aug.selection.report
+    assert aug.generate(rb).shape[0] == 2000
+    with pytest.raises(Exception, match="needs candidates"):
+        CCILAugment(dynamics="select")

@@ -38,6 +38,7 @@ from .dynamics.ensemble import EnsembleResidualMLP
 from .dynamics.functional import as_residual_function
 from .dynamics.lipschitz import LipschitzConfig, SlackPenalty, make_regularizer
 from .dynamics.model import ACTIVATIONS, DynamicsModel, ResidualMLP
+from .dynamics.selection import SelectionResult, select_dynamics
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels.bounds import BoundConstants
 from .labels.cache import LabelCache
@@ -90,6 +91,10 @@ class CCILAugment(Transform):
             (normalized units, see ``("ccil", "disagreement")``) or ``"p50"``/``"p90"``/
             ``"p95"``/``"p99"``/``"p100"``: that percentile of the spread at the expert rows
             themselves (``aug.report.disagreement``). ``None``: record, do not filter.
+        candidates: with ``dynamics="select"``: model configurations (dicts of model options
+            over this augmenter's, e.g. ``torchrl_ccil.dynamics.paper_grid()``); ``fit`` trains
+            each and keeps the one with the smallest bound objective for ``technique``
+            (App. E.9; :func:`~torchrl_ccil.dynamics.select_dynamics`), report in ``aug.selection``.
         slack_threshold: with a model trained with ``lipschitz="slack"``, labels are not
             made from rows whose slack ``λ_j`` fell below ``slack_threshold · λ̄``: the
             model found the dynamics discontinuous there (the paper discards those
@@ -139,6 +144,7 @@ class CCILAugment(Transform):
         label_ratio: int = 1,
         layout: str = "columns",
         max_disagreement: float | str | None = None,
+        candidates: list | None = None,
         tol: float = 1e-5,
         max_iter: int = 50,
         compute_residual: bool = True,
@@ -185,10 +191,19 @@ class CCILAugment(Transform):
         check_bool("progress", progress)
         check_bool("cache_labels", cache_labels)
         slack_threshold = check_float("slack_threshold", slack_threshold, allow_none=True)
+        if dynamics == "select":
+            if not candidates:
+                raise OptionError("dynamics='select' needs candidates=[...] (dicts of model options, e.g. "
+                                  "torchrl_ccil.dynamics.paper_grid()).")
+            self._candidates, dynamics = list(candidates), None
+        elif candidates is not None:
+            raise OptionError("candidates=... is for dynamics='select'.")
+        else:
+            self._candidates = None
         if dynamics is not None and not isinstance(dynamics, torch.nn.Module):
             raise OptionTypeError(
-                f"dynamics must be a TensorDictModule (observation, action -> ('next', 'observation')) or None "
-                f"to train one in fit(), got {type(dynamics).__name__}."
+                f"dynamics must be a TensorDictModule (observation, action -> ('next', 'observation')), None "
+                f"to train one in fit(), or 'select' (with candidates=...), got {type(dynamics).__name__}."
             )
         if not isinstance(device, (str, torch.device)):
             raise OptionTypeError(
@@ -226,6 +241,7 @@ class CCILAugment(Transform):
         self.progress = progress
         self.logger = logger
         self.dynamics = dynamics.to(self.device) if dynamics is not None else None
+        self.selection: SelectionResult | None = None  # dynamics="select": every candidate's numbers
         self.report: DynamicsReport | None = None
         self.counts = LabelCounts()
         self.cache_labels = bool(cache_labels)
@@ -265,7 +281,13 @@ class CCILAugment(Transform):
         """Train the dynamics model on ``rb``'s expert transitions (or, if a model was
         passed in, measure its ε and local Lipschitz constants on them) and return ``self``."""
         self._check_layout(rb)
-        if self.dynamics is None:
+        if self.dynamics is None and self._candidates is not None:
+            self.selection = select_dynamics(rb, self._candidates, technique=self.label_config.technique,
+                                             base=self.dynamics_config, keys=self.keys, progress=self.progress)
+            self.dynamics, self.report = self.selection.model, self.selection.report
+            if self.cache_labels:
+                self.build_label_cache(rb)
+        elif self.dynamics is None:
             self.dynamics, self.report = fit_dynamics(rb, self.dynamics_config, logger=self.logger, keys=self.keys)
             if self.cache_labels:
                 self.build_label_cache(rb)

@@ -1,5 +1,6 @@
 """Dynamics models: the residual model, Lipschitz regularizers, training and measurement."""
 
+from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function, batched_jacobian
 from .lipschitz import (
     LIPSCHITZ_OPTIONS,
@@ -15,6 +16,7 @@ from .lipschitz import (
     make_regularizer,
 )
 from .model import DynamicsModel, ResidualMLP
+from .selection import SelectionResult, bound_objective, paper_grid, select_dynamics
 from .training import (
     DynamicsConfig,
     DynamicsReport,
@@ -31,6 +33,7 @@ __all__ = [
     "DynamicsConfig",
     "DynamicsModel",
     "DynamicsReport",
+    "EnsembleResidualMLP",
     "JacobianPenalty",
     "LipschitzConfig",
     "LipschitzParams",
@@ -39,6 +42,7 @@ __all__ = [
     "ResidualFunction",
     "ResidualMLP",
     "SampledPenalty",
+    "SelectionResult",
     "SlackPenalty",
     "SpectralClamp",
     "SpectralRegularizer",
@@ -47,8 +51,11 @@ __all__ = [
     "as_residual_function",
     "bake_parametrizations",
     "batched_jacobian",
+    "bound_objective",
     "fit_dynamics",
     "load_transitions",
     "measure_dynamics",
     "make_regularizer",
+    "paper_grid",
+    "select_dynamics",
 ]

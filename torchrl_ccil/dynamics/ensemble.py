@@ -85,6 +85,16 @@ class EnsembleResidualMLP(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return obs + self.residual(obs, action)
 
+    def residual_and_spread(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`residual` and :meth:`disagreement` from one pass of the members."""
+        z = self.normalize_input(obs, action)
+        outs = self.member_outputs(z.unsqueeze(0).expand(self.size, *z.shape))
+        residual = self.out_shift + self.out_scale * outs.mean(0)
+        return residual, self._spread(outs.detach())
+
+    def _spread(self, outs: torch.Tensor) -> torch.Tensor:
+        return (outs.var(0, unbiased=False).sum(-1) / self.out_mask.sum().clamp_min(1.0)).sqrt()
+
     @torch.no_grad()
     def disagreement(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The members' spread at ``(s, a)`` in the model's normalized output space, ``[B]``.
@@ -94,6 +104,4 @@ class EnsembleResidualMLP(nn.Module):
         means the same on every dimension and task.
         """
         z = self.normalize_input(obs, action)
-        outs = self.member_outputs(z.unsqueeze(0).expand(self.size, *z.shape))
-        dims = self.out_mask.sum().clamp_min(1.0)
-        return (outs.var(0, unbiased=False).sum(-1) / dims).sqrt()
+        return self._spread(self.member_outputs(z.unsqueeze(0).expand(self.size, *z.shape)))

@@ -94,6 +94,29 @@ class ResidualFunction:
         return torch.device("cpu")
 
 
+def _ensemble_function(net: EnsembleResidualMLP) -> ResidualFunction:
+    """An ensemble's mean, remembering the members' spread of its last call.
+
+    A label's residual check and its disagreement are taken at the same ``(s_G, a)``: the
+    spread is kept from that one pass of the K members and reused when asked for the very
+    same tensors (identity, not value, so it can never be stale), instead of running the
+    members again.
+    """
+    last: list = [None, None, None]
+
+    def fn(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        residual, spread = net.residual_and_spread(obs, action)
+        last[:] = [obs, action, spread]
+        return residual
+
+    def disagreement(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if obs is last[0] and action is last[1]:
+            return last[2]
+        return net.disagreement(obs, action)
+
+    return ResidualFunction(fn, net, None, disagreement=disagreement)
+
+
 def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
     """Adapt a dynamics module to :class:`ResidualFunction`.
 
@@ -108,7 +131,7 @@ def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
     if isinstance(dynamics, DynamicsModel):
         dynamics = dynamics.residual_net
     if isinstance(dynamics, EnsembleResidualMLP):
-        return ResidualFunction(dynamics.residual, dynamics, None, disagreement=dynamics.disagreement)
+        return _ensemble_function(dynamics)
     if isinstance(dynamics, ResidualMLP):
         jac = dynamics.residual_jacobian if dynamics.has_closed_form_jacobian else None
         return ResidualFunction(dynamics.residual, dynamics, jac)

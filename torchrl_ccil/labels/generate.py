@@ -189,7 +189,11 @@ def label_tensors(
     spread = getattr(f, "disagreement", None)
     disagreement = None  # an optional field: only an ensemble has an estimate of its own error
     if spread is not None:  # its members' spread at the label (at s_t where the solve diverged)
-        disagreement = spread(torch.where(finite[:, None], x, ref), torch.nan_to_num(act))
+        # at x itself when every solve is finite (one host sync): the solver's last model call was there
+        if bool(finite.all()):  # (finite covers the action too)
+            disagreement = spread(x, act)
+        else:
+            disagreement = spread(torch.where(finite[:, None], x, ref), torch.nan_to_num(act))
     if config.max_disagreement is None:
         certain = torch.ones_like(finite)
     else:

@@ -20,6 +20,8 @@ at each disturbance level. Methods:
   the source transition's expert action (is it the corrective *pairing*, or smoothing?).
   ``ccil-unreg``: labels from an unregularized model. ``ccil-online``:
   ``rb.append_transform(CCILAugment(...))``, fresh labels in every sampled batch.
+  ``ccil-filtered``: labels from an ensemble of ``filter_ensemble`` such models, without those
+  where the members disagree more than at ``filter_threshold`` of the expert rows.
 
 One BC rule for every method: the policy width is chosen per method among
 ``bc.hidden_candidates`` on the development seeds (``select_seeds``, never the evaluation
@@ -83,7 +85,7 @@ from torchrl_ccil.suite.report import (  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
-METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online")
+METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online", "ccil-filtered")
 
 
 # ============================================================================ config
@@ -146,6 +148,11 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     online_label_ratio: int = 1
     """labels per expert row in each sampled batch for ccil-online"""
+    filter_ensemble: int = 5
+    """ccil-filtered: K models (the task's dynamics config each, own init and bootstrap), labels from their mean"""
+    filter_threshold: Literal["p50", "p90", "p95", "p99", "p100"] = "p95"
+    """ccil-filtered: reject labels whose members' spread exceeds this percentile of the spread at the expert
+    rows themselves (fixed before any result)"""
     audit_rows: int = 20_000
     """labels executed in the true simulator per seed (a random subset)"""
     threads: int = 0
@@ -210,6 +217,9 @@ def parse_config(argv=None) -> Config:
     bad = set(cfg.methods) - set(METHODS)
     if bad:
         raise SystemExit(f"unknown method(s) {sorted(bad)}; choose from {METHODS}")
+    if "ccil-filtered" in cfg.methods and cfg.dynamics.lipschitz == "spectral":
+        raise SystemExit("ccil-filtered trains an ensemble, which the 'spectral' option does not support yet; "
+                         "drop ccil-filtered for this task or pick another --dynamics.lipschitz")
     for name in cfg.bc.hidden_candidates:
         if not all(h.isdigit() and int(h) > 0 for h in name.split("x")):
             raise SystemExit(f"--bc.hidden-candidates: {name!r} is not a width like 64x64 or 256x256x256")
@@ -400,8 +410,12 @@ class Seed:
                 dyn.pop(k)
             if kind == "unreg":
                 dyn["lipschitz"] = "none"
+            labels = dataclasses.asdict(cfg.labels)
+            if kind == "ens":  # ccil-filtered: an ensemble of the same model, labels filtered by its spread
+                dyn["ensemble"] = cfg.filter_ensemble
+                labels["max_disagreement"] = cfg.filter_threshold
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
-            aug = CCILAugment(**dataclasses.asdict(cfg.labels), seed=self.seed, progress=cfg.progress, logger=logger,
+            aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,
                               device=cfg.dynamics.device, **dyn)
             t0 = time.perf_counter()
             self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
@@ -414,8 +428,16 @@ class Seed:
         if kind in self._labels:
             return self._labels[kind]
         # keyed by everything the labels depend on, so a changed config never reads stale labels
-        key = json.dumps([dataclasses.asdict(self.cfg.dynamics), dataclasses.asdict(self.cfg.labels),
-                          self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows], sort_keys=True)
+        dyn, lab = dataclasses.asdict(self.cfg.dynamics), dataclasses.asdict(self.cfg.labels)
+        # options added later, at their defaults, leave the key as it was (caches of earlier runs stay valid)
+        if dyn.get("ensemble") == 1:
+            dyn.pop("ensemble")
+        if lab.get("max_disagreement") is None:
+            lab.pop("max_disagreement")
+        parts = [dyn, lab, self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows]
+        if kind == "ens":
+            parts.append([self.cfg.filter_ensemble, self.cfg.filter_threshold])
+        key = json.dumps(parts, sort_keys=True)
         digest = hashlib.sha1(key.encode()).hexdigest()[:10]
         path = self.run_dir / "labels" / f"{self.cfg.task}_s{self.seed}_{kind}_{digest}.pt"
         if path.exists():  # our own file from an earlier run of this config: plain tensors only
@@ -494,7 +516,7 @@ class Seed:
             policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, online=rb)
             extra["sample_counts"] = online_aug.sample_counts.to_dict()
         else:
-            kind = "unreg" if method == "ccil-unreg" else "reg"
+            kind = {"ccil-unreg": "unreg", "ccil-filtered": "ens"}.get(method, "reg")
             data = self.label_rows(kind, states_only=method == "ccil-states")
             policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger)
             _, info = self.labels(kind)

@@ -108,6 +108,26 @@ def test_ensemble_state_round_trips_and_single_models_refuse_filtering():
         single.generate(rb)
     with pytest.raises(Exception, match="not implemented"):
         CCILAugment(ensemble=2, lipschitz="spectral")
+
+
+def test_a_slack_ensemble_shares_its_slack_network_and_still_flags_the_discontinuity():
+    from conftest import jump_transitions
+
+    rb = _buffer(jump_transitions(2000))
+    aug = CCILAugment("backtrack", ensemble=3, hidden_sizes=(32, 32), epochs=40, lipschitz="slack", progress=False,
+                      max_disagreement="p99").fit(rb)
+    reg = aug.report.regularizer
+    assert type(reg).__name__ == "SlackPenalty" and isinstance(aug.dynamics.residual_net, EnsembleResidualMLP)
+    aug.generate(rb)
+    c = aug.counts
+    assert c.generated == sum(getattr(c, f) for f in FATES)
+    buf = io.BytesIO()
+    torch.save(aug.state_dict(), buf)
+    buf.seek(0)
+    fresh = CCILAugment("backtrack", ensemble=3, hidden_sizes=(32, 32), lipschitz="slack", progress=False,
+                        max_disagreement="p99")
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
+    assert (fresh.generate(rb) == aug.generate(rb)).all()
     with pytest.raises(Exception, match="max_disagreement must be one of"):
         CCILAugment(max_disagreement="q95")
 

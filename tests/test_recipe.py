@@ -8,7 +8,7 @@ import pytest
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
-METHODS = ["bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online"]
+METHODS = ["bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online", "ccil-filtered"]
 
 
 def _tiny(tmp_path, task, *extra):

@@ -23,7 +23,8 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(HERE))
 from campaign import REST, TABLE1  # noqa: E402
 
-METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online")
+METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online",
+                "ccil-filtered")
 PROTOCOL_SEEDS = 10
 FAMILIES = {
     "MuJoCo locomotion": ("hopper", "walker2d", "halfcheetah", "ant"),

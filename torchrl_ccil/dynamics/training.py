@@ -74,7 +74,8 @@ class DynamicsConfig(LipschitzParams):
     ensemble: int = 1
     """K > 1: K models (independent initializations, each on its own bootstrap resample of the
     training rows) trained in one batched pass; labels use their mean, and their spread
-    (``disagreement``) can filter labels (``CCILAugment(max_disagreement=...)``)"""
+    (``disagreement``) can filter labels (``CCILAugment(max_disagreement=...)``). With ``slack``
+    the members share one slack network."""
     chunk_size: int = 65536
     max_in_memory_bytes: int = 4 << 30
 
@@ -90,10 +91,11 @@ class DynamicsConfig(LipschitzParams):
             raise OptionError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
         for name in ("lr", "weight_decay"):
             setattr(self, name, check_float(name, getattr(self, name), minimum=0.0, strict_minimum=name == "lr"))
-        if self.ensemble != 1 and self.lipschitz in ("spectral", "slack"):
+        if self.ensemble != 1 and self.lipschitz == "spectral":
             raise OptionError(
-                f"ensemble={self.ensemble} supports lipschitz 'none', 'sampled' and 'jacobian'; a {self.lipschitz!r} "
-                f"ensemble is not implemented (its layer parametrization / slack network are per model)."
+                f"ensemble={self.ensemble} supports lipschitz 'none', 'sampled', 'jacobian' and 'slack' (one slack "
+                f"network shared by the members: where the data is discontinuous is a property of the data); a "
+                f"'spectral' ensemble is not implemented (its clamp is a per-layer parametrization)."
             )
         for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size", "max_in_memory_bytes",
                      "ensemble"):

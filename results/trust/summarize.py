@@ -40,7 +40,8 @@ def main() -> None:
             f"precision / recall [{w}] (base rate)" for w in wrong) + " |"
         lines += [head, "|---|---|---|---|" + "---|" * len(wrong)]
         for t in r["thresholds"]:
-            pr = " | ".join(f"{fmt(t[f'precision[{w}]'], '.2f')} / {fmt(t[f'recall[{w}]'], '.2f')} "
+            pr = " | ".join("– (no label is wrong by this test)" if not t[f"wrong_rate[{w}]"] else
+                            f"{fmt(t[f'precision[{w}]'], '.2f')} / {fmt(t[f'recall[{w}]'], '.2f')} "
                             f"({100 * t[f'wrong_rate[{w}]']:.1f} %)" for w in wrong)
             lines.append(f"| {t['threshold']} ({t['limit']:.3g}) | {100 * t['removed']:.1f} % | "
                          f"{fmt(t['kept_gap_mean'])} / {fmt(t['kept_gap_p90'])} | "

@@ -106,8 +106,6 @@ def test_ensemble_state_round_trips_and_single_models_refuse_filtering():
     single = CCILAugment("backtrack", max_disagreement="p95", **OPTS).fit(rb)
     with pytest.raises(Exception, match="needs an ensemble"):
         single.generate(rb)
-    with pytest.raises(Exception, match="not implemented"):
-        CCILAugment(ensemble=2, lipschitz="spectral")
 
 
 def test_a_slack_ensemble_shares_its_slack_network_and_still_flags_the_discontinuity():
@@ -156,3 +154,21 @@ def test_selection_by_the_bound_picks_the_model_the_bound_prefers():
     assert aug.generate(rb).shape[0] == 2000
     with pytest.raises(Exception, match="needs candidates"):
         CCILAugment(dynamics="select")
+
+
+def test_a_spectral_ensemble_clamps_every_members_layers():
+    td, _, _ = linear_transitions(1000)
+    rb = _buffer(td)
+    aug = CCILAugment("backtrack", ensemble=3, hidden_sizes=(32, 32), epochs=5, lipschitz="spectral", L=0.5,
+                      progress=False).fit(rb)
+    net = aug.dynamics.residual_net
+    weights = [w for w in net.stacked if w.dim() == 3]
+    assert len(weights) == 3 and not net._spectral  # baked: plain members, no power-iteration state left
+    for w in weights:
+        assert (torch.linalg.matrix_norm(w.detach(), ord=2) <= 0.5 + 1e-5).all()
+    buf = io.BytesIO()
+    torch.save(aug.state_dict(), buf)
+    buf.seek(0)
+    fresh = CCILAugment("backtrack", ensemble=3, hidden_sizes=(32, 32), lipschitz="spectral", L=0.5, progress=False)
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
+    assert (fresh.generate(rb) == aug.generate(rb)).all()

@@ -38,6 +38,10 @@ p.add_argument("--ensemble", type=int, default=5)
 p.add_argument("--epochs", type=int, default=0, help="0: the config's")
 p.add_argument("--seed", type=int, default=1, help="a development seed")
 p.add_argument("--threads", type=int, default=1)
+p.add_argument("--lipschitz", default="", help="override the config's option (e.g. where it is 'spectral', "
+               "which ensembles do not support yet); stated in the output")
+p.add_argument("--L", type=float, default=0.0)
+p.add_argument("--lam", type=float, default=0.0)
 p.add_argument("--quick", action="store_true")
 p.add_argument("--out", default="")
 args = p.parse_args()
@@ -52,6 +56,9 @@ lab = {k: v for k, v in config.get("labels", {}).items() if k in ("technique", "
                                                                     "num_labels")}
 if args.epochs:
     dyn["epochs"] = args.epochs
+overrides = {k: v for k, v in (("lipschitz", args.lipschitz), ("L", args.L), ("lam", args.lam)) if v}
+if overrides:
+    dyn.update(overrides)
 if args.quick:
     dyn["hidden_sizes"] = (32, 32)
 t0 = time.perf_counter()
@@ -99,6 +106,7 @@ out = {
     "task": args.task, "seed": args.seed, "ensemble": args.ensemble,
     "dynamics": {**dyn, "hidden_sizes": list(dyn["hidden_sizes"])},
     "labels_config": lab, "epochs_note": "cut by --epochs" if args.epochs else "the config's",
+    "overrides": overrides,
     "val_error_p50": aug.report.val_error["p50"], "epochs_run": aug.report.epochs_run,
     "expert_disagreement": aug.report.disagreement, "labels": int(labels.shape[0]), "audited": int(kept.sum()),
     "gap_mean": float(gap.mean()), "gap_p90": float(gap.quantile(0.9)), "floor_p50": floor_p50,

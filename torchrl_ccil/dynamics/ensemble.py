@@ -37,7 +37,7 @@ class EnsembleResidualMLP(nn.Module):
 
     def __init__(
         self, obs_dim: int, action_dim: int, *, size: int, hidden_sizes: Sequence[int] = (512, 512),
-        activation: str | type[nn.Module] = "relu",
+        activation: str | type[nn.Module] = "relu", spectral_L: float | None = None,
     ) -> None:
         super().__init__()
         self.size = check_int("ensemble", size, minimum=2)
@@ -56,14 +56,61 @@ class EnsembleResidualMLP(nn.Module):
         self._template = [copy.deepcopy(first.net).to("meta")]
         for name in ("in_shift", "in_scale", "out_shift", "out_scale", "out_mask"):
             self.register_buffer(name, getattr(first, name).clone())
+        # the spectral option (Eq. 6) for every member at once: each layer's W_k / max(‖W_k‖₂ / L, 1),
+        # σ_k from a batched power iteration (SpectralClamp's procedure, one bmm per layer for all k)
+        self.spectral_L = None if spectral_L is None else float(spectral_L)
+        self._spectral: list[tuple[int, str, str]] = []
+        if self.spectral_L is not None:
+            for i, name in enumerate(self._names):
+                w = self.stacked[i]
+                if w.dim() != 3:
+                    continue
+                u = nn.functional.normalize(w.new_empty(w.shape[0], w.shape[1]).normal_(0, 1), dim=-1, eps=1e-12)
+                v = nn.functional.normalize(w.new_empty(w.shape[0], w.shape[2]).normal_(0, 1), dim=-1, eps=1e-12)
+                su, sv = f"_sn_u{i}", f"_sn_v{i}"
+                self.register_buffer(su, u)
+                self.register_buffer(sv, v)
+                self._spectral.append((i, su, sv))
+                self._power_iteration(i, su, sv, 15)
 
     # the normalization is the single model's, shared by every member
     set_normalization = ResidualMLP.set_normalization
     normalize_input = ResidualMLP.normalize_input
     has_closed_form_jacobian = False
 
+    @torch.no_grad()
+    def _power_iteration(self, i: int, su: str, sv: str, iterations: int) -> None:
+        w, u, v = self.stacked[i].detach(), getattr(self, su), getattr(self, sv)
+        for _ in range(iterations):  # in place: the buffers stay the same tensors
+            nn.functional.normalize(torch.bmm(w, v.unsqueeze(-1)).squeeze(-1), dim=-1, eps=1e-12, out=u)
+            nn.functional.normalize(torch.bmm(w.transpose(1, 2), u.unsqueeze(-1)).squeeze(-1), dim=-1, eps=1e-12,
+                                    out=v)
+
     def _params(self) -> dict[str, torch.Tensor]:
-        return dict(zip(self._names, self.stacked))
+        params = dict(zip(self._names, self.stacked))
+        for i, su, sv in self._spectral:
+            if self.training:
+                self._power_iteration(i, su, sv, 1)
+            w = self.stacked[i]
+            u, v = getattr(self, su).clone(), getattr(self, sv).clone()
+            sigma = torch.einsum("ko,koi,ki->k", u, w, v)
+            params[self._names[i]] = w / torch.clamp(sigma / self.spectral_L, min=1.0)[:, None, None]
+        return params
+
+    @torch.no_grad()
+    def bake(self) -> "EnsembleResidualMLP":
+        """Replace the clamped weights by their values (exact norms) and drop the power-iteration state.
+
+        As ``bake_parametrizations`` does for one model: the trained ensemble becomes plain
+        members with ‖W‖₂ ≤ L exactly, whose state dict loads into an unclamped ensemble.
+        """
+        for i, su, sv in self._spectral:
+            w = self.stacked[i]
+            sigma = torch.linalg.matrix_norm(w, ord=2)
+            w.div_(torch.clamp(sigma / self.spectral_L, min=1.0)[:, None, None])
+            del self._buffers[su], self._buffers[sv]
+        self._spectral, self.spectral_L = [], None
+        return self
 
     def member_outputs(self, z: torch.Tensor) -> torch.Tensor:
         """Each member's masked network output in normalized space: ``[K, B, d_in] -> [K, B, d]``."""

@@ -125,9 +125,8 @@ def select_dynamics(
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> s = torch.randn(512, 3); a = torch.randn(512, 1)
-        >>> td = TensorDict(observation=s, action=a, batch_size=[512],
-        ...                 next=TensorDict(observation=s + 0.1 * a, batch_size=[512]))
+        >>> s, a = torch.randn(512, 3), torch.randn(512, 1)
+        >>> td = TensorDict({"observation": s, "action": a, ("next", "observation"): s + 0.1 * a}, [512])
         >>> res = select_dynamics(td, [{"lipschitz": "none"}, {"lipschitz": "sampled", "L": 2.0}],
         ...                       base=DynamicsConfig(hidden_sizes=(16,), epochs=2), progress=False)
         >>> len(res.table), res.best in (0, 1)

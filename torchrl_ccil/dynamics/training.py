@@ -75,7 +75,7 @@ class DynamicsConfig(LipschitzParams):
     """K > 1: K models (independent initializations, each on its own bootstrap resample of the
     training rows) trained in one batched pass; labels use their mean, and their spread
     (``disagreement``) can filter labels (``CCILAugment(max_disagreement=...)``). With ``slack``
-    the members share one slack network."""
+    the members share one slack network; with ``spectral`` each member's layers are clamped."""
     chunk_size: int = 65536
     max_in_memory_bytes: int = 4 << 30
 
@@ -91,12 +91,6 @@ class DynamicsConfig(LipschitzParams):
             raise OptionError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
         for name in ("lr", "weight_decay"):
             setattr(self, name, check_float(name, getattr(self, name), minimum=0.0, strict_minimum=name == "lr"))
-        if self.ensemble != 1 and self.lipschitz == "spectral":
-            raise OptionError(
-                f"ensemble={self.ensemble} supports lipschitz 'none', 'sampled', 'jacobian' and 'slack' (one slack "
-                f"network shared by the members: where the data is discontinuous is a property of the data); a "
-                f"'spectral' ensemble is not implemented (its clamp is a per-layer parametrization)."
-            )
         for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size", "max_in_memory_bytes",
                      "ensemble"):
             setattr(self, name, check_int(name, getattr(self, name), minimum=1))
@@ -423,7 +417,8 @@ def fit_dynamics(
         K = cfg.ensemble
         if K > 1:
             net = EnsembleResidualMLP(obs_dim, act_dim, size=K, hidden_sizes=cfg.hidden_sizes,
-                                      activation=cfg.activation)
+                                      activation=cfg.activation,
+                                      spectral_L=lip_cfg.L if lip_cfg.kind == "spectral" else None)
             # each member's bootstrap resample of the training rows, drawn once
             boot = torch.randint(len(train), (K, len(train)), generator=g).to(data.device)
         else:
@@ -504,8 +499,12 @@ def fit_dynamics(
             train_err = _prediction_errors(f, train, cfg.chunk_size)
             val_err_all = _prediction_errors(f, val, cfg.chunk_size) if len(val) else train_err
         ks, ka = _local_lipschitz(f, data, cfg.lipschitz_rows, cfg.seed)
-        spread = _disagreement(net, data, cfg.chunk_size) if K > 1 else {}
-    bake_parametrizations(net)
+    if K > 1:
+        net.bake()  # the spectral clamp's exact norms, as for one model
+        spread = _disagreement(net, data, cfg.chunk_size)
+    else:
+        bake_parametrizations(net)
+        spread = {}
     model = DynamicsModel(net, keys=keys)
     model.eval()
     report = DynamicsReport(

@@ -35,11 +35,12 @@ from .data.transitions import (
     validate_transitions,
 )
 from .dynamics.ensemble import EnsembleResidualMLP
-from .dynamics.functional import as_residual_function
+from .dynamics.functional import as_residual_function, check_dynamics_module
 from .dynamics.lipschitz import LipschitzConfig, SlackPenalty, make_regularizer
 from .dynamics.model import ACTIVATIONS, DynamicsModel, ResidualMLP
 from .dynamics.selection import SelectionResult, select_dynamics
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
+from .labels.assemble import expert_rows, sampled_columns
 from .labels.bounds import BoundConstants
 from .labels.cache import LabelCache
 from .labels.generate import LabelConfig, LabelCounts, label_tensordict, label_tensors
@@ -47,10 +48,8 @@ from .labels.layout import (
     CCIL_KEY,
     CCIL_MASK_KEY,
     CORRECTIVE_KEY,
-    LABEL_FIELDS,
     NUM_FATES,
     dtypes_of,
-    expert_fields,
     reject_unrepresentable,
 )
 from .validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
@@ -331,43 +330,14 @@ class CCILAugment(Transform):
         self._cache = LabelCache.build(iter_storage_chunks(storage, self.chunk_size), solve, storage_layout(storage))
         return self
 
-    def _check_user_model(self, rb) -> None:
-        """Run a given model once on a few rows: right key, shape, dtype and finite values, or a clear error."""
-        _, rows = next(iter_storage_chunks(rb, 64)) if not isinstance(rb, TensorDictBase) else (0, rb[:64])
-        k = self.keys
-        rows = validate_transitions(rows, where="the data passed to fit", keys=k)
-        obs = rows.get(k.observation).to(self.device)
-        act = rows.get(k.action).to(self.device)
-        td = TensorDict(batch_size=obs.shape[:1], device=self.device)
-        td.set(k.observation, obs)
-        td.set(k.action, act)
-        try:
-            with torch.no_grad():
-                out = self.dynamics(td)
-        except Exception as e:  # the user's code: say that it is, and what it was given
-            raise OptionError(
-                f"the dynamics model failed on a batch of {obs.shape[0]} rows (observation {tuple(obs.shape)}, action "
-                f"{tuple(act.shape)}): {type(e).__name__}: {e}"
-            ) from e
-        pred = out.get(k.next_observation, None) if isinstance(out, TensorDictBase) else None
-        if pred is None:
-            raise OptionError(f"the dynamics model must write {k.next_observation!r} into its output TensorDict.")
-        if pred.shape != obs.shape:
-            raise OptionError(
-                f"the dynamics model returned {k.next_observation!r} of shape {tuple(pred.shape)} for observations "
-                f"of shape {tuple(obs.shape)}: it must predict the next state, one row per row."
-            )
-        if pred.dtype != torch.float32:
-            raise OptionError(f"the dynamics model returned {pred.dtype}; return float32 (e.g. `.float()`).")
-        if not bool(torch.isfinite(pred).all()):
-            raise OptionError("the dynamics model returned NaN/inf on the expert data: fix the model before CCIL.")
-
     def calibrate(self, rb) -> "CCILAugment":
         """Measure the current model's ε and local constants on ``rb`` (cached in ``report``)."""
         if self.dynamics is None:
             raise RuntimeError("no dynamics model to calibrate: pass dynamics=... or call fit(rb).")
         self._cache = None  # a new model invalidates cached labels
-        self._check_user_model(rb)
+        _, rows = next(iter_storage_chunks(rb, 64)) if not isinstance(rb, TensorDictBase) else (0, rb[:64])
+        rows = validate_transitions(rows, where="the data passed to fit", keys=self.keys)
+        check_dynamics_module(self.dynamics, rows, self.keys, self.device)
         self.report = measure_dynamics(
             self.dynamics,
             rb,
@@ -536,32 +506,12 @@ class CCILAugment(Transform):
             if include_expert:
                 if bound_eps is None:
                     bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
-                expert = self._expert_layout(rows, offset, bound_eps, self.keys, set(labels.get(CCIL_KEY).keys()))
+                expert = expert_rows(rows, offset, bound_eps, self.keys, set(labels.get(CCIL_KEY).keys()))
                 chunk = torch.cat([expert, labels.to(expert.device)], 0) if labels.shape[0] else expert
                 if chunk.shape[0]:  # a chunk of only D4RL-zeroed rows writes nothing
                     out.extend(chunk)
             elif labels.shape[0]:
                 out.extend(labels)
-        return out
-
-    @staticmethod
-    def _expert_layout(
-        rows: TensorDictBase, offset: int, epsilon: float, keys: TransitionKeys, present=None
-    ) -> TensorDict:
-        n = rows.batch_size[0]
-        keep = usable_rows(rows, keys)
-        rows = rows[keep]
-        n_keep = rows.batch_size[0]
-        dev = rows.device
-        source = torch.arange(offset, offset + n, device=dev)[keep]
-        out = TensorDict(
-            {CORRECTIVE_KEY: torch.zeros(n_keep, dtype=torch.bool, device=dev),
-             CCIL_KEY: TensorDict(expert_fields(n_keep, epsilon, dev, source=source, present=present),
-                                  batch_size=[n_keep])},
-            batch_size=[n_keep],
-        )
-        for key in (keys.observation, keys.action, keys.next_observation):
-            out.set(key, rows.get(key))
         return out
 
     # ------------------------------------------------------------------ state
@@ -675,7 +625,7 @@ class CCILAugment(Transform):
         labels, tally = reject_unrepresentable(labels, dtypes_of(tensordict, self.keys), tally)
         self._sample_generated += labels["observation"].shape[0]
         self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
-        out = self._assemble(tensordict, labels, k, constants.epsilon, self.keys)
+        out = sampled_columns(tensordict, labels, k, constants.epsilon, self.keys)
         if self.layout == "columns":
             return out
         # beside: the sampled rows stay as they were; only the label columns, in the label layout
@@ -683,43 +633,6 @@ class CCILAugment(Transform):
                 if key in out.keys(True)]
         tensordict.set(CCIL_LABELS_KEY, out[:, 1:].select(*kept, CORRECTIVE_KEY, CCIL_KEY))
         return tensordict
-
-    @staticmethod
-    def _assemble(
-        td: TensorDictBase, labels: dict[str, torch.Tensor], k: int, epsilon: float, keys: TransitionKeys
-    ) -> TensorDictBase:
-        # Built leaf by leaf (one where/cat per key) rather than with TensorDict indexing and
-        # stacking: at a few hundred rows per sampled batch the per-op overhead of the latter
-        # cost more than the model call itself (benchmarks/augment_speed.py measures it).
-        b, dev = td.batch_size[0], td.device
-        acc = labels["accepted"].reshape(b, k)
-        present = set(td.keys(include_nested=True, leaves_only=True))
-        layout = {keys.observation: "observation", keys.action: "action"}
-        if keys.next_observation in present:
-            layout[keys.next_observation] = "next_observation"
-
-        def merge(key, leaf: torch.Tensor) -> torch.Tensor:
-            key = key if isinstance(key, str) else tuple(key)
-            if key in layout:
-                # a rejected label is never written: its slot repeats the expert row, masked out
-                lab = labels[layout[key]].to(leaf.dtype).reshape(b, k, *leaf.shape[1:])
-                acc_b = acc.reshape(b, k, *([1] * (leaf.ndim - 1)))
-                lab = torch.where(acc_b, lab, leaf.unsqueeze(1))
-            else:  # keys outside the CCIL layout (reward, done, ...) are unknown for a label: zeros
-                lab = leaf.new_zeros(b, k, *leaf.shape[1:])
-            return torch.cat([leaf.unsqueeze(1), lab], 1)
-
-        out = td.named_apply(merge, nested_keys=True, batch_size=[b, 1 + k])
-        out.set(CORRECTIVE_KEY, torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=dev),
-                                           torch.ones(b, k, dtype=torch.bool, device=dev)], 1))
-        expert = expert_fields((b, 1), epsilon, dev, present=labels)  # column 0: the expert rows
-        fields = {
-            f.name: torch.cat([expert[f.name], labels[f.name].to(f.dtype).reshape(b, k)], 1)
-            for f in LABEL_FIELDS if f.name in expert
-        }
-        fields["valid"] = torch.cat([expert["valid"], acc], 1)
-        out.set(CCIL_KEY, TensorDict(fields, batch_size=[b, 1 + k], device=td.device))
-        return out
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # writing to the buffer stores the expert data untouched

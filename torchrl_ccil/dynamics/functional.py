@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
@@ -18,7 +18,7 @@ from ..validation import OptionError, OptionTypeError
 from .ensemble import EnsembleResidualMLP
 from .model import DynamicsModel, ResidualMLP
 
-__all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian"]
+__all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian", "check_dynamics_module"]
 
 
 def batched_jacobian(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
@@ -163,3 +163,34 @@ def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
         f"dynamics must be a TensorDictModule reading observation/action and writing "
         f"('next', 'observation'); got {type(dynamics).__name__}."
     )
+
+
+def check_dynamics_module(dynamics, rows: TensorDictBase, keys, device) -> None:
+    """Run a user's dynamics module once on a few validated rows: right key, shape, dtype and finite
+    values, or a clear error naming what is wrong."""
+    k = keys
+    obs = rows.get(k.observation).to(device)
+    act = rows.get(k.action).to(device)
+    td = TensorDict(batch_size=obs.shape[:1], device=device)
+    td.set(k.observation, obs)
+    td.set(k.action, act)
+    try:
+        with torch.no_grad():
+            out = dynamics(td)
+    except Exception as e:  # the user's code: say that it is, and what it was given
+        raise OptionError(
+            f"the dynamics model failed on a batch of {obs.shape[0]} rows (observation {tuple(obs.shape)}, action "
+            f"{tuple(act.shape)}): {type(e).__name__}: {e}"
+        ) from e
+    pred = out.get(k.next_observation, None) if isinstance(out, TensorDictBase) else None
+    if pred is None:
+        raise OptionError(f"the dynamics model must write {k.next_observation!r} into its output TensorDict.")
+    if pred.shape != obs.shape:
+        raise OptionError(
+            f"the dynamics model returned {k.next_observation!r} of shape {tuple(pred.shape)} for observations "
+            f"of shape {tuple(obs.shape)}: it must predict the next state, one row per row."
+        )
+    if pred.dtype != torch.float32:
+        raise OptionError(f"the dynamics model returned {pred.dtype}; return float32 (e.g. `.float()`).")
+    if not bool(torch.isfinite(pred).all()):
+        raise OptionError("the dynamics model returned NaN/inf on the expert data: fix the model before CCIL.")

@@ -1,4 +1,4 @@
-"""Train a MuJoCo locomotion expert with TorchRL's SAC, resumable across stopped sessions.
+"""Train a MuJoCo locomotion or DeepMind Control expert with TorchRL's SAC, resumable across sessions.
 
     python recipes/train_expert.py --task halfcheetah                  # trains, checkpoints, resumes by default
     python recipes/train_expert.py --task ant --total-frames 1000000
@@ -60,8 +60,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # ============================================================================ config
 @dataclass
 class Config:
-    task: Literal["hopper", "walker2d", "halfcheetah", "ant"] = "halfcheetah"
-    """a MuJoCo locomotion task of the suite"""
+    task: Literal["hopper", "walker2d", "halfcheetah", "ant", "dmc-cartpole-swingup", "dmc-reacher-easy",
+                  "dmc-finger-spin", "dmc-walker-walk"] = "halfcheetah"
+    """a MuJoCo locomotion or DeepMind Control task of the suite"""
     seed: int = 0
     total_frames: int = 1_000_000
     init_random_frames: int = 10_000

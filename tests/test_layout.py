@@ -37,7 +37,7 @@ def test_public_names_of_the_suite_are_re_exported_where_they_used_to_be():
 
     assert make_env is suite.make_env and TASKS is suite.TASKS and task_spec is suite.task_spec
     assert make_expert is suite.make_expert and load_demos is suite.load_demos and evaluate is suite.evaluate
-    assert len(TASKS) == 18
+    assert len(TASKS) == 22  # the paper's 18 and four DeepMind Control tasks
 
 
 def test_every_record_is_complete():

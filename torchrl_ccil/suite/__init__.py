@@ -6,8 +6,8 @@ package knows all of them, through one registry (:class:`TaskSpec` records in
 policies in :mod:`torchrl_ccil.experts`. Arrows go from the suite to the core, never back.
 
 >>> from torchrl_ccil.suite import TASKS, make_env, make_expert
->>> len(TASKS)
-18
+>>> len(TASKS)  # the paper's 18 and four DeepMind Control tasks
+22
 >>> env = make_env("pendulum", batch_size=[2], seed=0)
 >>> env.rollout(5, policy=make_expert("pendulum"))["action"].shape
 torch.Size([2, 5, 1])

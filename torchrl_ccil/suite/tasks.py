@@ -70,7 +70,14 @@ def _make_drone(task: str):
 
 
 def _neural_expert(task: str):
-    return lambda: deferred("torchrl_ccil.experts.sac", "load_expert_file")(expert_weights_path(task))
+    def make():
+        path = expert_weights_path(task)
+        if not path.exists():
+            raise FileNotFoundError(f"no trained expert for {task!r} at {path}: train one with "
+                                    f"`python recipes/train_expert.py --task {task}`.")
+        return deferred("torchrl_ccil.experts.sac", "load_expert_file")(path)
+
+    return make
 
 
 # ---------------------------------------------------------------- pendulum (App. E.7)
@@ -138,3 +145,36 @@ register_task(TaskSpec(
     reference=_f1tenth_reference, eval_noise=(0.0, 2e-4, 4e-4, 8e-4, 0.003),
     no_ground_truth_reason="the policy sees a 1080-beam LiDAR scan: the car's state cannot be set from it",
 ))
+
+# ---------------------------------------------------------------- DeepMind Control Suite (TorchRL's DMControlEnv)
+# experts: SAC by recipes/train_expert.py; demos: 10 trajectories (few enough that BC suffers, as Table 4 does
+# for MuJoCo); evaluation noise fixed before any result: n = 0, 0.01, 0.03 (the locomotion family's levels)
+_DMC_TRUTH = {"dmc-cartpole-swingup": None}
+_DMC_NO_TRUTH = {
+    "dmc-reacher-easy": "the target's position is not in the state vector (only its offset to the finger): "
+                        "setting it needs the arm's forward kinematics, not mapped yet",
+    "dmc-finger-spin": "the observation's positions are tip coordinates, not the hinge angles: not mapped yet",
+    "dmc-walker-walk": "the observation holds body orientations and the torso height, not the joint angles and "
+                       "root position: not mapped yet",
+}
+
+
+def _make_dmc(task: str):
+    def make(batch_size=(), device="cpu", seed=None):
+        from ..envs.dmc import make_dmc
+
+        return make_dmc(task, batch_size, device, seed)
+
+    return make
+
+
+for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"):
+    register_task(TaskSpec(
+        _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), None,
+        f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
+        demo_collection="batched", eval_noise=(0.0, 0.01, 0.03),
+        ground_truth=(lambda: deferred("torchrl_ccil.envs.dmc", "CartpoleGroundTruth")())
+        if _name in _DMC_TRUTH else None,
+        no_ground_truth_reason=_DMC_NO_TRUTH.get(_name, ""),
+        scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"),
+    ))

@@ -1,0 +1,45 @@
+"""DeepMind Control tasks through TorchRL's DMControlEnv: specs, batching, the true step."""
+
+import pytest
+import torch
+
+pytest.importorskip("dm_control")
+pytest.importorskip("mujoco")
+
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+from torchrl_ccil.envs.dmc import DMC_TASKS  # noqa: E402
+from torchrl_ccil.suite import make_env, task_spec  # noqa: E402
+
+
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
+def test_specs_float32_observation_and_episode_length(task):
+    env = make_env(task, seed=0)
+    check_env_specs(env)
+    ro = env.rollout(3)
+    assert ro["observation"].dtype == torch.float32 and ro["observation"].ndim == 2
+    assert task_spec(task).max_steps == 1000
+
+
+def test_batched_envs_are_seeded_apart_and_reproducible():
+    a = make_env("dmc-cartpole-swingup", batch_size=[3], seed=5).reset()["observation"]
+    b = make_env("dmc-cartpole-swingup", batch_size=[3], seed=5).reset()["observation"]
+    assert torch.equal(a, b) and not torch.equal(a[0], a[1])
+
+
+def test_cartpole_ground_truth_matches_the_env_step():
+    env = make_env("dmc-cartpole-swingup", seed=1)
+    ro = env.rollout(200)  # random actions
+    step = task_spec("dmc-cartpole-swingup").ground_truth()
+    pred = step(ro["observation"], ro["action"])
+    assert (pred - ro["next", "observation"]).abs().max() < 1e-5
+    for task in ("dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"):
+        spec = task_spec(task)
+        assert spec.ground_truth is None and spec.no_ground_truth_reason
+
+
+def test_missing_expert_says_how_to_train_one():
+    from torchrl_ccil.suite import make_expert
+
+    with pytest.raises(FileNotFoundError, match="recipes/train_expert.py --task dmc-walker-walk"):
+        make_expert("dmc-walker-walk")

@@ -5,7 +5,8 @@ Two ways to use it, both on the same fitted object:
 - sample time: ``rb.append_transform(aug)``; every sampled batch ``[B]`` comes back as
   ``[B, 1 + label_ratio]``: column 0 holds the expert rows untouched, the other columns
   fresh corrective labels for them (new action noise each time), flagged by
-  ``"is_corrective"`` and masked by ``("ccil", "valid")`` where rejected;
+  ``"is_corrective"`` and masked by ``("ccil", "valid")`` where rejected (``layout="beside"``:
+  the batch stays ``[B]``, its labels ``[B, label_ratio]`` under ``"ccil_labels"``);
 - offline: ``aug.generate(rb)`` returns every accepted label over the whole storage, and
   ``aug.write_labels(rb, out)`` writes them (optionally with the expert rows) into a
   second buffer, chunk by chunk.
@@ -58,7 +59,6 @@ __all__ = ["CCIL_LABELS_KEY", "CCIL_MASK_KEY", "CORRECTIVE_KEY", "LAYOUTS", "CCI
 
 LAYOUTS = ("columns", "beside")
 CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batch [B], as [B, label_ratio]
-
 
 
 class CCILAugment(Transform):

@@ -14,6 +14,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from ..data.transitions import DEFAULT_KEYS
 from ..validation import OptionError, OptionTypeError
 from .ensemble import EnsembleResidualMLP
 from .model import DynamicsModel, ResidualMLP
@@ -125,8 +126,6 @@ def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
     observation key (``keys``: a :class:`~torchrl_ccil.data.TransitionKeys`; default
     ``observation``, ``action`` → ``("next", "observation")``).
     """
-    from ..data.transitions import DEFAULT_KEYS
-
     keys = keys or DEFAULT_KEYS
     if isinstance(dynamics, DynamicsModel):
         dynamics = dynamics.residual_net
@@ -167,7 +166,22 @@ def as_residual_function(dynamics: nn.Module, keys=None) -> ResidualFunction:
 
 def check_dynamics_module(dynamics, rows: TensorDictBase, keys, device) -> None:
     """Run a user's dynamics module once on a few validated rows: right key, shape, dtype and finite
-    values, or a clear error naming what is wrong."""
+    values, or a clear error naming what is wrong.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_ccil.data import DEFAULT_KEYS
+        >>> rows = TensorDict(observation=torch.zeros(4, 3), action=torch.zeros(4, 1), batch_size=[4])
+        >>> bad = TensorDictModule(lambda s, a: s[:, :2], in_keys=["observation", "action"],
+        ...                        out_keys=[("next", "observation")])
+        >>> try:
+        ...     check_dynamics_module(bad, rows, DEFAULT_KEYS, "cpu")
+        ... except Exception as e:
+        ...     print(str(e)[:60])
+        the dynamics model returned ('next', 'observation') of shape
+    """
     k = keys
     obs = rows.get(k.observation).to(device)
     act = rows.get(k.action).to(device)

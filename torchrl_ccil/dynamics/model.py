@@ -9,6 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
+from ..data.transitions import DEFAULT_KEYS
 from ..validation import OptionError
 
 __all__ = ["ACTIVATIONS", "DynamicsModel", "ResidualMLP"]
@@ -174,8 +175,6 @@ class DynamicsModel(TensorDictModule):
     """
 
     def __init__(self, residual_net: ResidualMLP, *, keys=None) -> None:
-        from ..data.transitions import DEFAULT_KEYS  # data/ imports nothing from dynamics/
-
         keys = keys or DEFAULT_KEYS
         super().__init__(residual_net, in_keys=[keys.observation, keys.action], out_keys=[keys.next_observation])
 

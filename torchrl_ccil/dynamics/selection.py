@@ -35,7 +35,14 @@ __all__ = ["SelectionResult", "bound_objective", "paper_grid", "select_dynamics"
 
 
 def bound_objective(technique: str, epsilon: float, lipschitz: float, step: float) -> float:
-    """The App. E.9 score of a model (smaller is better); see the module doc."""
+    """The App. E.9 score of a model (smaller is better); see the module doc.
+
+    Example:
+        >>> round(bound_objective("backtrack", epsilon=0.1, lipschitz=2.0, step=0.5), 6)
+        2.1
+        >>> round(bound_objective("disturbed_action", epsilon=0.1, lipschitz=2.0, step=0.5), 6)
+        0.302
+    """
     check_choice("technique", technique, ("backtrack", "disturbed_action"))
     if technique == "backtrack":
         return epsilon + 2.0 * lipschitz * step

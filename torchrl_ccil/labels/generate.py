@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from tensordict import TensorDict
 
+from ..data.transitions import DEFAULT_KEYS
 from ..dynamics.functional import ResidualFunction
 from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
@@ -258,9 +259,18 @@ def label_tensordict(t: dict[str, torch.Tensor], *, keys=None, accepted: bool = 
 
     ``keys``: a :class:`~torchrl_ccil.data.TransitionKeys` naming where observation, action
     and next observation go (default: TorchRL's). ``accepted``: keep ``("ccil", "accepted")``.
-    """
-    from ..data.transitions import DEFAULT_KEYS
 
+    Example:
+        >>> import torch
+        >>> from torchrl_ccil.data import TransitionKeys
+        >>> t = {"observation": torch.zeros(2, 3), "action": torch.zeros(2, 1), "next_observation": torch.ones(2, 3),
+        ...      "distance": torch.zeros(2), "residual": torch.zeros(2), "bound": torch.ones(2),
+        ...      "converged": torch.ones(2, dtype=torch.bool), "source_index": torch.arange(2),
+        ...      "iterations": torch.ones(2, dtype=torch.int32)}
+        >>> td = label_tensordict(t, keys=TransitionKeys(observation="state", next_observation=("next", "state")))
+        >>> td["next", "state"].shape, bool(td["is_corrective"].all())
+        (torch.Size([2, 3]), True)
+    """
     keys = keys or DEFAULT_KEYS
     m = t["observation"].shape[0]
     names = label_field_names(t) + (("accepted",) if accepted else ())

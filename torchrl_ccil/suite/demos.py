@@ -25,7 +25,12 @@ CACHE_VERSION = "v2"  # bump when the collection procedure changes (v2: seeded M
 
 
 def reference_tasks(*, by_default: bool = False) -> tuple[str, ...]:
-    """Tasks with a published demonstration file (``by_default``: read unless ``source="expert"``)."""
+    """Tasks with a published demonstration file (``by_default``: read unless ``source="expert"``).
+
+    Example:
+        >>> reference_tasks(by_default=True)
+        ('hopper', 'walker2d')
+    """
     return tuple(n for n, s in TASKS.items() if s.reference is not None and (s.reference_by_default or not by_default))
 
 

@@ -61,6 +61,17 @@ def label_gaps(step, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
 
     ``step`` is a task's ground truth (``TaskSpec.ground_truth()``); rows whose state the
     observation does not determine (``step.unclipped`` False) are left out: the mask says which.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_ccil.envs import pendulum
+        >>> s, a = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.5]]), torch.zeros(2, 1)
+        >>> td = TensorDict(observation=s, action=a, batch_size=[2],
+        ...                 next=TensorDict(observation=pendulum.transition(s, a), batch_size=[2]))
+        >>> gap, covered = label_gaps(lambda o, u: pendulum.transition(o, u), td)
+        >>> float(gap.max()), covered.tolist()
+        (0.0, [True, True])
     """
     obs, act = td["observation"], td["action"]
     keep = step.unclipped(obs) if hasattr(step, "unclipped") else torch.ones(obs.shape[0], dtype=torch.bool)

@@ -55,10 +55,25 @@ from .labels.layout import (
 )
 from .validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
 
-__all__ = ["CCIL_LABELS_KEY", "CCIL_MASK_KEY", "CORRECTIVE_KEY", "LAYOUTS", "CCILAugment"]
+__all__ = ["CCIL_LABELS_KEY", "CCIL_MASK_KEY", "CORRECTIVE_KEY", "LAYOUTS", "SEEDINGS", "CCILAugment", "chunk_seed"]
 
 LAYOUTS = ("columns", "beside")
+SEEDINGS = ("stream", "chunk")
 CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batch [B], as [B, label_ratio]
+
+
+def chunk_seed(seed: int, first_row: int) -> int:
+    """The seed of the label chunk starting at storage row ``first_row`` (``seeding="chunk"``).
+
+    SplitMix64 of the pair, so neighbouring chunks get unrelated generator states (torch's
+    CPU generator is a Mersenne Twister, whose streams from nearby integer seeds are
+    correlated at first); a pure function of its arguments, whoever computes it.
+    """
+    mask = (1 << 64) - 1
+    z = (seed * 0x9E3779B97F4A7C15 + first_row + 1) & mask
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+    return (z ^ (z >> 31)) & ((1 << 63) - 1)
 
 
 class CCILAugment(Transform):
@@ -98,8 +113,17 @@ class CCILAugment(Transform):
             made from rows whose slack ``λ_j`` fell below ``slack_threshold · λ̄``: the
             model found the dynamics discontinuous there (the paper discards those
             regions). Counted as ``discontinuous``. ``None`` disables it.
-        chunk_size: labels solved at once (bounds memory on large storages).
+        chunk_size: labels solved at once (bounds memory on large storages). Chunks lie on a
+            fixed grid over the storage's rows (``chunk_size // num_labels`` rows each for
+            ``disturbed_action``), which is also the grain of ``rows=`` ranges.
         seed: seeds model training, :meth:`generate`, and the sample-time noise stream.
+        seeding: how :meth:`generate`/:meth:`write_labels` draw ``disturbed_action`` noise.
+            ``"stream"``: one generator through the storage, chunk after chunk (what every
+            result so far was made with). ``"chunk"``: each chunk from its own generator,
+            seeded by ``(seed, index of the chunk's first row)``, so that any partition of the
+            storage into ``rows=`` ranges (one worker each, see ``torchrl_ccil.distributed``)
+            gives the labels of the whole-storage call bit for bit. Backtrack labels draw no
+            noise: both give the same labels. The sampling transform always uses the stream.
         device: where the model runs (``"cpu"``, ``"cuda"``); data moves there per chunk.
         progress: tqdm bars for training and generation.
         logger: a TorchRL logger for dynamics training.
@@ -152,6 +176,7 @@ class CCILAugment(Transform):
         slack_threshold: float | None = 0.5,
         chunk_size: int = 65536,
         seed: int = 0,
+        seeding: str = "stream",
         device: str | torch.device = "cpu",
         progress: bool = True,
         logger=None,
@@ -162,6 +187,16 @@ class CCILAugment(Transform):
         done_key: str | tuple[str, ...] = ("next", "done"),
         **model_and_training_options,
     ) -> None:
+        # what a remote worker needs to rebuild this augmenter before loading its state dict
+        # (torchrl_ccil.distributed ships these and state_dict(), never a pickle of the object)
+        self._options = dict(
+            technique=technique, solver=solver, epsilon=epsilon, num_labels=num_labels, delta=delta,
+            label_ratio=label_ratio, layout=layout, max_disagreement=max_disagreement, tol=tol, max_iter=max_iter,
+            compute_residual=compute_residual, bound_lipschitz=bound_lipschitz, bound_percentile=bound_percentile,
+            slack_threshold=slack_threshold, chunk_size=chunk_size, seed=seed, seeding=seeding, device=str(device),
+            progress=progress, cache_labels=cache_labels, observation_key=observation_key, action_key=action_key,
+            next_observation_key=next_observation_key, done_key=done_key, **model_and_training_options,
+        )
         keys = TransitionKeys(observation_key, action_key, next_observation_key, done_key)
         super().__init__(in_keys=[keys.observation, keys.action], out_keys=[keys.observation, keys.action])
         self.keys = keys
@@ -187,6 +222,7 @@ class CCILAugment(Transform):
         self.max_disagreement = max_disagreement
         chunk_size = check_int("chunk_size", chunk_size, minimum=1)
         seed = check_int("seed", seed)
+        self.seeding = check_choice("seeding", seeding, SEEDINGS)
         check_bool("progress", progress)
         check_bool("cache_labels", cache_labels)
         slack_threshold = check_float("slack_threshold", slack_threshold, allow_none=True)
@@ -274,6 +310,26 @@ class CCILAugment(Transform):
         if isinstance(self.dynamics, DynamicsModel):  # our own model: it reads and writes the new keys too
             self.dynamics = DynamicsModel(self.dynamics.residual_net, keys=self.keys)
         return self
+
+    def options(self) -> dict:
+        """This augmenter's constructor arguments, as now set (keys, chunk size, seeding, filters).
+
+        ``CCILAugment(**aug.options())`` followed by ``load_state_dict(aug.state_dict())``
+        rebuilds the fitted augmenter in another process, with no pickle of the object: what
+        ``torchrl_ccil.distributed`` ships to its workers. A user-given dynamics module is not
+        among them (the state dict rebuilds only torchrl_ccil's own models).
+
+        Example:
+            >>> aug = CCILAugment("disturbed_action", epsilon=0.5, seeding="chunk", progress=False)
+            >>> twin = CCILAugment(**aug.options())
+            >>> twin.options() == aug.options()
+            True
+        """
+        k = self.keys
+        return {**self._options, "observation_key": k.observation, "action_key": k.action,
+                "next_observation_key": k.next_observation, "done_key": k.done, "chunk_size": self.chunk_size,
+                "seeding": self.seeding, "progress": self.progress, "device": str(self.device),
+                "slack_threshold": self.slack_threshold, "max_disagreement": self.max_disagreement}
 
     # ------------------------------------------------------------------ fitting
     def fit(self, rb) -> "CCILAugment":
@@ -429,40 +485,109 @@ class CCILAugment(Transform):
         z = self.dynamics.residual_net.normalize_input(obs, action)
         return reg.slack(z) >= self.slack_threshold * reg.config.slack_baseline
 
-    def _iter_labels(self, rb, seed: int | None, progress: bool | None):
-        """Yield ``(offset, raw rows, accepted labels)`` chunk by chunk over the storage."""
+    @property
+    def rows_per_chunk(self) -> int:
+        """Storage rows solved per chunk by :meth:`generate`/:meth:`write_labels` (the grain of ``rows=``)."""
+        per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
+        return max(1, self.chunk_size // per_row)
+
+    def row_ranges(self, rb, parts: int) -> list[slice]:
+        """Split the storage into at most ``parts`` contiguous, chunk-aligned row ranges.
+
+        Each range is a valid ``rows=`` for :meth:`generate`/:meth:`write_labels`; together they
+        cover every row once, in order. With ``seeding="chunk"`` (or backtrack labels) their
+        labels, concatenated, are those of the whole-storage call.
+
+        Example:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage
+            >>> s = torch.randn(1000, 3); a = torch.randn(1000, 1)
+            >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+            >>> _ = rb.extend(TensorDict(observation=s, action=a, batch_size=[1000],
+            ...                          next=TensorDict(observation=s + 0.05 * a, batch_size=[1000])))
+            >>> aug = CCILAugment(chunk_size=256, hidden_sizes=(16,), epochs=1, progress=False)
+            >>> aug.row_ranges(rb, 3)
+            [slice(0, 256, None), slice(256, 512, None), slice(512, 1000, None)]
+        """
+        parts = check_int("parts", parts, minimum=1)
+        total = num_transitions(storage_of(rb))
+        chunk = self.rows_per_chunk
+        n_chunks = -(-total // chunk)
+        bounds = [min(total, (n_chunks * i // parts) * chunk) for i in range(parts + 1)]
+        bounds[-1] = total
+        return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+    def _check_rows(self, rows, total: int) -> tuple[int, int]:
+        if rows is None:
+            return 0, total
+        if not isinstance(rows, slice) or rows.step not in (None, 1):
+            raise OptionTypeError(f"rows must be a slice(start, stop) of storage rows, got {rows!r}.")
+        start, stop = rows.start or 0, total if rows.stop is None else rows.stop
+        if not 0 <= start < stop <= total:
+            raise OptionError(f"rows={rows!r} is not a non-empty range inside the storage's {total} rows.")
+        chunk = self.rows_per_chunk
+        for name, v in (("start", start), ("stop", stop)):
+            if v % chunk and v != total:
+                raise OptionError(
+                    f"rows={rows!r}: {name}={v} is not on the label chunk grid ({chunk} rows: chunk_size // "
+                    f"labels per row) nor the storage end ({total}). Labels are solved a chunk at a time, and a "
+                    f"chunk of another size can differ in the last bits (BLAS results depend on the batch's "
+                    f"size): use aug.row_ranges(rb, parts) for a partition that reproduces the whole-storage call."
+                )
+        if (start, stop) != (0, total) and self.seeding == "stream" and self.label_config.technique == \
+                "disturbed_action":
+            raise OptionError(
+                "disturbed_action labels of a row range need seeding='chunk' (CCILAugment(..., seeding='chunk')): "
+                "with the default 'stream' the noise of a chunk depends on every chunk before it."
+            )
+        return start, stop
+
+    def _iter_labels(self, rb, seed: int | None, progress: bool | None, rows: slice | None = None,
+                     index_offset: int = 0):
+        """Yield ``(offset, raw rows, accepted labels)`` chunk by chunk over the storage (or ``rows``).
+
+        ``index_offset`` shifts ``source_index`` (and the chunk seeds): a shard of a larger
+        dataset labels its rows under their global indices.
+        """
         self._ready()
         storage = storage_of(rb)
         per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
-        rows_per_chunk = max(1, self.chunk_size // per_row)
-        gen = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
-        total = num_transitions(storage)
+        rows_per_chunk = self.rows_per_chunk
+        base_seed = self.seed if seed is None else seed
+        gen = torch.Generator(device=self.device).manual_seed(base_seed)
+        start, stop = self._check_rows(rows, num_transitions(storage))
+        total = stop - start
         show = self.progress if progress is None else progress
         bar = tqdm(total=total, desc="ccil labels", unit="row", disable=not show or total <= rows_per_chunk,
                    leave=False)
         self.counts = LabelCounts()
         try:
-            for offset, rows in iter_storage_chunks(storage, rows_per_chunk):
-                where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
-                t, tally = self._label_rows(rows, offset, gen, per_row, where)
+            for offset, chunk in iter_storage_chunks(storage, rows_per_chunk, start=start, stop=stop):
+                offset += index_offset
+                if self.seeding == "chunk":
+                    gen = torch.Generator(device=self.device).manual_seed(chunk_seed(base_seed, offset))
+                where = f"replay buffer rows {offset}..{offset + chunk.batch_size[0] - 1}"
+                t, tally = self._label_rows(chunk, offset, gen, per_row, where)
                 # labels that do not fit the buffer's dtype (float16 overflow): never written, counted
-                dtypes = dtypes_of(rows, self.keys)
+                dtypes = dtypes_of(chunk, self.keys)
                 t, tally = reject_unrepresentable(t, dtypes, tally)
                 self.counts += LabelCounts.from_tally(t["observation"].shape[0], tally)
                 out = label_tensordict(t, keys=self.keys)[t["accepted"]]
                 out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
-                out = out.to(rows.device)
+                out = out.to(chunk.device)
                 for name, key in (("observation", self.keys.observation), ("action", self.keys.action),
                                   ("next_observation", self.keys.next_observation)):
                     if name in dtypes and out.get(key).dtype != dtypes[name]:
                         out.set(key, out.get(key).to(dtypes[name]))
-                bar.update(rows.batch_size[0])
-                yield offset, rows, out
+                bar.update(chunk.batch_size[0])
+                yield offset, chunk, out
         finally:
             bar.close()
 
-    def generate(self, rb, *, seed: int | None = None, progress: bool | None = None) -> TensorDict:
-        """Solve over the whole storage, chunk by chunk, and return the accepted labels.
+    def generate(self, rb, *, seed: int | None = None, progress: bool | None = None, rows: slice | None = None,
+                 index_offset: int = 0) -> TensorDict:
+        """Solve over the whole storage (or the row range ``rows``), chunk by chunk, and return the accepted labels.
 
         The result is a TensorDict ``[M]`` with ``observation``, ``action``,
         ``("next", "observation")``, ``is_corrective`` (all True) and under ``"ccil"``:
@@ -473,8 +598,14 @@ class CCILAugment(Transform):
         generated / accepted / rejected / unconverged / nonfinite / unusable /
         discontinuous. The same
         ``seed`` (default: the constructor's) gives the same labels.
+
+        ``rows=slice(a, b)`` labels only those storage rows (flat indices; ``a`` and ``b`` on the
+        chunk grid, see :meth:`row_ranges`); ``index_offset`` is the global index of this
+        storage's first row when it is one shard of a larger dataset (``source_index`` and the
+        chunk seeds count from it). With ``seeding="chunk"`` any partition into ranges gives,
+        concatenated, the whole-storage labels bit for bit.
         """
-        parts = [labels for _, _, labels in self._iter_labels(rb, seed, progress)]
+        parts = [labels for _, _, labels in self._iter_labels(rb, seed, progress, rows, index_offset)]
         return torch.cat(parts, 0)
 
     def write_labels(
@@ -485,6 +616,8 @@ class CCILAugment(Transform):
         include_expert: bool = False,
         seed: int | None = None,
         progress: bool | None = None,
+        rows: slice | None = None,
+        index_offset: int = 0,
     ):
         """Offline augmentation: write accepted labels (and optionally the expert rows) into a buffer.
 
@@ -493,23 +626,25 @@ class CCILAugment(Transform):
         augmented dataset: expert rows (``is_corrective=False``, bit-identical
         ``observation``/``action``/``("next", "observation")``) then their labels, chunk
         by chunk, in the label key layout. Rows without a real next state (D4RL's zeroed
-        ``done`` rows, counted as ``unusable``) are left out of both parts. Returns ``out``.
+        ``done`` rows, counted as ``unusable``) are left out of both parts. ``rows`` and
+        ``index_offset``: as in :meth:`generate`. Returns ``out``.
         """
         storage = storage_of(rb)
         if out is None:
             per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
-            cap = num_transitions(storage) * (per_row + int(include_expert))
+            start, stop = self._check_rows(rows, num_transitions(storage))
+            cap = (stop - start) * (per_row + int(include_expert))
             kind = LazyMemmapStorage if isinstance(storage, LazyMemmapStorage) else LazyTensorStorage
             out = TensorDictReplayBuffer(storage=kind(cap), batch_size=getattr(rb, "_batch_size", None) or 256)
         bound_eps = None
-        for offset, rows, labels in self._iter_labels(rb, seed, progress):
+        for offset, chunk, labels in self._iter_labels(rb, seed, progress, rows, index_offset):
             if include_expert:
                 if bound_eps is None:
                     bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
-                expert = expert_rows(rows, offset, bound_eps, self.keys, set(labels.get(CCIL_KEY).keys()))
-                chunk = torch.cat([expert, labels.to(expert.device)], 0) if labels.shape[0] else expert
-                if chunk.shape[0]:  # a chunk of only D4RL-zeroed rows writes nothing
-                    out.extend(chunk)
+                expert = expert_rows(chunk, offset, bound_eps, self.keys, set(labels.get(CCIL_KEY).keys()))
+                block = torch.cat([expert, labels.to(expert.device)], 0) if labels.shape[0] else expert
+                if block.shape[0]:  # a chunk of only D4RL-zeroed rows writes nothing
+                    out.extend(block)
             elif labels.shape[0]:
                 out.extend(labels)
         return out

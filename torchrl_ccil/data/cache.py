@@ -1,7 +1,8 @@
-"""A memmap TensorDict cache whose folders are complete or absent, never half-written."""
+"""Files and folders that are complete or absent, never half-written: a memmap TensorDict cache, JSON."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Callable
@@ -9,7 +10,16 @@ from pathlib import Path
 
 from tensordict import TensorDict
 
-__all__ = ["default_cache_dir", "memmap_cached"]
+__all__ = ["atomic_write_json", "default_cache_dir", "memmap_cached"]
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    """Write JSON through a temporary file and a rename: a kill never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
 
 
 def default_cache_dir() -> Path:

@@ -21,7 +21,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -29,18 +28,10 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from ..data.cache import atomic_write_json
 from .registry import task_spec
 
 __all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_gaps", "label_geometry", "label_scatter"]
-
-
-def atomic_write_json(path: str | os.PathLike, obj) -> None:
-    """Write JSON through a temporary file and a rename: a kill never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
 
 
 @lru_cache(maxsize=4)

@@ -20,6 +20,7 @@ import os
 import platform
 import resource
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -28,8 +29,10 @@ from pathlib import Path
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hopper_data import synthetic_memmap_buffer  # noqa: E402
 
 from torchrl_ccil import CCILAugment  # noqa: E402
 
@@ -47,19 +50,6 @@ if args.quick:
     args.sizes = [20_000, 100_000]
 dev = torch.device(args.device)
 scratch = Path(args.scratch or tempfile.mkdtemp(prefix="ccil_scale_"))
-g = torch.Generator().manual_seed(0)
-A = torch.randn(11, 11, generator=g) / 4
-B = torch.randn(3, 11, generator=g)
-
-
-def synthetic(n: int, seed: int) -> TensorDict:
-    gg = torch.Generator().manual_seed(seed)
-    s = torch.randn(n, 11, generator=gg)
-    a = torch.randn(n, 3, generator=gg)
-    nxt = s + 0.05 * torch.tanh(s @ A + a @ B)
-    return TensorDict(observation=s, action=a, next=TensorDict(observation=nxt, batch_size=[n]), batch_size=[n])
-
-
 def peak_rss_mb() -> float:
     """Peak resident set (VmHWM), file-backed memmap pages included."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
@@ -102,19 +92,12 @@ class AnonPeak:
         self.peak = max(self.peak, self.now_mb())
 
 
-def build(n: int, folder: Path) -> TensorDictReplayBuffer:
-    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=folder, existsok=True), batch_size=256)
-    for lo in range(0, n, 1_000_000):  # written in chunks: the data never sits in RAM whole
-        rb.extend(synthetic(min(1_000_000, n - lo), seed=lo))
-    return rb
-
-
-fit_rb = build(min(20_000 if args.quick else 100_000, max(args.sizes)), scratch / "fit")
+fit_rb = synthetic_memmap_buffer(min(20_000 if args.quick else 100_000, max(args.sizes)), scratch / "fit")
 aug = CCILAugment(args.technique, epsilon=10.0, hidden_sizes=(512, 512), epochs=1 if args.quick else 2, device=dev,
                   compute_residual=False, chunk_size=args.chunk_size, progress=True).fit(fit_rb)
 rows = []
 for n in args.sizes:
-    src = build(n, scratch / f"src_{n}")
+    src = synthetic_memmap_buffer(n, scratch / f"src_{n}")
     os.sync()  # flush the freshly written source: the timing measures labelling, not the build's writeback
     out = TensorDictReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=scratch / f"out_{n}", existsok=True))
     with AnonPeak() as mem:

@@ -1,5 +1,6 @@
 """The benchmarks run in --quick mode and end with one well-formed JSON line (no timing asserted)."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -12,11 +13,14 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 SCRIPTS = ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py",
-           "ensemble_speed.py"]
+           "ensemble_speed.py", "augment_distributed.py"]
+HAS_RAY = importlib.util.find_spec("ray") is not None
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_benchmark_quick_json(script, tmp_path):
+    if script == "augment_distributed.py" and not HAS_RAY:
+        pytest.skip("ray is not installed: pip install 'torchrl_ccil[distributed]'")
     env = dict(os.environ, RL_LOGGING_LEVEL="WARNING")
     out = subprocess.run(
         [sys.executable, str(BENCH / script), "--quick", "--json"],
@@ -33,6 +37,8 @@ def test_benchmark_quick_json(script, tmp_path):
         elif script == "train_speed.py":
             # per-epoch times are differences of two runs: well-formed numbers, sign not asserted (no timing tests)
             assert all(isinstance(row[k], float) for k in ("library_s_per_epoch", "plain_s_per_epoch", "ratio"))
+        elif script == "augment_distributed.py":
+            assert row["labels_per_s"] > 0 and row["identical"] is True  # Ray's labels are the single-process ones
         elif script == "ensemble_speed.py":
             assert row["ensemble"] >= 2 and row["epoch_s_ensemble"] > 0 and row["labels_per_s_ensemble"] > 0
         else:

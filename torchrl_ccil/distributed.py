@@ -29,6 +29,7 @@ import io
 import json
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Sequence
 from functools import partial
@@ -204,6 +205,7 @@ class _LabelWorker:
         if (final / PART_META).exists():  # a retry of a range whose part was already written
             return json.loads((final / PART_META).read_text())
         tmp = final.with_name(f".tmp-{final.name}-{uuid.uuid4().hex[:8]}")
+        t0 = time.perf_counter()
         storage = self.source.open(unit["shard"])
         per_row = self.aug.label_config.num_labels if self.aug.label_config.technique == "disturbed_action" else 1
         cap = (unit["stop"] - unit["start"]) * (per_row + int(unit["include_expert"]))
@@ -215,7 +217,8 @@ class _LabelWorker:
             kill.unlink()
             os._exit(1)
         meta = {key: unit[key] for key in ("part", "shard", "start", "stop", "index_offset")}
-        meta.update(rows=len(out), counts=self.aug.counts.to_dict(), fingerprint=self.fingerprint)
+        meta.update(rows=len(out), counts=self.aug.counts.to_dict(), fingerprint=self.fingerprint,
+                    seconds=time.perf_counter() - t0, worker=os.getpid())
         tmp.mkdir(parents=True, exist_ok=True)
         (tmp / PART_META).write_text(json.dumps(meta))
         try:

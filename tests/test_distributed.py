@@ -198,3 +198,16 @@ def test_remote_buffer_samples_the_local_layout(ray_cluster):
                                 next=TensorDict(observation=data["next", "observation"][idx], batch_size=[32]),
                                 batch_size=[32]))
     assert torch.equal(got["observation"][:, 1], relabelled["observation"][:, 1])
+
+
+@needs_ray
+def test_ndim2_storage_labels_by_flat_index(tmp_path, ray_cluster):
+    from torchrl_ccil.distributed import write_labels_distributed
+
+    td, _, _ = linear_transitions(n=4000, d=4, k=2)
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(4000, ndim=2, scratch_dir=tmp_path / "demos"))
+    rb.extend(td.reshape(4, 1000))  # a batched collector's [envs, time] layout
+    aug = _fit(rb, "backtrack", chunk_size=1000, layout="beside")
+    single = aug.write_labels(rb)
+    shards = write_labels_distributed(aug, rb, tmp_path / "labels", num_workers=2, progress=False)
+    assert _same(shards.open().storage[: len(shards)].exclude("index"), single.storage[: len(single)].exclude("index"))

@@ -38,7 +38,8 @@ OUT = ROOT / "results" / "experts"
 # the paper's expert returns (Table 1; reference-facts §5)
 PAPER_EXPERT = {"hopper": 3234.30, "walker2d": 4592.30, "ant": 3879.70, "halfcheetah": 12135.00, "coffee-pull": 4409.95,
                 "button-press-topdown": 3895.82, "coffee-push": 4488.29, "drawer-close": 4329.34}
-ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD, "f1tenth", *DRONE_TASKS]
+ORDER = ["pendulum", "pendulum-wall", *NEURAL_EXPERTS, *METAWORLD, "f1tenth", *DRONE_TASKS,
+         "dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"]
 
 
 @dataclass
@@ -90,7 +91,7 @@ def report(task: str, args: Config) -> dict:
     expert = make_expert(task)
     res = evaluate(expert, task, episodes=args.eval_episodes, seed=0)
     row["expert_eval"] = res.to_dict()
-    if task in NEURAL_EXPERTS:
+    if expert_weights_path(task).exists():  # a trained or distilled network (SAC, BC), shipped with the package
         row["expert_weights"] = str(expert_weights_path(task).relative_to(ROOT))
         row["expert_source"] = torch.load(expert_weights_path(task), weights_only=True)["meta"].get("source")
     row["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
@@ -145,6 +146,13 @@ NOTES = """
   < 5 cm after the first second; gate crossing y = −1 inside the opening without touching it. Checked by
   `tests/test_drone.py` (D1–D3). The circle expert's tracking error peaks at ≈ 5 cm (a PID with zero
   target velocity lags the moving via point), above the facts' suggested 2 cm tolerance.
+- **DeepMind Control** (`torchrl_ccil/envs/dmc.py`: TorchRL `DMControlEnv`, observations concatenated into one
+  float32 `observation` by `CatTensors`, 1000 steps): SAC experts from `recipes/train_expert.py`, as for
+  HalfCheetah; 10 demonstrations per task (few enough that BC suffers). Cartpole swingup: 200k frames at
+  35–56 frames/s over two sessions (`results/experts/dmc-cartpole-swingup/curve.png`); the kept weights are the
+  best selection evaluation (150k frames, 861.0), `--eval-only` gives 860.9 ± 0.4 over 10 noise-free episodes
+  (target ≥ 800). Reacher, finger and walker experts are not trained yet (their records exist; `make_expert`
+  says which weights are missing).
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
   (racing) and ≈ 9 s (drone) on this machine.
 """

@@ -307,7 +307,10 @@ def main() -> None:
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
         "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "
         "`ccil-states` (CCIL's label states with the source transition's expert action); `ccil-unreg` "
-        "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch).",
+        "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch); "
+        "`ccil-filtered` (an ensemble of 5 of the same model; labels whose members disagree more than at the p95 of "
+        "the expert rows are dropped, counted `uncertain`; on the rows where plain CCIL did not beat BC at seed 40 "
+        "and on the wall pendulum).",
         "",
     ]
     lines += estimate_lines() + cost_lines(summaries)

@@ -33,6 +33,7 @@ FAMILIES = {
     "Drone": ("drone-hover", "drone-circle", "drone-gate"),
     "Racing": ("f1tenth",),
     "Pendulum": ("pendulum", "pendulum-wall"),
+    "DeepMind Control": ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"),
 }
 # The paper's Table 1 (returns under its per-task noise) and Table 2 (racing success), reference-facts §5
 PAPER = {

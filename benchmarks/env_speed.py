@@ -7,10 +7,11 @@
 For each task and batch size: control steps per second summed over the batch through
 ``make_env(..., reuse=True)`` (what ``evaluation.evaluate`` runs), with the task's expert and
 with a BC-sized policy (MLP 256×256 on the observation, what the results table evaluates).
-For Gymnasium tasks also, side by side: the raw single-process rate (``gym.make`` env,
-``env.step`` in a Python loop, no policy: the simulator's own speed), and the path used
-before (a ``SerialEnv`` of one TorchRL ``GymWrapper`` per episode), with the ratio of each to
-the raw rate. Environment construction is timed separately (MetaWorld's is the expensive part).
+For Gymnasium and DeepMind Control tasks also, side by side: the raw single-process rate
+(``gym.make`` env or dm_control suite env, ``env.step`` in a Python loop, no policy: the
+simulator's own speed), and the path used before (a ``SerialEnv`` of one TorchRL env per
+episode: ``GymWrapper`` / ``DMControlEnv``), with the ratio of each to the raw rate.
+Environment construction is timed separately (MetaWorld's is the expensive part).
 """
 
 from __future__ import annotations
@@ -23,11 +24,14 @@ import time
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchrl.envs import SerialEnv  # noqa: E402
 from torchrl.modules import MLP, Actor  # noqa: E402
 
 from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
+from torchrl_ccil.envs.dmc import DMC_TASKS  # noqa: E402
+from torchrl_ccil.envs.dmc import _single as _dmc_single  # noqa: E402
 from torchrl_ccil.envs.gym_tasks import LOCOMOTION, METAWORLD, _make_gymnasium, _make_single  # noqa: E402
 from torchrl_ccil.experts import make_expert  # noqa: E402
 
@@ -62,6 +66,16 @@ def rate_of(env, policy, batch: int, steps: int) -> float:
 
 
 def raw_rate(task: str, steps: int) -> float:
+    """The simulator's own single-env rate: gymnasium's ``env.step`` or dm_control's, zero actions, no policy."""
+    if task in DMC_TASKS:
+        env = _dmc_single(task).base_env._env
+        env.reset()
+        action = np.zeros(env.action_spec().shape)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            if env.step(action).last():
+                env.reset()
+        return steps / (time.perf_counter() - t0)
     env = _make_gymnasium(task, 0)
     env.reset(seed=0)
     action = env.action_space.sample() * 0
@@ -73,10 +87,17 @@ def raw_rate(task: str, steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def serial_env(task: str, b: int) -> SerialEnv:
+    """The path used before: a ``SerialEnv`` of b single TorchRL envs."""
+    if task in DMC_TASKS:
+        return SerialEnv(b, lambda: _dmc_single(task))
+    return SerialEnv(b, [(lambda k=k: _make_single(task, k, "cpu")) for k in range(b)])
+
+
 rows = []
 for task in args.tasks:
     spec = task_spec(task)
-    gym_task = task in LOCOMOTION or task in METAWORLD
+    gym_task = task in LOCOMOTION or task in METAWORLD or task in DMC_TASKS  # a raw simulator to compare with
     raw = raw_rate(task, max(args.steps * 10, 50)) if gym_task else None
     for b in args.batch:
         t0 = time.perf_counter()
@@ -91,7 +112,7 @@ for task in args.tasks:
             row["bc_vs_raw"] = row["bc_steps_per_s"] / raw
             if not args.no_serial:
                 t0 = time.perf_counter()
-                serial = SerialEnv(b, [(lambda k=k: _make_single(task, k, "cpu")) for k in range(b)])
+                serial = serial_env(task, b)
                 row["serial_build_s"] = time.perf_counter() - t0
                 row["serial_bc_steps_per_s"] = rate_of(serial, bc_policy(env), b, max(args.steps // 4, 3))
                 row["serial_vs_raw"] = row["serial_bc_steps_per_s"] / raw

@@ -43,3 +43,31 @@ def test_missing_expert_says_how_to_train_one():
 
     with pytest.raises(FileNotFoundError, match="recipes/train_expert.py --task dmc-walker-walk"):
         make_expert("dmc-walker-walk")
+
+
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
+def test_vector_env_gives_the_serial_env_episodes_bit_for_bit(task):
+    from torchrl.envs import SerialEnv
+
+    from torchrl_ccil.envs.dmc import DMCVectorEnv, _single
+
+    steps = 1003 if task == "dmc-cartpole-swingup" else 40  # cartpole: across the time limit and the reset after
+    serial, vector = SerialEnv(2, lambda: _single(task)), DMCVectorEnv(task, 2)
+    check_env_specs(vector)
+    g = torch.Generator().manual_seed(0)
+    actions = torch.rand(steps, 2, serial.action_spec.shape[-1], generator=g) * 2 - 1
+    runs = []
+    for env in (serial, vector):
+        env.set_seed(40)
+        td, out = env.reset(), []
+        for t in range(steps):
+            step, td = env.step_and_maybe_reset(td.set("action", actions[t]))
+            out.append(step.exclude("action").clone())
+        runs.append(torch.stack(out, 1))
+    a, b = runs
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a.get(key), b.get(key)), key
+    if steps > 1000:
+        assert a["next", "truncated"].sum() == 2
+    serial.close()

@@ -2,8 +2,11 @@
 
 ``dmc-cartpole-swingup``, ``dmc-reacher-easy``, ``dmc-finger-spin``, ``dmc-walker-walk``:
 1000-step episodes, float32 observations concatenated in the suite's own key order
-(``CatTensors``), actions in [-1, 1]. A batch is a ``SerialEnv`` of single envs, sub-env ``i``
-seeded ``seed + i``.
+(``CatTensors``), actions in [-1, 1]. A batch ``[n]`` is a :class:`DMCVectorEnv`: n suite
+environments stepped in one TorchRL env, with the observations, rewards and seeds of a
+``SerialEnv`` of n single envs (sub-env 0 seeded ``seed``, each next one by TorchRL's seed
+chain) at close to the raw simulator's rate (``SerialEnv`` pays TorchRL's per-env
+TensorDict overhead n times per step; ``benchmarks/env_speed.py``).
 
 The true step for label audits exists where the physics state can be set from the
 observation: cartpole (``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos/qvel exactly), stepped batched
@@ -20,11 +23,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, SerialEnv, TransformedEnv
+from tensordict import TensorDict, TensorDictBase
+from torchrl._utils import seed_generator
+from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, TransformedEnv
 
 from ..validation import OptionError
 
-__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "make_dmc"]
+__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "make_dmc"]
 
 DMC_TASKS: dict[str, tuple[str, str]] = {
     "dmc-cartpole-swingup": ("cartpole", "swingup"),
@@ -52,8 +57,77 @@ def _single(task: str, device="cpu") -> EnvBase:
     return env
 
 
+class DMCVectorEnv(EnvBase):
+    """``n`` copies of one DMC task as one TorchRL env of batch ``[n]``, float32 throughout.
+
+    The same episodes as ``SerialEnv(n, <the single env>)`` under the same seed (checked bit
+    for bit in ``tests/test_dmc.py``): observations concatenated in the single env's
+    ``CatTensors`` order, rewards, ``done``/``terminated``/``truncated`` as TorchRL's
+    ``DMControlEnv`` sets them, seeds chained as ``SerialEnv.set_seed`` chains them. The step
+    loops over the n suite environments in Python, as ``gymnasium.vector.SyncVectorEnv`` does:
+    dm_control has no vectorized step, and what this removes is TorchRL's per-env overhead.
+
+    Example:
+        >>> env = DMCVectorEnv("dmc-cartpole-swingup", 4)
+        >>> _ = env.set_seed(0)
+        >>> env.rollout(3)["next", "observation"].shape
+        torch.Size([4, 3, 5])
+    """
+
+    def __init__(self, task: str, n: int, device="cpu") -> None:
+        if task not in DMC_TASKS:
+            raise OptionError(f"unknown DMC task {task!r}; DMC tasks: {sorted(DMC_TASKS)}.")
+        super().__init__(device=device, batch_size=torch.Size([n]))
+        single = _single(task)
+        self._keys = list(single.transform[0].in_keys)  # CatTensors' own order
+        self._envs = [_single(task).base_env._env for _ in range(n)]
+        for name in ("observation_spec", "action_spec", "reward_spec", "full_done_spec"):
+            setattr(self, name, getattr(single, name).expand(n, *getattr(single, name).shape).clone().to(device))
+        self._obs = np.zeros((n, self.observation_spec["observation"].shape[-1]), dtype=np.float32)
+
+    def _flat(self, observation) -> np.ndarray:
+        return np.concatenate([np.asarray(observation[k], dtype=np.float64).reshape(-1) for k in self._keys])
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return
+        for env in self._envs:  # as DMControlEnv._set_seed (then one reset), chained as SerialEnv does
+            env.task._random = np.random.RandomState(seed)
+            env.reset()
+            seed = seed_generator(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        which = range(len(self._envs)) if mask is None else mask.reshape(-1).nonzero().reshape(-1).tolist()
+        for k in which:
+            self._obs[k] = self._flat(self._envs[k].reset().observation)
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(observation=torch.as_tensor(self._obs.copy(), device=self.device), done=false,
+                          terminated=false.clone(), truncated=false.clone(), batch_size=self.batch_size,
+                          device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get("action").detach().cpu().double().numpy()
+        n = len(self._envs)
+        reward = np.zeros((n, 1), dtype=np.float32)
+        terminated, truncated = np.zeros((n, 1), dtype=bool), np.zeros((n, 1), dtype=bool)
+        for k, env in enumerate(self._envs):
+            ts = env.step(actions[k])
+            self._obs[k] = self._flat(ts.observation)
+            reward[k] = 0.0 if ts.reward is None else ts.reward
+            if ts.last():  # DMControlEnv: discount 1 at the end is a time limit, else a termination
+                truncated[k] = np.isclose(ts.discount, 1)
+                terminated[k] = not truncated[k]
+        dev = self.device
+        return TensorDict(observation=torch.as_tensor(self._obs.copy(), device=dev),
+                          reward=torch.as_tensor(reward, device=dev),
+                          done=torch.as_tensor(terminated | truncated, device=dev),
+                          terminated=torch.as_tensor(terminated, device=dev),
+                          truncated=torch.as_tensor(truncated, device=dev), batch_size=self.batch_size, device=dev)
+
+
 def make_dmc(task: str, batch_size=(), device="cpu", seed: int | None = None) -> EnvBase:
-    """One DMC task as a TorchRL env (``batch_size=[n]``: a ``SerialEnv`` of n envs)."""
+    """One DMC task as a TorchRL env (``batch_size=[n]``: a :class:`DMCVectorEnv` of n envs)."""
     if task not in DMC_TASKS:
         raise OptionError(f"unknown DMC task {task!r}; DMC tasks: {sorted(DMC_TASKS)}.")
     batch_size = tuple(batch_size)
@@ -62,7 +136,7 @@ def make_dmc(task: str, batch_size=(), device="cpu", seed: int | None = None) ->
     else:
         if len(batch_size) != 1:
             raise OptionError(f"DMC tasks take batch_size=[n], got {list(batch_size)}.")
-        env = SerialEnv(batch_size[0], lambda: _single(task, device))
+        env = DMCVectorEnv(task, batch_size[0], device)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -103,8 +103,12 @@ for task in args.tasks:
         t0 = time.perf_counter()
         env = make_env(task, batch_size=[b], seed=0, reuse=True)
         build = time.perf_counter() - t0
+        try:
+            expert = make_expert(task)
+        except FileNotFoundError:  # an expert not trained yet: the BC-sized policy is what evaluation runs
+            expert = None
         row = {"task": task, "batch": b, "build_s": build,
-               "expert_steps_per_s": rate_of(env, make_expert(task), b, args.steps),
+               "expert_steps_per_s": None if expert is None else rate_of(env, expert, b, args.steps),
                "bc_steps_per_s": rate_of(env, bc_policy(env), b, args.steps)}
         row["eval_100_episodes_s"] = 100 * spec.max_steps / row["bc_steps_per_s"]
         if gym_task:
@@ -123,7 +127,8 @@ for task in args.tasks:
             extra = f"; raw {raw:,.0f}/s → BC path {row['bc_vs_raw']:.2f}× raw"
             if "serial_vs_raw" in row:
                 extra += f" (SerialEnv before: {row['serial_vs_raw']:.2f}×, built in {row['serial_build_s']:.1f}s)"
-        print(f"{task:12s} batch {b:4d}: expert {row['expert_steps_per_s']:9,.0f} steps/s, BC policy "
+        shown = "not trained" if expert is None else f"{row['expert_steps_per_s']:9,.0f} steps/s"
+        print(f"{task:12s} batch {b:4d}: expert {shown}, BC policy "
               f"{row['bc_steps_per_s']:9,.0f} steps/s, built in {build:.1f}s{extra}; "
               f"100 episodes ≈ {row['eval_100_episodes_s']:,.0f} s", flush=True)
 machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {THREADS} torch threads"

@@ -4,13 +4,16 @@
     python benchmarks/ensemble_speed.py --quick         # seconds (CI smoke)
 
 Targets (issue: labels you can trust): an ensemble epoch ≤ 1.2 × K × the single-model epoch;
-label generation with the ensemble ≤ 1.2 × K forwards per label. Timings are medians over
+label generation with the ensemble ≤ 1.2 × K forwards per label. Also measured: an epoch of K
+candidates of the paper's grid (the sampled penalty's L, λ, σ differ) trained together by
+``fit_candidates``, against K single-model epochs. Timings are medians over
 epochs / repeats; the single model and the ensemble run in the same process, interleaved.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -28,6 +31,7 @@ from hopper_data import hopper_sized_data  # noqa: E402
 
 from torchrl_ccil import CCILAugment, DynamicsConfig, fit_dynamics  # noqa: E402
 from torchrl_ccil.data import make_replay_buffer  # noqa: E402
+from torchrl_ccil.dynamics import fit_candidates, paper_grid  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--quick", action="store_true")
@@ -56,6 +60,18 @@ def epoch_seconds(k: int) -> float:
 
 single_epoch, ens_epoch = epoch_seconds(1), epoch_seconds(K)
 
+
+def sweep_epoch_seconds() -> float:
+    """One epoch of K candidates of the paper's grid (L, λ, σ differ) trained together by fit_candidates."""
+    grid = [c for c in paper_grid() if c["lipschitz"] == "sampled"][:K]
+    base = DynamicsConfig(hidden_sizes=(args.hidden, args.hidden), epochs=args.epochs, patience=10**6,
+                          progress=False, lipschitz_rows=256)
+    fits = fit_candidates(data, [dataclasses.replace(base, **c) for c in grid], progress=False)
+    return statistics.median(h["seconds"] * K for h in fits[0][1].history)  # history holds each one's share
+
+
+sweep_epoch = sweep_epoch_seconds()
+
 rb = make_replay_buffer(data)
 single = CCILAugment("backtrack", hidden_sizes=(args.hidden, args.hidden), epochs=1, progress=False).fit(rb)
 ens = CCILAugment("backtrack", hidden_sizes=(args.hidden, args.hidden), epochs=1, progress=False, ensemble=K).fit(rb)
@@ -80,12 +96,15 @@ row = {
     "data": source, "transitions": n, "model": f"{args.hidden}x{args.hidden} residual MLP, sampled penalty",
     "ensemble": K, "epoch_s_single": single_epoch, "epoch_s_ensemble": ens_epoch,
     "epoch_ratio": ens_epoch / single_epoch, "epoch_ratio_over_K": ens_epoch / single_epoch / K,
+    "epoch_s_sweep": sweep_epoch, "sweep_ratio_over_K": sweep_epoch / single_epoch / K,
     "labels_per_s_single": n / single_labels_s, "labels_per_s_ensemble": n / ens_labels_s,
     "forwards_per_label_single": single_labels_s / forward_s, "forwards_per_label_ensemble": ens_labels_s / forward_s,
     "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {args.threads} thread(s)",
     "command": "python benchmarks/ensemble_speed.py " + " ".join(sys.argv[1:]),
 }
 print(f"epoch: one model {single_epoch:.2f} s, K={K} ensemble {ens_epoch:.2f} s = {row['epoch_ratio_over_K']:.2f} x K")
+print(f"candidate sweep: K={K} candidates of the paper's grid {sweep_epoch:.2f} s per epoch = "
+      f"{row['sweep_ratio_over_K']:.2f} x K single-model epochs")
 print(f"labels: {row['forwards_per_label_single']:.2f} forwards/label (one model), "
       f"{row['forwards_per_label_ensemble']:.2f} (ensemble) = {row['forwards_per_label_ensemble'] / K:.2f} x K")
 if args.out:

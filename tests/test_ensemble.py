@@ -172,3 +172,34 @@ def test_a_spectral_ensemble_clamps_every_members_layers():
     fresh = CCILAugment("backtrack", ensemble=3, hidden_sizes=(32, 32), lipschitz="spectral", L=0.5, progress=False)
     fresh.load_state_dict(torch.load(buf, weights_only=True))
     assert (fresh.generate(rb) == aug.generate(rb)).all()
+
+
+def test_batched_candidate_sweep_matches_sequential_fits_and_picks_the_known_answer():
+    """The paper-grid kind of sweep (sampled penalty's L, λ, σ, plus none) in one vmap pass."""
+    import dataclasses
+
+    from torchrl_ccil.dynamics import batchable, fit_candidates, fit_dynamics, select_dynamics
+
+    td, _, _ = linear_transitions(3000, seed=5)
+    base = DynamicsConfig(hidden_sizes=(32, 32), epochs=25, progress=False, patience=10**6)
+    configs = [dataclasses.replace(base, lipschitz="none"),
+               dataclasses.replace(base, lipschitz="sampled", L=2.0, lam=0.3, sigma=3e-4),
+               # a constant far below the system's own (~0.3 per step in normalized units): it cannot fit
+               dataclasses.replace(base, lipschitz="sampled", L=1e-3, lam=50.0, sigma=5e-2)]
+    assert batchable(configs) and not batchable([base, dataclasses.replace(base, hidden_sizes=(16,))])
+    assert not batchable([base, dataclasses.replace(base, lipschitz="spectral")])
+    batched = fit_candidates(td, configs, progress=False)
+    alone = [fit_dynamics(td, c) for c in configs]
+    for (_, rb_), (_, ra) in zip(batched, alone):
+        assert rb_.n_train == ra.n_train and rb_.epochs_run == ra.epochs_run == 25
+        assert rb_.val_error["mean"] == pytest.approx(ra.val_error["mean"], rel=0.1)
+        assert rb_.lipschitz_state["p95"] == pytest.approx(ra.lipschitz_state["p95"], rel=0.1)
+    over = batched[2][1]
+    assert over.val_error["mean"] > 3 * batched[0][1].val_error["mean"]
+    assert over.lipschitz_state["p95"] < batched[0][1].lipschitz_state["p95"]
+    res = select_dynamics(td, configs, technique="backtrack", progress=False)
+    assert res.batched and res.best in (0, 1)
+    seq = select_dynamics(td, configs, technique="backtrack", progress=False, batched=False)
+    assert not seq.batched and seq.best == res.best
+    with pytest.raises(Exception, match="differ only in"):
+        fit_candidates(td, [base, dataclasses.replace(base, epochs=3)])

@@ -16,7 +16,7 @@ from .lipschitz import (
     make_regularizer,
 )
 from .model import DynamicsModel, ResidualMLP
-from .selection import SelectionResult, bound_objective, paper_grid, select_dynamics
+from .selection import SelectionResult, batchable, bound_objective, fit_candidates, paper_grid, select_dynamics
 from .training import (
     DynamicsConfig,
     DynamicsReport,
@@ -57,5 +57,7 @@ __all__ = [
     "measure_dynamics",
     "make_regularizer",
     "paper_grid",
+    "batchable",
+    "fit_candidates",
     "select_dynamics",
 ]

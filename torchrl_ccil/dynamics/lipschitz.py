@@ -206,20 +206,30 @@ class SpectralRegularizer(LipschitzRegularizer):
 class SampledPenalty(LipschitzRegularizer):
     """``sampled`` (Eq. 7): ``λ·E relu(‖f(z+Δ) − f(z)‖ − L‖Δ‖)``, ``Δ ~ N(0, σ²)``."""
 
-    def violation(self, net, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """Per-sample mean violation over ``n_samples`` perturbations, ``[B]``."""
+    def violation(self, net, z: torch.Tensor, out: torch.Tensor, L=None, sigma=None) -> torch.Tensor:
+        """Per-sample mean violation over ``n_samples`` perturbations, ``[B]``.
+
+        ``L``/``sigma`` override the config's (numbers or 0-dim tensors: a batched sweep of
+        candidates passes one per member under ``vmap``).
+        """
         c = self.config
+        L = c.L if L is None else L
+        sigma = c.sigma if sigma is None else sigma
         zz = z.unsqueeze(0).expand(c.n_samples, *z.shape)
-        dz = c.sigma * torch.randn_like(zz)
+        dz = sigma * torch.randn_like(zz)
         diff = net((zz + dz).reshape(-1, z.shape[-1])).reshape(c.n_samples, *out.shape) - out
-        ratio_gap = diff.norm(dim=-1) - c.L * dz.norm(dim=-1)
+        ratio_gap = diff.norm(dim=-1) - L * dz.norm(dim=-1)
         return torch.relu(ratio_gap).mean(0)
 
-    def forward(self, net, z, y):
+    def penalized(self, net, z, y, L=None, lam=None, sigma=None):
+        """``MSE + λ·penalty`` with the config's numbers, or those given (see :meth:`violation`)."""
         out = net(z)
         mse = _mse_per_sample(out, y).mean()
-        pen = self.violation(net, z, out).mean()
-        return mse + self.config.lam * pen, {"mse": mse.detach(), "penalty": pen.detach()}
+        pen = self.violation(net, z, out, L, sigma).mean()
+        return mse + (self.config.lam if lam is None else lam) * pen, {"mse": mse.detach(), "penalty": pen.detach()}
+
+    def forward(self, net, z, y):
+        return self.penalized(net, z, y)
 
 
 class JacobianPenalty(LipschitzRegularizer):

@@ -12,26 +12,50 @@ paper uses the nominal ``L̄²`` of a two-layer network, which the unregularized
 not have), and ``‖C‖`` is the mean norm of the expert's steps ``s_{t+1} − s_t`` (the paper's
 "average step"; the norm of the mean step can vanish on periodic motion, while a one-step
 backtrack label sits one step-norm from its expert state, as measured in
-``results/table.md``). Candidates train one after another (a batched sweep, like the
-ensemble's, is not implemented yet).
+``results/table.md``).
+
+Candidates that share the architecture and training options and differ only in the sampled
+penalty's ``L``, ``λ``, ``σ`` (or have none: ``λ = 0``), such as :func:`paper_grid`, train
+in one batched pass (:func:`fit_candidates`: stacked parameters under ``vmap``, as the
+ensemble trains); any other set trains one candidate after another.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import math
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
+from torch.func import functional_call, vmap
 from tqdm.auto import tqdm
 
 from ..data.transitions import DEFAULT_KEYS, TransitionKeys
 from ..validation import OptionError, OptionTypeError, check_choice
-from .model import DynamicsModel
-from .training import DynamicsConfig, DynamicsReport, fit_dynamics, load_transitions
+from .ensemble import EnsembleResidualMLP
+from .functional import ResidualFunction
+from .lipschitz import LipschitzConfig, SampledPenalty, make_regularizer
+from .model import DynamicsModel, ResidualMLP
+from .training import (
+    DynamicsConfig,
+    DynamicsReport,
+    _local_lipschitz,
+    _normalization,
+    _percentiles,
+    _prediction_errors,
+    fit_dynamics,
+    load_transitions,
+    split_train_val,
+)
 
-__all__ = ["SelectionResult", "bound_objective", "paper_grid", "select_dynamics"]
+__all__ = ["SelectionResult", "batchable", "bound_objective", "fit_candidates", "paper_grid", "select_dynamics"]
+
+# what may differ between candidates trained in one batched pass
+_SWEPT = ("lipschitz", "L", "lam", "sigma")
 
 
 def bound_objective(technique: str, epsilon: float, lipschitz: float, step: float) -> float:
@@ -75,6 +99,8 @@ class SelectionResult:
     table: list[dict] = field(default_factory=list)
     technique: str = "backtrack"
     step: float = 0.0
+    batched: bool = False
+    """whether the candidates trained in one batched pass (:func:`fit_candidates`)"""
 
     def to_markdown(self) -> str:
         head = "| # | candidate | val ε (mean) | K (p95 ‖∂f/∂s‖) | objective |\n|---|---|---|---|---|"
@@ -106,6 +132,149 @@ class SelectionResult:
         plt.close(fig)
 
 
+def batchable(configs: Sequence[DynamicsConfig]) -> bool:
+    """Whether :func:`fit_candidates` can train ``configs`` together: one architecture and training
+    setup, each ``lipschitz`` ``"none"`` or ``"sampled"``, differing only in ``L``, ``λ``, ``σ``."""
+    if len(configs) < 2 or any(c.lipschitz not in ("none", "sampled") or c.ensemble != 1 for c in configs):
+        return False
+    rest = [{k: v for k, v in dataclasses.asdict(c).items() if k not in _SWEPT} for c in configs]
+    return all(r == rest[0] for r in rest[1:])
+
+
+def fit_candidates(
+    source, configs: Sequence[DynamicsConfig], *, keys: TransitionKeys = DEFAULT_KEYS, progress: bool = True
+) -> list[tuple[DynamicsModel, DynamicsReport]]:
+    """Train candidates that differ only in the sampled penalty's ``L``, ``λ``, ``σ`` in one batched pass.
+
+    Every candidate starts from the same initialization (the one a fit under the config's
+    seed draws), sees the same minibatches in the same order and is scored on the same
+    held-out rows (the split :func:`fit_dynamics` makes); only its regularizer differs
+    (``lipschitz="none"``: ``λ = 0``). Their parameters are
+    stacked and trained under ``vmap`` with per-member ``L``/``λ``/``σ`` (the ensemble's
+    batched pass: one matmul per layer for all candidates), each with its own early stopping.
+    Returns one ``(model, report)`` per config, as :func:`fit_dynamics` would (shuffles and the
+    penalty's perturbations are drawn differently, so the numbers match a sequential fit within
+    training noise, not bit for bit).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> s, a = torch.randn(512, 3), torch.randn(512, 1)
+        >>> td = TensorDict({"observation": s, "action": a, ("next", "observation"): s + 0.1 * a}, [512])
+        >>> base = DynamicsConfig(hidden_sizes=(16,), epochs=2, progress=False)
+        >>> fits = fit_candidates(td, [dataclasses.replace(base, lipschitz="sampled", L=L) for L in (1.0, 5.0)])
+        >>> len(fits), fits[0][1].n_train
+        (2, 461)
+    """
+    configs = list(configs)
+    if not batchable(configs):
+        raise OptionError("fit_candidates trains configs that differ only in lipschitz ('none'/'sampled'), L, lam and "
+                          "sigma; train others one by one with fit_dynamics (select_dynamics does so by itself).")
+    cfg, K = configs[0], len(configs)
+    device = torch.device(cfg.device)
+    data = load_transitions(source, chunk_size=cfg.chunk_size, device=device,
+                            max_in_memory_bytes=cfg.max_in_memory_bytes, keys=keys)
+    val, train, _ = split_train_val(data, cfg)
+    n_samples = cfg.n_samples
+    sampled = [c.lipschitz == "sampled" for c in configs]
+    penalty = SampledPenalty(LipschitzConfig(kind="sampled", **{**cfg.lipschitz_params(), "n_samples": n_samples}))
+    hyper = {name: torch.tensor([getattr(c, name) if on else default for c, on in zip(configs, sampled)],
+                                dtype=torch.float32, device=device)
+             for name, default in (("L", 1.0), ("lam", 0.0), ("sigma", 1e-4))}  # "none": λ = 0, no penalty
+
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(cfg.seed)
+        obs0, act0, _ = data.get(torch.zeros(1, dtype=torch.long, device=data.device))
+        obs_dim, act_dim = obs0.shape[-1], act0.shape[-1]
+        first = ResidualMLP(obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
+        net = EnsembleResidualMLP(obs_dim, act_dim, size=K, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
+        with torch.no_grad():  # every candidate from the one initialization a fit under cfg.seed draws
+            for name, p in zip(net._names, net.stacked):
+                p.copy_(dict(first.net.named_parameters())[name].expand_as(p))
+        norm = _normalization(train, cfg.chunk_size)
+        net.set_normalization(*norm)
+        net.to(device)
+        optim = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        template, mask = net._template[0], net.out_mask
+
+        def member(params, L, lam, sigma, z, y):
+            def f(x):
+                return functional_call(template, params, (x,)) * mask
+            return penalty.penalized(f, z, y, L, lam, sigma)[0]
+
+        losses = vmap(member, in_dims=(0, 0, 0, 0, None, None), randomness="different")
+
+        def val_mse() -> torch.Tensor:  # [K]: each candidate's mean squared error in data units
+            check = val if len(val) else train
+            total = torch.zeros(K, device=device)
+            for obs, act, nxt in check.chunks(cfg.chunk_size):
+                z = net.normalize_input(obs, act)
+                outs = net.member_outputs(z.unsqueeze(0).expand(K, *z.shape))
+                pred = obs + net.out_shift + net.out_scale * outs
+                total += (pred - nxt).norm(dim=-1).pow(2).sum(-1)
+            return total / len(check)
+
+        best_val = torch.full((K,), math.inf, device=device)
+        best_epoch = torch.zeros(K, dtype=torch.long)
+        bad = torch.zeros(K, dtype=torch.long)
+        best_params = [p.detach().clone() for p in net.stacked]
+        histories: list[list[dict]] = [[] for _ in range(K)]
+        epoch = -1
+        for epoch in tqdm(range(cfg.epochs), desc="candidates", disable=not progress, leave=False):
+            t0 = time.perf_counter()
+            net.train()
+            order = torch.randperm(len(train), device=train.device)
+            total, batches = torch.zeros(K, device=device), 0
+            for lo in range(0, len(train), cfg.batch_size):
+                obs, act, nxt = train.get(order[lo : lo + cfg.batch_size])
+                z = net.normalize_input(obs, act)
+                y = (nxt - obs - net.out_shift) / net.out_scale * net.out_mask
+                loss = losses(net._params(), hyper["L"], hyper["lam"], hyper["sigma"], z, y)
+                optim.zero_grad(set_to_none=True)
+                loss.sum().backward()  # the sum gives each candidate its own gradient
+                optim.step()
+                total += loss.detach()
+                batches += 1
+            net.eval()
+            with torch.no_grad():
+                v = val_mse()
+                improved = v < best_val - 1e-12
+                best_val = torch.where(improved, v, best_val)
+                for p, b in zip(net.stacked, best_params):
+                    b[improved] = p.detach()[improved]
+            improved = improved.cpu()
+            best_epoch[improved], bad[improved] = epoch, 0
+            bad[~improved] += 1
+            seconds = time.perf_counter() - t0
+            for k in range(K):
+                histories[k].append({"epoch": epoch, "train_loss": float(total[k]) / max(batches, 1),
+                                     "val_mse": float(v[k]), "seconds": seconds / K})
+            if bool((bad >= cfg.patience).all()):
+                break
+
+        out = []
+        names = net._names
+        for k, c in enumerate(configs):
+            m = ResidualMLP(obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
+            m.net.load_state_dict({n: b[k].detach().clone() for n, b in zip(names, best_params)})
+            m.set_normalization(*norm)
+            m.to(device).eval()
+            f = ResidualFunction(m.residual, m)
+            with torch.no_grad():
+                train_err = _prediction_errors(f, train, cfg.chunk_size)
+                val_err = _prediction_errors(f, val, cfg.chunk_size) if len(val) else train_err
+            ks, ka = _local_lipschitz(f, data, cfg.lipschitz_rows, cfg.seed)
+            report = DynamicsReport(
+                train_error=_percentiles(train_err), val_error=_percentiles(val_err),
+                lipschitz_state=_percentiles(ks), lipschitz_action=_percentiles(ka), n_train=len(train),
+                n_val=len(val), epochs_run=epoch + 1, best_epoch=int(best_epoch[k]),
+                history=copy.deepcopy(histories[k]),
+                regularizer=make_regularizer(c.lipschitz_config(), obs_dim + act_dim),
+            )
+            out.append((DynamicsModel(m, keys=keys).eval(), report))
+    return out
+
+
 def _label(options: dict) -> str:
     shown = {k: v for k, v in options.items() if k in ("lipschitz", "L", "lam", "sigma", "hidden_sizes", "epochs")}
     return ", ".join(f"{k}={v}" for k, v in shown.items())
@@ -119,6 +288,7 @@ def select_dynamics(
     base: DynamicsConfig | None = None,
     keys: TransitionKeys = DEFAULT_KEYS,
     progress: bool = True,
+    batched: bool | None = None,
 ) -> SelectionResult:
     """Train every candidate on ``source`` and return the one with the smallest bound objective.
 
@@ -128,6 +298,8 @@ def select_dynamics(
             (e.g. :func:`paper_grid`).
         technique: the label technique the model will serve (it sets the objective).
         base: the options every dict candidate starts from (default ``DynamicsConfig()``).
+        batched: train the candidates in one batched pass (:func:`fit_candidates`); ``None``
+            (default): whenever :func:`batchable` says they can be.
 
     Example:
         >>> import torch
@@ -154,13 +326,18 @@ def select_dynamics(
     data = load_transitions(source, chunk_size=base.chunk_size, keys=keys)
     steps = [(nxt - obs).norm(dim=-1) for obs, _, nxt in data.chunks(base.chunk_size)]
     step = float(torch.cat(steps).mean())
+    cfgs = [c for c, _ in configs]
+    together = batchable(cfgs) if batched is None else bool(batched)
+    if together:
+        fits = fit_candidates(source, cfgs, keys=keys, progress=progress)
+    else:
+        fits = [fit_dynamics(source, c, keys=keys) for c in tqdm(cfgs, desc="model selection", disable=not progress)]
     table, fitted = [], []
-    for i, (cfg, label) in enumerate(tqdm(configs, desc="model selection", disable=not progress)):
-        model, report = fit_dynamics(source, cfg, keys=keys)
+    for i, ((_, label), (model, report)) in enumerate(zip(configs, fits)):
         eps, k = report.val_error["mean"], report.lipschitz_state["p95"]
         table.append({"index": i, "label": label, "epsilon": eps, "lipschitz": k,
                       "objective": bound_objective(technique, eps, k, step), "epochs_run": report.epochs_run})
         fitted.append((model, report))
     best = min(range(len(table)), key=lambda j: table[j]["objective"])
     model, report = fitted[best]
-    return SelectionResult(best, model, report, table, technique, step)
+    return SelectionResult(best, model, report, table, technique, step, together)

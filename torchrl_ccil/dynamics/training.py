@@ -366,6 +366,24 @@ def _normalization(data: TransitionTensors, chunk: int) -> tuple[torch.Tensor, .
     return tuple(t.float() for t in (in_shift, dev[0] / n, out_shift, dev[1] / n))
 
 
+def split_train_val(data: TransitionTensors, cfg: DynamicsConfig):
+    """``(validation rows, training rows, generator)``: the held-out split every fit of ``cfg`` makes.
+
+    A random ``cfg.val_fraction`` of the rows under ``cfg.seed``; the generator continues
+    (ensembles draw their bootstrap resamples from it).
+    """
+    n = len(data)
+    g = torch.Generator().manual_seed(cfg.seed)
+    perm = torch.randperm(n, generator=g).to(data.device)
+    n_val = int(round(cfg.val_fraction * n)) if n >= 10 else 0
+    if n_val >= n:
+        raise OptionError(
+            f"val_fraction={cfg.val_fraction} holds out {n_val} of the {n} usable transitions, leaving none to train "
+            f"on; use a smaller val_fraction (the default is 0.1)."
+        )
+    return data.subset(perm[:n_val]), data.subset(perm[n_val:]), g
+
+
 def fit_dynamics(
     source, config: DynamicsConfig | None = None, *, logger=None, keys: TransitionKeys = DEFAULT_KEYS
 ) -> tuple[DynamicsModel, DynamicsReport]:
@@ -397,21 +415,12 @@ def fit_dynamics(
     data = load_transitions(
         source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes, keys=keys
     )
-    n = len(data)
-    g = torch.Generator().manual_seed(cfg.seed)
-    perm = torch.randperm(n, generator=g).to(data.device)
-    n_val = int(round(cfg.val_fraction * n)) if n >= 10 else 0
-    if n_val >= n:
-        raise OptionError(
-            f"val_fraction={cfg.val_fraction} holds out {n_val} of the {n} usable transitions, leaving none to train "
-            f"on; use a smaller val_fraction (the default is 0.1)."
-        )
-    val, train = data.subset(perm[:n_val]), data.subset(perm[n_val:])
+    val, train, g = split_train_val(data, cfg)
 
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(cfg.seed)
         lip_cfg = cfg.lipschitz_config()
-        obs0, act0, _ = data.get(perm[:1])
+        obs0, act0, _ = data.get(torch.zeros(1, dtype=torch.long, device=data.device))  # the dims
         obs_dim, act_dim = obs0.shape[-1], act0.shape[-1]
         reg = make_regularizer(lip_cfg, obs_dim + act_dim)
         K = cfg.ensemble

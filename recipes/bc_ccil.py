@@ -22,6 +22,9 @@ at each disturbance level. Methods:
   ``rb.append_transform(CCILAugment(...))``, fresh labels in every sampled batch.
   ``ccil-filtered``: labels from an ensemble of ``filter_ensemble`` such models, without those
   where the members disagree more than at ``filter_threshold`` of the expert rows.
+  ``ccil-selected``: labels from the model the paper's bound picks among its grid on a
+  development seed (``results/trust/<task>_selection.json``, written by
+  ``results/trust/select_models.py``), trained on each seed like ``ccil``'s.
 
 One BC rule for every method: the policy width is chosen per method among
 ``bc.hidden_candidates`` on the development seeds (``select_seeds``, never the evaluation
@@ -85,7 +88,20 @@ from torchrl_ccil.suite.report import (  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
-METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online", "ccil-filtered")
+METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online", "ccil-filtered",
+           "ccil-selected")
+SELECTION_DIR = Path(__file__).resolve().parents[1] / "results" / "trust"
+SWEPT = ("lipschitz", "L", "lam", "sigma")  # what the bound's selection chooses (paper_grid)
+
+
+def selected_options(task: str, selection_file: str = "") -> dict:
+    """The dynamics options the bound picked for ``task`` on a development seed (``ccil-selected``)."""
+    path = Path(selection_file) if selection_file else SELECTION_DIR / f"{task}_selection.json"
+    if not path.exists():
+        raise SystemExit(f"ccil-selected needs {path}: run `nice -n 15 python results/trust/select_models.py "
+                         f"--task {task}` first (the paper's grid on a development seed).")
+    best = json.loads(path.read_text())["best_options"]
+    return {k: best[k] for k in SWEPT if k in best}
 
 
 # ============================================================================ config
@@ -153,6 +169,8 @@ class Config:
     filter_threshold: Literal["p50", "p90", "p95", "p99", "p100"] = "p95"
     """ccil-filtered: reject labels whose members' spread exceeds this percentile of the spread at the expert
     rows themselves (fixed before any result)"""
+    selection_file: str = ""
+    """ccil-selected: the bound's selection to train (default results/trust/<task>_selection.json)"""
     audit_rows: int = 20_000
     """labels executed in the true simulator per seed (a random subset)"""
     threads: int = 0
@@ -410,6 +428,8 @@ class Seed:
                 dyn.pop(k)
             if kind == "unreg":
                 dyn["lipschitz"] = "none"
+            if kind == "sel":  # ccil-selected: the bound's choice among the paper's grid
+                dyn.update(selected_options(cfg.task, cfg.selection_file))
             labels = dataclasses.asdict(cfg.labels)
             if kind == "ens":  # ccil-filtered: an ensemble of the same model, labels filtered by its spread
                 dyn["ensemble"] = cfg.filter_ensemble
@@ -437,6 +457,8 @@ class Seed:
         parts = [dyn, lab, self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows]
         if kind == "ens":
             parts.append([self.cfg.filter_ensemble, self.cfg.filter_threshold])
+        if kind == "sel":
+            parts.append(selected_options(self.cfg.task, self.cfg.selection_file))
         key = json.dumps(parts, sort_keys=True)
         digest = hashlib.sha1(key.encode()).hexdigest()[:10]
         path = self.run_dir / "labels" / f"{self.cfg.task}_s{self.seed}_{kind}_{digest}.pt"
@@ -516,7 +538,7 @@ class Seed:
             policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, online=rb)
             extra["sample_counts"] = online_aug.sample_counts.to_dict()
         else:
-            kind = {"ccil-unreg": "unreg", "ccil-filtered": "ens"}.get(method, "reg")
+            kind = {"ccil-unreg": "unreg", "ccil-filtered": "ens", "ccil-selected": "sel"}.get(method, "reg")
             data = self.label_rows(kind, states_only=method == "ccil-states")
             policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger)
             _, info = self.labels(kind)

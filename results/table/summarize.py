@@ -24,7 +24,7 @@ sys.path.insert(0, str(HERE))
 from campaign import REST, TABLE1  # noqa: E402
 
 METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online",
-                "ccil-filtered")
+                "ccil-filtered", "ccil-selected")
 PROTOCOL_SEEDS = 10
 FAMILIES = {
     "MuJoCo locomotion": ("hopper", "walker2d", "halfcheetah", "ant"),
@@ -311,7 +311,8 @@ def main() -> None:
         "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch); "
         "`ccil-filtered` (an ensemble of 5 of the same model; labels whose members disagree more than at the p95 of "
         "the expert rows are dropped, counted `uncertain`; on the rows where plain CCIL did not beat BC at seed 40 "
-        "and on the wall pendulum).",
+        "and on the wall pendulum); `ccil-selected` (the model the paper's bound picks among its grid on a "
+        "development seed, `results/trust/<task>_selection.json`, where it differs from the authors' config).",
         "",
     ]
     lines += estimate_lines() + cost_lines(summaries)

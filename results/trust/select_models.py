@@ -7,7 +7,8 @@ The paper's sweep (:func:`torchrl_ccil.dynamics.paper_grid`: the unregularized r
 sampled penalty with L ∈ {2, 3, 5, 10}, λ ∈ {0.3, 0.5}, σ ∈ {1e-4, 3e-4, 5e-4}) with the task's
 authors' architecture and training (``recipes/configs/<task>.json``), trained ``--group``
 candidates at a time in one batched pass (``fit_candidates``); each group's numbers are kept in
-``runs/trust/<task>_select/`` so a killed run resumes. The authors' own configuration is fitted
+``results/trust/<task>_select/`` (small JSON, committed as they land) so a killed run resumes,
+in this session or a later one. The authors' own configuration is fitted
 beside them. Every model is scored by the bound objective of the task's label technique
 (``bound_objective``: backtrack ε + 2·K·‖C‖, disturbed action 0.001·K + (1 + K)·ε; ε the mean
 validation error, K the p95 of ‖∂f/∂s‖₂). Nothing here looks at a policy or an evaluation
@@ -50,7 +51,7 @@ p.add_argument("--seed", type=int, default=1, help="a development seed (never an
 p.add_argument("--group", type=int, default=5, help="candidates trained together in one batched pass")
 p.add_argument("--threads", type=int, default=1)
 p.add_argument("--quick", action="store_true")
-p.add_argument("--run-dir", default="", help="default: runs/trust/<task>_select")
+p.add_argument("--run-dir", default="", help="default: results/trust/<task>_select")
 p.add_argument("--out", default="", help="default: results/trust/<task>_selection.json")
 args = p.parse_args()
 torch.set_num_threads(args.threads)
@@ -64,7 +65,8 @@ if args.quick:
     arch.update(hidden_sizes=(32, 32), epochs=2)
 base = DynamicsConfig(seed=args.seed, progress=False, **arch)
 grid = paper_grid()
-run_dir = Path(args.run_dir or ROOT / "runs" / "trust" / f"{args.task}_select{'_quick' if args.quick else ''}")
+run_dir = Path(args.run_dir or (ROOT / "runs" / "trust" / f"{args.task}_select_quick" if args.quick
+                                else ROOT / "results" / "trust" / f"{args.task}_select"))
 out = Path(args.out or ROOT / "results" / "trust" / f"{args.task}_selection{'_quick' if args.quick else ''}.json")
 
 rb = load_demos(args.task, allow_pickle=True, progress=False)

@@ -27,13 +27,21 @@ def test_batched_envs_are_seeded_apart_and_reproducible():
     assert torch.equal(a, b) and not torch.equal(a[0], a[1])
 
 
-def test_cartpole_ground_truth_matches_the_env_step():
-    env = make_env("dmc-cartpole-swingup", seed=1)
+@pytest.mark.parametrize("task", ["dmc-cartpole-swingup", "dmc-reacher-easy"])
+def test_ground_truth_matches_the_env_step(task):
+    """Set the state from each observation, step the task's own model, compare with the env's next observation."""
+    env = make_env(task, seed=1)
     ro = env.rollout(200)  # random actions
-    step = task_spec("dmc-cartpole-swingup").ground_truth()
+    step = task_spec(task).ground_truth()
     pred = step(ro["observation"], ro["action"])
     assert (pred - ro["next", "observation"]).abs().max() < 1e-5
-    for task in ("dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"):
+    # the step is a function of the row alone: any order, any batch gives the same rows
+    perm = torch.randperm(200)
+    assert torch.equal(step(ro["observation"][perm], ro["action"][perm]), pred[perm])
+
+
+def test_tasks_without_ground_truth_say_why():
+    for task in ("dmc-finger-spin", "dmc-walker-walk"):
         spec = task_spec(task)
         assert spec.ground_truth is None and spec.no_ground_truth_reason
 

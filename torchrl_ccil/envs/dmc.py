@@ -9,10 +9,10 @@ chain) at close to the raw simulator's rate (``SerialEnv`` pays TorchRL's per-en
 TensorDict overhead n times per step; ``benchmarks/env_speed.py``).
 
 The true step for label audits exists where the physics state can be set from the
-observation: cartpole (``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos/qvel exactly), stepped batched
-with ``mujoco.rollout`` on the task's own model. Reacher's target, finger's spinner contact
-and walker's root position are not recoverable from the observation alone yet (see the
-registry's reasons).
+observation, stepped batched with ``mujoco.rollout`` on the task's own model: cartpole
+(``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos/qvel exactly) and reacher (joint angles and velocities;
+the target from the finger's forward kinematics plus the observed offset). Finger's touch
+sensors and walker's body orientations are not mapped yet (see the registry's reasons).
 
 >>> env = make_dmc("dmc-cartpole-swingup", seed=0)
 >>> env.rollout(3)["observation"].shape
@@ -29,7 +29,7 @@ from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, TransformedEnv
 
 from ..validation import OptionError
 
-__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "make_dmc"]
+__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "ReacherGroundTruth", "make_dmc"]
 
 DMC_TASKS: dict[str, tuple[str, str]] = {
     "dmc-cartpole-swingup": ("cartpole", "swingup"),
@@ -142,18 +142,22 @@ def make_dmc(task: str, batch_size=(), device="cpu", seed: int | None = None) ->
     return env
 
 
-class CartpoleGroundTruth:
-    """``(observation [N, 5], action [N, 1]) -> next observation [N, 5]`` in DMC cartpole's own model.
+class _RolloutGroundTruth:
+    """``(observation [N, d], action [N, k]) -> next observation [N, d]`` in the task's own MuJoCo model.
 
-    ``[x, cos θ, sin θ, ẋ, θ̇]`` determines qpos ``(x, θ)`` and qvel; all rows run in one
-    ``mujoco.rollout`` call (the control step is one physics step of 0.01 s).
+    Subclasses map an observation to the physics state (``_state``) and a stepped state back
+    to the observation (``_observe``); every row runs in one ``mujoco.rollout`` call of the
+    control step's physics substeps, from the task's own model and settings.
     """
 
-    def __init__(self, task: str = "dmc-cartpole-swingup") -> None:
+    task = ""
+    obs_dim = 0
+
+    def __init__(self, task: str | None = None) -> None:
         import mujoco
         from mujoco import rollout
 
-        env = _single(task)
+        env = _single(task or self.task)
         physics = env.base_env._env.physics
         self.model = physics.model.ptr
         self.n_sub_steps = int(env.base_env._env._n_sub_steps)
@@ -165,15 +169,72 @@ class CartpoleGroundTruth:
         nq, nv = self.model.nq, self.model.nv
         self._qpos, self._qvel = slice(1, 1 + nq), slice(1 + nq, 1 + nq + nv)  # after `time`
 
+    def _state(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def _observe(self, qpos: np.ndarray, qvel: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
     def __call__(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        obs = observation.detach().reshape(-1, 5).cpu().double().numpy()
+        obs = observation.detach().reshape(-1, self.obs_dim).cpu().double().numpy()
         act = action.detach().reshape(obs.shape[0], -1).cpu().double().numpy()
         state = np.repeat(self._template[None], obs.shape[0], 0)
-        state[:, self._qpos] = np.stack([obs[:, 0], np.arctan2(obs[:, 2], obs[:, 1])], -1)
-        state[:, self._qvel] = obs[:, 3:5]
+        state[:, self._qpos], state[:, self._qvel] = self._state(obs)
         control = np.repeat(act[:, None, :], self.n_sub_steps, 1)
         states, _ = self._rollout(self.model, self._data, state, control, nstep=self.n_sub_steps)
         last = states[:, -1]
-        qpos, qvel = last[:, self._qpos], last[:, self._qvel]
-        nxt = np.concatenate([qpos[:, :1], np.cos(qpos[:, 1:2]), np.sin(qpos[:, 1:2]), qvel], -1)
+        nxt = self._observe(last[:, self._qpos], last[:, self._qvel], obs)
         return torch.from_numpy(nxt).to(observation.dtype).to(observation.device).reshape(observation.shape)
+
+
+class CartpoleGroundTruth(_RolloutGroundTruth):
+    """Cartpole: ``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos ``(x, θ)`` and qvel exactly.
+
+    Example:
+        >>> step = CartpoleGroundTruth()
+        >>> step(torch.zeros(4, 5) + torch.tensor([0., 1., 0., 0., 0.]), torch.zeros(4, 1)).shape
+        torch.Size([4, 5])
+    """
+
+    task, obs_dim = "dmc-cartpole-swingup", 5
+
+    def _state(self, obs):
+        return np.stack([obs[:, 0], np.arctan2(obs[:, 2], obs[:, 1])], -1), obs[:, 3:5]
+
+    def _observe(self, qpos, qvel, obs):
+        return np.concatenate([qpos[:, :1], np.cos(qpos[:, 1:2]), np.sin(qpos[:, 1:2]), qvel], -1)
+
+
+class ReacherGroundTruth(_RolloutGroundTruth):
+    """Reacher: ``[θ₁, θ₂, target − finger (x, y), θ̇₁, θ̇₂]``.
+
+    The joint angles and velocities are the state; the target is where the observation says
+    it is, the finger position plus the offset (the target does not touch the physics: the
+    task disables contacts), and the finger comes from the arm's planar forward kinematics,
+    read off the model (link offsets ``body_pos``), before and after the step.
+    """
+
+    task, obs_dim = "dmc-reacher-easy", 6
+
+    def __init__(self, task: str | None = None) -> None:
+        import mujoco
+
+        super().__init__(task)
+        pos = self.model.body_pos
+        body = {name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name) for name in ("arm", "hand",
+                                                                                             "finger")}
+        self._base, self._l1, self._l2 = pos[body["arm"], :2], pos[body["hand"], :2], pos[body["finger"], :2]
+
+    def _finger(self, q: np.ndarray) -> np.ndarray:
+        def rotate(v, a):
+            c, s = np.cos(a), np.sin(a)
+            return np.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]], -1)
+
+        return self._base + rotate(self._l1, q[:, 0]) + rotate(self._l2, q[:, 0] + q[:, 1])
+
+    def _state(self, obs):
+        return obs[:, 0:2], obs[:, 4:6]
+
+    def _observe(self, qpos, qvel, obs):
+        target = self._finger(obs[:, 0:2]) + obs[:, 2:4]
+        return np.concatenate([qpos, target - self._finger(qpos), qvel], -1)

@@ -149,10 +149,10 @@ register_task(TaskSpec(
 # ---------------------------------------------------------------- DeepMind Control Suite (TorchRL's DMControlEnv)
 # experts: SAC by recipes/train_expert.py; demos: 10 trajectories (few enough that BC suffers, as Table 4 does
 # for MuJoCo); evaluation noise fixed before any result: n = 0, 0.01, 0.03 (the locomotion family's levels)
-_DMC_NO_TRUTH = {  # every other DMC task has its true step (cartpole)
-    "dmc-reacher-easy": "the target's position is not in the state vector (only its offset to the finger): "
-                        "setting it needs the arm's forward kinematics, not mapped yet",
-    "dmc-finger-spin": "the observation's positions are tip coordinates, not the hinge angles: not mapped yet",
+_DMC_TRUTH = {"dmc-cartpole-swingup": "CartpoleGroundTruth", "dmc-reacher-easy": "ReacherGroundTruth"}
+_DMC_NO_TRUTH = {  # every other DMC task has its true step
+    "dmc-finger-spin": "the observation's positions are tip coordinates, not the hinge angle, and its touch sensors "
+                       "are acceleration-stage readings that mujoco.rollout records one step late: not mapped yet",
     "dmc-walker-walk": "the observation holds body orientations and the torso height, not the joint angles and "
                        "root position: not mapped yet",
 }
@@ -172,7 +172,7 @@ for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dm
         _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), None,
         f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
         demo_collection="batched", eval_noise=(0.0, 0.01, 0.03),
-        ground_truth=None if _name in _DMC_NO_TRUTH else deferred("torchrl_ccil.envs.dmc", "CartpoleGroundTruth"),
+        ground_truth=deferred("torchrl_ccil.envs.dmc", _DMC_TRUTH[_name]) if _name in _DMC_TRUTH else None,
         no_ground_truth_reason=_DMC_NO_TRUTH.get(_name, ""),
         scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"),
     ))

@@ -11,8 +11,9 @@ TensorDict overhead n times per step; ``benchmarks/env_speed.py``).
 The true step for label audits exists where the physics state can be set from the
 observation, stepped batched with ``mujoco.rollout`` on the task's own model: cartpole
 (``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos/qvel exactly) and reacher (joint angles and velocities;
-the target from the finger's forward kinematics plus the observed offset). Finger's touch
-sensors and walker's body orientations are not mapped yet (see the registry's reasons).
+the target from the finger's forward kinematics plus the observed offset) and walker (joint
+angles from the observed body pitches, root height from the torso's). Finger's touch sensors
+are not mapped yet (see the registry's reason).
 
 >>> env = make_dmc("dmc-cartpole-swingup", seed=0)
 >>> env.rollout(3)["observation"].shape
@@ -29,7 +30,7 @@ from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, TransformedEnv
 
 from ..validation import OptionError
 
-__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "ReacherGroundTruth", "make_dmc"]
+__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "ReacherGroundTruth", "WalkerGroundTruth", "make_dmc"]
 
 DMC_TASKS: dict[str, tuple[str, str]] = {
     "dmc-cartpole-swingup": ("cartpole", "swingup"),
@@ -238,3 +239,43 @@ class ReacherGroundTruth(_RolloutGroundTruth):
     def _observe(self, qpos, qvel, obs):
         target = self._finger(obs[:, 0:2]) + obs[:, 2:4]
         return np.concatenate([qpos, target - self._finger(qpos), qvel], -1)
+
+
+class WalkerGroundTruth(_RolloutGroundTruth):
+    """Walker: ``[torso height, (cos, sin) of 7 body pitches, 9 joint velocities]`` (CatTensors' order).
+
+    The walker is planar: every body's orientation is a pitch about y, the torso's is the
+    root hinge and each child's is its parent's minus its joint angle (the leg joints turn
+    about −y), so the joint angles are differences of observed pitches; the root height is
+    the torso height minus the torso's rest height, and the horizontal root position, which
+    the observation leaves out, is set to 0 (the floor is flat and unbounded: the step does
+    not depend on it). The next observation is rebuilt the same way from the stepped state.
+    """
+
+    task, obs_dim = "dmc-walker-walk", 24
+    # bodies in the observation's order and each one's parent (index into it; -1: the root hinge)
+    _PARENT = (-1, 0, 1, 2, 0, 4, 5)
+
+    def __init__(self, task: str | None = None) -> None:
+        import mujoco
+
+        super().__init__(task)
+        torso = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+        self._rest_height = float(self.model.body_pos[torso, 2])
+
+    def _state(self, obs):
+        pitch = np.arctan2(obs[:, 2:16:2], obs[:, 1:15:2])  # [N, 7]: xx = cos, xz = sin
+        qpos = np.zeros((obs.shape[0], 9))
+        qpos[:, 0] = obs[:, 0] - self._rest_height  # rootz
+        qpos[:, 2] = pitch[:, 0]  # rooty; rootx (qpos[:, 1]) stays 0
+        for child, parent in enumerate(self._PARENT[1:], start=1):
+            qpos[:, 2 + child] = np.angle(np.exp(1j * (pitch[:, parent] - pitch[:, child])))  # wrapped difference
+        return qpos, obs[:, 15:24]
+
+    def _observe(self, qpos, qvel, obs):
+        pitch = np.zeros((qpos.shape[0], 7))
+        pitch[:, 0] = qpos[:, 2]
+        for child, parent in enumerate(self._PARENT[1:], start=1):
+            pitch[:, child] = pitch[:, parent] - qpos[:, 2 + child]
+        orient = np.stack([np.cos(pitch), np.sin(pitch)], -1).reshape(-1, 14)
+        return np.concatenate([self._rest_height + qpos[:, :1], orient, qvel], -1)

@@ -149,12 +149,11 @@ register_task(TaskSpec(
 # ---------------------------------------------------------------- DeepMind Control Suite (TorchRL's DMControlEnv)
 # experts: SAC by recipes/train_expert.py; demos: 10 trajectories (few enough that BC suffers, as Table 4 does
 # for MuJoCo); evaluation noise fixed before any result: n = 0, 0.01, 0.03 (the locomotion family's levels)
-_DMC_TRUTH = {"dmc-cartpole-swingup": "CartpoleGroundTruth", "dmc-reacher-easy": "ReacherGroundTruth"}
+_DMC_TRUTH = {"dmc-cartpole-swingup": "CartpoleGroundTruth", "dmc-reacher-easy": "ReacherGroundTruth",
+              "dmc-walker-walk": "WalkerGroundTruth"}
 _DMC_NO_TRUTH = {  # every other DMC task has its true step
     "dmc-finger-spin": "the observation's positions are tip coordinates, not the hinge angle, and its touch sensors "
                        "are acceleration-stage readings that mujoco.rollout records one step late: not mapped yet",
-    "dmc-walker-walk": "the observation holds body orientations and the torso height, not the joint angles and "
-                       "root position: not mapped yet",
 }
 
 

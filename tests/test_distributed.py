@@ -211,3 +211,22 @@ def test_ndim2_storage_labels_by_flat_index(tmp_path, ray_cluster):
     single = aug.write_labels(rb)
     shards = write_labels_distributed(aug, rb, tmp_path / "labels", num_workers=2, progress=False)
     assert _same(shards.open().storage[: len(shards)].exclude("index"), single.storage[: len(single)].exclude("index"))
+
+
+def test_dynamics_trained_with_ddp_matches_the_single_process_fit():
+    """Two gloo ranks, each on half the training rows with half the batch: the same model within training noise."""
+    from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics
+    from torchrl_ccil.dynamics.ddp import fit_dynamics_ddp
+
+    td, _, _ = linear_transitions(n=4000, d=3, k=1, seed=5)
+    cfg = DynamicsConfig(hidden_sizes=(64, 64), epochs=15, progress=False, lipschitz="sampled", L=2.0)
+    _, alone = fit_dynamics(td, cfg)
+    model, ddp = fit_dynamics_ddp(td, cfg, world_size=2)
+    assert ddp.n_train == alone.n_train and ddp.epochs_run == alone.epochs_run
+    assert ddp.val_error["mean"] == pytest.approx(alone.val_error["mean"], rel=0.15)
+    untrained = (td["next", "observation"] - td["observation"]).norm(dim=-1).mean()  # f = 0
+    assert ddp.val_error["mean"] < 0.2 * float(untrained)
+    pred = model(td[:10].exclude("next"))["next", "observation"]
+    assert pred.shape == (10, 3) and torch.isfinite(pred).all()
+    with pytest.raises(OptionError, match="ensembles train in one process"):
+        fit_dynamics_ddp(td, DynamicsConfig(ensemble=3), world_size=2)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDictBase
 from torch.func import functional_call, vmap
 from torch.nn.utils import parametrize
@@ -366,6 +367,17 @@ def _normalization(data: TransitionTensors, chunk: int) -> tuple[torch.Tensor, .
     return tuple(t.float() for t in (in_shift, dev[0] / n, out_shift, dev[1] / n))
 
 
+class _RegularizedLoss(torch.nn.Module):
+    """The training loss as a module (what DDP wraps): the regularizer's loss of the net's normalized output."""
+
+    def __init__(self, net: torch.nn.Module, reg: torch.nn.Module) -> None:
+        super().__init__()
+        self.net, self.reg = net, reg
+
+    def forward(self, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return self.reg(self.net.normalized_net, z, y)[0]
+
+
 def split_train_val(data: TransitionTensors, cfg: DynamicsConfig):
     """``(validation rows, training rows, generator)``: the held-out split every fit of ``cfg`` makes.
 
@@ -416,6 +428,17 @@ def fit_dynamics(
         source, chunk_size=cfg.chunk_size, device=device, max_in_memory_bytes=cfg.max_in_memory_bytes, keys=keys
     )
     val, train, g = split_train_val(data, cfg)
+    # under torch.distributed (fit_dynamics_ddp): every rank holds the same split and normalization, trains
+    # on its own contiguous shard of the training rows with its share of the batch, and DDP averages the
+    # gradients, so every rank takes the same steps and reaches the same early-stopping decisions
+    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+    if world > 1 and cfg.ensemble > 1:
+        raise OptionError("ensembles train in one process (their members are already batched); use ensemble=1 "
+                          "with fit_dynamics_ddp.")
+    per_rank = len(train) // world
+    local = train if world == 1 else train.subset(torch.arange(rank * per_rank, (rank + 1) * per_rank,
+                                                               device=train.device))
+    batch_size = max(1, cfg.batch_size // world)
 
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(cfg.seed)
@@ -445,10 +468,18 @@ def fit_dynamics(
             if pos.dim() == 2:  # [K, B]: one minibatch per ensemble member (gathered per member: reads keep order)
                 parts = [normalized(p) for p in pos]
                 return torch.stack([z for z, _ in parts]), torch.stack([y for _, y in parts])
-            obs, act, nxt = train.get(pos)
+            obs, act, nxt = local.get(pos)
             return net.normalize_input(obs, act), (nxt - obs - net.out_shift) / net.out_scale * net.out_mask
 
+        ddp = None
+        if world > 1:  # torch's DDP over the loss module: gradient buckets, all-reduce, buffer broadcasts
+            from torch.nn.parallel import DistributedDataParallel
+
+            ddp = DistributedDataParallel(_RegularizedLoss(net, reg))
+
         def step_loss(z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            if ddp is not None:
+                return ddp(z, y)
             if K == 1:
                 return reg(net.normalized_net, z, y)[0]
             template, mask = net._template[0], net.out_mask
@@ -461,19 +492,19 @@ def fit_dynamics(
 
         best_state, best_val, best_epoch, bad_epochs = None, math.inf, 0, 0
         history: list[dict[str, float]] = []
-        bar = tqdm(range(cfg.epochs), desc="dynamics", disable=not cfg.progress, leave=False)
+        bar = tqdm(range(cfg.epochs), desc="dynamics", disable=not cfg.progress or rank != 0, leave=False)
         f = ResidualFunction(net.residual, net)
         epoch = -1
         for epoch in bar:
             t_epoch = time.perf_counter()
             net.train()
             if K == 1:
-                order = torch.randperm(len(train), device=train.device)
+                order = torch.randperm(len(local), device=local.device)
             else:  # a fresh order of each member's bootstrap sample
                 order = torch.gather(boot, 1, torch.rand(K, len(train), device=boot.device).argsort(1))
             total, batches = torch.zeros((), device=device), 0
-            for lo in range(0, len(train), cfg.batch_size):
-                z, y = normalized(order[..., lo : lo + cfg.batch_size])
+            for lo in range(0, order.shape[-1], batch_size):
+                z, y = normalized(order[..., lo : lo + batch_size])
                 loss = step_loss(z, y)
                 optim.zero_grad(set_to_none=True)
                 loss.backward()

@@ -27,7 +27,7 @@ def test_batched_envs_are_seeded_apart_and_reproducible():
     assert torch.equal(a, b) and not torch.equal(a[0], a[1])
 
 
-@pytest.mark.parametrize("task", ["dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-walker-walk"])
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
 def test_ground_truth_matches_the_env_step(task):
     """Set the state from each observation, step the task's own model, compare with the env's next observation."""
     env = make_env(task, seed=1)
@@ -36,17 +36,11 @@ def test_ground_truth_matches_the_env_step(task):
     pred = step(ro["observation"], ro["action"])
     nxt = ro["next", "observation"]
     # to 1e-5, relative where an entry exceeds 1: walker's float32 joint velocities reach ~40 (one float32 step
-    # there is 4e-6), and its contacts amplify the observation's rounding a little (measured: ≤ 7e-6 relative)
+    # there is 4e-6), and contacts amplify the observation's rounding a little (measured: ≤ 7e-6 relative)
     assert ((pred - nxt).abs() / nxt.abs().clamp_min(1.0)).max() < 1e-5
     # the step is a function of the row alone: any order, any batch gives the same rows
     perm = torch.randperm(200)
     assert torch.equal(step(ro["observation"][perm], ro["action"][perm]), pred[perm])
-
-
-def test_tasks_without_ground_truth_say_why():
-    for task in ("dmc-finger-spin",):
-        spec = task_spec(task)
-        assert spec.ground_truth is None and spec.no_ground_truth_reason
 
 
 def test_missing_expert_says_how_to_train_one():

@@ -12,8 +12,9 @@ The true step for label audits exists where the physics state can be set from th
 observation, stepped batched with ``mujoco.rollout`` on the task's own model: cartpole
 (``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos/qvel exactly) and reacher (joint angles and velocities;
 the target from the finger's forward kinematics plus the observed offset) and walker (joint
-angles from the observed body pitches, root height from the torso's). Finger's touch sensors
-are not mapped yet (see the registry's reason).
+angles from the observed body pitches, root height from the torso's) and finger (the spinner's
+hinge angle from the tip's position around it; the touch sensors from the rollout's last
+substep). The model is the one the task sets at an episode's start (finger's spinner damping).
 
 >>> env = make_dmc("dmc-cartpole-swingup", seed=0)
 >>> env.rollout(3)["observation"].shape
@@ -30,7 +31,8 @@ from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, TransformedEnv
 
 from ..validation import OptionError
 
-__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "ReacherGroundTruth", "WalkerGroundTruth", "make_dmc"]
+__all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "FingerGroundTruth", "ReacherGroundTruth",
+           "WalkerGroundTruth", "make_dmc"]
 
 DMC_TASKS: dict[str, tuple[str, str]] = {
     "dmc-cartpole-swingup": ("cartpole", "swingup"),
@@ -159,6 +161,7 @@ class _RolloutGroundTruth:
         from mujoco import rollout
 
         env = _single(task or self.task)
+        env.set_seed(0)  # one episode start: the task sets model parameters there (finger: the spinner's damping)
         physics = env.base_env._env.physics
         self.model = physics.model.ptr
         self.n_sub_steps = int(env.base_env._env._n_sub_steps)
@@ -279,3 +282,52 @@ class WalkerGroundTruth(_RolloutGroundTruth):
             pitch[:, child] = pitch[:, parent] - qpos[:, 2 + child]
         orient = np.stack([np.cos(pitch), np.sin(pitch)], -1).reshape(-1, 14)
         return np.concatenate([self._rest_height + qpos[:, :1], orient, qvel], -1)
+
+
+class FingerGroundTruth(_RolloutGroundTruth):
+    """Finger: ``[proximal, distal, tip − hinge (x, z), log1p(touch top, bottom), 3 joint velocities]``.
+
+    The two finger joints and all velocities are observed directly; the spinner's hinge angle
+    is the angle of the tip around the hinge (the tip site's offset, rotated about the joint's
+    axis, read off the model). After the step the positions and velocities come from the
+    stepped state; the touch sensors come from ``mujoco.rollout``'s sensor readings of the last
+    physics substep: acceleration-stage sensors that dm_control's legacy step also leaves from
+    its last ``mj_step2`` (its ``mj_step1`` refreshes only the position and velocity stages).
+    """
+
+    task, obs_dim = "dmc-finger-spin", 9
+
+    def __init__(self, task: str | None = None) -> None:
+        import mujoco
+
+        super().__init__(task)
+        m = self.model
+        hinge = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "hinge")
+        tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tip")
+        self._axis_sign = float(np.sign(m.jnt_axis[hinge, 1]))  # a hinge about ±y: the task's x-z plane
+        self._tip = m.site_pos[tip, [0, 2]]  # (x, z) in the spinner's frame, whose origin is the hinge
+        touch = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n) for n in ("touchtop", "touchbottom")]
+        self._touch = [int(m.sensor_adr[i]) for i in touch]
+
+    def _tip_rel(self, theta: np.ndarray) -> np.ndarray:
+        phi = self._axis_sign * theta  # rotation about +y by phi, in (z, x) coordinates a plane rotation
+        x, z = self._tip
+        return np.stack([z * np.sin(phi) + x * np.cos(phi), z * np.cos(phi) - x * np.sin(phi)], -1)
+
+    def _state(self, obs):
+        x, z = self._tip
+        phi = np.arctan2(obs[:, 2], obs[:, 3]) - np.arctan2(x, z)
+        qpos = np.stack([obs[:, 0], obs[:, 1], self._axis_sign * phi], -1)
+        return qpos, obs[:, 6:9]
+
+    def __call__(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        obs = observation.detach().reshape(-1, self.obs_dim).cpu().double().numpy()
+        act = action.detach().reshape(obs.shape[0], -1).cpu().double().numpy()
+        state = np.repeat(self._template[None], obs.shape[0], 0)
+        state[:, self._qpos], state[:, self._qvel] = self._state(obs)
+        control = np.repeat(act[:, None, :], self.n_sub_steps, 1)
+        states, sensors = self._rollout(self.model, self._data, state, control, nstep=self.n_sub_steps)
+        qpos, qvel = states[:, -1, self._qpos], states[:, -1, self._qvel]
+        touch = np.log1p(sensors[:, -1, self._touch])
+        nxt = np.concatenate([qpos[:, :2], self._tip_rel(qpos[:, 2]), touch, qvel], -1)
+        return torch.from_numpy(nxt).to(observation.dtype).to(observation.device).reshape(observation.shape)

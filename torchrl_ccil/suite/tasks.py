@@ -149,12 +149,9 @@ register_task(TaskSpec(
 # ---------------------------------------------------------------- DeepMind Control Suite (TorchRL's DMControlEnv)
 # experts: SAC by recipes/train_expert.py; demos: 10 trajectories (few enough that BC suffers, as Table 4 does
 # for MuJoCo); evaluation noise fixed before any result: n = 0, 0.01, 0.03 (the locomotion family's levels)
+# the true step of every DMC task, from its observation (torchrl_ccil/envs/dmc.py; tests/test_dmc.py)
 _DMC_TRUTH = {"dmc-cartpole-swingup": "CartpoleGroundTruth", "dmc-reacher-easy": "ReacherGroundTruth",
-              "dmc-walker-walk": "WalkerGroundTruth"}
-_DMC_NO_TRUTH = {  # every other DMC task has its true step
-    "dmc-finger-spin": "the observation's positions are tip coordinates, not the hinge angle, and its touch sensors "
-                       "are acceleration-stage readings that mujoco.rollout records one step late: not mapped yet",
-}
+              "dmc-finger-spin": "FingerGroundTruth", "dmc-walker-walk": "WalkerGroundTruth"}
 
 
 def _make_dmc(task: str):
@@ -171,7 +168,6 @@ for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dm
         _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), None,
         f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
         demo_collection="batched", eval_noise=(0.0, 0.01, 0.03),
-        ground_truth=deferred("torchrl_ccil.envs.dmc", _DMC_TRUTH[_name]) if _name in _DMC_TRUTH else None,
-        no_ground_truth_reason=_DMC_NO_TRUTH.get(_name, ""),
+        ground_truth=deferred("torchrl_ccil.envs.dmc", _DMC_TRUTH[_name]),
         scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"),
     ))

@@ -9,6 +9,7 @@ rank takes the same steps and stops at the same epoch. Rank 0's model and report
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import tempfile
 from pathlib import Path
@@ -37,10 +38,11 @@ def _worker(rank: int, world: int, port: int, backend: str, source, cfg: Dynamic
     torch.set_num_threads(threads)
     dist.init_process_group(backend, init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:
-        if cfg.device.startswith("cuda"):
-            cfg = DynamicsConfig(**{**cfg.__dict__, "device": f"cuda:{rank}"})
-        model, report = fit_dynamics(source, cfg if rank == 0 else DynamicsConfig(**{**cfg.__dict__,
-                                                                                     "progress": False}), keys=keys)
+        if cfg.device.startswith("cuda"):  # one GPU per rank
+            cfg = dataclasses.replace(cfg, device=f"cuda:{rank}")
+        if rank != 0:  # one progress bar
+            cfg = dataclasses.replace(cfg, progress=False)
+        model, report = fit_dynamics(source, cfg, keys=keys)
         if rank == 0:
             net = model.residual_net
             reg = report.regularizer

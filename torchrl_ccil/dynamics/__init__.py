@@ -1,5 +1,6 @@
 """Dynamics models: the residual model, Lipschitz regularizers, training and measurement."""
 
+from .ddp import fit_dynamics_ddp
 from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function, batched_jacobian
 from .lipschitz import (
@@ -53,6 +54,7 @@ __all__ = [
     "batched_jacobian",
     "bound_objective",
     "fit_dynamics",
+    "fit_dynamics_ddp",
     "load_transitions",
     "measure_dynamics",
     "make_regularizer",

@@ -1,7 +1,7 @@
 """Labels on Ray: 1 and 2 workers against the single-process ``write_labels``, side by side.
 
     python benchmarks/augment_distributed.py                  # 1M Hopper-sized rows in a memmap storage
-    python benchmarks/augment_distributed.py --quick --json   # 50k rows, seconds (CI smoke)
+    python benchmarks/augment_distributed.py --quick --json   # 50k rows, 2 workers only, seconds (CI smoke)
 
 The source is one ``LazyMemmapStorage`` of synthetic Hopper-sized transitions (11-dim
 state, 3-dim action), the model the out-of-core benchmark's (512x512, backtrack one-step
@@ -50,8 +50,8 @@ p.add_argument("--quick", action="store_true")
 p.add_argument("--json", action="store_true")
 p.add_argument("--scratch", default=None, help="folder for the memmap files (default: a temp dir)")
 args = p.parse_args()
-if args.quick:
-    args.rows = 50_000
+if args.quick:  # one Ray start: the CI smoke checks the layout and the bit-identity, not the scaling
+    args.rows, args.workers = 50_000, [2]
 import ray  # noqa: E402
 
 from torchrl_ccil.distributed import write_labels_distributed  # noqa: E402

@@ -45,7 +45,7 @@ from .data.cache import atomic_write_json
 from .data.transitions import storage_of
 from .dynamics.model import DynamicsModel
 from .labels.generate import LabelCounts
-from .validation import OptionError, OptionTypeError, check_int
+from .validation import OptionError, OptionTypeError, check_float, check_int
 
 
 def _ray():
@@ -290,6 +290,7 @@ def write_labels_distributed(
     seed: int | None = None,
     resume: bool = True,
     threads_per_worker: int = 1,
+    gpus_per_worker: float = 0.0,
     max_retries: int = 3,
     progress: bool = True,
     _kill_parts: Sequence[int] = (),
@@ -307,6 +308,8 @@ def write_labels_distributed(
         include_expert, seed: as in :meth:`CCILAugment.write_labels`.
         resume: keep the parts of an earlier run of the same augmenter and seed, label the rest.
         threads_per_worker: torch threads (and Ray CPUs) per actor.
+        gpus_per_worker: Ray GPUs per actor; with an augmenter on ``device="cuda"`` each actor
+            labels on its GPU (Ray sets ``CUDA_VISIBLE_DEVICES`` per actor).
         max_retries: Ray restarts a dead actor and reruns its range up to this many times.
         progress: a bar over ranges.
 
@@ -324,6 +327,10 @@ def write_labels_distributed(
     num_workers = check_int("num_workers", num_workers, minimum=1)
     parts_per_worker = check_int("parts_per_worker", parts_per_worker, minimum=1)
     threads_per_worker = check_int("threads_per_worker", threads_per_worker, minimum=1)
+    gpus_per_worker = check_float("gpus_per_worker", gpus_per_worker, minimum=0.0)
+    if aug.device.type == "cuda" and gpus_per_worker == 0:
+        raise OptionError("the augmenter runs on CUDA: give its workers GPUs (gpus_per_worker=1, or a fraction to "
+                          "share one), or move it to the CPU (CCILAugment(..., device='cpu')).")
     spec = AugmenterSpec.from_augmenter(aug)
     if aug.label_config.technique == "disturbed_action" and aug.seeding != "chunk":
         raise OptionError(
@@ -378,7 +385,7 @@ def write_labels_distributed(
 
         if not ray.is_initialized():
             ray.init(num_cpus=num_workers * threads_per_worker, include_dashboard=False, log_to_driver=False)
-        worker_cls = ray.remote(num_cpus=threads_per_worker, max_restarts=max_retries,
+        worker_cls = ray.remote(num_cpus=threads_per_worker, num_gpus=gpus_per_worker, max_restarts=max_retries,
                                 max_task_retries=max_retries)(_LabelWorker)
         actors = [worker_cls.remote(spec, src, threads_per_worker) for _ in range(min(num_workers, len(todo)))]
         pool = ActorPool(actors)

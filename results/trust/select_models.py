@@ -88,11 +88,11 @@ def row_of(options: dict, report, seconds: float) -> dict:
 t_start = time.perf_counter()
 rows = []
 for g0 in range(0, len(grid), args.group):
-    path = run_dir / f"group_{g0:02d}.json"
+    options = grid[g0 : g0 + args.group]
+    path = run_dir / f"candidates_{g0:02d}-{g0 + len(options) - 1:02d}.json"  # named by its range: any --group resumes
     if path.exists():
         rows += json.loads(path.read_text())
         continue
-    options = grid[g0 : g0 + args.group]
     t0 = time.perf_counter()
     configs = [dataclasses.replace(base, **o) for o in options]
     fits = fit_candidates(rb, configs, progress=sys.stderr.isatty()) if len(configs) > 1 else \

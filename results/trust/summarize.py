@@ -1,4 +1,5 @@
-"""Build ``results/trust.md`` from ``results/trust/<task>.json`` (written by ``audit_filter.py``)."""
+"""Build ``results/trust.md`` from ``results/trust/<task>.json`` (written by ``audit_filter.py``) and
+``results/trust/<task>_selection.json`` (written by ``select_models.py``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ def fmt(x, spec=".3g") -> str:
 
 
 def main() -> None:
-    rows = [json.loads(p.read_text()) for p in sorted(HERE.glob("*.json"))]
+    rows = [json.loads(p.read_text()) for p in sorted(HERE.glob("*.json")) if not p.name.endswith("_selection.json")]
+    selections = [json.loads(p.read_text()) for p in sorted(HERE.glob("*_selection.json"))]
     lines = [
         "# Labels you can trust: does ensemble disagreement find the wrong labels?",
         "",
@@ -47,6 +49,31 @@ def main() -> None:
                          f"{fmt(t['kept_gap_mean'])} / {fmt(t['kept_gap_p90'])} | "
                          f"{fmt(t['removed_gap_mean'])} | {pr} |")
         lines.append("")
+    if selections:
+        lines += ["## Model selection by the paper's bound (App. E.9)", "",
+                  "Each written by `python results/trust/select_models.py --task T` on a development seed: the "
+                  "paper's grid (the unregularized reference and the sampled penalty, L ∈ {2, 3, 5, 10}, λ ∈ {0.3, "
+                  "0.5}, σ ∈ {1e-4, 3e-4, 5e-4}) with the task's architecture and training, trained in batched "
+                  "groups, scored by the technique's objective on the mean validation error ε and K = p95 ‖∂f/∂s‖₂; "
+                  "the authors' own config beside it. `ccil-selected` in the table trains the winner.", ""]
+    for sel in selections:
+        rows_ = sel["rows"]
+        order = sorted(range(len(rows_)), key=lambda i: rows_[i]["objective"])
+        a = sel["authors"]
+        verdict = "it differs from the authors' config." if sel["differs_from_authors"] else "the authors' config."
+        lines += [f"### {sel['task']} ({sel['technique']}, seed {sel['seed']}, ‖C‖ {sel['step']:.4g})", "",
+                  f"Command: `{sel['command']}`; machine: {sel['machine']}; {sel['seconds'] / 3600:.1f} h. Winner: "
+                  f"**{sel['best_options']}**; {verdict} The authors' config ranks "
+                  f"{sel['authors_objective_rank'] + 1} of {len(rows_) + 1}.",
+                  "", "| rank | candidate | val ε (mean) | K (p95) | objective |", "|---|---|---|---|---|"]
+        shown = order[:5]
+        for rank, i in enumerate(shown, 1):
+            r = rows_[i]
+            lines.append(f"| {rank} | {r['options']} | {fmt(r['epsilon'])} | {fmt(r['lipschitz'])} | "
+                         f"{fmt(r['objective'], '.4g')} |")
+        lines += [f"| – | authors': {a['options']} | {fmt(a['epsilon'])} | {fmt(a['lipschitz'])} | "
+                  f"{fmt(a['objective'], '.4g')} |", "",
+                  f"![{sel['task']} selection]({'trust/' + sel['task'] + '_selection.png'})", ""]
     notes = HERE / "reading.md"
     if notes.exists():
         lines += [notes.read_text().rstrip(), ""]

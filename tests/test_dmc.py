@@ -76,3 +76,19 @@ def test_vector_env_gives_the_serial_env_episodes_bit_for_bit(task):
     if steps > 1000:
         assert a["next", "truncated"].sum() == 2
     serial.close()
+
+
+def test_reused_simulators_give_the_episodes_of_fresh_ones():
+    """make_env(..., reuse=True) keeps the suite envs (evaluate does): a seeded reuse is a fresh env."""
+    def run(reuse):
+        env = make_env("dmc-finger-spin", batch_size=[2], seed=7, reuse=reuse)
+        g = torch.Generator().manual_seed(0)
+        td, out = env.reset(), []
+        for _ in range(30):
+            step, td = env.step_and_maybe_reset(td.set("action", torch.rand(2, 2, generator=g) * 2 - 1))
+            out.append(step["next", "observation"].clone())
+        return torch.stack(out)
+
+    fresh = run(False)
+    first, again = run(True), run(True)  # the second call reuses the first one's simulators, mid-episode
+    assert torch.equal(fresh, first) and torch.equal(fresh, again)

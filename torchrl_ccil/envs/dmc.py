@@ -77,13 +77,15 @@ class DMCVectorEnv(EnvBase):
         torch.Size([4, 3, 5])
     """
 
-    def __init__(self, task: str, n: int, device="cpu") -> None:
+    def __init__(self, task: str, n: int, device="cpu", *, suite_envs: list | None = None) -> None:
         if task not in DMC_TASKS:
             raise OptionError(f"unknown DMC task {task!r}; DMC tasks: {sorted(DMC_TASKS)}.")
         super().__init__(device=device, batch_size=torch.Size([n]))
         single = _single(task)
         self._keys = list(single.transform[0].in_keys)  # CatTensors' own order
-        self._envs = [_single(task).base_env._env for _ in range(n)]
+        if suite_envs is not None and len(suite_envs) != n:
+            raise OptionError(f"DMCVectorEnv got {len(suite_envs)} suite envs for a batch of {n}.")
+        self._envs = suite_envs if suite_envs is not None else [_single(task).base_env._env for _ in range(n)]
         for name in ("observation_spec", "action_spec", "reward_spec", "full_done_spec"):
             setattr(self, name, getattr(single, name).expand(n, *getattr(single, name).shape).clone().to(device))
         self._obs = np.zeros((n, self.observation_spec["observation"].shape[-1]), dtype=np.float32)
@@ -129,8 +131,17 @@ class DMCVectorEnv(EnvBase):
                           truncated=torch.as_tensor(truncated, device=dev), batch_size=self.batch_size, device=dev)
 
 
-def make_dmc(task: str, batch_size=(), device="cpu", seed: int | None = None) -> EnvBase:
-    """One DMC task as a TorchRL env (``batch_size=[n]``: a :class:`DMCVectorEnv` of n envs)."""
+# suite environments kept for reuse (``make_dmc(..., reuse=True)``): building 100 takes 6-9 s here, about as long
+# as a 100-episode evaluation; a seeded reset (task RNG reseeded, physics reset) makes a reused one a fresh one
+_SUITE_ENVS: dict[tuple[str, int], list] = {}
+
+
+def make_dmc(task: str, batch_size=(), device="cpu", seed: int | None = None, reuse: bool = False) -> EnvBase:
+    """One DMC task as a TorchRL env (``batch_size=[n]``: a :class:`DMCVectorEnv` of n envs).
+
+    ``reuse=True`` keeps the n suite environments of a ``(task, n)`` pair for the next call
+    (reseeded by ``seed``: the same episodes as fresh ones); for sequential evaluations only.
+    """
     if task not in DMC_TASKS:
         raise OptionError(f"unknown DMC task {task!r}; DMC tasks: {sorted(DMC_TASKS)}.")
     batch_size = tuple(batch_size)
@@ -139,7 +150,13 @@ def make_dmc(task: str, batch_size=(), device="cpu", seed: int | None = None) ->
     else:
         if len(batch_size) != 1:
             raise OptionError(f"DMC tasks take batch_size=[n], got {list(batch_size)}.")
-        env = DMCVectorEnv(task, batch_size[0], device)
+        n = batch_size[0]
+        envs = None
+        if reuse:
+            envs = _SUITE_ENVS.get((task, n))
+            if envs is None:
+                envs = _SUITE_ENVS[(task, n)] = [_single(task).base_env._env for _ in range(n)]
+        env = DMCVectorEnv(task, n, device, suite_envs=envs)
     if seed is not None:
         env.set_seed(seed)
     return env

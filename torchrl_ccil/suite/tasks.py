@@ -155,10 +155,10 @@ _DMC_TRUTH = {"dmc-cartpole-swingup": "CartpoleGroundTruth", "dmc-reacher-easy":
 
 
 def _make_dmc(task: str):
-    def make(batch_size=(), device="cpu", seed=None):
+    def make(batch_size=(), device="cpu", seed=None, reuse=False):
         from ..envs.dmc import make_dmc
 
-        return make_dmc(task, batch_size, device, seed)
+        return make_dmc(task, batch_size, device, seed, reuse)
 
     return make
 
@@ -167,7 +167,7 @@ for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dm
     register_task(TaskSpec(
         _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), None,
         f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
-        demo_collection="batched", eval_noise=(0.0, 0.01, 0.03),
+        demo_collection="batched", eval_noise=(0.0, 0.01, 0.03), reusable=True,
         ground_truth=deferred("torchrl_ccil.envs.dmc", _DMC_TRUTH[_name]),
         scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"),
     ))

@@ -235,9 +235,6 @@ def parse_config(argv=None) -> Config:
     bad = set(cfg.methods) - set(METHODS)
     if bad:
         raise SystemExit(f"unknown method(s) {sorted(bad)}; choose from {METHODS}")
-    if "ccil-filtered" in cfg.methods and cfg.dynamics.lipschitz == "spectral":
-        raise SystemExit("ccil-filtered trains an ensemble, which the 'spectral' option does not support yet; "
-                         "drop ccil-filtered for this task or pick another --dynamics.lipschitz")
     for name in cfg.bc.hidden_candidates:
         if not all(h.isdigit() and int(h) > 0 for h in name.split("x")):
             raise SystemExit(f"--bc.hidden-candidates: {name!r} is not a width like 64x64 or 256x256x256")

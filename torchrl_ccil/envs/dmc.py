@@ -193,7 +193,8 @@ class _RolloutGroundTruth:
     def _state(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def _observe(self, qpos: np.ndarray, qvel: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    def _observe(self, qpos: np.ndarray, qvel: np.ndarray, obs: np.ndarray, sensors: np.ndarray) -> np.ndarray:
+        """The next observation from the stepped state (``sensors``: the last substep's sensor readings)."""
         raise NotImplementedError
 
     def __call__(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -202,9 +203,9 @@ class _RolloutGroundTruth:
         state = np.repeat(self._template[None], obs.shape[0], 0)
         state[:, self._qpos], state[:, self._qvel] = self._state(obs)
         control = np.repeat(act[:, None, :], self.n_sub_steps, 1)
-        states, _ = self._rollout(self.model, self._data, state, control, nstep=self.n_sub_steps)
+        states, sensors = self._rollout(self.model, self._data, state, control, nstep=self.n_sub_steps)
         last = states[:, -1]
-        nxt = self._observe(last[:, self._qpos], last[:, self._qvel], obs)
+        nxt = self._observe(last[:, self._qpos], last[:, self._qvel], obs, sensors[:, -1])
         return torch.from_numpy(nxt).to(observation.dtype).to(observation.device).reshape(observation.shape)
 
 
@@ -222,7 +223,7 @@ class CartpoleGroundTruth(_RolloutGroundTruth):
     def _state(self, obs):
         return np.stack([obs[:, 0], np.arctan2(obs[:, 2], obs[:, 1])], -1), obs[:, 3:5]
 
-    def _observe(self, qpos, qvel, obs):
+    def _observe(self, qpos, qvel, obs, sensors):
         return np.concatenate([qpos[:, :1], np.cos(qpos[:, 1:2]), np.sin(qpos[:, 1:2]), qvel], -1)
 
 
@@ -256,7 +257,7 @@ class ReacherGroundTruth(_RolloutGroundTruth):
     def _state(self, obs):
         return obs[:, 0:2], obs[:, 4:6]
 
-    def _observe(self, qpos, qvel, obs):
+    def _observe(self, qpos, qvel, obs, sensors):
         target = self._finger(obs[:, 0:2]) + obs[:, 2:4]
         return np.concatenate([qpos, target - self._finger(qpos), qvel], -1)
 
@@ -292,7 +293,7 @@ class WalkerGroundTruth(_RolloutGroundTruth):
             qpos[:, 2 + child] = np.angle(np.exp(1j * (pitch[:, parent] - pitch[:, child])))  # wrapped difference
         return qpos, obs[:, 15:24]
 
-    def _observe(self, qpos, qvel, obs):
+    def _observe(self, qpos, qvel, obs, sensors):
         pitch = np.zeros((qpos.shape[0], 7))
         pitch[:, 0] = qpos[:, 2]
         for child, parent in enumerate(self._PARENT[1:], start=1):
@@ -337,14 +338,6 @@ class FingerGroundTruth(_RolloutGroundTruth):
         qpos = np.stack([obs[:, 0], obs[:, 1], self._axis_sign * phi], -1)
         return qpos, obs[:, 6:9]
 
-    def __call__(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        obs = observation.detach().reshape(-1, self.obs_dim).cpu().double().numpy()
-        act = action.detach().reshape(obs.shape[0], -1).cpu().double().numpy()
-        state = np.repeat(self._template[None], obs.shape[0], 0)
-        state[:, self._qpos], state[:, self._qvel] = self._state(obs)
-        control = np.repeat(act[:, None, :], self.n_sub_steps, 1)
-        states, sensors = self._rollout(self.model, self._data, state, control, nstep=self.n_sub_steps)
-        qpos, qvel = states[:, -1, self._qpos], states[:, -1, self._qvel]
-        touch = np.log1p(sensors[:, -1, self._touch])
-        nxt = np.concatenate([qpos[:, :2], self._tip_rel(qpos[:, 2]), touch, qvel], -1)
-        return torch.from_numpy(nxt).to(observation.dtype).to(observation.device).reshape(observation.shape)
+    def _observe(self, qpos, qvel, obs, sensors):
+        touch = np.log1p(sensors[:, self._touch])
+        return np.concatenate([qpos[:, :2], self._tip_rel(qpos[:, 2]), touch, qvel], -1)

@@ -486,10 +486,14 @@ class CCILAugment(Transform):
         return reg.slack(z) >= self.slack_threshold * reg.config.slack_baseline
 
     @property
+    def labels_per_row(self) -> int:
+        """Labels :meth:`generate`/:meth:`write_labels` make from one storage row (``num_labels`` or 1)."""
+        return self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
+
+    @property
     def rows_per_chunk(self) -> int:
         """Storage rows solved per chunk by :meth:`generate`/:meth:`write_labels` (the grain of ``rows=``)."""
-        per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
-        return max(1, self.chunk_size // per_row)
+        return max(1, self.chunk_size // self.labels_per_row)
 
     def row_ranges(self, rb, parts: int) -> list[slice]:
         """Split the storage into at most ``parts`` contiguous, chunk-aligned row ranges.
@@ -552,7 +556,7 @@ class CCILAugment(Transform):
         """
         self._ready()
         storage = storage_of(rb)
-        per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
+        per_row = self.labels_per_row
         rows_per_chunk = self.rows_per_chunk
         base_seed = self.seed if seed is None else seed
         gen = torch.Generator(device=self.device).manual_seed(base_seed)
@@ -631,9 +635,8 @@ class CCILAugment(Transform):
         """
         storage = storage_of(rb)
         if out is None:
-            per_row = self.label_config.num_labels if self.label_config.technique == "disturbed_action" else 1
             start, stop = self._check_rows(rows, num_transitions(storage))
-            cap = (stop - start) * (per_row + int(include_expert))
+            cap = (stop - start) * (self.labels_per_row + int(include_expert))
             kind = LazyMemmapStorage if isinstance(storage, LazyMemmapStorage) else LazyTensorStorage
             out = TensorDictReplayBuffer(storage=kind(cap), batch_size=getattr(rb, "_batch_size", None) or 256)
         bound_eps = None

@@ -207,8 +207,7 @@ class _LabelWorker:
         tmp = final.with_name(f".tmp-{final.name}-{uuid.uuid4().hex[:8]}")
         t0 = time.perf_counter()
         storage = self.source.open(unit["shard"])
-        per_row = self.aug.label_config.num_labels if self.aug.label_config.technique == "disturbed_action" else 1
-        cap = (unit["stop"] - unit["start"]) * (per_row + int(unit["include_expert"]))
+        cap = (unit["stop"] - unit["start"]) * (self.aug.labels_per_row + int(unit["include_expert"]))
         out = TensorDictReplayBuffer(storage=LazyMemmapStorage(cap, scratch_dir=tmp / "data", existsok=True))
         self.aug.write_labels(storage, out, include_expert=unit["include_expert"], seed=unit["seed"], progress=False,
                               rows=slice(unit["start"], unit["stop"]), index_offset=unit["index_offset"])

@@ -51,6 +51,35 @@ def test_missing_expert_says_how_to_train_one():
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
+def test_a_short_expert_rollout_stays_in_the_box_and_beats_random_actions(task):
+    from torchrl_ccil.suite import make_expert
+
+    try:
+        expert = make_expert(task)
+    except FileNotFoundError as e:
+        pytest.skip(f"{task}: expert weights not shipped yet ({str(e).splitlines()[0]})")
+    env = make_env(task, batch_size=[4], seed=7)
+    with torch.no_grad():
+        ro = env.rollout(300, expert, break_when_any_done=False)
+        rand = env.rollout(300, break_when_any_done=False)
+    assert ro["action"].abs().max() <= 1.0 and torch.isfinite(ro["observation"]).all()
+    # measured (seed 7, 300 steps): cartpole expert 163 vs random 2.7
+    ret, rand_ret = ro["next", "reward"].sum((1, 2)).mean(), rand["next", "reward"].sum((1, 2)).mean()
+    assert ret >= 10 * rand_ret + 50, (ret, rand_ret)
+
+
+def test_reacher_and_finger_succeed_on_their_reward_event_and_the_others_define_none():
+    from torchrl_ccil.envs.dmc import rewarded_tail
+
+    assert task_spec("dmc-cartpole-swingup").success is None and task_spec("dmc-walker-walk").success is None
+    env = make_env("dmc-reacher-easy", batch_size=[2], seed=3)
+    ro = env.rollout(1000, break_when_any_done=False)  # random actions never hold the target for 100 steps
+    assert not task_spec("dmc-reacher-easy").success(ro).any()
+    ro.set(("next", "reward"), torch.ones_like(ro["next", "reward"]))
+    assert task_spec("dmc-finger-spin").success(ro).all() and rewarded_tail(ro, steps=1000).all()
+
+
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
 def test_vector_env_gives_the_serial_env_episodes_bit_for_bit(task):
     from torchrl.envs import SerialEnv
 

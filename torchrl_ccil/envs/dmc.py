@@ -32,7 +32,7 @@ from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, TransformedEnv
 from ..validation import OptionError
 
 __all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "FingerGroundTruth", "ReacherGroundTruth",
-           "WalkerGroundTruth", "make_dmc"]
+           "WalkerGroundTruth", "make_dmc", "rewarded_tail"]
 
 DMC_TASKS: dict[str, tuple[str, str]] = {
     "dmc-cartpole-swingup": ("cartpole", "swingup"),
@@ -40,6 +40,23 @@ DMC_TASKS: dict[str, tuple[str, str]] = {
     "dmc-finger-spin": ("finger", "spin"),
     "dmc-walker-walk": ("walker", "walk"),
 }
+
+
+def rewarded_tail(rollout: TensorDictBase, steps: int = 100) -> torch.Tensor:
+    """Success of the DMC tasks whose reward is an event (0 or 1 each step), ``[E]``.
+
+    Reacher's reward is 1 exactly while the fingertip is inside the target, finger-spin's while
+    the spinner turns faster than 15 rad/s: success is that event on every one of the episode's
+    last ``steps`` steps (as the pendulum's is being upright for its last 100). Cartpole's and
+    walker's rewards are smooth products of tolerances with no natural threshold: they have none.
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> r = torch.ones(2, 1000, 1); r[1, -5] = 0.0
+    >>> rewarded_tail(TensorDict({("next", "reward"): r}, [2, 1000])).tolist()
+    [True, False]
+    """
+    return (rollout.get(("next", "reward")).squeeze(-1)[..., -steps:] >= 1.0).all(-1)
 
 
 def _import_dmc():

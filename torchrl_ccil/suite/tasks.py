@@ -163,9 +163,13 @@ def _make_dmc(task: str):
     return make
 
 
+# success where the reward is an event (reacher on target, finger spinning): envs.dmc.rewarded_tail
+_DMC_SUCCESS = {"dmc-reacher-easy": deferred("torchrl_ccil.envs.dmc", "rewarded_tail"),
+                "dmc-finger-spin": deferred("torchrl_ccil.envs.dmc", "rewarded_tail")}
+
 for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"):
     register_task(TaskSpec(
-        _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), None,
+        _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), _DMC_SUCCESS.get(_name),
         f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
         demo_collection="batched", eval_noise=(0.0, 0.01, 0.03), reusable=True,
         ground_truth=deferred("torchrl_ccil.envs.dmc", _DMC_TRUTH[_name]),

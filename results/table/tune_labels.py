@@ -1,0 +1,144 @@
+"""Choose a task's label configuration on development seeds (never an evaluation seed), for its table config.
+
+    nice -n 19 python results/table/tune_labels.py --task dmc-cartpole-swingup        # resumable
+    python results/table/tune_labels.py --task pendulum --seeds 1 --quick              # smoke
+
+For a task the paper never ran (the DeepMind Control tasks), the table's config starts from the
+nearest listed task's settings; this script is the procedure that then picks its label
+technique, solver and δ: for each development seed the task's dynamics model is fitted once
+(``recipes/configs/<task>.json``'s ``dynamics``), every candidate label configuration is
+solved with that same model, BC (the recipe's ``train_bc``, one fixed width) is trained on the
+expert rows plus the candidate's labels and evaluated on the seed's episodes at every noise
+level of the task; BC on the expert rows alone is scored beside them. The score is the recipe's
+width-selection score (mean return over the noise levels, averaged over the seeds); the best
+candidate is the one to write into the config, which says so in its ``_comment``.
+
+Default candidates: the config's own labels, backtrack with the exact (Newton) solver, and
+disturbed-action labels (one step, 20 per row) at δ ∈ {0.1, 0.3, 1.0} (the pendulum's δ was
+chosen from {1e-5, 0.1, 0.3, 1.0} the same way). Each (seed, candidate) lands in
+``runs/tune/<task>/`` as it finishes; the summary in ``results/table/<task>/tuning.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import torch  # noqa: E402
+from torchrl.record.loggers import CSVLogger  # noqa: E402
+
+from torchrl_ccil.distributed import AugmenterSpec  # noqa: E402
+from torchrl_ccil.suite import load_demos  # noqa: E402
+from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
+
+import bc_ccil as recipe  # noqa: E402
+
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--task", default="dmc-cartpole-swingup")
+p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="development seeds (never 40-49)")
+p.add_argument("--width", default="256x256", help="the BC policy width used for every candidate")
+p.add_argument("--threads", type=int, default=1)
+p.add_argument("--quick", action="store_true", help="tiny models and few steps: a smoke test of the procedure")
+p.add_argument("--run-dir", type=Path, default=None, help="default: runs/tune/<task>")
+p.add_argument("--out", type=Path, default=None, help="default: results/table/<task>/tuning.json")
+args = p.parse_args()
+if any(40 <= s <= 49 for s in args.seeds):
+    raise SystemExit("seeds 40-49 are the evaluation seeds: tune on development seeds only (e.g. 1 2 3)")
+torch.set_num_threads(args.threads)
+
+cfg = recipe.parse_config(["--task", args.task, "--preset", "tiny" if args.quick else "paper"])
+base_labels = dataclasses.asdict(cfg.labels)
+CANDIDATES = {
+    "config": {},
+    "backtrack-newton": {"technique": "backtrack", "solver": "newton"},
+    **{f"disturbed-d{d:g}": {"technique": "disturbed_action", "solver": "one_step", "num_labels": 20, "delta": d}
+       for d in (0.1, 0.3, 1.0)},
+}
+run_dir = args.run_dir or ROOT / "runs" / "tune" / args.task
+out = args.out or ROOT / "results" / "table" / args.task / "tuning.json"
+run_dir.mkdir(parents=True, exist_ok=True)
+hidden = recipe.parse_width(args.width)
+episodes = cfg.eval.select_episodes
+
+rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=False)
+expert = rb.storage[: len(rb.storage)]
+expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
+                                     ("next", "terminated"), ("next", "truncated"), "episode")
+                         if k in expert.keys(True)]).clone()
+print(f"[tune] {cfg.task}: {expert.shape[0]} expert transitions, seeds {args.seeds}, candidates {list(CANDIDATES)}, "
+      f"BC {args.width}, {episodes} episodes per level {list(cfg.eval.noise)}", flush=True)
+
+
+def score(ev: dict) -> float:
+    return sum(v["return_mean"] for v in ev.values()) / len(ev)
+
+
+cells = {}
+for s in args.seeds:
+    seed = None
+    for name in ["bc", *CANDIDATES]:
+        path = run_dir / f"s{s}_{name}.json"
+        if path.exists():
+            cells[(s, name)] = json.loads(path.read_text())
+            continue
+        if seed is None:
+            seed = recipe.Seed(cfg, s, expert, run_dir, run_dir / f"figures_s{s}")
+        t0 = time.perf_counter()
+        logger = CSVLogger(f"{name}_s{s}", log_dir=str(run_dir / "logs"))
+        record = {}
+        if name == "bc":
+            policy, rec = recipe.train_bc(cfg, s, hidden, seed.expert_rows(), seed.obs_stats, "bc", logger)
+        else:
+            labels = {**base_labels, **CANDIDATES[name]}
+            cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **CANDIDATES[name]))
+            fitted = seed.augmenter("reg")  # one dynamics fit per seed, shared by every candidate
+            kind = f"tune-{name}"
+            spec = AugmenterSpec.from_augmenter(fitted)
+            seed._augs[kind] = AugmenterSpec({**spec.options, **labels}, spec.state).build()
+            seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
+            try:
+                rows = seed.label_rows(kind)
+                policy, rec = recipe.train_bc(cand_cfg, s, hidden, rows, seed.obs_stats, "ccil", logger)
+                _, info = seed.labels(kind)
+            finally:
+                seed.cfg = cfg
+            audit = info.get("audit") or {}
+            record = {"labels": labels, "label_counts": info["label_counts"],
+                      "audit": {k: audit[k] for k in ("gap_mean", "gap_p90", "within_bound") if k in audit}}
+        ev = recipe.run_eval(cfg, policy, s, episodes)
+        cell = {"task": cfg.task, "seed": s, "candidate": name, "score": score(ev), "eval": ev,
+                "bc": {k: rec[k] for k in ("hidden", "steps_run", "best_val_loss")}, **record,
+                "seconds": time.perf_counter() - t0}
+        atomic_write_json(path, cell)
+        cells[(s, name)] = cell
+        levels = ", ".join(f"n={n}: {v['return_mean']:.1f}" for n, v in ev.items())
+        print(f"  s{s} {name:18s} score {cell['score']:9.2f} ({levels}) [{cell['seconds']:.0f}s]", flush=True)
+
+table = []
+for name in ["bc", *CANDIDATES]:
+    scores = [cells[(s, name)]["score"] for s in args.seeds]
+    table.append({"candidate": name, "labels": None if name == "bc" else {**base_labels, **CANDIDATES[name]},
+                  "score_mean": sum(scores) / len(scores), "scores": scores})
+best = max((r for r in table if r["candidate"] != "bc"), key=lambda r: r["score_mean"])
+summary = {"task": cfg.task, "seeds": args.seeds, "bc_width": args.width, "episodes_per_level": episodes,
+           "noise": list(cfg.eval.noise), "dynamics": dataclasses.asdict(cfg.dynamics), "quick": args.quick,
+           "score": "mean return over the noise levels, averaged over the development seeds",
+           "table": table, "best": best["candidate"], "best_labels": best["labels"],
+           "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
+           "command": "python results/table/tune_labels.py " + " ".join(sys.argv[1:])}
+if not args.quick:
+    atomic_write_json(out, summary)
+for r in table:
+    print(f"{r['candidate']:18s} {r['score_mean']:10.2f}  {[round(x, 1) for x in r['scores']]}")
+print(f"best: {best['candidate']} {best['labels']}" + ("" if args.quick else f"; written to {out}"))

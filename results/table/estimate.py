@@ -114,11 +114,14 @@ def main() -> None:
     for task in args.tasks:
         t0 = time.perf_counter()
         row = measure(task, args.dyn_batches, args.bc_steps, args.eval_steps)
+        # each row says how loaded the machine was when it was measured (rows are added across sessions)
+        row["load_1min"] = round(os.getloadavg()[0], 2)
+        row["date"] = time.strftime("%Y-%m-%d")
         out["rows"][task] = row
         out["machine"] = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-                          f"{args.threads} thread(s), measured while the two campaign workers ran "
-                          f"(3 processes on 2 cores: upper bounds)")
-        out["command"] = "nice -n 10 python results/table/estimate.py " + " ".join(sys.argv[1:])
+                          f"{args.threads} thread(s), measured while the campaign ran beside it (upper bounds; "
+                          f"each row's 1-minute load average in estimate.json)")
+        out["command"] = "nice -n 10 python results/table/estimate.py [--tasks T ...]"
         bc_ccil.atomic_write_json(out_path, out)
         print(f"{task:22s} {row['transitions']:7d} rows: seed {row['seed_s'] / 60:6.1f} min "
               f"(dynamics ≤ {row['dyn_s_per_seed_upper'] / 60:.1f}, BC {row['bc_s_per_cell']:.0f} s/cell, "

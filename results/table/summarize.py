@@ -80,10 +80,13 @@ def summarize_task(task):
     cells, expert, config = load(task)
     per = defaultdict(lambda: defaultdict(dict))  # method -> noise -> seed -> (return, success)
     seconds = defaultdict(list)
+    seconds_by_seed = defaultdict(list)
     audits = defaultdict(list)
     geometry = defaultdict(list)
     for c in cells:
         seconds[c["method"]].append(c.get("seconds", 0.0))
+        if "identical_to" not in c:  # a reused twin cost nothing
+            seconds_by_seed[c["seed"]].append(c.get("seconds", 0.0))
         for n, ev in c["eval"].items():
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
         if c.get("identical_to"):  # the same labels as the cell it copies: counted once
@@ -93,7 +96,8 @@ def summarize_task(task):
         if c.get("audit", {}).get("labels"):
             audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
                                                      max(c["label_counts"]["generated"], 1)})
-    return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds, "audits": audits,
+    return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
+            "seconds_by_seed": dict(seconds_by_seed), "audits": audits,
             "geometry": geometry}
 
 
@@ -197,7 +201,7 @@ def estimate_lines() -> list[str]:
              "| task | transitions | dynamics per seed (min) | BC s/cell | eval steps/s (batch 100) | eval s/cell | "
              "one seed (min) | 10 seeds + width selection (h) |", "|---|---|---|---|---|---|---|---|"]
     total = 0.0
-    for task in TABLE1 + REST:
+    for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
         r = est["rows"].get(task)
         if r is None:
             continue
@@ -212,23 +216,47 @@ def estimate_lines() -> list[str]:
 
 
 def cost_lines(summaries) -> list[str]:
+    """What is done and what is left, in CPU-hours, for every task of the campaign."""
+    est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
     lines = ["## Campaign progress (cells' own measured time, one core of 2, `nice`)", "",
-             "| task | cells done | of | mean s/cell | estimated remaining CPU-hours |", "|---|---|---|---|---|"]
-    total = 0.0
-    for task, s in summaries.items():
-        methods = s["config"]["methods"] if s["config"] else list(METHOD_ORDER[:5])
-        want = PROTOCOL_SEEDS * len(methods)
-        done = len(s["cells"])
-        secs = [x for v in s["seconds"].values() for x in v]
-        if secs:
-            mean = float(np.mean(secs))
-            remaining = max(want - done, 0) * mean / 3600
-            total += remaining
-            lines.append(f"| {task} | {done} | {want} | {mean:.0f} | {remaining:.1f} |")
+             "A task's first seed also selects each method's BC width on the development seed and fits its models, so "
+             "while only seed 40 has run, its mean cell time overstates the later seeds' (an upper bound); tasks with "
+             "no cell yet take the estimate above.", "",
+             "| task | cells done | of | mean s/cell (seed 40 / later seeds) | remaining CPU-hours | from |",
+             "|---|---|---|---|---|---|"]
+    total, upper = 0.0, False
+    configs = HERE.parents[1] / "recipes" / "configs"
+    for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
+        path = configs / f"{task}.json"
+        if not path.exists():
+            continue
+        config = json.loads(path.read_text())  # the methods and labels the campaign runs now
+        s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}}
+        methods = config.get("methods", list(METHOD_ORDER[:5]))
+        want, done = PROTOCOL_SEEDS * len(methods), len(s["cells"])
+        # with backtrack labels ccil-states reuses ccil's cell (no cost): only the paid cells are left to run
+        twin = config.get("labels", {}).get("technique") == "backtrack" and "ccil-states" in methods
+        to_pay = PROTOCOL_SEEDS * (len(methods) - twin) - sum("identical_to" not in c for c in s["cells"])
+        first = [x for seed, xs in s["seconds_by_seed"].items() if seed == min(s["seconds_by_seed"]) for x in xs]
+        later = [x for seed, xs in s["seconds_by_seed"].items() if seed != min(s["seconds_by_seed"]) for x in xs]
+        if later:
+            per = float(np.mean(later))
+            remaining, source = max(to_pay, 0) * per / 3600, "later seeds' mean"
+            shown = f"{np.mean(first):.0f} / {per:.0f}"
+        elif first:
+            per = float(np.mean(first))
+            remaining, source, upper = max(to_pay, 0) * per / 3600, "seed 40's mean (upper bound)", True
+            shown = f"{per:.0f} / –"
+        elif task in est:
+            remaining, shown = est[task]["campaign_s"] / 3600, "– / –"
+            source = "estimate" + (f" (its 5 methods; the config runs {len(methods)})" if len(methods) != 5 else "")
         else:
-            lines.append(f"| {task} | 0 | {want} | not measured yet | – |")
-    lines += ["", f"Remaining for the measured tasks: about {total:.0f} CPU-hours (cells' own time; width selection on "
-              "the development seed and dynamics fits are inside the first seed's cells)."]
+            lines.append(f"| {task} | 0 | {want} | – / – | not estimated yet | – |")
+            continue
+        total += remaining
+        lines.append(f"| {task} | {done} | {want} | {shown} | {remaining:.1f} | {source} |")
+    lines += ["", f"Remaining: about {total:.0f} CPU-hours on one core, about {total / 2:.0f} hours of wall time with "
+              "both cores" + (" (upper bounds where only seed 40 has run)" if upper else "") + "."]
     return lines + [""]
 
 

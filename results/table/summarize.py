@@ -216,13 +216,18 @@ def estimate_lines() -> list[str]:
 
 
 def cost_lines(summaries) -> list[str]:
-    """What is done and what is left, in CPU-hours, for every task of the campaign."""
+    """What is done and what is left, in worker-hours, for every task of the campaign.
+
+    A worker-hour is an hour of one campaign worker as it runs here (one thread, nice, beside the
+    other worker and whatever else shares the two cores): cells record their wall time, so the
+    remaining time is in the campaign's own units, not in quiet-machine CPU time.
+    """
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
-    lines = ["## Campaign progress (cells' own measured time, one core of 2, `nice`)", "",
+    lines = ["## Campaign progress (cells' own wall time, one worker of 2, `nice`)", "",
              "A task's first seed also selects each method's BC width on the development seed and fits its models, so "
              "while only seed 40 has run, its mean cell time overstates the later seeds' (an upper bound); tasks with "
              "no cell yet take the estimate above.", "",
-             "| task | cells done | of | mean s/cell (seed 40 / later seeds) | remaining CPU-hours | from |",
+             "| task | cells done | of | mean s/cell (seed 40 / later seeds) | remaining worker-hours | from |",
              "|---|---|---|---|---|---|"]
     total, upper = 0.0, False
     configs = HERE.parents[1] / "recipes" / "configs"
@@ -255,8 +260,9 @@ def cost_lines(summaries) -> list[str]:
             continue
         total += remaining
         lines.append(f"| {task} | {done} | {want} | {shown} | {remaining:.1f} | {source} |")
-    lines += ["", f"Remaining: about {total:.0f} CPU-hours on one core, about {total / 2:.0f} hours of wall time with "
-              "both cores" + (" (upper bounds where only seed 40 has run)" if upper else "") + "."]
+    lines += ["", f"Remaining: about {total:.0f} worker-hours (cells' wall time under the campaign's load), about "
+              f"{total / 2:.0f} hours of wall time with the two workers"
+              + (" (upper bounds where only seed 40 has run)" if upper else "") + "."]
     return lines + [""]
 
 

@@ -199,7 +199,8 @@ def estimate_lines() -> list[str]:
              f"Command: `{est['command']}`; machine: {est['machine']}. Upper bounds (dynamics at the config's full "
              "epoch count; it usually stops early).", "",
              "| task | transitions | dynamics per seed (min) | BC s/cell | eval steps/s (batch 100) | eval s/cell | "
-             "one seed (min) | 10 seeds + width selection (h) |", "|---|---|---|---|---|---|---|---|"]
+             "one seed (min) | 10 seeds + width selection (h) | load when measured |",
+             "|---|---|---|---|---|---|---|---|---|"]
     total = 0.0
     for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
         r = est["rows"].get(task)
@@ -209,7 +210,7 @@ def estimate_lines() -> list[str]:
         lines.append(f"| {task} | {r['transitions']} | {r['dyn_s_per_seed_upper'] / 60:.1f} | "
                      f"{r['bc_s_per_cell']:.0f} | "
                      f"{r['eval_steps_per_s']:,.0f} | {r['eval_s_per_cell']:.0f} | {r['seed_s'] / 60:.1f} | "
-                     f"{r['campaign_s'] / 3600:.1f} |")
+                     f"{r['campaign_s'] / 3600:.1f} | {r.get('load_1min', '≈ 3')} |")
     lines += ["", f"All measured tasks: about {total / 3600:.0f} CPU-hours on one core; with both cores (two campaign "
               f"workers) about {total / 7200:.0f} hours of wall time.", ""]
     return lines

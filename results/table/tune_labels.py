@@ -15,7 +15,8 @@ candidate is the one to write into the config, which says so in its ``_comment``
 
 Default candidates: the config's own labels, backtrack with the exact (Newton) solver, and
 disturbed-action labels (one step, 20 per row) at δ ∈ {0.1, 0.3, 1.0} (the pendulum's δ was
-chosen from {1e-5, 0.1, 0.3, 1.0} the same way). Each (seed, candidate) lands in
+chosen from {1e-5, 0.1, 0.3, 1.0} the same way); when the best δ lies at the grid's edge the grid
+grows one step (×3) beyond it, within [0.01, 3], until the best lies inside. Each (seed, candidate) lands in
 ``runs/tune/<task>/`` as it finishes; the summary in ``results/table/<task>/tuning.json``.
 """
 
@@ -84,46 +85,84 @@ def score(ev: dict) -> float:
     return sum(v["return_mean"] for v in ev.values()) / len(ev)
 
 
-cells = {}
-for s in args.seeds:
-    seed = None
-    for name in ["bc", *CANDIDATES]:
-        path = run_dir / f"s{s}_{name}.json"
-        if path.exists():
-            cells[(s, name)] = json.loads(path.read_text())
-            continue
-        if seed is None:
-            seed = recipe.Seed(cfg, s, expert, run_dir, run_dir / f"figures_s{s}")
-        t0 = time.perf_counter()
-        logger = CSVLogger(f"{name}_s{s}", log_dir=str(run_dir / "logs"))
-        record = {}
-        if name == "bc":
-            policy, rec = recipe.train_bc(cfg, s, hidden, seed.expert_rows(), seed.obs_stats, "bc", logger)
-        else:
-            labels = {**base_labels, **CANDIDATES[name]}
-            cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **CANDIDATES[name]))
-            fitted = seed.augmenter("reg")  # one dynamics fit per seed, shared by every candidate
-            kind = f"tune-{name}"
-            spec = AugmenterSpec.from_augmenter(fitted)
-            seed._augs[kind] = AugmenterSpec({**spec.options, **labels}, spec.state).build()
-            seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
-            try:
-                rows = seed.label_rows(kind)
-                policy, rec = recipe.train_bc(cand_cfg, s, hidden, rows, seed.obs_stats, "ccil", logger)
-                _, info = seed.labels(kind)
-            finally:
-                seed.cfg = cfg
-            audit = info.get("audit") or {}
-            record = {"labels": labels, "label_counts": info["label_counts"],
-                      "audit": {k: audit[k] for k in ("gap_mean", "gap_p90", "within_bound") if k in audit}}
-        ev = recipe.run_eval(cfg, policy, s, episodes)
-        cell = {"task": cfg.task, "seed": s, "candidate": name, "score": score(ev), "eval": ev,
-                "bc": {k: rec[k] for k in ("hidden", "steps_run", "best_val_loss")}, **record,
-                "seconds": time.perf_counter() - t0}
-        atomic_write_json(path, cell)
-        cells[(s, name)] = cell
-        levels = ", ".join(f"n={n}: {v['return_mean']:.1f}" for n, v in ev.items())
-        print(f"  s{s} {name:18s} score {cell['score']:9.2f} ({levels}) [{cell['seconds']:.0f}s]", flush=True)
+cells, seeds = {}, {}
+
+
+def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
+    """One (seed, candidate) cell: BC on the expert rows (``overrides`` None) or on rows plus these labels."""
+    path = run_dir / f"s{s}_{name}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    if s not in seeds:  # built on first need: a resumed run with every cell of a seed done fits nothing
+        seeds[s] = recipe.Seed(cfg, s, expert, run_dir, run_dir / f"figures_s{s}")
+    seed = seeds[s]
+    t0 = time.perf_counter()
+    logger = CSVLogger(f"{name}_s{s}", log_dir=str(run_dir / "logs"))
+    record = {}
+    if overrides is None:
+        policy, rec = recipe.train_bc(cfg, s, hidden, seed.expert_rows(), seed.obs_stats, "bc", logger)
+    else:
+        labels = {**base_labels, **overrides}
+        cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **overrides))
+        fitted = seed.augmenter("reg")  # one dynamics fit per seed, shared by every candidate
+        kind = f"tune-{name}"
+        spec = AugmenterSpec.from_augmenter(fitted)
+        seed._augs[kind] = AugmenterSpec({**spec.options, **labels}, spec.state).build()
+        seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
+        try:
+            rows = seed.label_rows(kind)
+            policy, rec = recipe.train_bc(cand_cfg, s, hidden, rows, seed.obs_stats, "ccil", logger)
+            _, info = seed.labels(kind)
+        finally:
+            seed.cfg = cfg
+        audit = info.get("audit") or {}
+        record = {"labels": labels, "label_counts": info["label_counts"],
+                  "audit": {k: audit[k] for k in ("gap_mean", "gap_p90", "within_bound") if k in audit}}
+    ev = recipe.run_eval(cfg, policy, s, episodes)
+    cell = {"task": cfg.task, "seed": s, "candidate": name, "score": score(ev), "eval": ev,
+            "bc": {k: rec[k] for k in ("hidden", "steps_run", "best_val_loss")}, **record,
+            "seconds": time.perf_counter() - t0}
+    atomic_write_json(path, cell)
+    levels = ", ".join(f"n={n}: {v['return_mean']:.1f}" for n, v in ev.items())
+    print(f"  s{s} {name:18s} score {cell['score']:9.2f} ({levels}) [{cell['seconds']:.0f}s]", flush=True)
+    return cell
+
+
+def run(grid: dict) -> None:
+    for s in args.seeds:  # seed by seed: one dynamics fit in memory at a time
+        for name, overrides in grid.items():
+            cells[(s, name)] = evaluate_candidate(s, name, overrides)
+        seeds.pop(s, None)
+
+
+def mean_score(name: str) -> float:
+    return sum(cells[(s, name)]["score"] for s in args.seeds) / len(args.seeds)
+
+
+grid = {"bc": None, **CANDIDATES}
+run(grid)
+# the best δ at the edge of the grid: extend the grid one step (×3) beyond it, until the best is inside
+# (or δ leaves [DELTA_MIN, DELTA_MAX]: below 0.01 the labels are the data's own states, the pendulum's 1e-5 case)
+DELTA_MIN, DELTA_MAX = 0.01, 3.0
+def disturbed_delta(name: str) -> float | None:
+    labels = {**base_labels, **grid[name]}
+    return labels["delta"] if labels["technique"] == "disturbed_action" and labels["solver"] == "one_step" else None
+
+
+while True:
+    best = max((n for n in grid if n != "bc"), key=mean_score)
+    d = disturbed_delta(best)
+    if d is None:
+        break
+    deltas = sorted({disturbed_delta(n) for n in grid if n != "bc"} - {None})
+    new = float(f"{d / 3:.1g}") if d == deltas[0] else float(f"{d * 3:.1g}") if d == deltas[-1] else None
+    if new is None or not DELTA_MIN <= new <= DELTA_MAX:
+        break
+    name = f"disturbed-d{new:g}"
+    print(f"[tune] best δ {d:g} is at the grid's edge: adding δ = {new:g}", flush=True)
+    grid[name] = {"technique": "disturbed_action", "solver": "one_step", "num_labels": 20, "delta": new}
+    run({name: grid[name]})
+CANDIDATES = {n: o for n, o in grid.items() if n != "bc"}
 
 table = []
 for name in ["bc", *CANDIDATES]:

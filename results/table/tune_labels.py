@@ -88,6 +88,20 @@ def score(ev: dict) -> float:
 cells, seeds = {}, {}
 
 
+def fitted_model(s: int, seed) -> AugmenterSpec:
+    """The seed's fitted augmenter as options + state, kept in the run directory (a later grid step or a
+    resumed run reuses it instead of fitting again)."""
+    path = run_dir / f"dynamics_s{s}.pt"
+    if path.exists():  # our own file: plain tensors and containers only
+        saved = torch.load(path, weights_only=True)
+        return AugmenterSpec(json.loads(saved["options"]), saved["state"])
+    spec = AugmenterSpec.from_augmenter(seed.augmenter("reg"))
+    tmp = path.with_suffix(".tmp")
+    torch.save({"options": json.dumps(spec.options), "state": spec.state}, tmp)
+    os.replace(tmp, path)
+    return spec
+
+
 def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
     """One (seed, candidate) cell: BC on the expert rows (``overrides`` None) or on rows plus these labels."""
     path = run_dir / f"s{s}_{name}.json"
@@ -104,9 +118,8 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
     else:
         labels = {**base_labels, **overrides}
         cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **overrides))
-        fitted = seed.augmenter("reg")  # one dynamics fit per seed, shared by every candidate
+        spec = fitted_model(s, seed)  # one dynamics fit per seed, shared by every candidate
         kind = f"tune-{name}"
-        spec = AugmenterSpec.from_augmenter(fitted)
         seed._augs[kind] = AugmenterSpec({**spec.options, **labels}, spec.state).build()
         seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
         try:

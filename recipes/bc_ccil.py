@@ -197,6 +197,23 @@ PRESETS: dict[str, dict] = {
 }
 
 
+QUICK_DYNAMICS_UPDATES = 2_000
+
+
+def quick_dynamics_epochs(cfg: Config, rows: int) -> Config:
+    """--preset quick: the preset's epochs, fewer on large demo sets so the model takes ≤ 2,000 gradient steps.
+
+    The drone's and the wall pendulum's ~250k transitions make 20 epochs ~10k steps (a quarter of an hour
+    on a core before any policy trains); 2,000 steps keep every task's quick run within minutes.
+    """
+    per_epoch = max(1, math.ceil(rows * (1 - cfg.dynamics.val_fraction) / cfg.dynamics.batch_size))
+    epochs = max(1, min(cfg.dynamics.epochs, QUICK_DYNAMICS_UPDATES // per_epoch))
+    if epochs < cfg.dynamics.epochs:
+        print(f"[bc_ccil] quick preset: dynamics {epochs} epochs ({epochs * per_epoch} gradient steps on {rows} "
+              f"transitions) instead of {cfg.dynamics.epochs}", flush=True)
+    return dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, epochs=epochs))
+
+
 def _merge(cfg, values: dict):
     """Apply a nested dict of overrides to a (nested) dataclass; unknown keys are errors."""
     updates = {}
@@ -584,8 +601,6 @@ def main(argv=None) -> list[dict]:
     cells_dir = Path(cfg.cells_dir or default_cells)
     run_dir.mkdir(parents=True, exist_ok=True)
     cells_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
-    atomic_write_json(cells_dir.parent / "config.json", dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
     print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {list(cfg.seeds)}, methods {list(cfg.methods)}; "
           f"cells in {cells_dir}", flush=True)
     if cfg.preset != "paper":
@@ -603,6 +618,11 @@ def main(argv=None) -> list[dict]:
         ev = run_eval(cfg, make_expert(cfg.task), 0, cfg.eval.episodes)
         atomic_write_json(expert_path, {"task": cfg.task, "eval": ev, "demo_transitions": expert.shape[0]})
     print(f"[bc_ccil] {expert.shape[0]} expert transitions", flush=True)
+    given = list(sys.argv[1:] if argv is None else argv)
+    if cfg.preset == "quick" and not any(a.startswith("--dynamics.epochs") for a in given):  # a given count wins
+        cfg = quick_dynamics_epochs(cfg, expert.shape[0])
+    atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
+    atomic_write_json(cells_dir.parent / "config.json", dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
     seeds: dict[int, Seed] = {}
     widths = {}
     cells = []

@@ -151,8 +151,12 @@ NOTES = """
   HalfCheetah; 10 demonstrations per task (few enough that BC suffers). Cartpole swingup: 200k frames at
   35–56 frames/s over two sessions (`results/experts/dmc-cartpole-swingup/curve.png`); the kept weights are the
   best selection evaluation (150k frames, 861.0), `--eval-only` gives 860.9 ± 0.4 over 10 noise-free episodes
-  (target ≥ 800). Reacher, finger and walker experts are not trained yet (their records exist; `make_expert`
-  says which weights are missing).
+  (target ≥ 800). Reacher easy, in training (target ≥ 900, not met yet): best selection at 175k frames (980 on
+  5 episodes), but `--eval-only` gives 873.6 ± 291 over 10 noise-free episodes and `--reselect` 919.5 ± 213.5 over
+  20 fresh ones (the 300k checkpoint: 824.0 ± 344.9): in 10–20 % of episodes the deterministic policy comes to rest
+  6–13 cm from the target, outside its 5 cm radius (measured on 40 episodes), so training continues to 500k
+  frames. Finger spin and walker walk are in training (500k frames each); until their weights ship `make_expert`
+  says which are missing.
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
   (racing) and ≈ 9 s (drone) on this machine.
 """

@@ -156,8 +156,8 @@ NOTES = """
   20 fresh ones (the 300k checkpoint: 824.0 ± 344.9): in 10–20 % of episodes the deterministic policy comes to rest
   6.5–13 cm from the target's centre, beyond the 6 cm (target + fingertip radii) inside which the reward is 1, or
   spins the unbounded shoulder angle out of the range it trained on (measured on 40 episodes: 7 failures), so
-  training continues to 500k frames. Finger spin and walker walk are in training (500k frames each); until their weights ship `make_expert`
-  says which are missing.
+  training continues to 500k frames. Finger spin and walker walk are in training (500k frames each); until
+  their weights ship `make_expert` says which are missing.
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
   (racing) and ≈ 9 s (drone) on this machine.
 """

@@ -94,6 +94,10 @@ class Config:
     reselect: bool = False
     """compare the saved expert with checkpoints on further selection episodes and keep the best"""
     reselect_episodes: int = 20
+    rebaseline: bool = False
+    """on resume, re-measure the saved expert on ``eval_episodes`` fresh selection episodes (seeds 20,000+) and use
+    that as the bar to beat: after raising ``eval_episodes``, a lucky best from fewer episodes never blocks a
+    better checkpoint"""
     candidates: tuple[str, ...] = ()
     """checkpoint files for --reselect; default: the run's checkpoint.pt"""
     threads: int = 1
@@ -225,6 +229,11 @@ def main(cfg: Config) -> None:
         frames, best, updates = ck["frames"], ck["best"], ck["updates"]
         torch.set_rng_state(ck["torch_rng"])
         print(f"resumed from {ckpt_path} at {frames} frames (best selection return {best:.1f})", flush=True)
+        if cfg.rebaseline and weights_out.exists():
+            saved = evaluate_policy(load_expert_file(weights_out), cfg.task, cfg.eval_episodes, 20_000)
+            best = float(saved.mean())
+            print(f"rebaselined: the saved expert scores {best:.1f} ± {float(saved.std()):.1f} on "
+                  f"{cfg.eval_episodes} fresh selection episodes; checkpoints must beat that", flush=True)
     if frames >= cfg.total_frames:
         print(f"already trained for {frames} frames; nothing to do")
         return

@@ -50,6 +50,22 @@ def test_missing_expert_says_how_to_train_one():
         make_expert("dmc-walker-walk")
 
 
+def _shipped(task: str) -> bool:
+    """Whether the task's weights are committed: recipes/train_expert.py writes an expert in training in place."""
+    import subprocess
+    from pathlib import Path
+
+    import torchrl_ccil
+
+    weights = Path(torchrl_ccil.__file__).parent / "experts" / "weights" / f"{task}.pt"
+    try:
+        out = subprocess.run(["git", "ls-files", "--error-unmatch", str(weights)], cwd=weights.parent,
+                             capture_output=True, check=False)
+    except FileNotFoundError:  # no git: an installed package ships only committed weights
+        return True
+    return out.returncode == 0 or b"not a git repository" in out.stderr
+
+
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
 def test_a_short_expert_rollout_stays_in_the_box_and_beats_random_actions(task):
     from torchrl_ccil.suite import make_expert
@@ -58,6 +74,8 @@ def test_a_short_expert_rollout_stays_in_the_box_and_beats_random_actions(task):
         expert = make_expert(task)
     except FileNotFoundError as e:
         pytest.skip(f"{task}: expert weights not shipped yet ({str(e).splitlines()[0]})")
+    if not _shipped(task):
+        pytest.skip(f"{task}: the weights here are an expert still in training (not committed)")
     env = make_env(task, batch_size=[4], seed=7)
     with torch.no_grad():
         ro = env.rollout(300, expert, break_when_any_done=False)

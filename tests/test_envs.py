@@ -150,6 +150,21 @@ def test_demos_are_deterministic_cached_and_episode_safe(tmp_path):
         rb.extend(td[:2])  # read-only dataset
 
 
+def test_new_expert_weights_never_read_old_demonstrations(tmp_path, monkeypatch):
+    """The cache is named by the expert: weights that change (a retrained expert) collect anew."""
+    import torchrl_ccil.suite.demos as demos
+
+    load_demos("pendulum", num_trajectories=1, seed=0, cache_dir=tmp_path)
+    weights = tmp_path / "pendulum.pt"
+    monkeypatch.setattr(demos, "expert_weights_path", lambda task: weights)
+    weights.write_bytes(b"expert one")
+    load_demos("pendulum", num_trajectories=1, seed=0, cache_dir=tmp_path)
+    weights.write_bytes(b"expert two")
+    load_demos("pendulum", num_trajectories=1, seed=0, cache_dir=tmp_path)
+    names = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
+    assert len(names) == 3 and any("expert-scripted" in n for n in names), names
+
+
 def test_evaluate_reports_returns_and_success():
     res = evaluate(make_expert("pendulum"), "pendulum", episodes=8, seed=0, obs_noise=0.01, act_noise=0.01)
     assert res.returns.shape == (8,) and res.success.shape == (8,)

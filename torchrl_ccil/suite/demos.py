@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -13,15 +14,34 @@ from ..data.cache import default_cache_dir, memmap_cached
 from ..data.external import EXTERNAL_SOURCES, load_external_dataset
 from ..data.trajectories import load_pickle_trajectories
 from ..data.transitions import check_episode_boundaries
+from ..experts import expert_weights_path
 from ..validation import OptionError, check_bool, check_choice, check_int
 from .environments import make_env
 from .experts import make_expert
 from .registry import TASKS, TaskSpec, task_spec
 from .tasks import reference_data_dir
 
-__all__ = ["CACHE_VERSION", "load_demos", "reference_data_dir", "reference_tasks"]
+__all__ = ["CACHE_VERSION", "expert_fingerprint", "load_demos", "reference_data_dir", "reference_tasks"]
 
 CACHE_VERSION = "v2"  # bump when the collection procedure changes (v2: seeded MetaWorld resets)
+
+
+def expert_fingerprint(task: str) -> str:
+    """Which expert collects ``task``'s demonstrations: a hash of its weights file, or ``"scripted"``.
+
+    Part of the demonstration cache's name, so demonstrations collected with one expert are
+    never served after its weights change (a retrained or reselected SAC expert, or one still in
+    training whose weights ``recipes/train_expert.py`` writes in place): the new expert collects
+    anew. Scripted experts (pendulum, MetaWorld, drone, racing) are code, covered by ``CACHE_VERSION``.
+
+    Example:
+        >>> expert_fingerprint("pendulum")
+        'scripted'
+    """
+    path = expert_weights_path(task)
+    if not path.exists():
+        return "scripted"
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:12]
 
 
 def reference_tasks(*, by_default: bool = False) -> tuple[str, ...]:
@@ -126,8 +146,10 @@ def load_demos(
       observations dropped); ``num_trajectories`` keeps the first episodes.
 
     The result is cached as a memmap TensorDict under
-    ``cache_dir/<task>-n<N>-seed<S>-<source>-<version>`` (a folder is complete or absent); a
-    second call maps the cache and is instant. The buffer is read-only
+    ``cache_dir/<task>-n<N>-seed<S>-<source>-<version>`` (a folder is complete or absent; for
+    expert-collected data ``<source>`` names the expert: :func:`expert_fingerprint`, a hash of a
+    neural expert's weights, so new weights never read old demonstrations); a second call maps
+    the cache and is instant. The buffer is read-only
     (``ImmutableDatasetWriter``), like TorchRL's datasets.
 
     Args:
@@ -179,7 +201,8 @@ def load_demos(
                 data = _collect_sequential(spec, n, seed, device)
             return data.exclude(*spec.demo_exclude) if spec.demo_exclude else data
 
-        cache_name = f"{task}-n{n}-seed{seed}-{'reference' if use_reference else 'expert'}-{CACHE_VERSION}"
+        origin = "reference" if use_reference else f"expert-{expert_fingerprint(task)}"
+        cache_name = f"{task}-n{n}-seed{seed}-{origin}-{CACHE_VERSION}"
 
     def checked_build() -> TensorDict:
         data = build()

@@ -1,6 +1,6 @@
 """How long `recipes/bc_ccil.py --preset quick` takes per task, end to end (the "≤ 10 minutes" promise).
 
-    nice -n 19 python benchmarks/recipe_quick.py                          # every task with a shipped expert, resumable
+    nice -n 19 python benchmarks/recipe_quick.py                          # every task with an expert, resumable
     python benchmarks/recipe_quick.py --tasks hopper coffee-pull --json
 
 Each task is one fresh recipe process (``--preset quick --threads 1``, its own run directory under
@@ -29,19 +29,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchrl_ccil.data.cache import atomic_write_json  # noqa: E402
-from torchrl_ccil.suite import TASKS  # noqa: E402
+from torchrl_ccil.suite import TASKS, make_expert  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--tasks", nargs="+", default=None,
-               help="default: the paper's 18 tasks and the DMC tasks whose expert ships (recipes/configs/<task>.json)")
+               help="default: every registered task whose expert can be built here")
 p.add_argument("--run-dir", type=Path, default=ROOT / "runs" / "bench" / "recipe_quick")
 p.add_argument("--preset", default="quick")
 p.add_argument("--json", action="store_true")
 args = p.parse_args()
 
-# the DMC experts still in training have no weights in git: their recipe cannot run on a fresh clone
-IN_TRAINING = ("dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk")
-tasks = args.tasks or [t for t in TASKS if t not in IN_TRAINING]
+
+
+def has_expert(task: str) -> bool:
+    """Whether the task's expert can be built here (a neural expert still in training has no weights yet)."""
+    try:
+        make_expert(task)
+    except FileNotFoundError:
+        return False
+    return True
+
+
+tasks = args.tasks or [t for t in TASKS if has_expert(t)]
 args.run_dir.mkdir(parents=True, exist_ok=True)
 rows_path = args.run_dir / "rows.json"
 rows = json.loads(rows_path.read_text()) if rows_path.exists() else []

@@ -53,11 +53,10 @@ def test_missing_expert_says_how_to_train_one():
 def _shipped(task: str) -> bool:
     """Whether the task's weights are committed: recipes/train_expert.py writes an expert in training in place."""
     import subprocess
-    from pathlib import Path
 
-    import torchrl_ccil
+    from torchrl_ccil.experts import expert_weights_path
 
-    weights = Path(torchrl_ccil.__file__).parent / "experts" / "weights" / f"{task}.pt"
+    weights = expert_weights_path(task)
     try:
         out = subprocess.run(["git", "ls-files", "--error-unmatch", str(weights)], cwd=weights.parent,
                              capture_output=True, check=False)

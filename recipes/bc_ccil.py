@@ -448,6 +448,12 @@ class Seed:
             if kind == "ens":  # ccil-filtered: an ensemble of the same model, labels filtered by its spread
                 dyn["ensemble"] = cfg.filter_ensemble
                 labels["max_disagreement"] = cfg.filter_threshold
+            # a killed fit resumes from its own file (named by everything it depends on) instead of starting over
+            h = hashlib.sha1(json.dumps(dyn, sort_keys=True, default=str).encode())
+            for key in ("observation", "action", ("next", "observation")):  # new demos: a new file, not an error
+                h.update(self.expert[key].contiguous().numpy().tobytes())
+            digest = h.hexdigest()[:10]
+            dyn["checkpoint"] = str(self.run_dir / "dynamics" / f"{cfg.task}_s{self.seed}_{kind}_{digest}.pt")
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
             aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,
                               device=cfg.dynamics.device, **dyn)
@@ -466,6 +472,7 @@ class Seed:
         # options added later, at their defaults, leave the key as it was (caches of earlier runs stay valid)
         if dyn.get("ensemble") == 1:
             dyn.pop("ensemble")
+        dyn.pop("checkpoint"), dyn.pop("checkpoint_seconds")  # where a fit resumes from, not what it learns
         if lab.get("max_disagreement") is None:
             lab.pop("max_disagreement")
         parts = [dyn, lab, self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows]

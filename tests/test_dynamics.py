@@ -259,3 +259,55 @@ def test_spectral_clamp_power_iteration_matches_the_exact_norm(shape):
         u0 = layer.parametrizations.weight[0].u.clone()
         layer.weight  # noqa: B018
         assert torch.equal(layer.parametrizations.weight[0].u, u0)
+
+
+class _KillAtEpoch:
+    """A logger that stops the fit (as a kill would) when it reaches one epoch."""
+
+    def __init__(self, epoch: int):
+        self.epoch = epoch
+
+    def log_scalar(self, name, value, step=None):
+        if step == self.epoch:
+            raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("options", [dict(lipschitz="sampled", L=0.5, lam=1.0, sigma=0.1),
+                                     dict(lipschitz="spectral", L=1.0),
+                                     dict(lipschitz="slack", lam=1.0),
+                                     dict(lipschitz="sampled", L=0.5, lam=1.0, ensemble=3)],
+                         ids=["sampled", "spectral", "slack", "ensemble"])
+def test_a_killed_fit_resumes_to_the_uninterrupted_model(tmp_path, options):
+    td = noisy_smooth(n=300)
+    cfg = dict(epochs=8, patience=1000, seed=5, **SMALL, **options)
+    whole, whole_report = fit_dynamics(td, DynamicsConfig(**cfg))
+    ckpt = tmp_path / "fit.pt"
+    with pytest.raises(KeyboardInterrupt):  # killed in epoch 5, after the epoch-4 checkpoint
+        fit_dynamics(td, DynamicsConfig(**cfg, checkpoint=ckpt, checkpoint_seconds=0), logger=_KillAtEpoch(5))
+    assert torch.load(ckpt, weights_only=True)["epoch"] == 4
+    resumed, report = fit_dynamics(td, DynamicsConfig(**cfg, checkpoint=ckpt))
+    for (k, v1), v2 in zip(whole.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(v1, v2), k
+    assert report.epochs_run == whole_report.epochs_run == 8
+    assert [h["val_mse"] for h in report.history] == [h["val_mse"] for h in whole_report.history]
+    # a finished fit is returned as it was, without training
+    again, again_report = fit_dynamics(td, DynamicsConfig(**cfg, checkpoint=ckpt), logger=_KillAtEpoch(0))
+    for v1, v2 in zip(whole.state_dict().values(), again.state_dict().values()):
+        assert torch.equal(v1, v2)
+    assert again_report.val_error == whole_report.val_error
+
+
+def test_a_resume_file_of_another_fit_is_an_error(tmp_path):
+    td = noisy_smooth(n=300)
+    ckpt = tmp_path / "fit.pt"
+    fit_dynamics(td, DynamicsConfig(epochs=2, checkpoint=ckpt, **SMALL))
+    with pytest.raises(ValueError, match="other options or other data"):
+        fit_dynamics(td, DynamicsConfig(epochs=3, checkpoint=ckpt, **SMALL))
+    changed = td.clone()
+    changed["action"][7, 0] += 1e-3  # one number in one row
+    with pytest.raises(ValueError, match="other options or other data"):
+        fit_dynamics(changed, DynamicsConfig(epochs=2, checkpoint=ckpt, **SMALL))
+    # where it runs and how fast it reads do not matter
+    fit_dynamics(td, DynamicsConfig(epochs=2, checkpoint=str(ckpt), chunk_size=64, **SMALL))
+    with pytest.raises(TypeError, match="checkpoint must be a file path"):
+        DynamicsConfig(checkpoint=3)

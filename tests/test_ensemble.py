@@ -203,3 +203,26 @@ def test_batched_candidate_sweep_matches_sequential_fits_and_picks_the_known_ans
     assert not seq.batched and seq.best == res.best
     with pytest.raises(Exception, match="differ only in"):
         fit_candidates(td, [base, dataclasses.replace(base, epochs=3)])
+
+
+def test_resumable_selection_and_augmenter_keep_one_resume_file_per_fit(tmp_path):
+    """``checkpoint=`` through the public surface: a rerun reads the finished fits instead of training."""
+    from torchrl_ccil.dynamics import select_dynamics
+
+    td, _, _ = linear_transitions(600, seed=2)
+    base = DynamicsConfig(hidden_sizes=(16,), epochs=3, progress=False, checkpoint=tmp_path / "sel.pt")
+    grid = [{"lipschitz": "none"}, {"lipschitz": "sampled", "L": 2.0}]
+    first = select_dynamics(td, grid, technique="backtrack", base=base, progress=False)
+    assert not first.batched  # resumable candidates train one by one, each with its own file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sel.pt.candidate0", "sel.pt.candidate1"]
+    again = select_dynamics(td, grid, technique="backtrack", base=base, progress=False)
+    assert [r["epsilon"] for r in again.table] == [r["epsilon"] for r in first.table]
+    with pytest.raises(ValueError, match="keeps no resume file"):
+        select_dynamics(td, grid, technique="backtrack", base=base, progress=False, batched=True)
+
+    kw = dict(hidden_sizes=(16,), epochs=3, progress=False, checkpoint=str(tmp_path / "aug.pt"))
+    a = CCILAugment("backtrack", **kw).fit(td)
+    b = CCILAugment("backtrack", **kw).fit(td)
+    for v1, v2 in zip(a.dynamics.state_dict().values(), b.dynamics.state_dict().values()):
+        assert torch.equal(v1, v2)
+    assert CCILAugment(**a.options()).dynamics_config.checkpoint == kw["checkpoint"]

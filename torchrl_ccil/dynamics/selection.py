@@ -170,6 +170,9 @@ def fit_candidates(
     if not batchable(configs):
         raise OptionError("fit_candidates trains configs that differ only in lipschitz ('none'/'sampled'), L, lam and "
                           "sigma; train others one by one with fit_dynamics (select_dynamics does so by itself).")
+    if any(c.checkpoint is not None for c in configs):
+        raise OptionError("fit_candidates keeps no resume file; pass checkpoint=None, or train resumable "
+                          "candidates one by one with fit_dynamics.")
     cfg, K = configs[0], len(configs)
     device = torch.device(cfg.device)
     data = load_transitions(source, chunk_size=cfg.chunk_size, device=device,
@@ -316,18 +319,24 @@ def select_dynamics(
         raise OptionError("select_dynamics needs at least one candidate configuration.")
     base = base or DynamicsConfig()
     configs = []
-    for c in candidates:
+    for i, c in enumerate(candidates):
         if isinstance(c, DynamicsConfig):
             configs.append((c, _label(dataclasses.asdict(c))))
         elif isinstance(c, dict):
-            configs.append((dataclasses.replace(base, progress=False, **c), _label(c)))
+            # a resumable base gives each candidate its own resume file
+            ckpt = None if base.checkpoint is None else f"{base.checkpoint}.candidate{i}"
+            configs.append((dataclasses.replace(base, progress=False, **{"checkpoint": ckpt, **c}), _label(c)))
         else:
             raise OptionTypeError(f"a candidate must be a DynamicsConfig or a dict of its options, got {c!r}.")
     data = load_transitions(source, chunk_size=base.chunk_size, keys=keys)
     steps = [(nxt - obs).norm(dim=-1) for obs, _, nxt in data.chunks(base.chunk_size)]
     step = float(torch.cat(steps).mean())
     cfgs = [c for c, _ in configs]
-    together = batchable(cfgs) if batched is None else bool(batched)
+    resumable = any(c.checkpoint is not None for c in cfgs)
+    if batched and resumable:
+        raise OptionError("batched=True trains the candidates in one pass, which keeps no resume file; pass "
+                          "checkpoint=None, or batched=None to train resumable candidates one by one.")
+    together = (batchable(cfgs) and not resumable) if batched is None else bool(batched)
     if together:
         fits = fit_candidates(source, cfgs, keys=keys, progress=progress)
     else:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 import math
+import os
 import time
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -79,9 +82,21 @@ class DynamicsConfig(LipschitzParams):
     the members share one slack network; with ``spectral`` each member's layers are clamped."""
     chunk_size: int = 65536
     max_in_memory_bytes: int = 4 << 30
+    checkpoint: str | None = None
+    """Path of a resume file. The fit saves its whole state there (model, regularizer, optimizer, random
+    state, early stopping) at most every ``checkpoint_seconds`` and when it ends; a fit given the same path,
+    options and data continues where the last one stopped (the same model as an uninterrupted fit, bit for
+    bit), and a finished one is returned without training. A file written for other options or other data
+    is an error, never silently used."""
+    checkpoint_seconds: float = 60.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.checkpoint is not None:
+            if not isinstance(self.checkpoint, (str, os.PathLike)):
+                raise OptionTypeError(f"checkpoint must be a file path or None, got {self.checkpoint!r}.")
+            self.checkpoint = os.fspath(self.checkpoint)
+        self.checkpoint_seconds = check_float("checkpoint_seconds", self.checkpoint_seconds, minimum=0.0)
         if not isinstance(self.lipschitz, str):
             raise OptionTypeError(f"lipschitz must be an option name such as 'sampled', got {self.lipschitz!r}.")
         self.lipschitz = resolve_lipschitz_name(self.lipschitz)
@@ -396,6 +411,47 @@ def split_train_val(data: TransitionTensors, cfg: DynamicsConfig):
     return data.subset(perm[:n_val]), data.subset(perm[n_val:]), g
 
 
+# what a resume file must agree on: everything that changes the fit's result (not where or how fast it runs)
+_NOT_FINGERPRINTED = frozenset({"progress", "device", "chunk_size", "max_in_memory_bytes", "checkpoint",
+                                "checkpoint_seconds"})
+
+
+def _fit_fingerprint(cfg: DynamicsConfig, data: TransitionTensors) -> str:
+    """A hash of the fit's options and of every usable transition (bytes, dtype, storage row)."""
+    h = hashlib.sha1()
+    opts = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _NOT_FINGERPRINTED}
+    h.update(json.dumps(opts, sort_keys=True, default=str).encode())
+    first = data.get(torch.zeros(1, dtype=torch.long, device=data.device))
+    h.update(f"{len(data)} {[(t.dtype, tuple(t.shape[1:])) for t in first]}".encode())
+    streams = [hashlib.sha1() for _ in first]  # one per tensor: the same digest whatever the chunk size
+    for part in data.chunks(cfg.chunk_size):
+        for stream, t in zip(streams, part):
+            stream.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    for stream in streams:
+        h.update(stream.digest())
+    h.update(data.index.cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _load_checkpoint(path: str, fingerprint: str) -> dict | None:
+    if not os.path.exists(path):
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=True)  # our own file: plain tensors and numbers
+    if state.get("fingerprint") != fingerprint:
+        raise OptionError(
+            f"checkpoint {path!r} was written by a fit of other options or other data; delete it, or pass "
+            f"another checkpoint path to train this one (a resume file is never used for a different fit)."
+        )
+    return state
+
+
+def _save_checkpoint(path: str, state: dict) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # atomic: a kill mid-write leaves the previous checkpoint intact
+
+
 def fit_dynamics(
     source, config: DynamicsConfig | None = None, *, logger=None, keys: TransitionKeys = DEFAULT_KEYS
 ) -> tuple[DynamicsModel, DynamicsReport]:
@@ -405,7 +461,9 @@ def fit_dynamics(
     a storage, or a TensorDict of transitions. Only usable rows (see
     :func:`~torchrl_ccil.data.usable_rows`) are used; a random ``val_fraction`` of them is
     held out, training stops when the validation error has not improved for ``patience``
-    epochs, and the best model is returned with its :class:`DynamicsReport`.
+    epochs, and the best model is returned with its :class:`DynamicsReport`. With
+    ``config.checkpoint`` set, a killed fit resumes where it stopped (see
+    :class:`DynamicsConfig`).
 
     ``logger``: any TorchRL logger (``torchrl.record.loggers``); scalars are logged under
     ``dynamics/``. ``keys``: where observation, action and next observation live in the
@@ -435,6 +493,9 @@ def fit_dynamics(
     if world > 1 and cfg.ensemble > 1:
         raise OptionError("ensembles train in one process (their members are already batched); use ensemble=1 "
                           "with fit_dynamics_ddp.")
+    if world > 1 and cfg.checkpoint is not None:
+        raise OptionError("checkpoint= resumes single-process fits; fit_dynamics_ddp takes checkpoint=None.")
+    fingerprint = _fit_fingerprint(cfg, data) if cfg.checkpoint is not None else ""
     per_rank = len(train) // world
     local = train if world == 1 else train.subset(torch.arange(rank * per_rank, (rank + 1) * per_rank,
                                                                device=train.device))
@@ -492,9 +553,33 @@ def fit_dynamics(
 
         best_state, best_val, best_epoch, bad_epochs = None, math.inf, 0, 0
         history: list[dict[str, float]] = []
-        bar = tqdm(range(cfg.epochs), desc="dynamics", disable=not cfg.progress or rank != 0, leave=False)
+        epoch, finished = -1, False
+        saved = _load_checkpoint(cfg.checkpoint, fingerprint) if cfg.checkpoint is not None else None
+        if saved is not None:
+            net.load_state_dict(saved["net"])
+            reg.load_state_dict(saved["reg"])
+            optim.load_state_dict(saved["optim"])
+            best_state, best_val = saved["best_state"], float(saved["best_val"])
+            best_epoch, bad_epochs, epoch = int(saved["best_epoch"]), int(saved["bad_epochs"]), int(saved["epoch"])
+            history, finished = list(saved["history"]), bool(saved["finished"])
+            torch.set_rng_state(saved["rng"])
+            if device.type == "cuda" and "cuda_rng" in saved:
+                torch.cuda.set_rng_state(saved["cuda_rng"], device)
+
+        def snapshot(done: bool) -> None:
+            state = {"fingerprint": fingerprint, "net": net.state_dict(), "reg": reg.state_dict(),
+                     "optim": optim.state_dict(), "best_state": best_state, "best_val": best_val,
+                     "best_epoch": best_epoch, "bad_epochs": bad_epochs, "epoch": epoch, "history": history,
+                     "finished": done, "rng": torch.get_rng_state()}
+            if device.type == "cuda":
+                state["cuda_rng"] = torch.cuda.get_rng_state(device)
+            _save_checkpoint(cfg.checkpoint, state)
+
+        start = cfg.epochs if finished else epoch + 1
+        bar = tqdm(range(start, cfg.epochs), desc="dynamics", disable=not cfg.progress or rank != 0, leave=False,
+                   initial=start, total=cfg.epochs)
         f = ResidualFunction(net.residual, net)
-        epoch = -1
+        last_save = time.monotonic()
         for epoch in bar:
             t_epoch = time.perf_counter()
             net.train()
@@ -530,7 +615,12 @@ def fit_dynamics(
                 bad_epochs += 1
                 if bad_epochs >= cfg.patience:
                     break
+            if cfg.checkpoint is not None and time.monotonic() - last_save >= cfg.checkpoint_seconds:
+                snapshot(done=False)
+                last_save = time.monotonic()
         bar.close()
+        if cfg.checkpoint is not None and not finished:
+            snapshot(done=True)
         if best_state is not None:
             net.load_state_dict(best_state)
         net.eval()

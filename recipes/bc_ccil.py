@@ -571,6 +571,7 @@ class Seed:
 # ============================================================================ run
 def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, select_dir: Path):
     """The policy width for ``method``: best mean return on the development seeds (cells kept in ``select_dir``)."""
+    current = measured_config(dataclasses.asdict(cfg))
     if len(cfg.bc.hidden_candidates) == 1:
         return parse_width(cfg.bc.hidden_candidates[0]), {}
     scores = {}
@@ -587,12 +588,51 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
                 kept = ("hidden", "steps_run", "best_step", "best_val_loss")
                 cell = {"task": cfg.task, "seed": s, "method": method,
                         "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes),
-                        "bc": {k: v for k, v in rec.items() if k in kept}}
+                        "bc": {k: v for k, v in rec.items() if k in kept}, "config": current}
                 atomic_write_json(path, cell)
             vals.append(sum(v["return_mean"] for v in cell["eval"].values()) / len(cell["eval"]))
         scores[name] = sum(vals) / len(vals)
     best = max(scores, key=scores.get)
     return parse_width(best), {"scores": scores, "seeds": list(cfg.select_seeds)}
+
+
+# where and how a run goes, not what it measures: a cell stays valid when only these change
+RUN_ONLY = frozenset({"seeds", "methods", "threads", "cells_dir", "run_dir", "resume", "progress",
+                      "dynamics.progress", "dynamics.device", "dynamics.chunk_size", "dynamics.max_in_memory_bytes",
+                      "dynamics.checkpoint", "dynamics.checkpoint_seconds"})
+
+
+class ConfigChanged(RuntimeError):
+    """A finished cell was measured under other settings than the run resuming it."""
+
+
+def measured_config(config: dict) -> dict:
+    """The flattened settings a cell's numbers depend on (``bc.max_steps``, ``labels.delta``, ...)."""
+    flat = {}
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            elif f"{prefix}{k}" not in RUN_ONLY:
+                flat[f"{prefix}{k}"] = v
+    walk(config, "")
+    return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
+
+
+def check_same_config(path: Path, saved: dict | None, current: dict) -> None:
+    """Refuse to reuse a cell measured under other settings (options added since, absent from ``saved``, keep
+    their old behaviour at their defaults, so they do not count)."""
+    if saved is None:
+        return
+    changed = [f"{k}: {saved[k]!r} then, {current[k]!r} now" for k in sorted(saved.keys() & current.keys())
+               if saved[k] != current[k]]
+    if changed:
+        raise ConfigChanged(
+            f"{path} was measured under other settings ({'; '.join(changed)}). Cells of two configurations never "
+            f"share a row: move the old cells out of {path.parent} (or give this configuration its own --cells-dir), "
+            f"or restore the old settings to resume."
+        )
 
 
 def parse_width(name: str) -> tuple[int, ...]:
@@ -628,8 +668,18 @@ def main(argv=None) -> list[dict]:
     given = list(sys.argv[1:] if argv is None else argv)
     if cfg.preset == "quick" and not any(a.startswith("--dynamics.epochs") for a in given):  # a given count wins
         cfg = quick_dynamics_epochs(cfg, expert.shape[0])
+    current = measured_config(dataclasses.asdict(cfg))
+    beside = cells_dir.parent / "config.json"
+    # cells written before cells recorded their settings were measured under the config.json beside them
+    legacy = measured_config(json.loads(beside.read_text())) if beside.exists() else None
+    # every cell the row keeps, whichever seeds this run covers (a campaign runs one at a time), and the width
+    # selection's cells (always reused); only the cells this run measures afresh may differ
+    rewritten = set() if cfg.resume else {cells_dir / f"{cfg.task}_s{s}_{m}.json"
+                                          for s in cfg.seeds for m in cfg.methods}
+    for path in sorted([*cells_dir.glob("*.json"), *(cells_dir.parent / "select").glob("*.json")]):
+        if path not in rewritten:
+            check_same_config(path, json.loads(path.read_text()).get("config", legacy), current)
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
-    atomic_write_json(cells_dir.parent / "config.json", dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
     seeds: dict[int, Seed] = {}
     widths = {}
     cells = []
@@ -661,7 +711,9 @@ def main(argv=None) -> list[dict]:
         cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "label_seconds") if k in rec}
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0
+        cell["config"] = current  # what these numbers were measured under, checked when a run resumes
         atomic_write_json(path, cell)
+        atomic_write_json(beside, dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
         cells.append(cell)
         print(cell_line(cell), flush=True)
         for s in [s for s in seeds if s != seed and s not in cfg.select_seeds]:

@@ -217,3 +217,30 @@ def test_every_documented_recipe_command_parses(recipe, args, monkeypatch):
         assert e.value.code == 0
     else:
         parse(args)
+
+
+def test_cells_of_two_configurations_never_share_a_row(tmp_path, monkeypatch):
+    """A run whose settings differ from those of the row's finished cells stops and says which, instead of
+    mixing them; run-only options (threads, seeds, methods) do not count, and neither do cells it re-measures."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    base = ["--task", "pendulum", "--preset", "tiny", "--methods", "bc", "--run-dir", str(tmp_path / "run"),
+            "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--eval.noise", "0"]
+    (cell,) = bc_ccil.main(base)
+    assert cell["config"]["bc.max_steps"] == 200 and "threads" not in cell["config"]
+    bc_ccil.main(base + ["--resume", "--threads", "1"])  # where and how it runs: the same row
+    with pytest.raises(bc_ccil.ConfigChanged, match=r"bc\.max_steps: 200 then, 300 now"):
+        bc_ccil.main(base + ["--resume", "--bc.max-steps", "300"])
+    with pytest.raises(bc_ccil.ConfigChanged, match="max_steps"):  # another seed would join the old row
+        bc_ccil.main(base + ["--seeds", "41", "--bc.max-steps", "300"])
+    # a cell written before cells recorded their settings: the config.json beside it speaks for it
+    path = tmp_path / "out" / "cells" / "pendulum_s40_bc.json"
+    legacy = json.loads(path.read_text())
+    legacy.pop("config")
+    path.write_text(json.dumps(legacy))
+    with pytest.raises(bc_ccil.ConfigChanged, match="max_steps"):
+        bc_ccil.main(base + ["--resume", "--bc.max-steps", "300"])
+    (again,) = bc_ccil.main(base + ["--bc.max-steps", "300"])  # re-measuring the row's only cell is allowed
+    assert again["config"]["bc.max_steps"] == 300

@@ -56,6 +56,14 @@ PAPER_RACING_SUCCESS = {"expert": 1.0, "bc": 0.319, "noisebc": 0.392, "ccil": 0.
 def load(task: str):
     d = HERE / task
     cells = [json.loads(p.read_text()) for p in sorted((d / "cells").glob("*.json"))]
+    recorded = [c for c in cells if "config" in c]
+    for c in recorded[1:]:  # the recipe refuses to write such a row; a hand-copied cell could still make one
+        first = recorded[0]["config"]
+        odd = sorted(k for k in first.keys() & c["config"].keys() if first[k] != c["config"][k])
+        if odd:
+            raise SystemExit(f"{d / 'cells'}: seed {c['seed']} {c['method']} was measured under other settings "
+                             f"({', '.join(odd)}) than seed {recorded[0]['seed']} {recorded[0]['method']}; a row is "
+                             f"one configuration: move the odd cells out.")
     expert = json.loads((d / "expert.json").read_text()) if (d / "expert.json").exists() else None
     config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
     return cells, expert, config

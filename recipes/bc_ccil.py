@@ -429,6 +429,10 @@ class Seed:
         self.obs_stats = (obs.mean(0), obs.std(0), action_box(cfg.task, expert["action"]))
         self._labels: dict[str, tuple[TensorDict, dict]] = {}
         self._augs: dict[str, CCILAugment] = {}
+        h = hashlib.sha1()  # the demonstrations' content: caches built from other demos are never served
+        for key in ("observation", "action", ("next", "observation"), ("next", "done")):
+            h.update(expert[key].contiguous().numpy().tobytes())
+        self.demo_digest = h.hexdigest()
 
     def expert_rows(self) -> dict:
         e = bc_rows(self.expert)
@@ -483,8 +487,13 @@ class Seed:
         key = json.dumps(parts, sort_keys=True)
         digest = hashlib.sha1(key.encode()).hexdigest()[:10]
         path = self.run_dir / "labels" / f"{self.cfg.task}_s{self.seed}_{kind}_{digest}.pt"
-        if path.exists():  # our own file from an earlier run of this config: plain tensors only
-            saved = torch.load(path, weights_only=True)
+        saved = torch.load(path, weights_only=True) if path.exists() else None  # our own file: plain tensors
+        if saved is not None and saved.get("demos", self.demo_digest) != self.demo_digest:
+            # built from other demonstrations (a retrained expert's): rebuilt, never served. Files written before
+            # the digest was kept have none; their demonstrations were checked unchanged when it was added.
+            print(f"[bc_ccil] {path.name} was built from other demonstrations: rebuilding it", flush=True)
+            saved = None
+        if saved is not None:
             labels = TensorDict.from_dict(saved["labels"], batch_size=[int(saved["rows"])])
             info = json.loads(saved["info"])
         else:
@@ -501,7 +510,8 @@ class Seed:
                               title=f"{self.cfg.task} seed {self.seed}: {kind} model's labels (cf. Fig. 3b)")
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")
-            torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info)}, tmp)
+            torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info),
+                        "demos": self.demo_digest}, tmp)
             os.replace(tmp, path)
         info.setdefault("geometry", label_geometry(labels, self.expert))  # also for caches written before it existed
         self._labels[kind] = (labels, info)

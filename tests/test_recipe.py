@@ -244,3 +244,24 @@ def test_cells_of_two_configurations_never_share_a_row(tmp_path, monkeypatch):
         bc_ccil.main(base + ["--resume", "--bc.max-steps", "300"])
     (again,) = bc_ccil.main(base + ["--bc.max-steps", "300"])  # re-measuring the row's only cell is allowed
     assert again["config"]["bc.max_steps"] == 300
+
+
+def test_label_cache_of_other_demonstrations_is_rebuilt_not_served(tmp_path, monkeypatch, capsys):
+    import torch
+
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    args = ["--task", "pendulum", "--preset", "tiny", "--methods", "ccil", "--run-dir", str(tmp_path / "run"),
+            "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--eval.noise", "0"]
+    bc_ccil.main(args)
+    (path,) = (tmp_path / "run" / "labels").glob("pendulum_s40_reg_*.pt")
+    saved = torch.load(path, weights_only=True)
+    assert len(saved["demos"]) == 40  # the demonstrations' sha1
+    bc_ccil.main(args)
+    assert "rebuilding" not in capsys.readouterr().out  # the same demonstrations: served from the cache
+    torch.save(saved | {"demos": "0" * 40}, path)  # as if built from another expert's demonstrations
+    bc_ccil.main(args)
+    assert f"{path.name} was built from other demonstrations: rebuilding it" in capsys.readouterr().out
+    assert torch.load(path, weights_only=True)["demos"] == saved["demos"]

@@ -133,10 +133,12 @@ def task_section(task, s) -> list[str]:
                 continue
             r = np.array([v[0] for v in vals.values()])
             nseeds = max(nseeds, len(r))
-            txt = f"{r.mean():.1f} ± {r.std():.1f}"
+            # sample std over seeds (ddof = 1); one seed has none to show
+            txt = f"{r.mean():.1f}" + (f" ± {r.std(ddof=1):.1f}" if len(r) > 1 else "")
             if has_success:
                 sr = np.array([v[1] for v in vals.values()], dtype=float)
-                txt += f" ({100 * sr.mean():.0f} ± {100 * sr.std():.0f} %)"
+                txt += (f" ({100 * sr.mean():.0f} ± {100 * sr.std(ddof=1):.0f} %)" if len(sr) > 1
+                        else f" ({100 * sr.mean():.0f} %)")
             row.append(txt)
         lines.append(f"| {m} | {nseeds} | " + " | ".join(row) + " |")
     if task in PAPER:
@@ -306,7 +308,7 @@ def figures(summaries) -> list[str]:
                         if vals:
                             xs.append(i + (k - len(methods) / 2) * 0.08)
                             ys.append(np.mean(vals) * (100 if idx else 1))
-                            es.append(np.std(vals) * (100 if idx else 1))
+                            es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * (100 if idx else 1))
                     axes[row, j].errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=m, ms=4)
             if s["expert"]:
                 ev = [s["expert"]["eval"].get(n) for n in noises]
@@ -345,7 +347,7 @@ def main() -> None:
         "deviation from the authors' in `recipes/configs/<task>.json` (and `config.json` beside the cells). "
         "BC width chosen per method among 64×64 and 256×256 on development seed 1; every BC policy has a tanh head "
         "into the action box and trains 30,000 steps on a cosine schedule (validation loss on a held-out 10 % of "
-        "each method's own rows is recorded). Returns: mean ± std over seeds of each seed's mean episode "
+        "each method's own rows is recorded). Returns: mean ± sample std over seeds of each seed's mean episode "
         "return; success rates (in parentheses) where the task defines one.",
         "",
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "

@@ -37,8 +37,11 @@ files in ``recipes/configs/`` hold the authors' settings (``../shared/docs/refer
 §4); presets apply on top; the command line last. The resolved config is saved beside the cells.
 
 Outputs: one JSON per (task, seed, method) in ``cells_dir`` (``--preset paper``:
-``results/table/<task>/cells``, what ``results/table/summarize.py`` reads); logs, label
-caches and selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells.
+``results/table/<task>/cells``, what ``results/table/summarize.py`` reads), each with the
+settings it was measured under (``config``); logs, label caches, dynamics resume files and
+selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells, and a
+killed dynamics fit continues from its resume file. A run whose settings differ from those
+of any finished cell of the row stops and names the difference: one row, one configuration.
 """
 
 from __future__ import annotations

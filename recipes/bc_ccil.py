@@ -120,8 +120,10 @@ class BCConfig:
     """gradient steps (the length of the cosine schedule)"""
     schedule: Literal["cosine", "constant"] = "cosine"
     """learning rate: cosine-annealed to 0 over max_steps, or constant"""
-    head: Literal["tanh", "linear"] = "tanh"
-    """tanh: actions squashed into the env's action box (d3rlpy's min-max scaled actions); linear: unbounded"""
+    head: Literal["tanh", "tanh_data", "linear"] = "tanh"
+    """tanh: actions squashed into the env's action box; tanh_data: into the demonstrations' own action range
+    (d3rlpy's MinMaxActionScaler, fitted on the dataset), for tasks whose box is far wider than what the expert
+    uses (the drone's [0, MAX_RPM] against ±2 % around hover); linear: unbounded"""
     val_fraction: float = 0.1
     """expert rows held out (with their labels): validation loss logged, and used by early_stopping"""
     eval_every: int = 500
@@ -308,7 +310,7 @@ def make_policy(obs_mean, obs_std, act_box, hidden, head: str) -> Actor:
         Standardize(obs_mean, obs_std),
         MLP(in_features=obs_mean.numel(), out_features=low.numel(), num_cells=list(hidden), activation_class=nn.ReLU),
     ]
-    if head == "tanh":
+    if head in ("tanh", "tanh_data"):
         layers.append(SquashToBox(low, high))
     return Actor(nn.Sequential(*layers), in_keys=["observation"], out_keys=["action"])
 
@@ -351,7 +353,9 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     observations; ``online``: a replay buffer with ``CCILAugment`` appended (ccil-online).
     """
     torch.manual_seed(seed)
-    mean, std, box = obs_stats
+    mean, std, box, data_range = obs_stats
+    if cfg.bc.head == "tanh_data":  # the demonstrations' range, inside the env's box
+        box = tuple(torch.maximum(torch.minimum(d, box[1]), box[0]) for d in data_range)
     policy = make_policy(mean, std, box, hidden, cfg.bc.head)
     loss_fn = BCLoss(policy)
     loss_fn.loss_mask_key = CCIL_MASK_KEY
@@ -429,7 +433,9 @@ class Seed:
         self.is_val = torch.zeros(n, dtype=torch.bool)
         self.is_val[perm[: int(round(cfg.bc.val_fraction * n))]] = True
         obs = expert["observation"]
-        self.obs_stats = (obs.mean(0), obs.std(0), action_box(cfg.task, expert["action"]))
+        act = expert["action"].float()
+        self.obs_stats = (obs.mean(0), obs.std(0), action_box(cfg.task, expert["action"]),
+                          (act.min(0).values, act.max(0).values))  # the box, and the demonstrations' own range
         self._labels: dict[str, tuple[TensorDict, dict]] = {}
         self._augs: dict[str, CCILAugment] = {}
         h = hashlib.sha1()  # the demonstrations' content: caches built from other demos are never served

@@ -265,3 +265,27 @@ def test_label_cache_of_other_demonstrations_is_rebuilt_not_served(tmp_path, mon
     bc_ccil.main(args)
     assert f"{path.name} was built from other demonstrations: rebuilding it" in capsys.readouterr().out
     assert torch.load(path, weights_only=True)["demos"] == saved["demos"]
+
+
+def test_tanh_data_head_acts_inside_the_demonstrations_range(tmp_path, monkeypatch):
+    """bc.head=tanh_data squashes into the data's action range (inside the env's box), whatever the input."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.record.loggers import CSVLogger
+
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    cfg = bc_ccil.parse_config(["--task", "pendulum", "--preset", "tiny", "--bc.head", "tanh_data"])
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(256, 3, generator=g)
+    act = 0.5 + 0.1 * torch.rand(256, 1, generator=g)  # the expert uses [0.5, 0.6] of the box [-3, 3]
+    rows = TensorDict(observation=obs, action=act, batch_size=[256])
+    rows.set(bc_ccil.CCIL_MASK_KEY, torch.ones(256, dtype=torch.bool))
+    stats = (obs.mean(0), obs.std(0), (torch.tensor([-3.0]), torch.tensor([3.0])),
+             (act.min(0).values, act.max(0).values))
+    policy, _ = bc_ccil.train_bc(cfg, 0, (16,), {"train": rows, "val": rows}, stats, "bc",
+                                 CSVLogger("t", log_dir=str(tmp_path)))
+    far = TensorDict(observation=1e4 * torch.randn(64, 3, generator=g), batch_size=[64])
+    out = policy(far)["action"]
+    assert (out >= act.min() - 1e-6).all() and (out <= act.max() + 1e-6).all()

@@ -1,0 +1,84 @@
+"""Does BC's action head fit the expert? The recipe's BC with each head, on a development seed.
+
+    nice -n 10 python results/table/bc_head_check.py --task drone-hover    # results/table/<task>/bc_head.json
+
+Why it exists: on the drone tasks the action spec's box is [0, MAX_RPM] while the expert's RPMs
+stay within a few per cent of hover, and BC with the recipe's default head (tanh into the box)
+failed to fit the demonstrations at all. For each head (``tanh``: the env's box; ``tanh_data``:
+the demonstrations' own range, d3rlpy's MinMaxActionScaler) this trains the recipe's
+``train_bc`` (``bc`` method, 256×256, ``--steps`` steps) on the development seed's split,
+reports the held-out MSE, the policy's action on a demonstration's first row (whose last-RPM
+inputs are zero), and the return of ``--episodes`` noise-free episodes on reset seeds far from
+the evaluation seeds' (seed 40–49 evaluations use 50,000–59,999). Nothing here touches an
+evaluation seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import torch  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.record.loggers import CSVLogger  # noqa: E402
+
+from torchrl_ccil.suite import load_demos, make_env  # noqa: E402
+from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
+
+import bc_ccil as recipe  # noqa: E402
+
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--task", default="drone-hover")
+p.add_argument("--seed", type=int, default=1, help="a development seed (never 40-49)")
+p.add_argument("--steps", type=int, default=10_000)
+p.add_argument("--episodes", type=int, default=4)
+p.add_argument("--heads", nargs="+", default=["tanh", "tanh_data"])
+p.add_argument("--threads", type=int, default=1)
+args = p.parse_args()
+if 40 <= args.seed <= 49:
+    raise SystemExit("seeds 40-49 are the evaluation seeds: use a development seed")
+torch.set_num_threads(args.threads)
+
+run_dir = ROOT / "runs" / "bc_head" / args.task
+rows = []
+for head in args.heads:
+    cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head,
+                               "--bc.max-steps", str(args.steps)])
+    rb = load_demos(args.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=False)
+    expert = rb.storage[: len(rb.storage)].select("observation", "action", ("next", "observation"),
+                                                  ("next", "done")).clone()
+    seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir)
+    t0 = time.perf_counter()
+    policy, rec = recipe.train_bc(cfg, args.seed, (256, 256), seed.expert_rows(), seed.obs_stats, "bc",
+                                  CSVLogger(f"bc_{head}", log_dir=str(run_dir / "logs")))
+    seconds = time.perf_counter() - t0
+    env = make_env(args.task, batch_size=[args.episodes])
+    env.set_seed(1000 + args.seed)  # reset seeds 1000 + s ...: far from the evaluation seeds' 50,000+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        ro = env.rollout(100_000, policy, break_when_any_done=True)
+        first = expert[0:1].select("observation")  # a demonstration's first row
+        first_action = policy(first)["action"][0]
+    returns = ro["next", "reward"].sum(-2).reshape(-1)
+    row = {"head": head, "steps": args.steps, "bc_seconds": round(seconds, 1),
+           "heldout_mse": rec["final_val_loss"], "action_variance": float(expert["action"].var(0).mean()),
+           "first_row_action": first_action.tolist(), "first_row_expert_action": expert["action"][0].tolist(),
+           "returns": returns.tolist(), "return_mean": float(returns.mean())}
+    rows.append(row)
+    print(f"{head:10s} held-out MSE {row['heldout_mse']:12.2f} (action variance {row['action_variance']:.2f})  "
+          f"return {row['return_mean']:14.1f}  first action {[round(x) for x in row['first_row_action']]}",
+          flush=True)
+    del env
+expert_ret = json.loads((ROOT / "results" / "experts" / f"{args.task}.json").read_text())["expert_eval"]
+atomic_write_json(ROOT / "results" / "table" / args.task / "bc_head.json",
+                  {"task": args.task, "seed": args.seed, "rows": rows, "expert_eval": expert_ret,
+                   "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
+                   "command": "python results/table/bc_head_check.py " + " ".join(sys.argv[1:])})

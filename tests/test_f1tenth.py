@@ -97,6 +97,23 @@ def test_r4_wall_crash_ends_the_episode(full_scan):
         assert steps == getattr(test_r4_wall_crash_ends_the_episode, "steps", steps)
 
 
+def test_a_diverging_car_ends_its_episode_with_finite_numbers():
+    """The single-track model blows up when reversing at speed (state measured from a BC policy in the campaign):
+    the car stops at its last finite state, the episode ends as a crash flagged ``diverged``, nothing is NaN."""
+    env = make_env("f1tenth", batch_size=[2], seed=5)
+    td = env.reset()
+    blown = torch.tensor([76.835, -63.695, -0.2293, -4.355, -7.04e34, -2.01e36, 7.47e34])
+    env._state[0] = blown
+    td["action"] = torch.tensor([[0.4189, -5.0], [0.0, 2.0]])
+    out = env.step(td)["next"]
+    assert out["diverged"][0].item() and out["done"][0].item() and out["collision"][0].item()
+    assert not out["diverged"][1].item() and not out["done"][1].item()  # the other car drives on
+    for key in ("observation", "state", "reward"):
+        assert torch.isfinite(out[key]).all(), key
+    assert out["observation"][0, 0] == 0  # stopped, as at a collision
+    assert not env.reset()["diverged"].any()
+
+
 def test_reference_demo_loads_only_with_opt_in(tmp_path):
     from torchrl_ccil.data import load_demos
 

@@ -7,9 +7,10 @@ stay within a few per cent of hover, and BC with the recipe's default head (tanh
 failed to fit the demonstrations at all. For each head (``tanh``: the env's box; ``tanh_data``:
 the demonstrations' own range, d3rlpy's MinMaxActionScaler) this trains the recipe's
 ``train_bc`` (``bc`` method, 256×256, ``--steps`` steps) on the development seed's split,
-reports the held-out MSE, the policy's action on a demonstration's first row (whose last-RPM
-inputs are zero), and the return of ``--episodes`` noise-free episodes on reset seeds far from
-the evaluation seeds' (seed 40–49 evaluations use 50,000–59,999). Nothing here touches an
+reports the held-out MSE, the policy's action on a demonstration's first row (the drone's
+last-RPM inputs are zero there), and the return and success of ``--episodes`` noise-free
+episodes (the suite's ``evaluate``) on reset seeds far from the evaluation seeds' (seed 40–49
+evaluations use 50,000–59,999). Nothing here touches an
 evaluation seed.
 """
 
@@ -28,10 +29,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "recipes"))
 
 import torch  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
-from torchrl_ccil.suite import load_demos, make_env  # noqa: E402
+from torchrl_ccil.suite import evaluate, load_demos  # noqa: E402
 from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
@@ -40,7 +40,7 @@ p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--task", default="drone-hover")
 p.add_argument("--seed", type=int, default=1, help="a development seed (never 40-49)")
 p.add_argument("--steps", type=int, default=10_000)
-p.add_argument("--episodes", type=int, default=4)
+p.add_argument("--episodes", type=int, default=10)
 p.add_argument("--heads", nargs="+", default=["tanh", "tanh_data"])
 p.add_argument("--threads", type=int, default=1)
 args = p.parse_args()
@@ -61,22 +61,19 @@ for head in args.heads:
     policy, rec = recipe.train_bc(cfg, args.seed, (256, 256), seed.expert_rows(), seed.obs_stats, "bc",
                                   CSVLogger(f"bc_{head}", log_dir=str(run_dir / "logs")))
     seconds = time.perf_counter() - t0
-    env = make_env(args.task, batch_size=[args.episodes])
-    env.set_seed(1000 + args.seed)  # reset seeds 1000 + s ...: far from the evaluation seeds' 50,000+
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        ro = env.rollout(100_000, policy, break_when_any_done=True)
-        first = expert[0:1].select("observation")  # a demonstration's first row
-        first_action = policy(first)["action"][0]
-    returns = ro["next", "reward"].sum(-2).reshape(-1)
+    # noise-free episodes on reset seeds 1000·(1 + s) + [0, episodes): far from the evaluation seeds' 50,000+
+    res = evaluate(policy, args.task, episodes=args.episodes, seed=1000 * (1 + args.seed))
+    with torch.no_grad():
+        first_action = policy(expert[0:1].select("observation"))["action"][0]  # a demonstration's first row
     row = {"head": head, "steps": args.steps, "bc_seconds": round(seconds, 1),
            "heldout_mse": rec["final_val_loss"], "action_variance": float(expert["action"].var(0).mean()),
            "first_row_action": first_action.tolist(), "first_row_expert_action": expert["action"][0].tolist(),
-           "returns": returns.tolist(), "return_mean": float(returns.mean())}
+           "returns": res.returns.tolist(), "return_mean": float(res.returns.mean()),
+           "success_rate": res.to_dict().get("success_rate")}
     rows.append(row)
-    print(f"{head:10s} held-out MSE {row['heldout_mse']:12.2f} (action variance {row['action_variance']:.2f})  "
-          f"return {row['return_mean']:14.1f}  first action {[round(x) for x in row['first_row_action']]}",
-          flush=True)
-    del env
+    print(f"{head:10s} held-out MSE {row['heldout_mse']:12.4g} (action variance {row['action_variance']:.4g})  "
+          f"return {row['return_mean']:14.1f}  success {row['success_rate']}  first action "
+          f"{[round(x, 3) for x in row['first_row_action']]}", flush=True)
 expert_ret = json.loads((ROOT / "results" / "experts" / f"{args.task}.json").read_text())["expert_eval"]
 atomic_write_json(ROOT / "results" / "table" / args.task / "bc_head.json",
                   {"task": args.task, "seed": args.seed, "rows": rows, "expert_eval": expert_ret,

@@ -18,7 +18,9 @@ marching and the expert.
   sequence, as in the original).
 - Collision: iTTC (0 ≤ (range − d_side)/(v·cos θ) < 0.005 s) with the original's box
   (half-width 0.155 m, half-wheelbase 0.1651 m); a collision zeroes v, ψ̇, β and ends
-  the episode. Lap counting is not implemented: two laps of map0 take 82 s > 40 s.
+  the episode; so does a state the model integrates to a non-finite value (reversing at speed:
+  flagged ``diverged``, the car stopped at its last finite state). Lap counting is not
+  implemented: two laps of map0 take 82 s > 40 s.
 - Observation (62): [speed, every 18th beam of the last scan (60), collision flag].
 - Reward (``speed_reward``): v − 5·|v_xy|·[collision] − 0.05·v²·|tan δ_cmd| − 0.5·|v_y|
   − 0.1·|δ_cmd − δ_prev|. As the authors ran it, v_y = 0 and v was already zeroed on a
@@ -351,6 +353,7 @@ class F1TenthEnv(EnvBase):
             observation=Unbounded(shape=(*shape, OBS_DIM), dtype=torch.float32, device=self.device),
             state=Unbounded(shape=(*shape, 7), dtype=torch.float32, device=self.device),
             collision=Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=self.device),
+            diverged=Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=self.device),
             shape=shape,
         )
         self.action_spec = Bounded(
@@ -371,6 +374,7 @@ class F1TenthEnv(EnvBase):
         self._buf_len = torch.zeros(n, dtype=torch.long, device=self.device)
         self._scan_idx = torch.zeros(n, dtype=torch.long, device=self.device)
         self._collision = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self._diverged = torch.zeros(n, dtype=torch.bool, device=self.device)
         self._scan = torch.zeros(n, OBS_BEAMS.numel(), device=self.device)
         self._last_scan_idx = torch.zeros(n, dtype=torch.long, device=self.device)
         self.noise_max = float(self.noise.abs().max()) if lidar_noise else 0.0
@@ -405,6 +409,13 @@ class F1TenthEnv(EnvBase):
         k3 = _st_dynamics(x + DT * k2 / 2, sv, accl, p)
         k4 = _st_dynamics(x + DT * k3, sv, accl, p)
         x = x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        # The single-track model is unstable when reversing at speed (v ≤ −0.5: its −c/v terms feed back), and
+        # f1tenth_gym's model diverges there too (measured: a BC policy reversing at 4.4 m/s took ψ̇ to −2e36
+        # and then to inf). A car whose state is no longer finite stops at its last finite state and ends its
+        # episode as a crash, flagged ``diverged``: never a NaN in an observation, a LiDAR index or a return.
+        diverged = ~torch.isfinite(x).all(-1)
+        if diverged.any():
+            x = torch.where(diverged[:, None], self._state[rows], x)
         psi = x[:, 4]
         x[:, 4] = torch.where(psi > 2 * math.pi, psi - 2 * math.pi, torch.where(psi < 0, psi + 2 * math.pi, psi))
         # iTTC on the full 1080-beam scan. Every range is ≥ the distance to the nearest
@@ -424,12 +435,14 @@ class F1TenthEnv(EnvBase):
             proj = vi[:, None] * self.beam_cos
             ttc = (scan - self.side) / torch.where(proj == 0, torch.ones_like(proj), proj)
             hit[idx] = ((ttc < TTC_THRESH) & (ttc >= 0) & (proj != 0)).any(-1) & (vi != 0)
+        hit = hit | diverged
         x[:, 3:] = torch.where(hit[:, None], torch.zeros_like(x[:, 3:]), x[:, 3:])
         self._state[rows], self._steer_buf[rows] = x, buf
         self._buf_len[rows] = (blen + 1).clamp_max(2)
         self._last_scan_idx[rows] = self._scan_idx[rows]
         self._scan_idx[rows] += 1
         self._collision[rows] = self._collision[rows] | hit
+        self._diverged[rows] = self._diverged[rows] | diverged
 
     def _observe_scan(self) -> None:
         """The 60 observed beams of each car's last physics-step scan (with that scan's noise)."""
@@ -449,6 +462,7 @@ class F1TenthEnv(EnvBase):
             observation=self._observation().reshape(*shape, OBS_DIM),
             state=self._state.reshape(*shape, 7).clone(),
             collision=self._collision.reshape(*shape, 1).clone(),
+            diverged=self._diverged.reshape(*shape, 1).clone(),
             batch_size=shape, device=self.device,
         )
         done = self._collision.reshape(*shape, 1).clone()
@@ -474,6 +488,7 @@ class F1TenthEnv(EnvBase):
             self._buf_len[rows] = 0
             self._scan_idx[rows] = 0
             self._collision[rows] = False
+            self._diverged[rows] = False
             zero = torch.zeros(rows.numel(), device=self.device)
             self._physics_step(rows, zero, zero)  # F110Env.reset runs one zero-action step
         self._observe_scan()

@@ -3,16 +3,19 @@
     nice -n 10 python results/table/campaign.py                 # everything, one core, resumes
     python results/table/campaign.py --tasks hopper --seeds 40 41 --dry-run
 
-Both cores, as this machine runs it (two workers on disjoint tasks; each resumes where it
-stopped), with the code frozen in a worktree so that editing the library never changes a
-campaign mid-way (cells and runs/ still land in this checkout):
+Both cores, as this machine runs it (workers on disjoint tasks; each resumes where it stopped,
+model fits included, from their resume files in runs/table/<task>/dynamics/), with the code
+frozen in a worktree so that editing the library never changes a campaign mid-way (cells and
+runs/ still land in this checkout). The rows with no cell yet go first in each worker's list:
 
     git worktree add --detach /work/campaign <commit>   # the code the campaign runs
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks hopper walker2d ant \
-        halfcheetah pendulum pendulum-wall f1tenth drone-hover drone-circle drone-gate > runs/table/worker_a.out 2>&1 &
-    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks coffee-pull \
-        button-press-topdown coffee-push drawer-close drawer-open window-close push soccer \
+        halfcheetah pendulum f1tenth drone-hover drone-circle drone-gate > runs/table/worker_a.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drawer-open window-close \
+        push soccer dmc-cartpole-swingup drawer-close coffee-pull button-press-topdown coffee-push \
         > runs/table/worker_b.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks pendulum-wall \
+        > runs/table/worker_c.out 2>&1 &
 
 Order: one seed of every task before the next seed (the table fills across before it
 deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe run with

@@ -87,7 +87,7 @@ class DynamicsConfig(LipschitzParams):
     state, early stopping) at most every ``checkpoint_seconds`` and when it ends; a fit given the same path,
     options and data continues where the last one stopped (the same model as an uninterrupted fit, bit for
     bit), and a finished one is returned without training. A file written for other options or other data
-    is an error, never silently used."""
+    is an error, never silently used (telling them apart costs one extra read of the data, chunk by chunk)."""
     checkpoint_seconds: float = 60.0
 
     def __post_init__(self) -> None:

@@ -355,7 +355,7 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     torch.manual_seed(seed)
     mean, std, box, data_range = obs_stats
     if cfg.bc.head == "tanh_data":  # the demonstrations' range, inside the env's box
-        box = tuple(torch.maximum(torch.minimum(d, box[1]), box[0]) for d in data_range)
+        box = tuple(d.clamp(box[0], box[1]) for d in data_range)
     policy = make_policy(mean, std, box, hidden, cfg.bc.head)
     loss_fn = BCLoss(policy)
     loss_fn.loss_mask_key = CCIL_MASK_KEY
@@ -462,10 +462,9 @@ class Seed:
                 dyn["ensemble"] = cfg.filter_ensemble
                 labels["max_disagreement"] = cfg.filter_threshold
             # a killed fit resumes from its own file (named by everything it depends on) instead of starting over
-            h = hashlib.sha1(json.dumps(dyn, sort_keys=True, default=str).encode())
-            for key in ("observation", "action", ("next", "observation")):  # new demos: a new file, not an error
-                h.update(self.expert[key].contiguous().numpy().tobytes())
-            digest = h.hexdigest()[:10]
+            # (new demonstrations: a new file, not an error)
+            digest = hashlib.sha1(json.dumps([dyn, self.demo_digest], sort_keys=True,
+                                             default=str).encode()).hexdigest()[:10]
             dyn["checkpoint"] = str(self.run_dir / "dynamics" / f"{cfg.task}_s{self.seed}_{kind}_{digest}.pt")
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
             aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,

@@ -10,8 +10,7 @@ the demonstrations' own range, d3rlpy's MinMaxActionScaler) this trains the reci
 reports the held-out MSE, the policy's action on a demonstration's first row (the drone's
 last-RPM inputs are zero there), and the return and success of ``--episodes`` noise-free
 episodes (the suite's ``evaluate``) on reset seeds far from the evaluation seeds' (seed 40–49
-evaluations use 50,000–59,999). Nothing here touches an
-evaluation seed.
+evaluations use 50,000–59,999). Nothing here touches an evaluation seed.
 """
 
 from __future__ import annotations
@@ -49,13 +48,14 @@ if 40 <= args.seed <= 49:
 torch.set_num_threads(args.threads)
 
 run_dir = ROOT / "runs" / "bc_head" / args.task
+base = recipe.parse_config(["--task", args.task, "--preset", "paper"])
+rb = load_demos(args.task, base.num_trajectories or None, seed=base.demo_seed, allow_pickle=True, progress=False)
+expert = rb.storage[: len(rb.storage)].select("observation", "action", ("next", "observation"),
+                                              ("next", "done")).clone()
 rows = []
 for head in args.heads:
     cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head,
                                "--bc.max-steps", str(args.steps)])
-    rb = load_demos(args.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=False)
-    expert = rb.storage[: len(rb.storage)].select("observation", "action", ("next", "observation"),
-                                                  ("next", "done")).clone()
     seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir)
     t0 = time.perf_counter()
     policy, rec = recipe.train_bc(cfg, args.seed, (256, 256), seed.expert_rows(), seed.obs_stats, "bc",

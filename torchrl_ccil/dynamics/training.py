@@ -479,6 +479,13 @@ def fit_dynamics(
         >>> model, report = fit_dynamics(td, DynamicsConfig(hidden_sizes=(32,), epochs=3, progress=False))
         >>> report.n_train + report.n_val
         256
+        >>> import os, tempfile  # resumable: a second fit with the same file reads the finished one back
+        >>> cfg = DynamicsConfig(hidden_sizes=(32,), epochs=3, progress=False,
+        ...                      checkpoint=os.path.join(tempfile.mkdtemp(), "fit.pt"))
+        >>> first, _ = fit_dynamics(td, cfg)
+        >>> again, _ = fit_dynamics(td, cfg)
+        >>> all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), again.state_dict().values()))
+        True
     """
     cfg = config or DynamicsConfig()
     device = torch.device(cfg.device)

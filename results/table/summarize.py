@@ -51,6 +51,10 @@ PAPER = {
     "drawer-close": {"expert": 4329.34, "bc": (3247.06, 468.73), "noisebc": (4226.71, 18.90), "ccil": (4145.45, 76.23)},
 }
 PAPER_RACING_SUCCESS = {"expert": 1.0, "bc": 0.319, "noisebc": 0.392, "ccil": 0.564}
+# The paper's evaluation noise per task (reference-facts §4; the registry's middle level): Table 1's returns are at it
+PAPER_NOISE = {"hopper": 0.01, "walker2d": 0.03, "halfcheetah": 0.005, "ant": 1e-4,
+               **{t: 3e-4 for t in FAMILIES["MetaWorld"] + FAMILIES["Drone"]}}
+ALL_TASKS = tuple(dict.fromkeys(t for fam in FAMILIES.values() for t in fam))
 
 
 def load(task: str):
@@ -166,9 +170,12 @@ def task_section(task, s) -> list[str]:
     if diffs:
         lines += ["", "Paired differences of per-seed mean returns, 95 % bootstrap interval over seeds:", ""]
         lines += [f"- {d}" for d in diffs]
+    same = defaultdict(list)  # methods whose cells audited the same labels (ccil-states reuses ccil's): one line
     for m, rows in s["audits"].items():
-        if not rows:
-            continue
+        if rows:
+            same[json.dumps(rows, sort_keys=True)].append(m)
+    for names in same.values():
+        m, rows = ", ".join(names), s["audits"][names[0]]
         def avg(k):
             vals = [r[k] for r in rows if r.get(k) is not None]
             return float(np.mean(vals)) if vals else None
@@ -277,6 +284,73 @@ def cost_lines(summaries) -> list[str]:
     return lines + [""]
 
 
+def level_of(task: str, noises: list[str]) -> str | None:
+    """The noise level a task's headline compares at: the paper's where it ran the task, else the middle one."""
+    if task in PAPER_NOISE:
+        return str(float(PAPER_NOISE[task]))
+    return noises[len(noises) // 2] if noises else None
+
+
+def glance_lines(summaries) -> list[str]:
+    """One line per task with cells: BC, NoiseBC and CCIL at the task's headline level, CCIL − BC with its interval.
+
+    The issue's goals as measured statements: "CCIL ≥ BC" holds for a task unless the 95 % interval of the
+    paired difference lies below zero; "best of three" is the highest seed-mean return among BC, NoiseBC, CCIL.
+    """
+    lines = ["## At a glance: BC, NoiseBC and CCIL at each task's headline noise level", "",
+             "The paper's evaluation noise where it ran the task (Table 1's level), otherwise the middle of the task's "
+             "levels. Mean return over seeds (success in parentheses where the task defines one); CCIL − BC: paired "
+             "over seeds, 95 % bootstrap interval (needs ≥ 2 seeds); the larger level's difference beside it. Every "
+             "method and level is in the per-task tables below.", "",
+             "| task | seeds | n | BC | NoiseBC | CCIL | CCIL − BC | best of the three | CCIL − BC at the largest n |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    t1 = {"measured": 0, "resolved_loss": 0, "best": 0, "resolved": 0}
+    for task in ALL_TASKS:
+        s = summaries.get(task)
+        if not s or not s["cells"]:
+            continue
+        per = s["per"]
+        noises = sorted({n for m in per.values() for n in m}, key=float)
+        n = level_of(task, noises)
+        if n not in noises or not all(m in per and per[m].get(n) for m in ("bc", "ccil")):
+            continue
+        means, cols = {}, []
+        for m in ("bc", "noisebc", "ccil"):
+            vals = list(per.get(m, {}).get(n, {}).values())
+            if not vals:
+                cols.append("–")
+                continue
+            means[m] = float(np.mean([v[0] for v in vals]))
+            succ = [v[1] for v in vals if v[1] is not None]
+            cols.append(fmt(means[m]) + (f" ({100 * np.mean(succ):.0f} %)" if succ else ""))
+
+        def diff(level):
+            a = {k: v[0] for k, v in per["ccil"].get(level, {}).items()}
+            b = {k: v[0] for k, v in per["bc"].get(level, {}).items()}
+            r = paired_bootstrap(a, b)
+            if r is None:
+                seeds = sorted(set(a) & set(b))
+                return (f"{a[seeds[0]] - b[seeds[0]]:+.1f} (1 seed)" if seeds else "–"), None
+            return f"{r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}]", r
+
+        shown, r = diff(n)
+        best = max(means, key=means.get)
+        nseeds = len(set(per["ccil"][n]) & set(per["bc"][n]))
+        largest = noises[-1]
+        lines.append(f"| {task} | {nseeds} | {n} | " + " | ".join(cols) + f" | {shown} | {best} | "
+                     + (diff(largest)[0] if largest != n else "–") + " |")
+        if task in TABLE1:
+            t1["measured"] += 1
+            t1["best"] += best == "ccil"
+            if r is not None:
+                t1["resolved"] += 1
+                t1["resolved_loss"] += r[2] < 0
+    lines += ["", f"Table 1's eight tasks: {t1['measured']} with cells; CCIL best of BC / NoiseBC / CCIL (seed means) "
+              f"on {t1['best']} of them (the goal: ≥ 5 of 8; the paper: 4 of 8); CCIL − BC resolved (≥ 2 seeds) on "
+              f"{t1['resolved']}, a loss whose interval excludes zero on {t1['resolved_loss']} (the goal: none).", ""]
+    return lines
+
+
 def figures(summaries) -> list[str]:
     try:
         import matplotlib
@@ -334,7 +408,8 @@ def figures(summaries) -> list[str]:
 
 
 def main() -> None:
-    summaries = {t: summarize_task(t) for t in TABLE1 + REST if (HERE / t).exists()}
+    summaries = {t: summarize_task(t) for t in dict.fromkeys(TABLE1 + REST + ALL_TASKS)
+                 if (HERE / t / "cells").exists()}
     lines = [
         "# The results table: every task, BC vs NoiseBC vs CCIL, with controls",
         "",
@@ -360,7 +435,7 @@ def main() -> None:
         "development seed, `results/trust/<task>_selection.json`, where it differs from the authors' config).",
         "",
     ]
-    lines += estimate_lines() + cost_lines(summaries)
+    lines += glance_lines(summaries) + estimate_lines() + cost_lines(summaries)
     lines += figures(summaries) + [""]
     for fam, tasks in FAMILIES.items():
         lines += [f"## {fam}", ""]

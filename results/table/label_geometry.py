@@ -1,10 +1,15 @@
-"""Where a seed's cached labels lie relative to the expert's own steps (the numbers in reading.md).
+"""Where a seed's cached labels lie relative to the expert's own steps, and where their error comes from.
 
     python results/table/label_geometry.py --tasks coffee-pull hopper walker2d --seed 40
+    python results/table/label_geometry.py --tasks halfcheetah ant hopper walker2d pendulum pendulum-wall --seed 40
 
 Reads the label caches the recipe wrote (``runs/table/<task>/labels/<task>_s<seed>_reg_*.pt``) and
 the task's demonstrations, and prints ``torchrl_ccil.suite.report.label_geometry`` for each task.
-Cells written by the recipe from now on carry the same numbers under ``"geometry"``.
+Cells written by the recipe from now on carry the same numbers under ``"geometry"``. Where the
+seed's ``ccil`` cell has a ground-truth audit, its gap (executed label vs intended next state) is
+printed beside the solve's own residual in the model (``‖s_G + f(s_G, a) − s_target‖``) and the
+model's validation error: a gap close to the residual and well above the validation error is the
+solver's error (one-step evaluates ``f`` at the wrong state), not the model's.
 """
 
 from __future__ import annotations
@@ -35,5 +40,16 @@ for task in args.tasks:
     saved = torch.load(found[-1], weights_only=True)  # the recipe's own file: plain tensors
     labels = TensorDict.from_dict(saved["labels"], batch_size=[int(saved["rows"])])
     expert = load_demos(task, allow_pickle=True, progress=False).storage[:]
-    print(json.dumps({"task": task, "seed": args.seed, "labels": labels.shape[0],
-                      **{k: round(v, 4) for k, v in label_geometry(labels, expert).items()}}))
+    row = {"task": task, "seed": args.seed, "labels": labels.shape[0],
+           **{k: round(v, 4) for k, v in label_geometry(labels, expert).items()}}
+    cell_path = ROOT / "results" / "table" / task / "cells" / f"{task}_s{args.seed}_ccil.json"
+    if cell_path.exists():
+        cell = json.loads(cell_path.read_text())
+        audit, val = cell.get("audit", {}), cell.get("dynamics", {}).get("val_error", {})
+        counts = cell.get("label_counts", {})
+        labels_cfg = json.loads((ROOT / "recipes" / "configs" / f"{task}.json").read_text()).get("labels", {})
+        row |= {"technique": labels_cfg.get("technique"), "solver": labels_cfg.get("solver"),
+                "accepted": round(counts.get("accepted", 0) / max(counts.get("generated", 1), 1), 4),
+                "audit_gap_mean": audit.get("gap_mean"), "audit_gap_p50": audit.get("gap_p50"),
+                "val_error_mean": val.get("mean"), "val_error_p50": val.get("p50")}
+    print(json.dumps(row))

@@ -186,7 +186,7 @@ def task_section(task, s) -> list[str]:
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
     for m, rows in s["geometry"].items():
-        g = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        g = {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
         lines += ["", f"Label geometry ({m}, {len(rows)} seeds): mean ‖s_G − s_t‖ {g['distance_mean']:.3g} against the "
                   f"expert's mean step {g['step_mean']:.3g}; median cosine of s_G − s_t with the backward step "
                   f"−(s_t+1 − s_t) {g['cos_backward_p50']:.3f} (1: the trajectory shifted back, not beside it); "

@@ -123,7 +123,11 @@ def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
     row's step ``s_{t+1} − s_t``: ``distance_mean`` and ``step_mean`` (their mean norms),
     ``cos_backward_p50`` (median cosine with ``−(s_{t+1} − s_t)``: 1 means the label is the
     trajectory shifted back, not a state beside it) and ``top3_share_p50`` (median share of
-    the displacement's squared norm in its three largest dimensions).
+    the displacement's squared norm in its three largest dimensions). Where the labels carry
+    ``("ccil", "residual")`` (``‖s_G + f(s_G, a) − s_target‖``, how far the solve itself missed its
+    target in the model), also ``residual_mean`` and ``residual_p50``: set beside a ground-truth
+    audit's gap and the model's validation error, they tell a solver's error (the one-step
+    solve evaluates ``f`` at the wrong state) from the model's.
 
     Example:
         >>> import torch
@@ -132,9 +136,10 @@ def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
         >>> expert = TensorDict(observation=s, next=TensorDict(observation=nxt, batch_size=[4]), batch_size=[4])
         >>> labels = TensorDict(observation=s - torch.tensor([1.0, 0, 0, 0, 0]), batch_size=[4])
         >>> labels["ccil", "source_index"] = torch.arange(4)
+        >>> labels["ccil", "residual"] = torch.tensor([0.0, 1.0, 2.0, 3.0])
         >>> g = label_geometry(labels, expert)
-        >>> g["cos_backward_p50"], g["top3_share_p50"]
-        (1.0, 1.0)
+        >>> g["cos_backward_p50"], g["top3_share_p50"], g["residual_mean"], g["residual_p50"]
+        (1.0, 1.0, 1.5, 1.0)
     """
     if labels.shape[0] == 0:
         return {}
@@ -146,8 +151,12 @@ def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
     sq = disp.pow(2)
     k = min(3, sq.shape[-1])
     share = sq.topk(k, dim=-1).values.sum(-1) / sq.sum(-1).clamp_min(1e-12)
-    return {"distance_mean": disp.norm(dim=-1).mean().item(), "step_mean": step.norm(dim=-1).mean().item(),
-            "cos_backward_p50": cos.median().item(), "top3_share_p50": share.median().item()}
+    out = {"distance_mean": disp.norm(dim=-1).mean().item(), "step_mean": step.norm(dim=-1).mean().item(),
+           "cos_backward_p50": cos.median().item(), "top3_share_p50": share.median().item()}
+    if ("ccil", "residual") in labels.keys(True):
+        res = labels.get(("ccil", "residual")).float()
+        out |= {"residual_mean": res.mean().item(), "residual_p50": res.median().item()}
+    return out
 
 
 def cell_line(cell: dict) -> str:

@@ -1,5 +1,7 @@
 """CCILAugment on TorchRL replay buffers: contract, both storages, techniques, solvers, paths."""
 
+import warnings
+
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
@@ -8,7 +10,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.modules import MLP, Actor
 from torchrl.objectives import BCLoss
 
-from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, SolverErrorWarning
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
 
 from conftest import jump_transitions, linear_dynamics, linear_transitions
@@ -357,3 +359,32 @@ def test_label_cache_matches_fresh_labels_and_detects_stale_rows(demos):
                                atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="backtrack"):
         CCILAugment("disturbed_action", cache_labels=True)
+
+
+@pytest.mark.parametrize("scale, solver, share", [(2.0, "one_step", 2.0), (2.0, "newton", 0.0),
+                                                  (0.01, "one_step", 0.01)])
+def test_labels_that_are_mostly_solver_error_are_measured_and_warned(scale, solver, share):
+    """``label_summary.solver_share`` (mean residual / mean offset) is exact on a linear model, s' = s + scale·s:
+    one-step backtrack puts s_G at s − f(s) = (1 − scale)·s, missing its target by scale²·‖s‖, an exact solve
+    at s / (1 + scale). One ``SolverErrorWarning`` per pass where the one-step error dominates, none otherwise;
+    the summary survives a state_dict round trip."""
+    A, B = scale * torch.eye(3), torch.zeros(3, 1)
+    td, _, _ = linear_transitions(n=64, d=3, k=1, A=A, B=B)
+    rb = make_rb(td)
+    aug = CCILAugment("backtrack", solver=solver, epsilon=None, dynamics=linear_dynamics(A, B), progress=False).fit(rb)
+    for run in (aug.generate, aug.write_labels):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            run(rb)
+        summary = aug.label_summary
+        assert summary.labels == 64
+        assert summary.distance_mean == pytest.approx((td["observation"].norm(dim=-1) * scale / (
+            1.0 if solver == "one_step" else 1.0 + scale)).double().mean().item(), rel=1e-4)
+        assert summary.solver_share == pytest.approx(share, abs=1e-4)
+        warned = [w for w in caught if issubclass(w.category, SolverErrorWarning)]
+        assert len(warned) == int(solver == "one_step" and share >= 0.5)
+        if warned:
+            assert "solver='fixed_point'" in str(warned[0].message)
+    restored = CCILAugment("backtrack", solver=solver, epsilon=None, dynamics=linear_dynamics(A, B), progress=False)
+    restored.load_state_dict(aug.state_dict())
+    assert restored.label_summary == aug.label_summary

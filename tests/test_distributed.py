@@ -113,7 +113,7 @@ def test_two_workers_and_a_killed_one_give_the_single_process_labels(tmp_path, r
     rb = _buffer(6000, "memmap", tmp_path / "demos")
     aug = _fit(rb)
     single = aug.write_labels(rb, include_expert=True)
-    single_counts = aug.counts
+    single_counts, single_summary = aug.counts, aug.label_summary
     expected = single.storage[: len(single)]
 
     # part 1's worker dies mid-range (os._exit, after writing half a part): Ray restarts it and reruns the range
@@ -121,6 +121,8 @@ def test_two_workers_and_a_killed_one_give_the_single_process_labels(tmp_path, r
                                       include_expert=True, progress=False, _kill_parts=(1,))
     assert not list((tmp_path / "labels").glob(".kill-part-*"))  # the hook fired
     assert len(shards) == len(single) and shards.counts == single_counts == aug.counts
+    assert aug.label_summary.labels == single_summary.labels  # merged over the parts
+    assert aug.label_summary.solver_share == pytest.approx(single_summary.solver_share, rel=1e-6)
     assert _same(shards.open().storage[: len(shards)], expected)
     assert not list((tmp_path / "labels" / "parts").glob(".tmp-*"))
     # every storage row is covered by exactly one part: nothing dropped, nothing twice

@@ -4,10 +4,10 @@
 >>> aug = CCILAugment("backtrack", solver="one_step", epsilon=0.5)
 """
 
-from .augment import CCIL_LABELS_KEY, CCILAugment
+from .augment import CCIL_LABELS_KEY, CCILAugment, SolverErrorWarning
 from .data import TransitionKeys
 from .dynamics import DynamicsConfig, DynamicsModel, DynamicsReport, ResidualMLP, fit_dynamics, measure_dynamics
-from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts
+from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts, LabelSummary
 
 __version__ = "0.1.0"
 
@@ -21,7 +21,9 @@ __all__ = [
     "DynamicsReport",
     "LabelConfig",
     "LabelCounts",
+    "LabelSummary",
     "ResidualMLP",
+    "SolverErrorWarning",
     "TransitionKeys",
     "fit_dynamics",
     "measure_dynamics",

@@ -44,7 +44,7 @@ from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, mea
 from .labels.assemble import expert_rows, sampled_columns
 from .labels.bounds import BoundConstants
 from .labels.cache import LabelCache
-from .labels.generate import LabelConfig, LabelCounts, label_tensordict, label_tensors
+from .labels.generate import LabelConfig, LabelCounts, LabelSummary, label_tensordict, label_tensors
 from .labels.layout import (
     CCIL_KEY,
     CCIL_MASK_KEY,
@@ -60,6 +60,14 @@ __all__ = ["CCIL_LABELS_KEY", "CCIL_MASK_KEY", "CORRECTIVE_KEY", "LAYOUTS", "SEE
 LAYOUTS = ("columns", "beside")
 SEEDINGS = ("stream", "chunk")
 CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batch [B], as [B, label_ratio]
+
+
+# generate/write_labels warn when this much of the one-step labels' mean offset is the solve's own error
+SOLVER_SHARE_WARNING = 0.5
+
+
+class SolverErrorWarning(UserWarning):
+    """Most of the one-step labels' offset is the solver's own error (:class:`~torchrl_ccil.labels.LabelSummary`)."""
 
 
 def chunk_seed(seed: int, first_row: int) -> int:
@@ -279,6 +287,7 @@ class CCILAugment(Transform):
         self.selection: SelectionResult | None = None  # dynamics="select": every candidate's numbers
         self.report: DynamicsReport | None = None
         self.counts = LabelCounts()
+        self.label_summary = LabelSummary()
         self.cache_labels = bool(cache_labels)
         self._cache: LabelCache | None = None
         self.reset_sample_counts()
@@ -566,6 +575,7 @@ class CCILAugment(Transform):
         bar = tqdm(total=total, desc="ccil labels", unit="row", disable=not show or total <= rows_per_chunk,
                    leave=False)
         self.counts = LabelCounts()
+        self.label_summary = LabelSummary()
         try:
             for offset, chunk in iter_storage_chunks(storage, rows_per_chunk, start=start, stop=stop):
                 offset += index_offset
@@ -578,6 +588,7 @@ class CCILAugment(Transform):
                 t, tally = reject_unrepresentable(t, dtypes, tally)
                 self.counts += LabelCounts.from_tally(t["observation"].shape[0], tally)
                 out = label_tensordict(t, keys=self.keys)[t["accepted"]]
+                self.label_summary += LabelSummary.of(out.get((CCIL_KEY, "distance")), out.get((CCIL_KEY, "residual")))
                 out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
                 out = out.to(chunk.device)
                 for name, key in (("observation", self.keys.observation), ("action", self.keys.action),
@@ -588,6 +599,20 @@ class CCILAugment(Transform):
                 yield offset, chunk, out
         finally:
             bar.close()
+
+    def _warn_if_solver_dominates(self, stacklevel: int = 3) -> None:
+        """One warning per labelling pass whose one-step labels are mostly the solver's own error."""
+        share = self.label_summary.solver_share
+        if self.label_config.solver == "one_step" and share >= SOLVER_SHARE_WARNING:
+            warnings.warn(
+                f"the one-step solve missed its own target by {share:.0%} of the labels' mean offset "
+                f"(mean residual {self.label_summary.residual_mean:.3g} against mean ‖s_G − s_t‖ "
+                f"{self.label_summary.distance_mean:.3g}, over {self.label_summary.labels} accepted labels): most of "
+                "each label's displacement is the approximation's error, not the technique's. solver='fixed_point' "
+                "or 'newton' solves exactly; aug.label_summary holds the numbers.",
+                SolverErrorWarning,
+                stacklevel=stacklevel,
+            )
 
     def generate(self, rb, *, seed: int | None = None, progress: bool | None = None, rows: slice | None = None,
                  index_offset: int = 0) -> TensorDict:
@@ -600,7 +625,9 @@ class CCILAugment(Transform):
         label was made from), ``iterations`` and ``valid`` (all True: the mask key
         ``BCLoss`` reads, so the result trains as it is). ``self.counts`` then holds the numbers
         generated / accepted / rejected / unconverged / nonfinite / unusable /
-        discontinuous. The same
+        discontinuous, and ``self.label_summary`` (:class:`~torchrl_ccil.labels.LabelSummary`) the
+        accepted labels' mean offset and mean solve residual; when one-step labels are mostly the
+        solver's own error (``solver_share`` ≥ 0.5) a :class:`SolverErrorWarning` says so. The same
         ``seed`` (default: the constructor's) gives the same labels.
 
         ``rows=slice(a, b)`` labels only those storage rows (flat indices; ``a`` and ``b`` on the
@@ -610,6 +637,7 @@ class CCILAugment(Transform):
         concatenated, the whole-storage labels bit for bit.
         """
         parts = [labels for _, _, labels in self._iter_labels(rb, seed, progress, rows, index_offset)]
+        self._warn_if_solver_dominates()
         return torch.cat(parts, 0)
 
     def write_labels(
@@ -650,6 +678,7 @@ class CCILAugment(Transform):
                     out.extend(block)
             elif labels.shape[0]:
                 out.extend(labels)
+        self._warn_if_solver_dominates()
         return out
 
     # ------------------------------------------------------------------ state
@@ -662,6 +691,7 @@ class CCILAugment(Transform):
             "version": 1,
             "generator": self._generator.get_state(),
             "counts": self.counts.to_dict(),
+            "label_summary": self.label_summary.to_dict(),
             "sample_generated": int(self._sample_generated),
             "sample_tally": self._sample_tally.detach().cpu(),
         }
@@ -690,6 +720,7 @@ class CCILAugment(Transform):
             raise OptionError("not a CCILAugment state (or one from another version of torchrl_ccil).")
         self._generator.set_state(state["generator"])
         self.counts = LabelCounts(**state["counts"])
+        self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
         self._sample_tally = state["sample_tally"].to(self.device)
         report = state.get("report")

@@ -31,6 +31,7 @@ import os
 import shutil
 import time
 import uuid
+import warnings
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
@@ -40,11 +41,11 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
 from tqdm.auto import tqdm
 
-from .augment import CCILAugment
+from .augment import CCILAugment, SolverErrorWarning
 from .data.cache import atomic_write_json
 from .data.transitions import storage_of
 from .dynamics.model import DynamicsModel
-from .labels.generate import LabelCounts
+from .labels.generate import LabelCounts, LabelSummary
 from .validation import OptionError, OptionTypeError, check_float, check_int
 
 
@@ -209,14 +210,18 @@ class _LabelWorker:
         storage = self.source.open(unit["shard"])
         cap = (unit["stop"] - unit["start"]) * (self.aug.labels_per_row + int(unit["include_expert"]))
         out = TensorDictReplayBuffer(storage=LazyMemmapStorage(cap, scratch_dir=tmp / "data", existsok=True))
-        self.aug.write_labels(storage, out, include_expert=unit["include_expert"], seed=unit["seed"], progress=False,
-                              rows=slice(unit["start"], unit["stop"]), index_offset=unit["index_offset"])
+        with warnings.catch_warnings():  # judged once over every range, by the caller
+            warnings.simplefilter("ignore", SolverErrorWarning)
+            self.aug.write_labels(storage, out, include_expert=unit["include_expert"], seed=unit["seed"],
+                                  progress=False, rows=slice(unit["start"], unit["stop"]),
+                                  index_offset=unit["index_offset"])
         kill = root / f".kill-part-{unit['part']:06d}"
         if kill.exists():  # testing hook (_kill_parts): die once mid-range, before the part is complete
             kill.unlink()
             os._exit(1)
         meta = {key: unit[key] for key in ("part", "shard", "start", "stop", "index_offset")}
-        meta.update(rows=len(out), counts=self.aug.counts.to_dict(), fingerprint=self.fingerprint,
+        meta.update(rows=len(out), counts=self.aug.counts.to_dict(), label_summary=self.aug.label_summary.to_dict(),
+                    fingerprint=self.fingerprint,
                     seconds=time.perf_counter() - t0, worker=os.getpid())
         tmp.mkdir(parents=True, exist_ok=True)
         (tmp / PART_META).write_text(json.dumps(meta))
@@ -412,6 +417,10 @@ def write_labels_distributed(
     atomic_write_json(root / MANIFEST, {**plan, "parts": metas, "rows": sum(m["rows"] for m in metas),
                                         "counts": counts.to_dict()})
     aug.counts = counts
+    aug.label_summary = LabelSummary()
+    for meta in metas:  # parts written before label summaries existed add nothing
+        aug.label_summary += LabelSummary(**meta.get("label_summary", {}))
+    aug._warn_if_solver_dominates(stacklevel=2)
     return LabelShards(root)
 
 

@@ -1,7 +1,15 @@
 """Corrective labels: batched solvers, rejection, and the paper's error bounds."""
 
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
-from .generate import TECHNIQUES, LabelConfig, LabelCounts, corrective_labels, label_tensordict, label_tensors
+from .generate import (
+    TECHNIQUES,
+    LabelConfig,
+    LabelCounts,
+    LabelSummary,
+    corrective_labels,
+    label_tensordict,
+    label_tensors,
+)
 from .layout import CCIL_KEY, CCIL_MASK_KEY, CORRECTIVE_KEY, FATES, LABEL_FIELDS, NUM_FATES, LabelField
 from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newton, solve_one_step
 
@@ -17,6 +25,7 @@ __all__ = [
     "BoundConstants",
     "LabelConfig",
     "LabelCounts",
+    "LabelSummary",
     "LabelField",
     "SolverResult",
     "backtrack_bound",

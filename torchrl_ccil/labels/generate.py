@@ -123,6 +123,58 @@ class LabelCounts:
         return asdict(self)
 
 
+@dataclass
+class LabelSummary:
+    """Where the accepted labels lie and how well their solve hit its target: running sums over labels.
+
+    ``distance_mean``: mean ``‖s_G − s_t‖`` (the label's offset from its expert state).
+    ``residual_mean``: mean ``‖s_G + f(s_G, a) − s_target‖`` (how far the solve itself missed its
+    target in the model; NaN where residuals were not computed). ``solver_share`` is their ratio:
+    the part of a label's offset that is the solver's own error rather than the displacement the
+    technique asked for. Near 0 the labels are what they claim; around 0.5 and above most of each
+    offset is the one-step approximation's error (it evaluates ``f`` at the target state, not at
+    ``s_G``), which the exact solvers (``"newton"``, ``"fixed_point"``) remove. Measured on the
+    results table's seed-40 labels: 0.19–0.31 on Hopper, Walker2d and the pendulum, 0.66–0.88 on
+    coffee-pull, coffee-push, HalfCheetah and Ant (``results/table/reading.md``).
+
+    Example:
+        >>> summary = LabelSummary(labels=2, distance_sum=4.0, residual_sum=1.0)
+        >>> summary.distance_mean, summary.residual_mean, summary.solver_share
+        (2.0, 0.5, 0.25)
+    """
+
+    labels: int = 0
+    distance_sum: float = 0.0
+    residual_sum: float = 0.0
+
+    def __iadd__(self, other: "LabelSummary") -> "LabelSummary":
+        self.labels += other.labels
+        self.distance_sum += other.distance_sum
+        self.residual_sum += other.residual_sum
+        return self
+
+    @classmethod
+    def of(cls, distance: torch.Tensor, residual: torch.Tensor) -> "LabelSummary":
+        """From the accepted labels' ``("ccil", "distance")`` and ``("ccil", "residual")``."""
+        return cls(int(distance.numel()), float(distance.double().sum()), float(residual.double().sum()))
+
+    @property
+    def distance_mean(self) -> float:
+        return self.distance_sum / self.labels if self.labels else float("nan")
+
+    @property
+    def residual_mean(self) -> float:
+        return self.residual_sum / self.labels if self.labels else float("nan")
+
+    @property
+    def solver_share(self) -> float:
+        d = self.distance_mean
+        return self.residual_mean / d if self.labels and d > 0 else float("nan")
+
+    def to_dict(self) -> dict[str, float]:
+        return {"labels": self.labels, "distance_sum": self.distance_sum, "residual_sum": self.residual_sum}
+
+
 # the tally's order is the schema's fate order (labels/layout.py): one definition, checked here
 assert tuple(f.name for f in fields(LabelCounts))[1:] == FATES
 

@@ -388,3 +388,21 @@ def test_labels_that_are_mostly_solver_error_are_measured_and_warned(scale, solv
     restored = CCILAugment("backtrack", solver=solver, epsilon=None, dynamics=linear_dynamics(A, B), progress=False)
     restored.load_state_dict(aug.state_dict())
     assert restored.label_summary == aug.label_summary
+
+
+def test_sampling_path_summarizes_its_labels_like_generate():
+    """``sample_summary`` over sampled batches: the same solver share as ``generate`` on the same linear model."""
+    A, B = 2.0 * torch.eye(3), torch.zeros(3, 1)
+    td, _, _ = linear_transitions(n=64, d=3, k=1, A=A, B=B)
+    rb = make_rb(td, batch_size=16)
+    aug = CCILAugment("backtrack", solver="one_step", epsilon=None, dynamics=linear_dynamics(A, B),
+                      progress=False).fit(rb)
+    rb.append_transform(aug)
+    for _ in range(3):
+        rb.sample()
+    assert aug.sample_summary.labels == 48 and aug.sample_summary.solver_share == pytest.approx(2.0, rel=1e-4)
+    state = aug.state_dict()
+    aug.reset_sample_counts()
+    assert aug.sample_summary.labels == 0
+    aug.load_state_dict(state)
+    assert aug.sample_summary.labels == 48

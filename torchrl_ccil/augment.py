@@ -301,10 +301,18 @@ class CCILAugment(Transform):
         """
         return LabelCounts.from_tally(self._sample_generated, self._sample_tally)
 
+    @property
+    def sample_summary(self) -> LabelSummary:
+        """:attr:`label_summary` over every label the transform path accepted since the last reset
+        (``sample_summary.solver_share``: how much of the sampled labels' offset is the solver's error)."""
+        n, dist, res = self._sample_sums.tolist()
+        return LabelSummary(int(n), dist, res)
+
     def reset_sample_counts(self) -> None:
-        """Zero :attr:`sample_counts`."""
+        """Zero :attr:`sample_counts` and :attr:`sample_summary`."""
         self._sample_generated = 0
         self._sample_tally = torch.zeros(NUM_FATES, dtype=torch.int64, device=self.device)
+        self._sample_sums = torch.zeros(3, dtype=torch.float64, device=self.device)  # accepted, Σ distance, Σ residual
 
     def set_keys(self, **keys) -> "CCILAugment":
         """Rename the data keys, as ``BCLoss.set_keys``: ``observation``, ``action``,
@@ -694,6 +702,7 @@ class CCILAugment(Transform):
             "label_summary": self.label_summary.to_dict(),
             "sample_generated": int(self._sample_generated),
             "sample_tally": self._sample_tally.detach().cpu(),
+            "sample_sums": self._sample_sums.detach().cpu(),
         }
         if isinstance(self.dynamics, DynamicsModel):
             net = self.dynamics.residual_net
@@ -723,6 +732,8 @@ class CCILAugment(Transform):
         self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
         self._sample_tally = state["sample_tally"].to(self.device)
+        if "sample_sums" in state:  # absent in states saved before it
+            self._sample_sums = state["sample_sums"].to(self.device, torch.float64)
         report = state.get("report")
         if report is None:
             self.report = None
@@ -794,6 +805,10 @@ class CCILAugment(Transform):
         labels, tally = reject_unrepresentable(labels, dtypes_of(tensordict, self.keys), tally)
         self._sample_generated += labels["observation"].shape[0]
         self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
+        acc = labels["accepted"]
+        sums = torch.stack([acc.sum(), torch.where(acc, labels["distance"], 0.0).sum(),
+                            torch.where(acc, labels["residual"], 0.0).sum()])
+        self._sample_sums = self._sample_sums + sums.to(self._sample_sums)  # stays on the device: no host sync
         out = sampled_columns(tensordict, labels, k, constants.epsilon, self.keys)
         if self.layout == "columns":
             return out

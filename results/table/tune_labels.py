@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import platform
@@ -77,6 +78,13 @@ expert = rb.storage[: len(rb.storage)]
 expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
                                      ("next", "terminated"), ("next", "truncated"), "episode")
                          if k in expert.keys(True)]).clone()
+# everything a candidate's score depends on: a finished (seed, candidate) file of other settings or other
+# demonstrations is measured again, never served (the dynamics resume file is guarded the same way)
+_demos = hashlib.sha1()
+for _key in ("observation", "action", ("next", "observation"), ("next", "done")):
+    _demos.update(expert[_key].contiguous().numpy().tobytes())
+SETTINGS = hashlib.sha1(json.dumps([recipe.measured_config(dataclasses.asdict(cfg)), args.width, episodes,
+                                    _demos.hexdigest()], sort_keys=True, default=str).encode()).hexdigest()[:12]
 print(f"[tune] {cfg.task}: {expert.shape[0]} expert transitions, seeds {args.seeds}, candidates {list(CANDIDATES)}, "
       f"BC {args.width}, {episodes} episodes per level {list(cfg.eval.noise)}", flush=True)
 
@@ -88,25 +96,22 @@ def score(ev: dict) -> float:
 cells, seeds = {}, {}
 
 
-def fitted_model(s: int, seed) -> AugmenterSpec:
-    """The seed's fitted augmenter as options + state, kept in the run directory (a later grid step or a
-    resumed run reuses it instead of fitting again)."""
-    path = run_dir / f"dynamics_s{s}.pt"
-    if path.exists():  # our own file: plain tensors and containers only
-        saved = torch.load(path, weights_only=True)
-        return AugmenterSpec(json.loads(saved["options"]), saved["state"])
-    spec = AugmenterSpec.from_augmenter(seed.augmenter("reg"))
-    tmp = path.with_suffix(".tmp")
-    torch.save({"options": json.dumps(spec.options), "state": spec.state}, tmp)
-    os.replace(tmp, path)
-    return spec
+def fitted_model(seed) -> AugmenterSpec:
+    """The seed's fitted model as options + state: the recipe's own fit, whose resume file in the run
+    directory (named by the model's options and the demonstrations) makes a later grid step or a resumed
+    run read it back instead of fitting again."""
+    return AugmenterSpec.from_augmenter(seed.augmenter("reg"))
 
 
 def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
     """One (seed, candidate) cell: BC on the expert rows (``overrides`` None) or on rows plus these labels."""
     path = run_dir / f"s{s}_{name}.json"
     if path.exists():
-        return json.loads(path.read_text())
+        cell = json.loads(path.read_text())
+        if cell.get("settings", SETTINGS) == SETTINGS:  # files written before settings were recorded are kept
+            return cell
+        print(f"  s{s} {name}: {path.name} was measured under other settings or demonstrations: measured again",
+              flush=True)
     if s not in seeds:  # built on first need: a resumed run with every cell of a seed done fits nothing
         seeds[s] = recipe.Seed(cfg, s, expert, run_dir, run_dir / f"figures_s{s}")
     seed = seeds[s]
@@ -118,7 +123,7 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
     else:
         labels = {**base_labels, **overrides}
         cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **overrides))
-        spec = fitted_model(s, seed)  # one dynamics fit per seed, shared by every candidate
+        spec = fitted_model(seed)  # one dynamics fit per seed, shared by every candidate
         kind = f"tune-{name}"
         seed._augs[kind] = AugmenterSpec({**spec.options, **labels}, spec.state).build()
         seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
@@ -132,7 +137,7 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
         record = {"labels": labels, "label_counts": info["label_counts"],
                   "audit": {k: audit[k] for k in ("gap_mean", "gap_p90", "within_bound") if k in audit}}
     ev = recipe.run_eval(cfg, policy, s, episodes)
-    cell = {"task": cfg.task, "seed": s, "candidate": name, "score": score(ev), "eval": ev,
+    cell = {"task": cfg.task, "seed": s, "candidate": name, "settings": SETTINGS, "score": score(ev), "eval": ev,
             "bc": {k: rec[k] for k in ("hidden", "steps_run", "best_val_loss")}, **record,
             "seconds": time.perf_counter() - t0}
     atomic_write_json(path, cell)

@@ -190,7 +190,11 @@ def task_section(task, s) -> list[str]:
         lines += ["", f"Label geometry ({m}, {len(rows)} seeds): mean ‖s_G − s_t‖ {g['distance_mean']:.3g} against the "
                   f"expert's mean step {g['step_mean']:.3g}; median cosine of s_G − s_t with the backward step "
                   f"−(s_t+1 − s_t) {g['cos_backward_p50']:.3f} (1: the trajectory shifted back, not beside it); "
-                  f"{100 * g['top3_share_p50']:.0f} % of the displacement in its three largest dimensions (median)."]
+                  f"{100 * g['top3_share_p50']:.0f} % of the displacement in its three largest dimensions (median)"
+                  + (f"; the solve's own residual in the model {g['residual_mean']:.3g} on average, "
+                     f"{100 * g['residual_mean'] / g['distance_mean']:.0f} % of the offset (the solver's error, not "
+                     "the technique's)" if g.get("residual_mean") is not None and g["distance_mean"] > 0 else "")
+                  + "."]
     if any(c.get("identical_to") == "ccil" for c in s["cells"] if c["method"] == "ccil-states"):
         lines += ["", "`ccil-states` = `ccil` here by construction: backtrack labels already carry their source row's "
                   "expert action (measured bit-identical on Hopper), so on this task the matched noise is the control "

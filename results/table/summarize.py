@@ -349,9 +349,31 @@ def glance_lines(summaries) -> list[str]:
             if r is not None:
                 t1["resolved"] += 1
                 t1["resolved_loss"] += r[2] < 0
+    goals = []
+    for task in FAMILIES["Drone"]:  # the goal: CCIL within 10 % of the expert's return where BC is not
+        s = summaries.get(task)
+        n = str(float(PAPER_NOISE[task]))
+        if not s or not s["expert"] or n not in s["expert"]["eval"] or not all(
+                s["per"].get(m, {}).get(n) for m in ("bc", "ccil")):
+            continue
+        exp = s["expert"]["eval"][n]["return_mean"]
+        gap = {m: abs(np.mean([v[0] for v in s["per"][m][n].values()]) - exp) / abs(exp) for m in ("bc", "ccil")}
+        goals.append(f"{task} at n = {n}: CCIL {100 * gap['ccil']:.0f} % from the expert's return, BC "
+                     f"{100 * gap['bc']:.0f} % (the goal: CCIL within 10 % where BC is not)")
+    s = summaries.get("f1tenth")
+    if s and s["cells"]:  # the goal: racing success ≥ 56.4 % (the paper's CCIL) against its BC 31.9 %
+        for n in ("0.0002", "0.0004", "0.0008"):
+            rates = {m: [v[1] for v in s["per"].get(m, {}).get(n, {}).values() if v[1] is not None]
+                     for m in ("bc", "ccil")}
+            if all(rates.values()):
+                goals.append(f"f1tenth at n = {n}: success CCIL {100 * np.mean(rates['ccil']):.0f} %, BC "
+                             f"{100 * np.mean(rates['bc']):.0f} % (the goal: CCIL ≥ 56.4 %, the paper's; "
+                             "its BC 31.9 %)")
     lines += ["", f"Table 1's eight tasks: {t1['measured']} with cells; CCIL best of BC / NoiseBC / CCIL (seed means) "
               f"on {t1['best']} of them (the goal: ≥ 5 of 8; the paper: 4 of 8); CCIL − BC resolved (≥ 2 seeds) on "
               f"{t1['resolved']}, a loss whose interval excludes zero on {t1['resolved_loss']} (the goal: none).", ""]
+    if goals:
+        lines += [f"- {g}" for g in goals] + [""]
     return lines
 
 

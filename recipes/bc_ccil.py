@@ -85,6 +85,7 @@ from torchrl_ccil.suite.report import (  # noqa: E402
     atomic_write_json,
     audit_labels,
     cell_line,
+    code_version,
     label_geometry,
     label_scatter,
 )
@@ -698,6 +699,7 @@ def main(argv=None) -> list[dict]:
         if path not in rewritten:
             check_same_config(path, json.loads(path.read_text()).get("config", legacy), current)
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
+    code = code_version(Path(__file__).resolve().parent)  # the checkout this recipe runs from (a frozen worktree)
     seeds: dict[int, Seed] = {}
     widths = {}
     cells = []
@@ -730,6 +732,7 @@ def main(argv=None) -> list[dict]:
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0
         cell["config"] = current  # what these numbers were measured under, checked when a run resumes
+        cell["code"] = code
         atomic_write_json(path, cell)
         atomic_write_json(beside, dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
         cells.append(cell)

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -30,6 +31,7 @@ def test_bc_ccil_recipe_smoke_pendulum(tmp_path, monkeypatch):
         assert set(c["eval"]) == {"0.0", "0.01"}
         assert len(c["eval"]["0.0"]["returns"]) == c["eval"]["0.0"]["episodes"] == 2
         assert c["bc"]["hidden"] in ([16, 16], [32, 32]) and c["bc"]["selection"]["seeds"] == [1]
+        assert c["code"]["torch"] == torch.__version__ and "commit" in c["code"]  # which code measured it
     by = {c["method"]: c for c in cells}
     audit = by["ccil"]["audit"]
     assert audit["available"] and audit["labels"] > 0 and 0 <= audit["within_bound"] <= 1

@@ -204,6 +204,12 @@ def task_section(task, s) -> list[str]:
     if scatters:
         lines += ["", "Label states against expert states (the paper's Fig. 3b, on the task registry's axes):", ""]
         lines += scatters
+    commits = defaultdict(int)  # which code measured the row's cells (recorded since 2026-12-15)
+    for c in s["cells"]:
+        code = c.get("code")
+        commits["not recorded" if not code else (code["commit"] or "outside git")[:10]
+                + (" (uncommitted changes)" if code.get("dirty") else "")] += 1
+    lines += ["", "Code of the cells: " + "; ".join(f"{k}: {v}" for k, v in sorted(commits.items())) + "."]
     first = next((c["audit"] for c in s["cells"] if "audit" in c), None)
     if first is not None and not first.get("available", True):
         lines += ["", f"No label audit: {first['reason']}."]

@@ -22,6 +22,7 @@ Example:
 from __future__ import annotations
 
 import os
+import subprocess
 from functools import lru_cache
 from pathlib import Path
 
@@ -31,7 +32,8 @@ from tensordict import TensorDictBase
 from ..data.cache import atomic_write_json
 from .registry import task_spec
 
-__all__ = ["atomic_write_json", "audit_labels", "cell_line", "label_gaps", "label_geometry", "label_scatter"]
+__all__ = ["atomic_write_json", "audit_labels", "cell_line", "code_version", "label_gaps", "label_geometry",
+           "label_scatter"]
 
 
 @lru_cache(maxsize=4)
@@ -157,6 +159,35 @@ def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
         res = labels.get(("ccil", "residual")).float()
         out |= {"residual_mean": res.mean().item(), "residual_p50": res.median().item()}
     return out
+
+
+def code_version(root: str | Path) -> dict:
+    """The code a result was measured with: the git commit of ``root`` (``dirty`` if tracked files differ
+    from it) and the versions of the packages the numbers depend on. ``commit`` is None outside a git
+    checkout. A row whose cells come from several commits is then visible (a change that moves numbers
+    also comes with a config option, which the recipe checks; this records the rest).
+
+    Example:
+        >>> sorted(code_version("."))
+        ['commit', 'dirty', 'tensordict', 'torch', 'torchrl', 'torchrl_ccil']
+    """
+    import tensordict
+    import torchrl
+
+    import torchrl_ccil
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"commit": commit, "dirty": None if status is None else bool(status),
+            "torchrl_ccil": torchrl_ccil.__version__, "torch": torch.__version__, "torchrl": torchrl.__version__,
+            "tensordict": tensordict.__version__}
 
 
 def cell_line(cell: dict) -> str:

@@ -1,0 +1,59 @@
+"""results/table/summarize.py: the table is derived from the cells, and a row of mixed settings is refused."""
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+TABLE = Path(__file__).resolve().parents[1] / "results" / "table"
+
+
+@pytest.fixture
+def summarize(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(TABLE))
+    mod = importlib.import_module("summarize")
+    here = tmp_path / "results" / "table"
+    here.mkdir(parents=True)
+    monkeypatch.setattr(mod, "HERE", here)
+    monkeypatch.setattr(mod, "ROOT", tmp_path)
+    yield mod
+    sys.modules.pop("summarize", None)
+
+
+def write_cell(here, task, seed, method, returns, config=None, code=None):
+    cells = here / task / "cells"
+    cells.mkdir(parents=True, exist_ok=True)
+    ev = {n: {"return_mean": r, "return_std": 0.0, "success_rate": None, "episodes": 1, "returns": [r]}
+          for n, r in returns.items()}
+    cell = {"task": task, "seed": seed, "method": method, "preset": "paper", "eval": ev, "seconds": 10.0,
+            "config": config or {"labels.delta": 0.1}}
+    if code:
+        cell["code"] = code
+    (cells / f"{task}_s{seed}_{method}.json").write_text(json.dumps(cell))
+
+
+def test_glance_row_pairs_seeds_and_counts_the_goal(summarize):
+    here = summarize.HERE
+    code = {"commit": "abcdef1234567890", "dirty": False}
+    for seed, (bc, nbc, ccil) in {40: (100.0, 90.0, 130.0), 41: (110.0, 95.0, 150.0), 42: (90.0, 80.0, 100.0)}.items():
+        for method, r in (("bc", bc), ("noisebc", nbc), ("ccil", ccil)):
+            write_cell(here, "hopper", seed, method, {"0.0": r + 50, "0.01": r, "0.03": r - 50}, code=code)
+    summarize.main()
+    table = (summarize.ROOT / "results" / "table.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| hopper | 3 | 0.01 |"))
+    # paired over seeds: mean of (130-100, 150-110, 100-90) = 26.7; every resampled mean lies in [10, 40]
+    assert "+26.7 [" in row and row.split("|")[8].strip() == "ccil"
+    lo, hi = (float(x) for x in row.split("[")[1].split("]")[0].split(","))
+    assert 10.0 <= lo <= 26.7 <= hi <= 40.0
+    assert "CCIL best of BC / NoiseBC / CCIL (seed means) on 1 of them" in table
+    assert "Code of the cells: abcdef1234: 9." in table
+
+
+def test_a_row_of_two_configurations_is_refused(summarize):
+    here = summarize.HERE
+    write_cell(here, "hopper", 40, "bc", {"0.0": 1.0}, config={"labels.delta": 0.1})
+    write_cell(here, "hopper", 41, "bc", {"0.0": 1.0}, config={"labels.delta": 0.3})
+    with pytest.raises(SystemExit, match="labels.delta"):
+        summarize.main()

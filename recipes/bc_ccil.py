@@ -38,9 +38,9 @@ files in ``recipes/configs/`` hold the authors' settings (``../shared/docs/refer
 
 Outputs: one JSON per (task, seed, method) in ``cells_dir`` (``--preset paper``:
 ``results/table/<task>/cells``, what ``results/table/summarize.py`` reads), each with the
-settings it was measured under (``config``); logs, label caches, dynamics resume files and
-selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells, and a
-killed dynamics fit continues from its resume file. A run whose settings differ from those
+settings it was measured under (``config``); logs, label caches, dynamics and policy resume
+files and selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells, and a
+killed dynamics fit or BC training continues from its resume file (a trained policy is read back). A run whose settings differ from those
 of any finished cell of the row stops and names the difference: one row, one configuration.
 """
 
@@ -135,6 +135,9 @@ class BCConfig:
     """expert rows and labels half and half in each batch (the authors' "balanced")"""
     noisebc_scale: float = 1e-4
     noisebc_mode: Literal["uniform_half", "gaussian"] = "uniform_half"
+    checkpoint_seconds: float = 60.0
+    """a training policy's whole state is saved in the run directory at most this often (and once trained), so a
+    killed run resumes each policy where it stopped, bit for bit, instead of training it again"""
 
 
 @dataclass
@@ -346,12 +349,15 @@ def gaussian_mean_norm(dim: int) -> float:
     return math.sqrt(2.0) * math.exp(math.lgamma((dim + 1) / 2) - math.lgamma(dim / 2))
 
 
-def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=None, online=None):
+def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=None, online=None, resume=None):
     """BCLoss for ``bc.max_steps`` steps (validation loss on ``data["val"]``); returns the policy and its record.
 
     ``data``: {"train": TensorDict, "val": TensorDict} of bc_rows (``train`` may hold
     ``is_corrective`` for the balanced mix); ``noise(batch, g)`` perturbs sampled
     observations; ``online``: a replay buffer with ``CCILAugment`` appended (ccil-online).
+    ``resume``: a file (named by everything the policy depends on) where the training state is saved every
+    ``bc.checkpoint_seconds`` and the trained policy at the end: a killed run continues from it bit for bit
+    (model, Adam, schedule, every random stream), a finished one is read back without training.
     """
     torch.manual_seed(seed)
     mean, std, box, data_range = obs_stats
@@ -379,8 +385,42 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
             mask = val.get(CCIL_MASK_KEY).float()
             return float((err * mask).sum() / mask.sum().clamp_min(1))
 
-    best, best_state, best_step, bad, step = math.inf, None, 0, 0, 0
-    bar = tqdm(range(cfg.bc.max_steps), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False)
+    best, best_state, best_step, bad, start = math.inf, None, 0, 0, 0
+    transform = online.transform if online is not None else None  # the online labels' own random stream
+
+    def training_state(next_step: int, done: bool = False) -> dict:
+        state = {"policy": policy.state_dict(), "step": next_step, "done": done, "best": best, "best_step": best_step,
+                 "bad": bad, "best_state": None}
+        if not done:  # what the rest of the run draws from (a trained policy is already its best state)
+            state |= {"best_state": best_state, "optim": optim.state_dict(),
+                      "sched": sched.state_dict() if sched else None, "rng": torch.get_rng_state(), "g": g.get_state(),
+                      "online": transform.state_dict() if transform is not None else None}
+        return state
+
+    def save(state: dict) -> None:
+        resume.parent.mkdir(parents=True, exist_ok=True)
+        tmp = resume.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, resume)
+
+    saved = torch.load(resume, weights_only=True) if resume is not None and resume.exists() else None  # our file
+    if saved is not None:
+        policy.load_state_dict(saved["policy"])
+        best, best_step, bad, best_state, start = (saved[k] for k in ("best", "best_step", "bad", "best_state",
+                                                                      "step"))
+        if saved["done"]:
+            return policy, json.loads(saved["record"])
+        optim.load_state_dict(saved["optim"])
+        if sched is not None:
+            sched.load_state_dict(saved["sched"])
+        torch.set_rng_state(saved["rng"])
+        g.set_state(saved["g"])
+        if transform is not None:
+            transform.load_state_dict(saved["online"])
+    last_save = time.monotonic()
+    step = start - 1
+    bar = tqdm(range(start, cfg.bc.max_steps), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False,
+               initial=start, total=cfg.bc.max_steps)
     for step in bar:
         if online is not None:
             batch = bc_rows(online.sample().reshape(-1))  # [B, 1 + k] → rows; rejected labels masked
@@ -406,11 +446,17 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
                 bad += 1
                 if bad >= cfg.bc.patience:
                     break
+        if resume is not None and time.monotonic() - last_save >= cfg.bc.checkpoint_seconds:
+            save(training_state(step + 1))
+            last_save = time.monotonic()
     if best_state is not None:
         policy.load_state_dict(best_state)
     final = val_loss()
-    return policy, {"hidden": list(hidden), "steps_run": step + 1, "best_step": best_step if best_state else step + 1,
-                    "best_val_loss": best, "final_val_loss": final}
+    record = {"hidden": list(hidden), "steps_run": step + 1, "best_step": best_step if best_state else step + 1,
+              "best_val_loss": best, "final_val_loss": final}
+    if resume is not None:  # the trained policy: a run killed while evaluating it does not train it again
+        save(training_state(step + 1, done=True) | {"record": json.dumps(record)})
+    return policy, record
 
 
 def run_eval(cfg: Config, policy, seed: int, episodes: int) -> dict:
@@ -543,9 +589,18 @@ class Seed:
         return {"train": torch.cat([e[~self.is_val], lab[~val_lab]], 0),
                 "val": torch.cat([e[self.is_val], lab[val_lab]], 0)}
 
+    def bc_resume(self, method: str, hidden) -> Path:
+        """Where one policy's training resumes from: named by everything it depends on (settings, seed, method,
+        width, demonstrations), so a file of another configuration is never read."""
+        key = json.dumps([measured_config(dataclasses.asdict(self.cfg)), method, self.seed, list(hidden),
+                          self.demo_digest], sort_keys=True, default=str)
+        digest = hashlib.sha1(key.encode()).hexdigest()[:10]
+        return self.run_dir / "bc" / f"{self.cfg.task}_s{self.seed}_{method}_{'x'.join(map(str, hidden))}_{digest}.pt"
+
     def run(self, method: str, hidden, logger):
         """Train one method's policy; returns (policy, record)."""
         cfg, extra = self.cfg, {}
+        resume = self.bc_resume(method, hidden)
         if method in ("bc", "noisebc", "noisebc-matched"):
             data, noise = self.expert_rows(), None
             std = self.obs_stats[1].clamp_min(1e-6)
@@ -565,7 +620,8 @@ class Seed:
 
                 def noise(x, g):
                     return x + scale * torch.randn(x.shape, generator=g)
-            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, noise=noise)
+            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, noise=noise,
+                                   resume=resume)
         elif method == "ccil-online":
             aug = self.augmenter("reg")
             online_aug = CCILAugment(**dataclasses.asdict(cfg.labels), dynamics=aug.dynamics, seed=self.seed,
@@ -575,12 +631,13 @@ class Seed:
             rb = rows_buffer(self.expert[~self.is_val], cfg.bc.batch_size // (1 + cfg.online_label_ratio))
             online_aug.fit(rb)  # a given model: measures its ε and constants on the training rows
             rb.append_transform(online_aug)
-            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, online=rb)
+            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, online=rb,
+                                   resume=resume)
             extra["sample_counts"] = online_aug.sample_counts.to_dict()
         else:
             kind = {"ccil-unreg": "unreg", "ccil-filtered": "ens", "ccil-selected": "sel"}.get(method, "reg")
             data = self.label_rows(kind, states_only=method == "ccil-states")
-            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger)
+            policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, resume=resume)
             _, info = self.labels(kind)
             extra.update(info)
         rec["train_rows"] = int(data["train"].shape[0])
@@ -618,7 +675,7 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
 # where and how a run goes, not what it measures: a cell stays valid when only these change
 RUN_ONLY = frozenset({"seeds", "methods", "threads", "cells_dir", "run_dir", "resume", "progress",
                       "dynamics.progress", "dynamics.device", "dynamics.chunk_size", "dynamics.max_in_memory_bytes",
-                      "dynamics.checkpoint", "dynamics.checkpoint_seconds"})
+                      "dynamics.checkpoint", "dynamics.checkpoint_seconds", "bc.checkpoint_seconds"})
 
 
 class ConfigChanged(RuntimeError):

@@ -178,6 +178,57 @@ def test_bc_ccil_survives_sigkill_and_resumes_to_the_same_cells(tmp_path):
     assert content("killed") == content("whole")  # bit-identical: same seeds, one thread
 
 
+def test_bc_training_survives_sigkill_and_resumes_bit_for_bit(tmp_path):
+    """Kill the recipe (SIGKILL) while it trains a NoiseBC policy, resume, kill it again while it trains the online
+    CCIL policy (labels sampled through the replay buffer's transform), resume: the cells equal an uninterrupted
+    run's, so each policy continued from its saved state (model, Adam, schedule, every random stream)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = dict(os.environ, TORCHRL_CCIL_CACHE=str(tmp_path / "cache"), RL_LOGGING_LEVEL="WARNING")
+
+    def cmd(name, *extra):
+        return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "noisebc",
+                "ccil-online", "--bc.max-steps", "3000", "--bc.checkpoint-seconds", "0.05", "--threads", "1",
+                "--no-progress", "--run-dir", str(tmp_path / name / "run"),
+                "--cells-dir", str(tmp_path / name / "cells"), *extra]
+
+    def content(name):
+        out = {}
+        for p in sorted((tmp_path / name / "cells").glob("*.json")):
+            cell = json.loads(p.read_text())
+            cell.pop("seconds")
+            cell.pop("label_seconds", None)
+            out[p.name] = cell
+        return out
+
+    whole = subprocess.run(cmd("whole"), env=env, capture_output=True, text=True, timeout=400)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    bc_dir = tmp_path / "killed" / "run" / "bc"
+    for method in ("noisebc", "ccil-online"):
+        proc = subprocess.Popen(cmd("killed", "--resume"), env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        deadline, mid_way = time.time() + 300, False
+        while not mid_way and time.time() < deadline and proc.poll() is None:
+            for f in bc_dir.glob(f"pendulum_s40_{method}_*.pt"):
+                try:
+                    state = torch.load(f, weights_only=True)
+                except Exception:  # replaced while we read it
+                    continue
+                mid_way = not state["done"] and 300 <= state["step"] <= 2500
+            time.sleep(0.02)
+        assert mid_way, f"never caught {method} mid-training"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert f"pendulum_s40_{method}.json" not in {p.name for p in (tmp_path / "killed" / "cells").glob("*.json")}
+    resumed = subprocess.run(cmd("killed", "--resume"), env=env, capture_output=True, text=True, timeout=400)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert content("killed") == content("whole")
+
+
 def _documented_commands():
     """Every ``python recipes/<name>.py ...`` line of the recipes' docstrings and of the README."""
     import re

@@ -39,9 +39,10 @@ files in ``recipes/configs/`` hold the authors' settings (``../shared/docs/refer
 Outputs: one JSON per (task, seed, method) in ``cells_dir`` (``--preset paper``:
 ``results/table/<task>/cells``, what ``results/table/summarize.py`` reads), each with the
 settings it was measured under (``config``); logs, label caches, dynamics and policy resume
-files and selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells, and a
-killed dynamics fit or BC training continues from its resume file (a trained policy is read back). A run whose settings differ from those
-of any finished cell of the row stops and names the difference: one row, one configuration.
+files and selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells, a killed
+dynamics fit or BC training continues from its resume file, and a trained policy is read back. A run
+whose settings differ from those of any finished cell of the row stops and names the difference: one
+row, one configuration.
 """
 
 from __future__ import annotations

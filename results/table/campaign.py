@@ -10,12 +10,18 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
 
     git worktree add --detach /work/campaign <commit>   # the code the campaign runs
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks hopper walker2d ant \
-        halfcheetah pendulum f1tenth drone-hover drone-circle drone-gate > runs/table/worker_a.out 2>&1 &
+        halfcheetah pendulum drone-hover drone-circle drone-gate > runs/table/worker_a.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drawer-open window-close \
         push soccer dmc-cartpole-swingup drawer-close coffee-pull button-press-topdown coffee-push \
         > runs/table/worker_b.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks pendulum-wall \
         > runs/table/worker_c.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks f1tenth \
+        > runs/table/worker_d.out 2>&1 &
+
+(disjoint task lists: two workers never measure the same row; more workers than cores only share the
+cores, but a cheap row of its own lands sooner). Killed workers lose nothing but a minute: dynamics fits
+and BC trainings resume from their files, trained policies are read back.
 
 Order: one seed of every task before the next seed (the table fills across before it
 deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe run with

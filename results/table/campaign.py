@@ -20,8 +20,9 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
         > runs/table/worker_d.out 2>&1 &
 
 (disjoint task lists: two workers never measure the same row; more workers than cores only share the
-cores, but a cheap row of its own lands sooner). Killed workers lose nothing but a minute: dynamics fits
-and BC trainings resume from their files, trained policies are read back.
+cores, but a cheap row of its own lands sooner). A killed worker loses at most a minute of training and
+the evaluation it was running: dynamics fits and BC trainings resume from their files, trained policies are
+read back.
 
 Order: one seed of every task before the next seed (the table fills across before it
 deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe run with

@@ -460,14 +460,20 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     return policy, record
 
 
-def run_eval(cfg: Config, policy, seed: int, episodes: int) -> dict:
-    out = {}
+def run_eval(cfg: Config, policy, seed: int, episodes: int, partial: Path | None = None) -> dict:
+    """Each noise level's evaluation; with ``partial`` (a file beside the policy's resume file) every finished
+    level is kept there, so a run killed mid-evaluation evaluates only the levels it had not finished."""
+    out = json.loads(partial.read_text()) if partial is not None and partial.exists() else {}
     for n in cfg.eval.noise:
+        if str(n) in out:
+            continue
         # evaluation seeds never overlap: seed s runs reset seeds 10_000 + 1000·s + [0, episodes)
         res = evaluate(policy, cfg.task, episodes=episodes, seed=10_000 + 1000 * seed, obs_noise=n, act_noise=n,
                        noise_mode=cfg.eval.noise_mode)
         out[str(n)] = res.to_dict() | {"returns": [round(r, 3) for r in res.returns.tolist()]}
-    return out
+        if partial is not None:
+            atomic_write_json(partial, out)
+    return {str(n): out[str(n)] for n in cfg.eval.noise}
 
 
 # ============================================================================ one seed
@@ -663,8 +669,9 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
                 logger = CSVLogger(f"select_{method}_{name}_s{s}", log_dir=str(run_dir / "logs"))
                 policy, rec = seed.run(method, hidden, logger)
                 kept = ("hidden", "steps_run", "best_step", "best_val_loss")
+                partial = seed.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.select_episodes}.json")
                 cell = {"task": cfg.task, "seed": s, "method": method,
-                        "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes),
+                        "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes, partial),
                         "bc": {k: v for k, v in rec.items() if k in kept}, "config": current}
                 atomic_write_json(path, cell)
             vals.append(sum(v["return_mean"] for v in cell["eval"].values()) / len(cell["eval"]))
@@ -784,8 +791,9 @@ def main(argv=None) -> list[dict]:
         state = seeds.setdefault(seed, Seed(cfg, seed, expert, run_dir, cells_dir.parent))
         logger = CSVLogger(f"{method}_s{seed}", log_dir=str(run_dir / "logs"))
         policy, rec = state.run(method, hidden, logger)
+        partial = state.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.episodes}.json")
         cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,
-                "eval": run_eval(cfg, policy, seed, cfg.eval.episodes)}
+                "eval": run_eval(cfg, policy, seed, cfg.eval.episodes, partial)}
         cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "label_seconds") if k in rec}
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0

@@ -229,6 +229,23 @@ def test_bc_training_survives_sigkill_and_resumes_bit_for_bit(tmp_path):
     assert content("killed") == content("whole")
 
 
+def test_evaluation_keeps_each_finished_noise_level(tmp_path, monkeypatch):
+    """A run killed mid-evaluation evaluates only the levels it had not finished: they are kept beside the policy."""
+    monkeypatch.syspath_prepend(str(RECIPES))
+    from torchrl_ccil.suite import make_expert
+
+    import bc_ccil
+
+    cfg = bc_ccil.parse_config(["--task", "pendulum", "--preset", "tiny", "--eval.noise", "0", "0.01"])
+    partial = tmp_path / "policy.eval2.json"
+    kept = {"return_mean": -1.0, "return_std": 0.0, "success_rate": 0.0, "episodes": 2, "returns": [-1.0, -1.0]}
+    partial.write_text(json.dumps({"0.0": kept}))
+    out = bc_ccil.run_eval(cfg, make_expert("pendulum"), 40, 2, partial)
+    assert list(out) == ["0.0", "0.01"] and out["0.0"] == kept  # the finished level is not run again
+    assert out["0.01"]["episodes"] == 2 and out["0.01"]["success_rate"] == 1.0  # the expert, really evaluated
+    assert json.loads(partial.read_text()) == out
+
+
 def _documented_commands():
     """Every ``python recipes/<name>.py ...`` line of the recipes' docstrings and of the README."""
     import re

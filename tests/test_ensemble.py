@@ -205,6 +205,50 @@ def test_batched_candidate_sweep_matches_sequential_fits_and_picks_the_known_ans
         fit_candidates(td, [base, dataclasses.replace(base, epochs=3)])
 
 
+def test_a_killed_batched_candidate_pass_resumes_to_the_uninterrupted_models(tmp_path, monkeypatch):
+    """``fit_candidates(..., checkpoint=)``: killed at the start of epoch 5 (after the epoch-4 save), resumed, the
+    candidates' models and histories equal an uninterrupted pass's; a finished pass is read back; a resume file of
+    other candidates is an error."""
+    import dataclasses
+
+    import torchrl_ccil.dynamics.selection as selection
+    from torchrl_ccil.dynamics import fit_candidates
+    from torchrl_ccil.validation import OptionError
+
+    td, _, _ = linear_transitions(600, seed=4)
+    base = DynamicsConfig(hidden_sizes=(16,), epochs=8, patience=10**6, progress=False)
+    configs = [dataclasses.replace(base, lipschitz="none"),
+               dataclasses.replace(base, lipschitz="sampled", L=0.5, lam=1.0, sigma=0.1)]
+    whole = fit_candidates(td, configs, progress=False)
+    ckpt = tmp_path / "pass.pt"
+    real_tqdm = selection.tqdm
+
+    def killed_at(epoch):
+        def fake(iterable, **kw):
+            for e in real_tqdm(iterable, **kw):
+                if e == epoch:
+                    raise KeyboardInterrupt
+                yield e
+        return fake
+
+    monkeypatch.setattr(selection, "tqdm", killed_at(5))
+    with pytest.raises(KeyboardInterrupt):
+        fit_candidates(td, configs, progress=False, checkpoint=ckpt, checkpoint_seconds=0)
+    assert torch.load(ckpt, weights_only=True)["epoch"] == 4
+    monkeypatch.setattr(selection, "tqdm", real_tqdm)
+    resumed = fit_candidates(td, configs, progress=False, checkpoint=ckpt)
+    for (m1, r1), (m2, r2) in zip(whole, resumed):
+        for (k, v1), v2 in zip(m1.state_dict().items(), m2.state_dict().values()):
+            assert torch.equal(v1, v2), k
+        assert [h["val_mse"] for h in r1.history] == [h["val_mse"] for h in r2.history]
+        assert r1.val_error == r2.val_error and r2.epochs_run == 8
+    monkeypatch.setattr(selection, "tqdm", killed_at(0))  # finished: read back, nothing trained
+    again = fit_candidates(td, configs, progress=False, checkpoint=ckpt)
+    assert again[1][1].val_error == whole[1][1].val_error
+    with pytest.raises(OptionError, match="other options or other data"):
+        fit_candidates(td, configs[::-1], progress=False, checkpoint=ckpt)
+
+
 def test_resumable_selection_and_augmenter_keep_one_resume_file_per_fit(tmp_path):
     """``checkpoint=`` through the public surface: a rerun reads the finished fits instead of training."""
     from torchrl_ccil.dynamics import select_dynamics
@@ -217,8 +261,10 @@ def test_resumable_selection_and_augmenter_keep_one_resume_file_per_fit(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sel.pt.candidate0", "sel.pt.candidate1"]
     again = select_dynamics(td, grid, technique="backtrack", base=base, progress=False)
     assert [r["epsilon"] for r in again.table] == [r["epsilon"] for r in first.table]
-    with pytest.raises(ValueError, match="keeps no resume file"):
-        select_dynamics(td, grid, technique="backtrack", base=base, progress=False, batched=True)
+    batched = select_dynamics(td, grid, technique="backtrack", base=base, progress=False, batched=True)
+    assert batched.batched and (tmp_path / "sel.pt.batched").exists()  # one resume file for the batched pass
+    again = select_dynamics(td, grid, technique="backtrack", base=base, progress=False, batched=True)
+    assert [r["epsilon"] for r in again.table] == [r["epsilon"] for r in batched.table]
 
     kw = dict(hidden_sizes=(16,), epochs=3, progress=False, checkpoint=str(tmp_path / "aug.pt"))
     a = CCILAugment("backtrack", **kw).fit(td)

@@ -8,7 +8,8 @@ sampled penalty with L ∈ {2, 3, 5, 10}, λ ∈ {0.3, 0.5}, σ ∈ {1e-4, 3e-4,
 authors' architecture and training (``recipes/configs/<task>.json``), trained ``--group``
 candidates at a time in one batched pass (``fit_candidates``); each group's numbers are kept in
 ``results/trust/<task>_select/`` (small JSON, committed as they land) so a killed run resumes,
-in this session or a later one. The authors' own configuration is fitted
+in this session or a later one, and a group killed mid-way continues from its last epoch (its resume
+file in ``runs/trust/<task>_select_resume/``, out of git). The authors' own configuration is fitted
 beside them. Every model is scored by the bound objective of the task's label technique
 (``bound_objective``: backtrack ε + 2·K·‖C‖, disturbed action 0.001·K + (1 + K)·ε; ε the mean
 validation error, K the p95 of ‖∂f/∂s‖₂). Nothing here looks at a policy or an evaluation
@@ -68,6 +69,7 @@ grid = paper_grid()
 run_dir = Path(args.run_dir or (ROOT / "runs" / "trust" / f"{args.task}_select_quick" if args.quick
                                 else ROOT / "results" / "trust" / f"{args.task}_select"))
 out = Path(args.out or ROOT / "results" / "trust" / f"{args.task}_selection{'_quick' if args.quick else ''}.json")
+resume_dir = ROOT / "runs" / "trust" / f"{args.task}_select{'_quick' if args.quick else ''}_resume"
 
 rb = load_demos(args.task, allow_pickle=True, progress=False)
 if args.quick:
@@ -95,8 +97,9 @@ for g0 in range(0, len(grid), args.group):
         continue
     t0 = time.perf_counter()
     configs = [dataclasses.replace(base, **o) for o in options]
-    fits = fit_candidates(rb, configs, progress=sys.stderr.isatty()) if len(configs) > 1 else \
-        [fit_dynamics(rb, configs[0])]
+    resume = resume_dir / f"{path.stem}.pt"  # a killed group resumes from its last epoch (out of git: runs/)
+    fits = fit_candidates(rb, configs, progress=sys.stderr.isatty(), checkpoint=resume) if len(configs) > 1 else \
+        [fit_dynamics(rb, dataclasses.replace(configs[0], checkpoint=str(resume)))]
     dt = (time.perf_counter() - t0) / len(configs)
     group = [row_of(o, r, dt) for o, (_, r) in zip(options, fits)]
     atomic_write_json(path, group)
@@ -110,7 +113,7 @@ if authors_path.exists():
 else:
     swept = {k: v for k, v in authors.items() if k not in arch}
     t0 = time.perf_counter()
-    _, rep = fit_dynamics(rb, dataclasses.replace(base, **swept))
+    _, rep = fit_dynamics(rb, dataclasses.replace(base, **swept, checkpoint=str(resume_dir / "authors.pt")))
     authors_row = row_of(swept, rep, time.perf_counter() - t0)
     atomic_write_json(authors_path, authors_row)
 

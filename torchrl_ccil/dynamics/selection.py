@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
+import json
 import math
 import os
 import time
@@ -41,12 +43,16 @@ from .functional import ResidualFunction
 from .lipschitz import LipschitzConfig, SampledPenalty, make_regularizer
 from .model import DynamicsModel, ResidualMLP
 from .training import (
+    _NOT_FINGERPRINTED,
     DynamicsConfig,
     DynamicsReport,
+    _fit_fingerprint,
+    _load_checkpoint,
     _local_lipschitz,
     _normalization,
     _percentiles,
     _prediction_errors,
+    _save_checkpoint,
     fit_dynamics,
     load_transitions,
     split_train_val,
@@ -142,7 +148,13 @@ def batchable(configs: Sequence[DynamicsConfig]) -> bool:
 
 
 def fit_candidates(
-    source, configs: Sequence[DynamicsConfig], *, keys: TransitionKeys = DEFAULT_KEYS, progress: bool = True
+    source,
+    configs: Sequence[DynamicsConfig],
+    *,
+    keys: TransitionKeys = DEFAULT_KEYS,
+    progress: bool = True,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_seconds: float = 60.0,
 ) -> list[tuple[DynamicsModel, DynamicsReport]]:
     """Train candidates that differ only in the sampled penalty's ``L``, ``λ``, ``σ`` in one batched pass.
 
@@ -155,6 +167,12 @@ def fit_candidates(
     Returns one ``(model, report)`` per config, as :func:`fit_dynamics` would (shuffles and the
     penalty's perturbations are drawn differently, so the numbers match a sequential fit within
     training noise, not bit for bit).
+
+    ``checkpoint``: one resume file for the whole batched pass (the candidates' own ``checkpoint``
+    stays None): every candidate's parameters, Adam, early stopping, history and the random stream
+    are saved there at the end of an epoch at most every ``checkpoint_seconds`` and when training
+    ends, so a killed pass resumes bit for bit and a finished one is read back without training; a
+    file of other candidates or other data is an error, never used.
 
     Example:
         >>> import torch
@@ -171,12 +189,21 @@ def fit_candidates(
         raise OptionError("fit_candidates trains configs that differ only in lipschitz ('none'/'sampled'), L, lam and "
                           "sigma; train others one by one with fit_dynamics (select_dynamics does so by itself).")
     if any(c.checkpoint is not None for c in configs):
-        raise OptionError("fit_candidates keeps no resume file; pass checkpoint=None, or train resumable "
-                          "candidates one by one with fit_dynamics.")
+        raise OptionError("fit_candidates keeps one resume file for the whole pass: pass it as "
+                          "fit_candidates(..., checkpoint=path) and leave each candidate's checkpoint None.")
+    if checkpoint is not None and not isinstance(checkpoint, (str, os.PathLike)):
+        raise OptionTypeError(f"checkpoint must be a file path or None, got {checkpoint!r}.")
     cfg, K = configs[0], len(configs)
     device = torch.device(cfg.device)
     data = load_transitions(source, chunk_size=cfg.chunk_size, device=device,
                             max_in_memory_bytes=cfg.max_in_memory_bytes, keys=keys)
+    fingerprint = ""
+    if checkpoint is not None:  # every candidate's options and the data, in order
+        checkpoint = os.fspath(checkpoint)
+        opts = [{f.name: getattr(c, f.name) for f in dataclasses.fields(c) if f.name not in _NOT_FINGERPRINTED}
+                for c in configs]  # the data is hashed once, with the first candidate's options
+        fingerprint = hashlib.sha1((_fit_fingerprint(cfg, data) + json.dumps(opts, sort_keys=True, default=str))
+                                   .encode()).hexdigest()
     val, train, _ = split_train_val(data, cfg)
     n_samples = cfg.n_samples
     sampled = [c.lipschitz == "sampled" for c in configs]
@@ -222,8 +249,30 @@ def fit_candidates(
         bad = torch.zeros(K, dtype=torch.long)
         best_params = [p.detach().clone() for p in net.stacked]
         histories: list[list[dict]] = [[] for _ in range(K)]
-        epoch = -1
-        for epoch in tqdm(range(cfg.epochs), desc="candidates", disable=not progress, leave=False):
+        epoch, finished = -1, False
+        saved = _load_checkpoint(checkpoint, fingerprint) if checkpoint is not None else None
+        if saved is not None:
+            net.load_state_dict(saved["net"])
+            optim.load_state_dict(saved["optim"])
+            best_val, best_epoch, bad = saved["best_val"].to(device), saved["best_epoch"], saved["bad"]
+            best_params = [b.to(device) for b in saved["best_params"]]
+            histories, epoch, finished = saved["histories"], int(saved["epoch"]), bool(saved["finished"])
+            torch.set_rng_state(saved["rng"])
+            if device.type == "cuda" and "cuda_rng" in saved:
+                torch.cuda.set_rng_state(saved["cuda_rng"], device)
+
+        def snapshot(done: bool) -> None:
+            state = {"fingerprint": fingerprint, "net": net.state_dict(), "optim": optim.state_dict(),
+                     "best_val": best_val, "best_epoch": best_epoch, "bad": bad, "best_params": best_params,
+                     "histories": histories, "epoch": epoch, "finished": done, "rng": torch.get_rng_state()}
+            if device.type == "cuda":
+                state["cuda_rng"] = torch.cuda.get_rng_state(device)
+            _save_checkpoint(checkpoint, state)
+
+        start = cfg.epochs if finished else epoch + 1
+        last_save = time.monotonic()
+        for epoch in tqdm(range(start, cfg.epochs), desc="candidates", disable=not progress, leave=False,
+                          initial=start, total=cfg.epochs):
             t0 = time.perf_counter()
             net.train()
             order = torch.randperm(len(train), device=train.device)
@@ -254,6 +303,13 @@ def fit_candidates(
                                      "val_mse": float(v[k]), "seconds": seconds / K})
             if bool((bad >= cfg.patience).all()):
                 break
+            if checkpoint is not None and time.monotonic() - last_save >= checkpoint_seconds:
+                snapshot(done=False)
+                last_save = time.monotonic()
+        if finished:
+            epoch = int(saved["epoch"])
+        elif checkpoint is not None:
+            snapshot(done=True)
 
         out = []
         names = net._names
@@ -333,11 +389,12 @@ def select_dynamics(
     step = float(torch.cat(steps).mean())
     cfgs = [c for c, _ in configs]
     resumable = any(c.checkpoint is not None for c in cfgs)
-    if batched and resumable:
-        raise OptionError("batched=True trains the candidates in one pass, which keeps no resume file; pass "
-                          "checkpoint=None, or batched=None to train resumable candidates one by one.")
     together = (batchable(cfgs) and not resumable) if batched is None else bool(batched)
-    if together:
+    if together and resumable:  # one resume file for the batched pass, beside where the candidates' would be
+        fits = fit_candidates(source, [dataclasses.replace(c, checkpoint=None) for c in cfgs], keys=keys,
+                              progress=progress, checkpoint=f"{base.checkpoint}.batched",
+                              checkpoint_seconds=base.checkpoint_seconds)
+    elif together:
         fits = fit_candidates(source, cfgs, keys=keys, progress=progress)
     else:
         fits = [fit_dynamics(source, c, keys=keys) for c in tqdm(cfgs, desc="model selection", disable=not progress)]

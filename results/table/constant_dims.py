@@ -1,0 +1,120 @@
+"""Which observation dimensions does a disturbance break BC through? (MetaWorld: dims constant in the demos.)
+
+    nice -n 15 python results/table/constant_dims.py --task coffee-pull            # development seed 1
+    python results/table/constant_dims.py --task pendulum --episodes 4 --steps 500  # smoke
+
+MetaWorld's 39-dim observation holds slots that never change in a task's demonstrations (a second
+object's pose, padding): 15 of coffee-pull's 39 dims have a standard deviation of exactly 0. The
+policy standardizes its input by the demonstrations' std (+ 1e-3, d3rlpy's), so the table's sensor
+disturbance at n = 0.01 (``(1 − n)·x + n·u``, u standard normal on unbounded dims) moves such a dim by
+about 10 of its "standard deviations", along weights the data never trained. This script trains the
+recipe's BC (``recipes/bc_ccil.py``'s ``train_bc``, one width) on a development seed and evaluates it with
+the same disturbance applied to the sensors on all dims, on the constant dims only, on the varying dims
+only, and to the actuators only (and the table's sensors + actuators), so the failure is located by
+measurement. Development seed only; writes ``results/table/<task>/constant_dims.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import torch  # noqa: E402
+from tensordict.nn import TensorDictModule  # noqa: E402
+from torch import nn  # noqa: E402
+from torchrl.record.loggers import CSVLogger  # noqa: E402
+
+from torchrl_ccil.envs.disturbance import Disturbance  # noqa: E402
+from torchrl_ccil.suite import evaluate, load_demos, make_env  # noqa: E402
+from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
+
+import bc_ccil as recipe  # noqa: E402
+
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--task", default="coffee-pull")
+p.add_argument("--seed", type=int, default=1, help="a development seed (never 40-49)")
+p.add_argument("--noise", type=float, default=0.01)
+p.add_argument("--episodes", type=int, default=30)
+p.add_argument("--width", default="256x256")
+p.add_argument("--steps", type=int, default=None, help="BC steps (default: the paper preset's)")
+p.add_argument("--threads", type=int, default=1)
+args = p.parse_args()
+if 40 <= args.seed <= 49:
+    raise SystemExit("seeds 40-49 are the evaluation seeds: use a development seed (e.g. 1)")
+torch.set_num_threads(args.threads)
+
+argv = ["--task", args.task, "--preset", "paper"] + (["--bc.max-steps", str(args.steps)] if args.steps else [])
+cfg = recipe.parse_config(argv)
+run_dir = ROOT / "runs" / "constant_dims" / args.task
+rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=False)
+expert = rb.storage[: len(rb.storage)]
+expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"))
+                         if k in expert.keys(True)]).clone()
+std = expert["observation"].std(0)
+constant = std < 1e-6  # exactly constant in the demonstrations
+print(f"[dims] {cfg.task}: {int(constant.sum())} of {constant.numel()} observation dims constant in the demos "
+      f"{constant.nonzero().flatten().tolist()}", flush=True)
+
+t0 = time.perf_counter()
+seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir / "figures")
+hidden = recipe.parse_width(args.width)
+policy, rec = seed.run("bc", hidden, CSVLogger(f"bc_s{args.seed}", log_dir=str(run_dir / "logs")))  # resumable
+print(f"[dims] BC {args.width}: {rec['steps_run']} steps, val loss {rec['final_val_loss']:.3g} "
+      f"[{time.perf_counter() - t0:.0f}s]", flush=True)
+obs_spec = make_env(cfg.task).observation_spec["observation"]
+
+
+class SensorsOn(nn.Module):
+    """The policy behind a sensor disturbance on the masked dims only: the env's own ``Disturbance`` draw
+    (uniform over bounded dims, standard normal on unbounded ones), applied where ``mask`` is set."""
+
+    def __init__(self, net: nn.Module, mask: torch.Tensor, n: float, seed: int):
+        super().__init__()
+        self.net, self.mask, self.n = net, mask, n
+        self.disturbance = Disturbance(obs_noise=n, seed=seed)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        noisy = self.disturbance._perturb(obs, self.n, obs_spec)  # the same formula and draw as the table's
+        return self.net(torch.where(self.mask, noisy, obs))
+
+
+def run(name: str, mask: torch.Tensor | None, obs_noise: float = 0.0, act_noise: float = 0.0) -> dict:
+    module = policy if mask is None else TensorDictModule(
+        SensorsOn(policy.module, mask, args.noise, seed=args.seed), in_keys=["observation"], out_keys=["action"])
+    t = time.perf_counter()
+    # development-seed episodes: reset seeds 10_000 + 1000·seed + [0, episodes), as the recipe's run_eval
+    res = evaluate(module, cfg.task, episodes=args.episodes, seed=10_000 + 1000 * args.seed, obs_noise=obs_noise,
+                   act_noise=act_noise, noise_mode=cfg.eval.noise_mode)
+    out = {"condition": name, "return_mean": res.to_dict()["return_mean"],
+           "success_rate": res.to_dict().get("success_rate"), "seconds": time.perf_counter() - t}
+    succ = "" if out["success_rate"] is None else f" ({100 * out['success_rate']:.0f} %)"
+    print(f"  {name:34s} return {out['return_mean']:9.1f}{succ} [{out['seconds']:.0f}s]", flush=True)
+    return out
+
+
+n = args.noise
+rows = [
+    run("no disturbance", None),
+    run(f"sensors, all dims (n = {n:g})", torch.ones_like(constant)),
+    run("sensors, constant dims only", constant),
+    run("sensors, varying dims only", ~constant),
+    run(f"actuators only (n = {n:g})", None, act_noise=n),
+    run("sensors + actuators (the table's)", None, obs_noise=n, act_noise=n),
+]
+summary = {"task": cfg.task, "seed": args.seed, "noise": n, "episodes": args.episodes, "bc": rec,
+           "constant_dims": constant.nonzero().flatten().tolist(), "obs_dims": constant.numel(), "rows": rows,
+           "command": "python results/table/constant_dims.py " + " ".join(sys.argv[1:]),
+           "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"}
+out_path = ROOT / "results" / "table" / cfg.task / "constant_dims.json"
+if args.task != "pendulum":  # the pendulum run is a smoke test of the script
+    atomic_write_json(out_path, summary)
+    print(f"[dims] written {out_path.relative_to(ROOT)}", flush=True)

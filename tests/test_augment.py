@@ -10,7 +10,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.modules import MLP, Actor
 from torchrl.objectives import BCLoss
 
-from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, SolverErrorWarning
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, ConstantObservationWarning, SolverErrorWarning
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
 
 from conftest import jump_transitions, linear_dynamics, linear_transitions
@@ -406,3 +406,19 @@ def test_sampling_path_summarizes_its_labels_like_generate():
     assert aug.sample_summary.labels == 0
     aug.load_state_dict(state)
     assert aug.sample_summary.labels == 48
+
+
+def test_observation_dims_constant_in_the_demos_are_reported_and_warned():
+    """A dim that never changes (MetaWorld's unused object slots) is listed in the report, once, with a warning."""
+    td, _, _ = linear_transitions(n=256, d=3, k=1)
+    obs, nxt = td["observation"].clone(), td["next", "observation"].clone()
+    obs[:, 1], nxt[:, 1] = 0.5, 0.5  # a slot the demonstrations never move
+    td["observation"], td["next", "observation"] = obs, nxt
+    with pytest.warns(ConstantObservationWarning, match="1 observation dims never change") as caught:
+        aug = CCILAugment("backtrack", **FAST).fit(make_rb(td))
+    assert len(caught) == 1 and aug.report.constant_observation_dims == [1]
+    assert aug.report.to_dict()["constant_observation_dims"] == [1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConstantObservationWarning)
+        assert CCILAugment("backtrack", **FAST).fit(make_rb(linear_transitions(n=256, d=3, k=1)[0])).report \
+            .constant_observation_dims == []

@@ -4,7 +4,7 @@
 >>> aug = CCILAugment("backtrack", solver="one_step", epsilon=0.5)
 """
 
-from .augment import CCIL_LABELS_KEY, CCILAugment, SolverErrorWarning
+from .augment import CCIL_LABELS_KEY, CCILAugment, ConstantObservationWarning, SolverErrorWarning
 from .data import TransitionKeys
 from .dynamics import DynamicsConfig, DynamicsModel, DynamicsReport, ResidualMLP, fit_dynamics, measure_dynamics
 from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts, LabelSummary
@@ -16,6 +16,7 @@ __all__ = [
     "CCIL_MASK_KEY",
     "CORRECTIVE_KEY",
     "CCILAugment",
+    "ConstantObservationWarning",
     "DynamicsConfig",
     "DynamicsModel",
     "DynamicsReport",

@@ -66,6 +66,10 @@ CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batc
 SOLVER_SHARE_WARNING = 0.5
 
 
+class ConstantObservationWarning(UserWarning):
+    """Some observation dims never change in the demonstrations (``aug.report.constant_observation_dims``)."""
+
+
 class SolverErrorWarning(UserWarning):
     """Most of the one-step labels' offset is the solver's own error (:class:`~torchrl_ccil.labels.LabelSummary`)."""
 
@@ -365,6 +369,18 @@ class CCILAugment(Transform):
                 self.build_label_cache(rb)
         else:
             self.calibrate(rb)
+        dims = self.report.constant_observation_dims if self.report is not None else []
+        if dims:
+            shown = ", ".join(map(str, dims[:20])) + (", ..." if len(dims) > 20 else "")
+            warnings.warn(
+                f"{len(dims)} observation dims never change in these demonstrations ({shown}): no label varies "
+                "them, and a policy trained on them has never seen them move, so a disturbance there is outside "
+                "everything it learned (on MetaWorld, sensor noise on such dims alone takes BC from 100 % to 0 % "
+                "success). Drop them from the observation, or train with noise on them. aug.report."
+                "constant_observation_dims lists them.",
+                ConstantObservationWarning,
+                stacklevel=2,
+            )
         return self
 
     def _check_layout(self, rb) -> None:

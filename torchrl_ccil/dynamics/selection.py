@@ -53,6 +53,7 @@ from .training import (
     _percentiles,
     _prediction_errors,
     _save_checkpoint,
+    constant_dims,
     fit_dynamics,
     load_transitions,
     split_train_val,
@@ -313,6 +314,7 @@ def fit_candidates(
 
         out = []
         names = net._names
+        constant = constant_dims(data, cfg.chunk_size)
         for k, c in enumerate(configs):
             m = ResidualMLP(obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
             m.net.load_state_dict({n: b[k].detach().clone() for n, b in zip(names, best_params)})
@@ -327,7 +329,7 @@ def fit_candidates(
                 train_error=_percentiles(train_err), val_error=_percentiles(val_err),
                 lipschitz_state=_percentiles(ks), lipschitz_action=_percentiles(ka), n_train=len(train),
                 n_val=len(val), epochs_run=epoch + 1, best_epoch=int(best_epoch[k]),
-                history=copy.deepcopy(histories[k]),
+                history=copy.deepcopy(histories[k]), constant_observation_dims=constant,
                 regularizer=make_regularizer(c.lipschitz_config(), obs_dim + act_dim),
             )
             out.append((DynamicsModel(m, keys=keys).eval(), report))

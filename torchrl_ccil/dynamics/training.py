@@ -142,6 +142,10 @@ class DynamicsReport:
     history: list[dict[str, float]] = field(default_factory=list)
     disagreement: dict[str, float] = field(default_factory=dict)
     """Ensembles: percentiles of the members' spread at the data's own rows (empty for one model)."""
+    constant_observation_dims: list[int] = field(default_factory=list)
+    """Observation dims that never change in the data: no model or label can say anything about them, and a
+    policy trained on such demonstrations has never seen them vary (on MetaWorld a sensor disturbance on these
+    dims alone takes BC from 100 % to 0 % success, ``results/table/reading.md``)."""
     regularizer: Any = field(default=None, repr=False, compare=False)
     """The trained regularizer (e.g. the slack network of ``slack``); not serialized."""
 
@@ -331,7 +335,8 @@ def measure_dynamics(
     finally:
         dynamics.train(was_training)
     stats = _percentiles(errs)
-    return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0, disagreement=spread)
+    return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0, disagreement=spread,
+                          constant_observation_dims=constant_dims(data, chunk_size))
 
 
 @torch.no_grad()
@@ -362,6 +367,16 @@ def bake_parametrizations(net: torch.nn.Module) -> torch.nn.Module:
 
 
 @torch.no_grad()
+def constant_dims(data: TransitionTensors, chunk: int) -> list[int]:
+    """Indices of the observation dims whose value is the same in every transition (one streaming pass)."""
+    low = high = None
+    for obs, _, nxt in data.chunks(chunk):
+        both = torch.cat([obs, nxt], 0)
+        lo, hi = both.amin(0), both.amax(0)
+        low, high = (lo, hi) if low is None else (torch.minimum(low, lo), torch.maximum(high, hi))
+    return [] if low is None else (low == high).nonzero().flatten().tolist()
+
+
 def _normalization(data: TransitionTensors, chunk: int) -> tuple[torch.Tensor, ...]:
     """Mean and mean absolute deviation of inputs ``(s, a)`` and residuals ``s' − s``.
 
@@ -655,6 +670,7 @@ def fit_dynamics(
         best_epoch=best_epoch,
         history=history,
         disagreement=spread,
+        constant_observation_dims=constant_dims(data, cfg.chunk_size),
         regularizer=reg,
     )
     if logger is not None:

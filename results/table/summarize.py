@@ -204,6 +204,7 @@ def task_section(task, s) -> list[str]:
     if scatters:
         lines += ["", "Label states against expert states (the paper's Fig. 3b, on the task registry's axes):", ""]
         lines += scatters
+    lines += development_lines(task)
     commits = defaultdict(int)  # which code measured the row's cells (recorded since 2026-12-15)
     for c in s["cells"]:
         code = c.get("code")
@@ -215,6 +216,31 @@ def task_section(task, s) -> list[str]:
         lines += ["", f"No label audit: {first['reason']}."]
     lines.append("")
     return lines
+
+
+def development_lines(task: str) -> list[str]:
+    """The development-seed studies beside a row (never its evaluation seeds), one line each."""
+    out, d = [], HERE / task
+    if (d / "tuning.json").exists():
+        t = json.loads((d / "tuning.json").read_text())
+        scores = ", ".join(f"{r['candidate']} {r['score_mean']:.1f}" for r in t["table"])
+        out.append(f"Labels chosen on development seeds {t['seeds']} (`{t['command']}`; mean return over the noise "
+                   f"levels): {scores}; best **{t['best']}**.")
+    if (d / "constant_dims.json").exists():
+        c = json.loads((d / "constant_dims.json").read_text())
+
+        def shown(r):
+            succ = "" if r["success_rate"] is None else f" ({100 * r['success_rate']:.0f} %)"
+            return f"{r['condition']} {r['return_mean']:.1f}{succ}"
+        out.append(f"BC under a disturbance on chosen dims (development seed {c['seed']}, `{c['command']}`; "
+                   f"{len(c['constant_dims'])} of {c['obs_dims']} observation dims constant in the demos): "
+                   + "; ".join(shown(r) for r in c["rows"]) + ".")
+    if (d / "bc_head.json").exists():
+        b = json.loads((d / "bc_head.json").read_text())
+        out.append(f"BC's action head chosen on development seed {b['seed']} (`results/table/bc_head_check.py`): "
+                   + "; ".join(f"{r['head']}: held-out MSE {r['heldout_mse']:.3g}, return {r['return_mean']:.1f}"
+                               for r in b["rows"]) + ".")
+    return [x for line in out for x in ("", line)]
 
 
 def estimate_lines() -> list[str]:
@@ -475,7 +501,7 @@ def main() -> None:
             if t in summaries and summaries[t]["cells"]:
                 lines += task_section(t, summaries[t])
             else:
-                lines += [f"### {t}", "", "No cells yet.", ""]
+                lines += [f"### {t}", "", "No cells yet."] + development_lines(t) + [""]
     reading = HERE / "reading.md"  # the hand-written reading of the numbers above, kept apart from derived text
     if reading.exists():
         lines += [reading.read_text().rstrip(), ""]

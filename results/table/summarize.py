@@ -277,7 +277,7 @@ def cost_lines(summaries) -> list[str]:
     remaining time is in the campaign's own units, not in quiet-machine CPU time.
     """
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
-    lines = ["## Campaign progress (cells' own wall time, one worker of 2, `nice`)", "",
+    lines = ["## Campaign progress (cells' own wall time, `nice`, beside the campaign's other jobs)", "",
              "A task's first seed also selects each method's BC width on the development seed and fits its models, so "
              "while only seed 40 has run, its mean cell time overstates the later seeds' (an upper bound); tasks with "
              "no cell yet take the estimate above.", "",
@@ -315,7 +315,8 @@ def cost_lines(summaries) -> list[str]:
         total += remaining
         lines.append(f"| {task} | {done} | {want} | {shown} | {remaining:.1f} | {source} |")
     lines += ["", f"Remaining: about {total:.0f} worker-hours (cells' wall time under the campaign's load), about "
-              f"{total / 2:.0f} hours of wall time with the two workers"
+              f"{total / 2:.0f} hours of wall time on the two cores (cells timed at about two jobs per core; "
+              "more workers share the same cores, so they change the order, not the total)"
               + (" (upper bounds where only seed 40 has run)" if upper else "") + "."]
     return lines + [""]
 

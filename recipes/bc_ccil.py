@@ -575,7 +575,7 @@ class Seed:
             torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info),
                         "demos": self.demo_digest}, tmp)
             os.replace(tmp, path)
-        info.setdefault("geometry", label_geometry(labels, self.expert))  # also for caches written before it existed
+        info["geometry"] = label_geometry(labels, self.expert)  # afresh: older caches get fields added since
         self._labels[kind] = (labels, info)
         return labels, info
 
@@ -794,7 +794,7 @@ def main(argv=None) -> list[dict]:
         partial = state.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.episodes}.json")
         cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,
                 "eval": run_eval(cfg, policy, seed, cfg.eval.episodes, partial)}
-        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "label_seconds") if k in rec}
+        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "geometry", "label_seconds") if k in rec}
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0
         cell["config"] = current  # what these numbers were measured under, checked when a run resumes

@@ -35,6 +35,7 @@ def test_bc_ccil_recipe_smoke_pendulum(tmp_path, monkeypatch):
     by = {c["method"]: c for c in cells}
     audit = by["ccil"]["audit"]
     assert audit["available"] and audit["labels"] > 0 and 0 <= audit["within_bound"] <= 1
+    assert by["ccil"]["geometry"]["residual_mean"] >= 0  # where the labels lie, beside the audit (what the table reads)
     assert by["noisebc-matched"]["bc"]["matched_distance"] > 0
     # ccil-states trains on the same rows as ccil, only the actions differ
     assert by["ccil-states"]["bc"]["train_rows"] == by["ccil"]["bc"]["train_rows"]

@@ -103,8 +103,9 @@ def summarize_task(task):
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
         if c.get("identical_to"):  # the same labels as the cell it copies: counted once
             continue
-        if c.get("geometry"):
-            geometry[c["method"]].append(c["geometry"])
+        geo = c.get("geometry") or c.get("bc", {}).get("geometry")  # cells before 2026-12-15 kept it under "bc"
+        if geo:
+            geometry[c["method"]].append(geo)
         if c.get("audit", {}).get("labels"):
             audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
                                                      max(c["label_counts"]["generated"], 1)})
@@ -185,7 +186,11 @@ def task_section(task, s) -> list[str]:
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
+    same_geo = defaultdict(list)  # methods on the same labels (ccil-states reuses ccil's): one line
     for m, rows in s["geometry"].items():
+        same_geo[json.dumps(rows, sort_keys=True)].append(m)
+    for names in same_geo.values():
+        m, rows = ", ".join(names), s["geometry"][names[0]]
         g = {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
         lines += ["", f"Label geometry ({m}, {len(rows)} seeds): mean ‖s_G − s_t‖ {g['distance_mean']:.3g} against the "
                   f"expert's mean step {g['step_mean']:.3g}; median cosine of s_G − s_t with the backward step "

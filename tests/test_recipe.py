@@ -136,8 +136,11 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     assert expert.in_keys == ["observation"]
 
 
-def test_bc_ccil_survives_sigkill_and_resumes_to_the_same_cells(tmp_path):
-    """Kill the recipe (SIGKILL) while it fits the dynamics model, resume: the cells equal an uninterrupted run's."""
+def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
+    """SIGKILL the recipe three times: while it trains a NoiseBC policy, inside the dynamics fit, and while it
+    trains the online CCIL policy (labels sampled through the replay buffer's transform); each time resume with
+    ``--resume``. The cells equal an uninterrupted run's, so every fit and policy continued from its saved state
+    (model, Adam, schedule, every random stream) and no half-written file was read."""
     import os
     import signal
     import subprocess
@@ -147,26 +150,11 @@ def test_bc_ccil_survives_sigkill_and_resumes_to_the_same_cells(tmp_path):
     env = dict(os.environ, TORCHRL_CCIL_CACHE=str(tmp_path / "cache"), RL_LOGGING_LEVEL="WARNING")
 
     def cmd(name, *extra):
-        return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "bc", "noisebc", "ccil",
-                "ccil-states", "--dynamics.epochs", "40", "--threads", "1", "--no-progress",
+        return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "noisebc", "ccil",
+                "ccil-online", "--dynamics.epochs", "40", "--dynamics.checkpoint-seconds", "0",
+                "--bc.max-steps", "2000", "--bc.checkpoint-seconds", "0.05", "--threads", "1", "--no-progress",
                 "--run-dir", str(tmp_path / name / "run"), "--cells-dir", str(tmp_path / name / "cells"), *extra]
 
-    whole = subprocess.run(cmd("whole"), env=env, capture_output=True, text=True, timeout=300)
-    assert whole.returncode == 0, whole.stderr[-2000:]
-    proc = subprocess.Popen(cmd("killed"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    cells = tmp_path / "killed" / "cells"
-    deadline = time.time() + 240
-    while not (cells / "pendulum_s40_noisebc.json").exists() and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.5)  # inside the ccil dynamics fit (40 epochs)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done_before = sorted(p.name for p in cells.glob("*.json"))
-    assert "pendulum_s40_ccil-states.json" not in done_before  # it really was cut short
-    assert not list(cells.glob("*.tmp"))  # atomic writes: no half-written cell
-    resumed = subprocess.run(cmd("killed", "--resume"), env=env, capture_output=True, text=True, timeout=300)
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-
     def content(name):
         out = {}
         for p in sorted((tmp_path / name / "cells").glob("*.json")):
@@ -176,58 +164,37 @@ def test_bc_ccil_survives_sigkill_and_resumes_to_the_same_cells(tmp_path):
             out[p.name] = cell
         return out
 
-    assert content("killed") == content("whole")  # bit-identical: same seeds, one thread
-
-
-def test_bc_training_survives_sigkill_and_resumes_bit_for_bit(tmp_path):
-    """Kill the recipe (SIGKILL) while it trains a NoiseBC policy, resume, kill it again while it trains the online
-    CCIL policy (labels sampled through the replay buffer's transform), resume: the cells equal an uninterrupted
-    run's, so each policy continued from its saved state (model, Adam, schedule, every random stream)."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    env = dict(os.environ, TORCHRL_CCIL_CACHE=str(tmp_path / "cache"), RL_LOGGING_LEVEL="WARNING")
-
-    def cmd(name, *extra):
-        return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "noisebc",
-                "ccil-online", "--bc.max-steps", "3000", "--bc.checkpoint-seconds", "0.05", "--threads", "1",
-                "--no-progress", "--run-dir", str(tmp_path / name / "run"),
-                "--cells-dir", str(tmp_path / name / "cells"), *extra]
-
-    def content(name):
-        out = {}
-        for p in sorted((tmp_path / name / "cells").glob("*.json")):
-            cell = json.loads(p.read_text())
-            cell.pop("seconds")
-            cell.pop("label_seconds", None)
-            out[p.name] = cell
-        return out
+    def mid_way(pattern, done_key, lo, hi, step_key):
+        for f in (tmp_path / "killed" / "run").glob(pattern):
+            try:
+                state = torch.load(f, weights_only=True)
+            except Exception:  # replaced while we read it
+                continue
+            if not state[done_key] and lo <= state[step_key] <= hi:
+                return True
+        return False
 
     whole = subprocess.run(cmd("whole"), env=env, capture_output=True, text=True, timeout=400)
     assert whole.returncode == 0, whole.stderr[-2000:]
-    bc_dir = tmp_path / "killed" / "run" / "bc"
-    for method in ("noisebc", "ccil-online"):
+    kills = [("noisebc", "bc/pendulum_s40_noisebc_*.pt", "done", 200, 1700, "step"),
+             ("ccil", "dynamics/pendulum_s40_reg_*.pt", "finished", 2, 30, "epoch"),
+             ("ccil-online", "bc/pendulum_s40_ccil-online_*.pt", "done", 200, 1700, "step")]
+    for method, pattern, done_key, lo, hi, step_key in kills:
         proc = subprocess.Popen(cmd("killed", "--resume"), env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        deadline, mid_way = time.time() + 300, False
-        while not mid_way and time.time() < deadline and proc.poll() is None:
-            for f in bc_dir.glob(f"pendulum_s40_{method}_*.pt"):
-                try:
-                    state = torch.load(f, weights_only=True)
-                except Exception:  # replaced while we read it
-                    continue
-                mid_way = not state["done"] and 300 <= state["step"] <= 2500
+        deadline, caught = time.time() + 300, False
+        while not caught and time.time() < deadline and proc.poll() is None:
+            caught = mid_way(pattern, done_key, lo, hi, step_key)
             time.sleep(0.02)
-        assert mid_way, f"never caught {method} mid-training"
+        assert caught, f"never caught {method} mid-training"
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        assert f"pendulum_s40_{method}.json" not in {p.name for p in (tmp_path / "killed" / "cells").glob("*.json")}
+        cells = tmp_path / "killed" / "cells"
+        assert f"pendulum_s40_{method}.json" not in {p.name for p in cells.glob("*.json")}  # really cut short
+        assert not list(cells.glob("*.tmp"))  # atomic writes: no half-written cell
     resumed = subprocess.run(cmd("killed", "--resume"), env=env, capture_output=True, text=True, timeout=400)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert content("killed") == content("whole")
+    assert content("killed") == content("whole")  # bit-identical: same seeds, one thread
 
 
 def test_evaluation_keeps_each_finished_noise_level(tmp_path, monkeypatch):

@@ -476,6 +476,24 @@ def run_eval(cfg: Config, policy, seed: int, episodes: int, partial: Path | None
     return {str(n): out[str(n)] for n in cfg.eval.noise}
 
 
+def expert_transitions(cfg: Config, progress: bool = False) -> TensorDict:
+    """The task's demonstrations (``cfg.num_trajectories``, ``cfg.demo_seed``) as one TensorDict of the keys the
+    recipe reads, copied out of the storage."""
+    rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=progress)
+    expert = rb.storage[: len(rb.storage)]
+    return expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
+                                       ("next", "terminated"), ("next", "truncated"), "episode")
+                           if k in expert.keys(True)]).clone()
+
+
+def demos_digest(expert: TensorDict) -> str:
+    """The demonstrations' content (sha1): what every cache and resume file built from them is keyed by."""
+    h = hashlib.sha1()
+    for key in ("observation", "action", ("next", "observation"), ("next", "done")):
+        h.update(expert[key].contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 # ============================================================================ one seed
 class Seed:
     """Everything one seed's cells share: the held-out split, the labels (built once), the models."""
@@ -492,10 +510,7 @@ class Seed:
                           (act.min(0).values, act.max(0).values))  # the box, and the demonstrations' own range
         self._labels: dict[str, tuple[TensorDict, dict]] = {}
         self._augs: dict[str, CCILAugment] = {}
-        h = hashlib.sha1()  # the demonstrations' content: caches built from other demos are never served
-        for key in ("observation", "action", ("next", "observation"), ("next", "done")):
-            h.update(expert[key].contiguous().numpy().tobytes())
-        self.demo_digest = h.hexdigest()
+        self.demo_digest = demos_digest(expert)  # caches built from other demonstrations are never served
 
     def expert_rows(self) -> dict:
         e = bc_rows(self.expert)
@@ -738,12 +753,7 @@ def main(argv=None) -> list[dict]:
         print(f"[bc_ccil] {cfg.preset} preset: BC trains {cfg.bc.max_steps} steps and {cfg.eval.episodes} episodes per "
               f"level; the table's protocol (--preset paper: 30,000 steps, width selected per method) trains BC to its "
               f"best, see results/table.md", flush=True)
-    rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True,
-                    progress=cfg.progress)
-    expert = rb.storage[: len(rb.storage)]
-    expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
-                                         ("next", "terminated"), ("next", "truncated"), "episode")
-                             if k in expert.keys(True)]).clone()
+    expert = expert_transitions(cfg, progress=cfg.progress)
     expert_path = cells_dir.parent / "expert.json"
     if not expert_path.exists() or not cfg.resume:
         ev = run_eval(cfg, make_expert(cfg.task), 0, cfg.eval.episodes)

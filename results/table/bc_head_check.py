@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 import torch  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
-from torchrl_ccil.suite import evaluate, load_demos  # noqa: E402
+from torchrl_ccil.suite import evaluate  # noqa: E402
 from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
@@ -49,9 +49,7 @@ torch.set_num_threads(args.threads)
 
 run_dir = ROOT / "runs" / "bc_head" / args.task
 base = recipe.parse_config(["--task", args.task, "--preset", "paper"])
-rb = load_demos(args.task, base.num_trajectories or None, seed=base.demo_seed, allow_pickle=True, progress=False)
-expert = rb.storage[: len(rb.storage)].select("observation", "action", ("next", "observation"),
-                                              ("next", "done")).clone()
+expert = recipe.expert_transitions(base)
 rows = []
 for head in args.heads:
     cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head,

@@ -34,7 +34,7 @@ from torch import nn  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
 from torchrl_ccil.envs.disturbance import Disturbance  # noqa: E402
-from torchrl_ccil.suite import evaluate, load_demos, make_env  # noqa: E402
+from torchrl_ccil.suite import evaluate, make_env  # noqa: E402
 from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
@@ -55,10 +55,7 @@ torch.set_num_threads(args.threads)
 argv = ["--task", args.task, "--preset", "paper"] + (["--bc.max-steps", str(args.steps)] if args.steps else [])
 cfg = recipe.parse_config(argv)
 run_dir = ROOT / "runs" / "constant_dims" / args.task
-rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=False)
-expert = rb.storage[: len(rb.storage)]
-expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"))
-                         if k in expert.keys(True)]).clone()
+expert = recipe.expert_transitions(cfg)
 std = expert["observation"].std(0)
 constant = std < 1e-6  # exactly constant in the demonstrations
 print(f"[dims] {cfg.task}: {int(constant.sum())} of {constant.numel()} observation dims constant in the demos "

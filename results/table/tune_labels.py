@@ -41,7 +41,6 @@ import torch  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
 from torchrl_ccil.distributed import AugmenterSpec  # noqa: E402
-from torchrl_ccil.suite import load_demos  # noqa: E402
 from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
@@ -73,18 +72,12 @@ run_dir.mkdir(parents=True, exist_ok=True)
 hidden = recipe.parse_width(args.width)
 episodes = cfg.eval.select_episodes
 
-rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=False)
-expert = rb.storage[: len(rb.storage)]
-expert = expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
-                                     ("next", "terminated"), ("next", "truncated"), "episode")
-                         if k in expert.keys(True)]).clone()
+expert = recipe.expert_transitions(cfg)
 # everything a candidate's score depends on: a finished (seed, candidate) file of other settings or other
 # demonstrations is measured again, never served (the dynamics resume file is guarded the same way)
-_demos = hashlib.sha1()
-for _key in ("observation", "action", ("next", "observation"), ("next", "done")):
-    _demos.update(expert[_key].contiguous().numpy().tobytes())
 SETTINGS = hashlib.sha1(json.dumps([recipe.measured_config(dataclasses.asdict(cfg)), args.width, episodes,
-                                    _demos.hexdigest()], sort_keys=True, default=str).encode()).hexdigest()[:12]
+                                    recipe.demos_digest(expert)], sort_keys=True, default=str).encode())
+SETTINGS = SETTINGS.hexdigest()[:12]
 print(f"[tune] {cfg.task}: {expert.shape[0]} expert transitions, seeds {args.seeds}, candidates {list(CANDIDATES)}, "
       f"BC {args.width}, {episodes} episodes per level {list(cfg.eval.noise)}", flush=True)
 

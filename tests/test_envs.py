@@ -127,6 +127,28 @@ def test_disturbance_statistics_and_clean_actions():
         Disturbance(0.1, mode="uniform")
 
 
+def test_disturbance_on_some_observation_dims_only():
+    """obs_noise_dims: the unmasked run's very noise on the chosen dims, the clean reading elsewhere."""
+    policy = make_expert("pendulum")
+    full = make_env("pendulum", batch_size=[64], seed=3, obs_noise=0.3).rollout(20, policy=policy)
+    runs = [make_env("pendulum", batch_size=[64], seed=3, obs_noise=0.3, obs_noise_dims=dims).rollout(20, policy=policy)
+            for dims in ([0, 2], torch.tensor([True, False, True]))]
+    for part in runs:
+        # reset obs: same state, so the noisy dims equal the full run's and dim 1 is the true reading
+        assert torch.equal(part["observation"][:, 0, [0, 2]], full["observation"][:, 0, [0, 2]])
+        assert torch.equal(part["observation"][..., 1], part["state"][..., 1])
+        assert not torch.equal(part["observation"][..., 0], part["state"][..., 0])
+    assert torch.equal(runs[0]["observation"], runs[1]["observation"])  # indices and mask mean the same
+    with pytest.raises(ValueError, match="out of range"):
+        make_env("pendulum", batch_size=[2], obs_noise=0.1, obs_noise_dims=[3]).reset()
+    with pytest.raises(ValueError, match="mask of 2 dims"):
+        make_env("pendulum", batch_size=[2], obs_noise=0.1, obs_noise_dims=[True, False]).reset()
+    with pytest.raises(ValueError, match="set obs_noise"):
+        make_env("pendulum", obs_noise_dims=[0])
+    with pytest.raises(ValueError, match="non-empty"):
+        Disturbance(0.1, obs_dims=[0.5])
+
+
 def test_disturbance_does_not_move_the_true_state():
     env = make_env("pendulum", batch_size=[5], seed=0, obs_noise=0.3)
     r = env.rollout(3, policy=make_expert("pendulum"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numbers
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -27,12 +28,23 @@ class Disturbance(Transform):
     reach the base env. ``TransformedEnv`` inverts a clone, so rollouts record the
     policy's clean action. Seed it with ``seed`` for reproducible noise.
 
+    ``obs_dims`` limits the sensor noise to some observation dims (indices, or a boolean mask
+    over the last dim); the others reach the policy unchanged. The noise is drawn for every dim
+    either way, so a masked run sees exactly the unmasked run's noise on its dims. Use it to
+    ask which sensors a policy is fragile to (e.g. dims that never move in the demonstrations,
+    ``aug.report.constant_observation_dims``).
+
     Example:
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl_ccil.envs.pendulum import PendulumEnv
         >>> env = TransformedEnv(PendulumEnv(batch_size=[8]), Disturbance(0.1, 0.1, mode="mix", seed=0))
         >>> env.rollout(5)["observation"].shape
         torch.Size([8, 5, 3])
+        >>> only_dim_2 = Disturbance(0.5, obs_dims=[2], seed=0)
+        >>> env = TransformedEnv(PendulumEnv(batch_size=[8]), only_dim_2)
+        >>> td = env.reset()
+        >>> bool((td["observation"][:, :2] == td["state"][:, :2]).all())
+        True
     """
 
     def __init__(
@@ -44,6 +56,7 @@ class Disturbance(Transform):
         obs_key: str = "observation",
         act_key: str = "action",
         seed: int | None = None,
+        obs_dims: Sequence[int] | torch.Tensor | None = None,
     ) -> None:
         if mode not in DISTURBANCE_MODES:
             raise OptionError(f"mode must be one of {DISTURBANCE_MODES}, got {mode!r}.")
@@ -62,6 +75,7 @@ class Disturbance(Transform):
         )
         self.obs_noise, self.act_noise, self.mode = float(obs_noise), float(act_noise), mode
         self.obs_key, self.act_key = obs_key, act_key
+        self.obs_dims = _check_dims(obs_dims)
         self._generator = torch.Generator()
         self._generator.manual_seed(0 if seed is None else int(seed))
 
@@ -83,9 +97,33 @@ class Disturbance(Transform):
         u = self._draw(x, spec)
         return x + n * u if self.mode == "gaussian" else (1.0 - n) * x + n * u
 
+    def perturb_observation(self, obs: torch.Tensor, spec=None) -> torch.Tensor:
+        """``obs`` as the sensors report it: the disturbance on ``obs_dims`` (all by default), one draw.
+
+        ``spec`` is the observation's spec (a ``Bounded`` box is sampled uniformly in ``mix``
+        mode, anything else normally); inside an env the parent's spec is used.
+        """
+        noisy = self._perturb(obs, self.obs_noise, spec)
+        if self.obs_dims is None:
+            return noisy
+        return torch.where(self._dim_mask(obs), noisy, obs)
+
+    def _dim_mask(self, obs: torch.Tensor) -> torch.Tensor:
+        d = obs.shape[-1]
+        dims = self.obs_dims
+        if dims.dtype == torch.bool:
+            if dims.numel() != d:
+                raise OptionError(f"obs_dims is a mask of {dims.numel()} dims, but the observation has {d}.")
+            return dims.to(obs.device)
+        if bool(((dims < -d) | (dims >= d)).any()):
+            raise OptionError(f"obs_dims {dims.tolist()} is out of range for an observation of {d} dims.")
+        mask = torch.zeros(d, dtype=torch.bool, device=obs.device)
+        mask[dims.to(obs.device)] = True
+        return mask
+
     def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
         spec = self.parent.observation_spec[self.obs_key] if self.parent is not None else None
-        return self._perturb(obs, self.obs_noise, spec)
+        return self.perturb_observation(obs, spec)
 
     def _inv_apply_transform(self, act: torch.Tensor) -> torch.Tensor:
         spec = self.parent.full_action_spec[self.act_key] if self.parent is not None else None
@@ -93,3 +131,13 @@ class Disturbance(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)  # the reset observation is a sensor reading too
+
+
+def _check_dims(dims) -> torch.Tensor | None:
+    """``obs_dims`` as a 1-D int64 index or bool mask tensor (``None``: every dim)."""
+    if dims is None:
+        return None
+    t = torch.as_tensor(dims)
+    if t.dim() != 1 or t.numel() == 0 or not (t.dtype == torch.bool or not t.is_floating_point()):
+        raise OptionError(f"obs_dims must be a non-empty list of dim indices or a 1-D boolean mask, got {dims!r}.")
+    return t.clone() if t.dtype == torch.bool else t.to(torch.int64)

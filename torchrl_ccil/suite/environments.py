@@ -37,6 +37,7 @@ def make_env(
     obs_noise: float = 0.0,
     act_noise: float = 0.0,
     noise_mode: str = "mix",
+    obs_noise_dims=None,
     max_steps: int | None = None,
     reuse: bool = False,
     **options,
@@ -50,6 +51,8 @@ def make_env(
         seed: seeds the reset distribution and the disturbance noise.
         obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
             (``"mix"``: ``(1 − n)·x + n·u``, the authors'; ``"gaussian"``: ``x + n·N(0, I)``).
+        obs_noise_dims: the observation dims the sensor noise reaches (indices or a boolean
+            mask; default all), see :class:`~torchrl_ccil.envs.disturbance.Disturbance`.
         max_steps: episode length (default: the task's).
         reuse: keep expensive simulators (gymnasium/MetaWorld vector envs) of an earlier
             call with the same task and batch, reseeded by ``seed``. For sequential use
@@ -71,7 +74,9 @@ def make_env(
         raise
     transforms = [StepCounter(max_steps or spec.max_steps), InitTracker(), RewardSum()]
     if obs_noise or act_noise:
-        transforms.append(Disturbance(obs_noise, act_noise, mode=noise_mode, seed=seed))
+        transforms.append(Disturbance(obs_noise, act_noise, mode=noise_mode, seed=seed, obs_dims=obs_noise_dims))
+    elif obs_noise_dims is not None:
+        raise OptionError("obs_noise_dims chooses where the sensor noise goes, but obs_noise is 0: set obs_noise too.")
     if isinstance(base, TransformedEnv):  # e.g. a Gymnasium env already in DoubleToFloat: extend, don't nest
         for t in transforms:
             base.append_transform(t)

@@ -48,13 +48,15 @@ def evaluate(
     obs_noise: float = 0.0,
     act_noise: float = 0.0,
     noise_mode: str = "mix",
+    obs_noise_dims=None,
     device: str | torch.device = "cpu",
 ) -> EvalResult:
     """Run ``episodes`` full episodes of ``policy`` (deterministic) on ``task``.
 
     All episodes run in one batched env, seeded by ``seed`` (reset states and noise),
     each counted up to its first ``done`` (a terminated episode's env is reset and ignored),
-    with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`).
+    with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`;
+    ``obs_noise_dims`` keeps the sensor noise to some observation dims).
     Gymnasium tasks reuse their simulators across calls (``make_env(..., reuse=True)``):
     the result depends only on the arguments, not on what ran before.
 
@@ -67,7 +69,7 @@ def evaluate(
     spec = task_spec(task)
     env = make_env(
         task, batch_size=[episodes], seed=seed, obs_noise=obs_noise, act_noise=act_noise,
-        noise_mode=noise_mode, device=device, reuse=True,
+        noise_mode=noise_mode, obs_noise_dims=obs_noise_dims, device=device, reuse=True,
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(spec.max_steps, policy=policy, break_when_any_done=False, auto_reset=True)

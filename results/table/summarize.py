@@ -226,11 +226,16 @@ def task_section(task, s) -> list[str]:
 def development_lines(task: str) -> list[str]:
     """The development-seed studies beside a row (never its evaluation seeds), one line each."""
     out, d = [], HERE / task
-    if (d / "tuning.json").exists():
-        t = json.loads((d / "tuning.json").read_text())
-        scores = ", ".join(f"{r['candidate']} {r['score_mean']:.1f}" for r in t["table"])
-        out.append(f"Labels chosen on development seeds {t['seeds']} (`{t['command']}`; mean return over the noise "
-                   f"levels): {scores}; best **{t['best']}**.")
+    for path in sorted(d.glob("tuning*.json")):  # tuning.json: the full grid; tuning_<names>.json: a subset
+        t = json.loads(path.read_text())
+
+        def scored(r):
+            gap = r.get("audit_gap_mean")
+            return f"{r['candidate']} {r['score_mean']:.1f}" + ("" if gap is None else f" (label gap {gap:.3g})")
+        verb = "chosen" if path.name == "tuning.json" else "compared"
+        out.append(f"Labels {verb} on development seeds {t['seeds']} (`{t['command']}`; mean return over the noise "
+                   f"levels, and the labels' audited gap where the truth can be had): "
+                   f"{', '.join(scored(r) for r in t['table'])}; best **{t['best']}**.")
     if (d / "constant_dims.json").exists():
         c = json.loads((d / "constant_dims.json").read_text())
 

@@ -13,7 +13,8 @@ level of the task; BC on the expert rows alone is scored beside them. The score 
 width-selection score (mean return over the noise levels, averaged over the seeds); the best
 candidate is the one to write into the config, which says so in its ``_comment``.
 
-Default candidates: the config's own labels, backtrack with the exact (Newton) solver, and
+Default candidates: the config's own labels, backtrack with the exact (Newton) solver (and the
+config's own technique with it, ``config-newton``, where that is not backtrack), and
 disturbed-action labels (one step, 20 per row) at δ ∈ {0.1, 0.3, 1.0} (the pendulum's δ was
 chosen from {1e-5, 0.1, 0.3, 1.0} the same way); when the best δ lies at the grid's edge the grid
 grows one step (×3) beyond it, within [0.01, 3], until the best lies inside. Each (seed, candidate) lands in
@@ -50,6 +51,8 @@ p.add_argument("--task", default="dmc-cartpole-swingup")
 p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="development seeds (never 40-49)")
 p.add_argument("--width", default="256x256", help="the BC policy width used for every candidate")
 p.add_argument("--threads", type=int, default=1)
+p.add_argument("--candidates", nargs="+", default=None,
+               help="only these candidates (names as below, e.g. config backtrack-newton); default: all")
 p.add_argument("--quick", action="store_true", help="tiny models and few steps: a smoke test of the procedure")
 p.add_argument("--run-dir", type=Path, default=None, help="default: runs/tune/<task>")
 p.add_argument("--out", type=Path, default=None, help="default: results/table/<task>/tuning.json")
@@ -66,8 +69,19 @@ CANDIDATES = {
     **{f"disturbed-d{d:g}": {"technique": "disturbed_action", "solver": "one_step", "num_labels": 20, "delta": d}
        for d in (0.1, 0.3, 1.0)},
 }
+if base_labels["solver"] != "newton" and base_labels["technique"] != "backtrack":
+    # the config's own labels solved exactly: is the labels' error the one-step solve's? (for backtrack configs
+    # this is backtrack-newton already)
+    CANDIDATES["config-newton"] = {"solver": "newton"}
+if args.candidates is not None:
+    unknown = sorted(set(args.candidates) - set(CANDIDATES))
+    if unknown:
+        raise SystemExit(f"unknown candidates {unknown}; choose among {list(CANDIDATES)}")
+    CANDIDATES = {n: o for n, o in CANDIDATES.items() if n in args.candidates}
 run_dir = args.run_dir or ROOT / "runs" / "tune" / args.task
-out = args.out or ROOT / "results" / "table" / args.task / "tuning.json"
+# a chosen subset is a study of its own, beside (never over) the full grid's tuning.json
+default_out = "tuning.json" if args.candidates is None else f"tuning_{'_'.join(sorted(args.candidates))}.json"
+out = args.out or ROOT / "results" / "table" / args.task / default_out
 run_dir.mkdir(parents=True, exist_ok=True)
 hidden = recipe.parse_width(args.width)
 episodes = cfg.eval.select_episodes
@@ -160,7 +174,7 @@ def disturbed_delta(name: str) -> float | None:
     return labels["delta"] if labels["technique"] == "disturbed_action" and labels["solver"] == "one_step" else None
 
 
-while True:
+while args.candidates is None:  # a chosen list is measured as given
     best = max((n for n in grid if n != "bc"), key=mean_score)
     d = disturbed_delta(best)
     if d is None:
@@ -178,13 +192,15 @@ CANDIDATES = {n: o for n, o in grid.items() if n != "bc"}
 table = []
 for name in ["bc", *CANDIDATES]:
     scores = [cells[(s, name)]["score"] for s in args.seeds]
+    gaps = [cells[(s, name)].get("audit", {}).get("gap_mean") for s in args.seeds]
     table.append({"candidate": name, "labels": None if name == "bc" else {**base_labels, **CANDIDATES[name]},
-                  "score_mean": sum(scores) / len(scores), "scores": scores})
+                  "score_mean": sum(scores) / len(scores), "scores": scores,
+                  "audit_gap_mean": None if None in gaps else sum(gaps) / len(gaps)})
 best = max((r for r in table if r["candidate"] != "bc"), key=lambda r: r["score_mean"])
 summary = {"task": cfg.task, "seeds": args.seeds, "bc_width": args.width, "episodes_per_level": episodes,
            "noise": list(cfg.eval.noise), "dynamics": dataclasses.asdict(cfg.dynamics), "quick": args.quick,
            "score": "mean return over the noise levels, averaged over the development seeds",
-           "table": table, "best": best["candidate"], "best_labels": best["labels"],
+           "candidates": list(CANDIDATES), "table": table, "best": best["candidate"], "best_labels": best["labels"],
            "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
            "command": "python results/table/tune_labels.py " + " ".join(sys.argv[1:])}
 if not args.quick:

@@ -28,7 +28,8 @@ Order: one seed of every task before the next seed (the table fills across befor
 deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe run with
 ``--resume``, so a killed campaign restarts where it stopped; finished cells land in
 ``results/table/<task>/cells/`` (commit them as they come), everything else in
-``runs/table/<task>/``. Log: ``runs/table/campaign.log``.
+``runs/table/<task>/``. Logs: ``runs/table/<task>/campaign.log`` (each run's output),
+``runs/table/campaign.log`` (when each run started and ended).
 """
 
 from __future__ import annotations
@@ -70,11 +71,20 @@ def main() -> None:
             if args.dry_run:
                 continue
             t0 = time.time()
+            # the recipe's output in its task's own log (four workers in one file interleave line by line);
+            # the shared log keeps one start and one end line per run
+            task_log = ROOT / "runs" / "table" / task / "campaign.log"
+            task_log.parent.mkdir(parents=True, exist_ok=True)
+            head = f"# {time.strftime('%F %T')} {' '.join(cmd)}\n"
             with log.open("a") as f:
-                f.write(f"# {time.strftime('%F %T')} {' '.join(cmd)}\n")
+                f.write(head)
+            with task_log.open("a") as f:
+                f.write(head)
                 f.flush()
                 rc = subprocess.call(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
                 f.write(f"# rc {rc} after {time.time() - t0:.0f}s\n")
+            with log.open("a") as f:
+                f.write(f"# rc {rc} after {time.time() - t0:.0f}s: {task} seed {seed} ({task_log.relative_to(ROOT)})\n")
             print(f"  rc {rc} after {time.time() - t0:.0f}s", flush=True)
 
 

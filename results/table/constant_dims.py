@@ -4,7 +4,7 @@
     python results/table/constant_dims.py --task pendulum --episodes 4 --steps 500  # smoke
 
 MetaWorld's 39-dim observation holds slots that never change in a task's demonstrations (a second
-object's pose, padding): 15 of coffee-pull's 39 dims have a standard deviation of exactly 0. The
+object's pose, padding): 14 of coffee-pull's 39 dims have a standard deviation of exactly 0. The
 policy standardizes its input by the demonstrations' std (+ 1e-3, d3rlpy's), so the table's sensor
 disturbance at n = 0.01 (``(1 − n)·x + n·u``, u standard normal on unbounded dims) moves such a dim by
 about 10 of its "standard deviations", along weights the data never trained. This script trains the
@@ -29,12 +29,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "recipes"))
 
 import torch  # noqa: E402
-from tensordict.nn import TensorDictModule  # noqa: E402
-from torch import nn  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
-from torchrl_ccil.envs.disturbance import Disturbance  # noqa: E402
-from torchrl_ccil.suite import evaluate, make_env  # noqa: E402
+from torchrl_ccil.suite import evaluate  # noqa: E402
 from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
@@ -67,30 +64,13 @@ hidden = recipe.parse_width(args.width)
 policy, rec = seed.run("bc", hidden, CSVLogger(f"bc_s{args.seed}", log_dir=str(run_dir / "logs")))  # resumable
 print(f"[dims] BC {args.width}: {rec['steps_run']} steps, val loss {rec['final_val_loss']:.3g} "
       f"[{time.perf_counter() - t0:.0f}s]", flush=True)
-obs_spec = make_env(cfg.task).observation_spec["observation"]
-
-
-class SensorsOn(nn.Module):
-    """The policy behind a sensor disturbance on the masked dims only: the env's own ``Disturbance`` draw
-    (uniform over bounded dims, standard normal on unbounded ones), applied where ``mask`` is set."""
-
-    def __init__(self, net: nn.Module, mask: torch.Tensor, n: float, seed: int):
-        super().__init__()
-        self.net, self.mask, self.n = net, mask, n
-        self.disturbance = Disturbance(obs_noise=n, seed=seed)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        noisy = self.disturbance._perturb(obs, self.n, obs_spec)  # the same formula and draw as the table's
-        return self.net(torch.where(self.mask, noisy, obs))
-
-
-def run(name: str, mask: torch.Tensor | None, obs_noise: float = 0.0, act_noise: float = 0.0) -> dict:
-    module = policy if mask is None else TensorDictModule(
-        SensorsOn(policy.module, mask, args.noise, seed=args.seed), in_keys=["observation"], out_keys=["action"])
+def run(name: str, obs_dims: torch.Tensor | None = None, obs_noise: float = 0.0, act_noise: float = 0.0) -> dict:
+    """One condition: the table's disturbance (`evaluate`'s env-side `Disturbance`), its sensor noise
+    reaching only ``obs_dims`` where given."""
     t = time.perf_counter()
     # development-seed episodes: reset seeds 10_000 + 1000·seed + [0, episodes), as the recipe's run_eval
-    res = evaluate(module, cfg.task, episodes=args.episodes, seed=10_000 + 1000 * args.seed, obs_noise=obs_noise,
-                   act_noise=act_noise, noise_mode=cfg.eval.noise_mode)
+    res = evaluate(policy, cfg.task, episodes=args.episodes, seed=10_000 + 1000 * args.seed, obs_noise=obs_noise,
+                   act_noise=act_noise, noise_mode=cfg.eval.noise_mode, obs_noise_dims=obs_dims)
     out = {"condition": name, "return_mean": res.to_dict()["return_mean"],
            "success_rate": res.to_dict().get("success_rate"), "seconds": time.perf_counter() - t}
     succ = "" if out["success_rate"] is None else f" ({100 * out['success_rate']:.0f} %)"
@@ -100,12 +80,12 @@ def run(name: str, mask: torch.Tensor | None, obs_noise: float = 0.0, act_noise:
 
 n = args.noise
 rows = [
-    run("no disturbance", None),
-    run(f"sensors, all dims (n = {n:g})", torch.ones_like(constant)),
-    run("sensors, constant dims only", constant),
-    run("sensors, varying dims only", ~constant),
-    run(f"actuators only (n = {n:g})", None, act_noise=n),
-    run("sensors + actuators (the table's)", None, obs_noise=n, act_noise=n),
+    run("no disturbance"),
+    run(f"sensors, all dims (n = {n:g})", obs_noise=n),
+    run("sensors, constant dims only", constant, obs_noise=n),
+    run("sensors, varying dims only", ~constant, obs_noise=n),
+    run(f"actuators only (n = {n:g})", act_noise=n),
+    run("sensors + actuators (the table's)", obs_noise=n, act_noise=n),
 ]
 summary = {"task": cfg.task, "seed": args.seed, "noise": n, "episodes": args.episodes, "bc": rec,
            "constant_dims": constant.nonzero().flatten().tolist(), "obs_dims": constant.numel(), "rows": rows,

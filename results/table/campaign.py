@@ -9,8 +9,8 @@ frozen in a worktree so that editing the library never changes a campaign mid-wa
 runs/ still land in this checkout). The rows with no cell yet go first in each worker's list:
 
     git worktree add --detach /work/campaign <commit>   # the code the campaign runs
-    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks hopper walker2d ant \
-        halfcheetah pendulum drone-hover drone-circle drone-gate > runs/table/worker_a.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-hover drone-circle \
+        drone-gate hopper walker2d ant halfcheetah pendulum > runs/table/worker_a.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drawer-open window-close \
         push soccer dmc-cartpole-swingup drawer-close coffee-pull button-press-topdown coffee-push \
         > runs/table/worker_b.out 2>&1 &

@@ -11,12 +11,16 @@ about 10 of its "standard deviations", along weights the data never trained. Thi
 recipe's BC (``recipes/bc_ccil.py``'s ``train_bc``, one width) on a development seed and evaluates it with
 the same disturbance applied to the sensors on all dims, on the constant dims only, on the varying dims
 only, and to the actuators only (and the table's sensors + actuators), so the failure is located by
-measurement. Development seed only; writes ``results/table/<task>/constant_dims.json``.
+measurement. ``--methods bc ccil noisebc-matched`` does the same for the recipe's other methods (their
+policies trained as the recipe trains them, on the same development seed), so the question "does CCIL help
+once the constant dims are out of the way" is measured too. Development seed only; writes
+``results/table/<task>/constant_dims.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
@@ -44,6 +48,12 @@ p.add_argument("--episodes", type=int, default=30)
 p.add_argument("--width", default="256x256")
 p.add_argument("--steps", type=int, default=None, help="BC steps (default: the paper preset's)")
 p.add_argument("--threads", type=int, default=1)
+p.add_argument("--methods", nargs="+", default=["bc"],
+               help="the recipe's methods to train and disturb (e.g. bc ccil noisebc-matched); each lands in the JSON "
+                    "beside the ones measured before under the same settings")
+p.add_argument("--run-dir", type=Path, default=None,
+               help="default runs/table/<task>: the campaign's own, whose fingerprinted model, label and policy files "
+                    "are then read back instead of trained again")
 args = p.parse_args()
 if 40 <= args.seed <= 49:
     raise SystemExit("seeds 40-49 are the evaluation seeds: use a development seed (e.g. 1)")
@@ -51,20 +61,19 @@ torch.set_num_threads(args.threads)
 
 argv = ["--task", args.task, "--preset", "paper"] + (["--bc.max-steps", str(args.steps)] if args.steps else [])
 cfg = recipe.parse_config(argv)
-run_dir = ROOT / "runs" / "constant_dims" / args.task
+run_dir = args.run_dir or ROOT / "runs" / "table" / args.task
 expert = recipe.expert_transitions(cfg)
 std = expert["observation"].std(0)
 constant = std < 1e-6  # exactly constant in the demonstrations
 print(f"[dims] {cfg.task}: {int(constant.sum())} of {constant.numel()} observation dims constant in the demos "
       f"{constant.nonzero().flatten().tolist()}", flush=True)
 
-t0 = time.perf_counter()
-seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir / "figures")
+seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir / f"figures_s{args.seed}")
 hidden = recipe.parse_width(args.width)
-policy, rec = seed.run("bc", hidden, CSVLogger(f"bc_s{args.seed}", log_dir=str(run_dir / "logs")))  # resumable
-print(f"[dims] BC {args.width}: {rec['steps_run']} steps, val loss {rec['final_val_loss']:.3g} "
-      f"[{time.perf_counter() - t0:.0f}s]", flush=True)
-def run(name: str, obs_dims: torch.Tensor | None = None, obs_noise: float = 0.0, act_noise: float = 0.0) -> dict:
+
+
+def run(policy, name: str, obs_dims: torch.Tensor | None = None, obs_noise: float = 0.0,
+        act_noise: float = 0.0) -> dict:
     """One condition: the table's disturbance (`evaluate`'s env-side `Disturbance`), its sensor noise
     reaching only ``obs_dims`` where given."""
     t = time.perf_counter()
@@ -79,19 +88,31 @@ def run(name: str, obs_dims: torch.Tensor | None = None, obs_noise: float = 0.0,
 
 
 n = args.noise
-rows = [
-    run("no disturbance"),
-    run(f"sensors, all dims (n = {n:g})", obs_noise=n),
-    run("sensors, constant dims only", constant, obs_noise=n),
-    run("sensors, varying dims only", ~constant, obs_noise=n),
-    run(f"actuators only (n = {n:g})", act_noise=n),
-    run("sensors + actuators (the table's)", obs_noise=n, act_noise=n),
-]
-summary = {"task": cfg.task, "seed": args.seed, "noise": n, "episodes": args.episodes, "bc": rec,
-           "constant_dims": constant.nonzero().flatten().tolist(), "obs_dims": constant.numel(), "rows": rows,
-           "command": "python results/table/constant_dims.py " + " ".join(sys.argv[1:]),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"}
 out_path = ROOT / "results" / "table" / cfg.task / "constant_dims.json"
+settings = {"task": cfg.task, "seed": args.seed, "noise": n, "episodes": args.episodes, "width": args.width}
+summary = json.loads(out_path.read_text()) if out_path.exists() else {}
+if "rows" in summary:  # the first layout: BC only, at the default width
+    summary = {**summary, "width": "256x256",
+               "methods": {"bc": {k: summary[k] for k in ("bc", "rows", "command")}}}
+if any(summary.get(k) != v for k, v in settings.items()):
+    summary = {}  # measured under other settings: measured again
+methods = summary.get("methods", {})
+for method in args.methods:
+    t0 = time.perf_counter()
+    logger = CSVLogger(f"dims_{method}_s{args.seed}", log_dir=str(run_dir / "logs"))
+    policy, rec = seed.run(method, hidden, logger)  # resumable; read back where the campaign trained it
+    print(f"[dims] {method} {args.width}: {rec['steps_run']} steps, val loss {rec['final_val_loss']:.3g} "
+          f"[{time.perf_counter() - t0:.0f}s]", flush=True)
+    methods[method] = {"bc": rec, "rows": [
+        run(policy, "no disturbance"),
+        run(policy, f"sensors, all dims (n = {n:g})", obs_noise=n),
+        run(policy, "sensors, constant dims only", constant, obs_noise=n),
+        run(policy, "sensors, varying dims only", ~constant, obs_noise=n),
+        run(policy, f"actuators only (n = {n:g})", act_noise=n),
+        run(policy, "sensors + actuators (the table's)", obs_noise=n, act_noise=n),
+    ], "command": "python results/table/constant_dims.py " + " ".join(sys.argv[1:])}
+summary = {**settings, "constant_dims": constant.nonzero().flatten().tolist(), "obs_dims": constant.numel(),
+           "methods": methods, "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"}
 if args.task != "pendulum":  # the pendulum run is a smoke test of the script
     atomic_write_json(out_path, summary)
     print(f"[dims] written {out_path.relative_to(ROOT)}", flush=True)

@@ -242,9 +242,11 @@ def development_lines(task: str) -> list[str]:
         def shown(r):
             succ = "" if r["success_rate"] is None else f" ({100 * r['success_rate']:.0f} %)"
             return f"{r['condition']} {r['return_mean']:.1f}{succ}"
-        out.append(f"BC under a disturbance on chosen dims (development seed {c['seed']}, `{c['command']}`; "
-                   f"{len(c['constant_dims'])} of {c['obs_dims']} observation dims constant in the demos): "
-                   + "; ".join(shown(r) for r in c["rows"]) + ".")
+        methods = c.get("methods") or {"bc": {"rows": c["rows"], "command": c["command"]}}  # or the first layout
+        for method, m in methods.items():
+            out.append(f"`{method}` under a disturbance on chosen dims (development seed {c['seed']}, `{m['command']}`; "
+                       f"{len(c['constant_dims'])} of {c['obs_dims']} observation dims constant in the demos): "
+                       + "; ".join(shown(r) for r in m["rows"]) + ".")
     if (d / "bc_head.json").exists():
         b = json.loads((d / "bc_head.json").read_text())
         out.append(f"BC's action head chosen on development seed {b['seed']} (`results/table/bc_head_check.py`): "

@@ -138,6 +138,8 @@ def _check_dims(dims) -> torch.Tensor | None:
     if dims is None:
         return None
     t = torch.as_tensor(dims)
-    if t.dim() != 1 or t.numel() == 0 or not (t.dtype == torch.bool or not t.is_floating_point()):
-        raise OptionError(f"obs_dims must be a non-empty list of dim indices or a 1-D boolean mask, got {dims!r}.")
+    if t.numel() == 0 and t.dim() == 1:  # no dim at all (e.g. a task with no constant dims): no sensor noise
+        return torch.zeros(0, dtype=torch.int64)
+    if t.dim() != 1 or not (t.dtype == torch.bool or not (t.is_floating_point() or t.is_complex())):
+        raise OptionError(f"obs_dims must be a list of dim indices or a 1-D boolean mask, got {dims!r}.")
     return t.clone() if t.dtype == torch.bool else t.to(torch.int64)

@@ -28,8 +28,9 @@ Order: one seed of every task before the next seed (the table fills across befor
 deepens), Table 1's eight tasks before the rest. Each (task, seed) is one recipe run with
 ``--resume``, so a killed campaign restarts where it stopped; finished cells land in
 ``results/table/<task>/cells/`` (commit them as they come), everything else in
-``runs/table/<task>/``. Logs: ``runs/table/<task>/campaign.log`` (each run's output),
-``runs/table/campaign.log`` (when each run started and ended).
+``runs/table/<task>/``. ``--status`` shows the fits and trainings in progress. Logs:
+``runs/table/<task>/campaign.log`` (each run's output), ``runs/table/campaign.log`` (when each run started and
+ended).
 """
 
 from __future__ import annotations
@@ -48,16 +49,59 @@ REST = ("pendulum", "pendulum-wall", "f1tenth", "drone-hover", "drone-circle", "
         "drawer-open", "window-close", "push", "soccer")
 
 
+def status(tasks) -> None:
+    """Each task's unfinished model fits and BC trainings, read from the files they resume from.
+
+    The workers run with ``--no-progress`` (one line per finished stage, in ``runs/table/<task>/campaign.log``), so
+    a stage of hours shows nothing there until it ends; its resume file (saved every minute) says how far it is.
+    """
+    import json
+
+    import torch
+
+    now = time.time()
+    for task in tasks:
+        run = ROOT / "runs" / "table" / task
+        cfg_path = run / "config.json"
+        if not cfg_path.exists():
+            continue
+        cfg = json.loads(cfg_path.read_text())
+        lines = []
+        for path in sorted(run.glob("dynamics/*.pt")) + sorted(run.glob("bc/*.pt")):
+            state = torch.load(path, weights_only=True, map_location="cpu")
+            if state.get("finished") or state.get("done"):
+                continue
+            age = (now - path.stat().st_mtime) / 60
+            # saved every minute while it runs: an old file is a stage no worker is on (another seed's turn, or a
+            # configuration since changed, whose file is never read again)
+            idle = "" if age < 15 else "  [not advancing]"
+            if "epoch" in state:
+                lines.append(f"  fit {path.stem}: epoch {state['epoch']} of {cfg['dynamics']['epochs']} (best val "
+                             f"{state['best_val']:.3g} at {state['best_epoch']}), saved {age:.0f} min ago{idle}")
+            else:
+                lines.append(f"  bc  {path.stem}: step {state['step']} of {cfg['bc']['max_steps']}, "
+                             f"saved {age:.0f} min ago{idle}")
+        cells = len(list((ROOT / "results" / "table" / task / "cells").glob("*.json")))
+        print(f"{task}: {cells} cells" + ("" if lines else ", nothing in progress"))
+        if lines:
+            print("\n".join(lines))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST))
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--status", action="store_true",
+                   help="print the model fits and BC trainings in progress (from their resume files) and exit")
     p.add_argument("--root", type=Path, default=ROOT,
                    help="checkout whose code runs (e.g. a `git worktree` frozen at one commit, so edits to the "
                         "working tree never change a campaign mid-way); cells and runs/ still land in ./")
     args = p.parse_args()
+    if args.status:
+        status(args.tasks)
+        return
     env = {**os.environ, "PYTHONPATH": str(args.root.resolve())}
 
     log = ROOT / "runs" / "table" / "campaign.log"

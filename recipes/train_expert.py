@@ -16,10 +16,13 @@ latest checkpoint (or any ``--candidates``, e.g. earlier checkpoints from git hi
 ``reselect_episodes`` further selection episodes (seeds 20,000+) and keeps the best.
 
 Checkpoints (networks, optimizers, alpha, frame count, RNG states) go to
-``runs/experts/<task>/checkpoint.pt`` every ``checkpoint_every`` frames, with the CSV logs
-(resume state, ignored by git); the learning curve and the config go to
-``results/experts/<task>/``. The replay buffer is not saved (hundreds of MB): on resume it is
-refilled with ``refill_frames`` frames of the current policy before updates restart.
+``runs/experts/<task>/checkpoint.pt`` every ``checkpoint_every`` frames and at least every
+``checkpoint_seconds`` (on this machine a DMC run makes 5-10 frames/s beside the results campaign, so 25k frames
+are over an hour of work), with the CSV logs (resume state, ignored by git); the learning curve and the config go
+to ``results/experts/<task>/``. The replay buffer is kept beside each checkpoint (``runs/experts/<task>/buffer``,
+TorchRL's ``rb.dumps``, which writes the storage's whole capacity: ~150 MB for DMC at ``buffer_size`` 1M), so a resume
+updates at once from the same transitions; without it (``--no-save-buffer``, or a checkpoint of older code) the
+buffer is refilled with ``refill_frames`` frames of the current policy before updates restart.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -82,6 +86,11 @@ class Config:
     """frames between selection evaluations (seeds 10,000+, never the reported 0..9)"""
     eval_episodes: int = 5
     checkpoint_every: int = 25_000
+    checkpoint_seconds: float = 600.0
+    """also checkpoint when this long has passed since the last one: a kill loses at most this much training"""
+    save_buffer: bool = True
+    """keep the replay buffer beside each checkpoint (``<run_dir>/buffer``), so a resumed run updates at once from
+    the same transitions instead of refilling ``refill_frames`` with the current policy"""
     run_dir: str = ""
     """resume state and logs (ignored by git); default: runs/experts/<task>"""
     results_dir: str = ""
@@ -238,7 +247,17 @@ def main(cfg: Config) -> None:
         print(f"already trained for {frames} frames; nothing to do")
         return
 
+    buffer_dir = run_dir / "buffer"
+
     def save_checkpoint() -> None:
+        if cfg.save_buffer:  # the buffer first, named by its frame count: a kill between the two leaves a pair that
+            # does not match, and the resume then refills instead of reading a buffer of another moment
+            tmp_buf = run_dir / "buffer.tmp"
+            shutil.rmtree(tmp_buf, ignore_errors=True)
+            rb.dumps(tmp_buf)
+            (tmp_buf / "frames.json").write_text(json.dumps({"frames": frames}))
+            shutil.rmtree(buffer_dir, ignore_errors=True)
+            tmp_buf.rename(buffer_dir)
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save({"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
                     "opt_critic": opt_critic.state_dict(),
@@ -257,6 +276,13 @@ def main(cfg: Config) -> None:
         init_random_frames=0 if resumed else cfg.init_random_frames,
     )
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+    if resumed and (buffer_dir / "frames.json").exists():
+        if json.loads((buffer_dir / "frames.json").read_text())["frames"] == frames:
+            rb.loads(buffer_dir)
+            warmup = 0
+            print(f"replay buffer restored ({len(rb)} transitions): no refill", flush=True)
+        else:
+            print("the kept replay buffer is not the checkpoint's: refilling", flush=True)
     logger = CSVLogger(exp_name="sac", log_dir=str(run_dir / "logs"))
     curve_path = results_dir / "curve.csv"
     if not curve_path.exists():
@@ -264,6 +290,7 @@ def main(cfg: Config) -> None:
     bar = tqdm(total=cfg.total_frames, initial=frames, disable=not cfg.progress, desc=f"SAC {cfg.task}")
     collected_here, t0, next_eval = 0, time.perf_counter(), (frames // cfg.eval_every + 1) * cfg.eval_every
     next_ckpt = (frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    last_ckpt = time.monotonic()
     ep_returns: list[float] = []
     for batch in collector:
         n = batch.numel()
@@ -301,9 +328,10 @@ def main(cfg: Config) -> None:
             plot_curve(curve_path, cfg.task)
             bar.write(f"{frames:>8} frames  selection return {rets.mean():8.1f} ± {rets.std():6.1f}  "
                       f"train {train_ret:8.1f}  alpha {alpha:.3f}  {fps:.0f} fps")
-        if frames >= next_ckpt or frames >= cfg.total_frames:
-            next_ckpt += cfg.checkpoint_every
+        if frames >= next_ckpt or frames >= cfg.total_frames or time.monotonic() - last_ckpt >= cfg.checkpoint_seconds:
+            next_ckpt = (frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             save_checkpoint()
+            last_ckpt = time.monotonic()
     collector.shutdown()
     bar.close()
     save_checkpoint()

@@ -109,25 +109,36 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     assert ck["frames"] == 300 and ck["updates"] == 200
     blob = torch.load(tmp_path / "expert.pt", weights_only=True)
     assert blob["meta"]["frames"] == 300
+    # the replay buffer was kept beside the checkpoint: the resume restores its 300 transitions, no refill
+    kept = json.loads((tmp_path / "run" / "buffer" / "frames.json").read_text())
+    assert kept == {"frames": 300}
+    capsys.readouterr()
     train_expert.main(train_expert.parse_config(common + ["--total-frames", "600"]))  # resumes at 300
+    assert "replay buffer restored (300 transitions)" in capsys.readouterr().out
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
-    assert ck["frames"] == 600 and ck["updates"] == 500  # the 100 refill frames complete the warm-up at once
+    assert ck["frames"] == 600 and ck["updates"] == 500  # updates from the first resumed batch on
+    # a buffer that is not the checkpoint's (a kill between the two writes) is never read: refill instead
+    (tmp_path / "run" / "buffer" / "frames.json").write_text(json.dumps({"frames": 500}))
+    train_expert.main(train_expert.parse_config(common + ["--total-frames", "700"]))
+    assert "not the checkpoint's: refilling" in capsys.readouterr().out
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert ck["frames"] == 700 and ck["updates"] == 600  # the 100 refill frames complete the warm-up at once
     # the committed curve lives apart from the resume state
     rows = (tmp_path / "results" / "curve.csv").read_text().strip().splitlines()
-    assert [r.split(",")[0] for r in rows[1:]] == ["300", "600"]
+    assert [r.split(",")[0] for r in rows[1:]] == ["300", "600", "700"]
     # --reselect: the saved expert and the given checkpoints on the same fresh selection seeds; the best is kept
     import shutil
 
-    shutil.copy(tmp_path / "run" / "checkpoint.pt", tmp_path / "ck600.pt")
+    shutil.copy(tmp_path / "run" / "checkpoint.pt", tmp_path / "ck700.pt")
     train_expert.main(train_expert.parse_config(common + ["--reselect", "--reselect-episodes", "1",
-                                                          "--candidates", str(tmp_path / "ck600.pt")]))
+                                                          "--candidates", str(tmp_path / "ck700.pt")]))
     kept = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert len(kept) == 3 and kept["kept"] in kept  # saved + one candidate, and the name of the one kept
     blob = torch.load(tmp_path / "expert.pt", weights_only=True)
     scores = {k: v for k, v in kept.items() if k != "kept"}
-    assert kept["kept"] == max(scores, key=lambda k: scores[k][0])
-    if "ck600" in kept["kept"]:  # the candidate won: its weights replaced the file
-        assert blob["meta"]["selection"].startswith("--reselect") and blob["meta"]["frames"] == 600
+    assert scores[kept["kept"]][0] == max(v[0] for v in scores.values())  # the best (either, on a tie)
+    if "ck700" in kept["kept"]:  # the candidate won: its weights replaced the file
+        assert blob["meta"]["selection"].startswith("--reselect") and blob["meta"]["frames"] == 700
     else:
         assert "selection" not in blob["meta"]
     from torchrl_ccil.experts.sac import load_expert_file

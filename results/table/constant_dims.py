@@ -111,8 +111,9 @@ for method in args.methods:
         run(policy, f"actuators only (n = {n:g})", act_noise=n),
         run(policy, "sensors + actuators (the table's)", obs_noise=n, act_noise=n),
     ], "command": "python results/table/constant_dims.py " + " ".join(sys.argv[1:])}
-summary = {**settings, "constant_dims": constant.nonzero().flatten().tolist(), "obs_dims": constant.numel(),
-           "methods": methods, "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"}
-if args.task != "pendulum":  # the pendulum run is a smoke test of the script
-    atomic_write_json(out_path, summary)
-    print(f"[dims] written {out_path.relative_to(ROOT)}", flush=True)
+    summary = {**settings, "constant_dims": constant.nonzero().flatten().tolist(), "obs_dims": constant.numel(),
+               "methods": methods,
+               "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"}
+    if args.task != "pendulum":  # the pendulum run is a smoke test of the script
+        atomic_write_json(out_path, summary)  # after every method: a kill loses at most the one being measured
+        print(f"[dims] written {out_path.relative_to(ROOT)} ({method})", flush=True)

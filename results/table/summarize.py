@@ -244,8 +244,9 @@ def development_lines(task: str) -> list[str]:
             return f"{r['condition']} {r['return_mean']:.1f}{succ}"
         methods = c.get("methods") or {"bc": {"rows": c["rows"], "command": c["command"]}}  # or the first layout
         for method, m in methods.items():
-            out.append(f"`{method}` under a disturbance on chosen dims (development seed {c['seed']}, `{m['command']}`; "
-                       f"{len(c['constant_dims'])} of {c['obs_dims']} observation dims constant in the demos): "
+            out.append(f"`{method}` under a disturbance on chosen dims (development seed {c['seed']}, "
+                       f"`{m['command']}`; {len(c['constant_dims'])} of {c['obs_dims']} observation dims constant in "
+                       "the demos): "
                        + "; ".join(shown(r) for r in m["rows"]) + ".")
     if (d / "bc_head.json").exists():
         b = json.loads((d / "bc_head.json").read_text())

@@ -145,6 +145,8 @@ def test_disturbance_on_some_observation_dims_only():
         make_env("pendulum", batch_size=[2], obs_noise=0.1, obs_noise_dims=[True, False]).reset()
     with pytest.raises(ValueError, match="set obs_noise"):
         make_env("pendulum", obs_noise_dims=[0])
+    with pytest.raises(ValueError, match="set obs_noise"):  # actuator noise alone: the dims would be ignored
+        make_env("pendulum", act_noise=0.1, obs_noise_dims=[0])
     with pytest.raises(ValueError, match="list of dim indices"):
         Disturbance(0.1, obs_dims=[0.5])
     none = make_env("pendulum", batch_size=[4], seed=3, obs_noise=0.3, obs_noise_dims=[]).reset()

@@ -76,6 +76,9 @@ class Disturbance(Transform):
         self.obs_noise, self.act_noise, self.mode = float(obs_noise), float(act_noise), mode
         self.obs_key, self.act_key = obs_key, act_key
         self.obs_dims = _check_dims(obs_dims)
+        if self.obs_dims is not None and not obs_noise:
+            raise OptionError("obs_dims chooses where the sensor noise goes, but obs_noise is 0: set obs_noise too.")
+        self._mask: torch.Tensor | None = None  # obs_dims as a mask over the observation, built at the first step
         self._generator = torch.Generator()
         self._generator.manual_seed(0 if seed is None else int(seed))
 
@@ -97,33 +100,26 @@ class Disturbance(Transform):
         u = self._draw(x, spec)
         return x + n * u if self.mode == "gaussian" else (1.0 - n) * x + n * u
 
-    def perturb_observation(self, obs: torch.Tensor, spec=None) -> torch.Tensor:
-        """``obs`` as the sensors report it: the disturbance on ``obs_dims`` (all by default), one draw.
-
-        ``spec`` is the observation's spec (a ``Bounded`` box is sampled uniformly in ``mix``
-        mode, anything else normally); inside an env the parent's spec is used.
-        """
-        noisy = self._perturb(obs, self.obs_noise, spec)
-        if self.obs_dims is None:
-            return noisy
-        return torch.where(self._dim_mask(obs), noisy, obs)
-
     def _dim_mask(self, obs: torch.Tensor) -> torch.Tensor:
         d = obs.shape[-1]
-        dims = self.obs_dims
-        if dims.dtype == torch.bool:
-            if dims.numel() != d:
-                raise OptionError(f"obs_dims is a mask of {dims.numel()} dims, but the observation has {d}.")
-            return dims.to(obs.device)
-        if bool(((dims < -d) | (dims >= d)).any()):
-            raise OptionError(f"obs_dims {dims.tolist()} is out of range for an observation of {d} dims.")
-        mask = torch.zeros(d, dtype=torch.bool, device=obs.device)
-        mask[dims.to(obs.device)] = True
-        return mask
+        if self._mask is None or self._mask.shape[0] != d or self._mask.device != obs.device:  # checked once
+            dims = self.obs_dims
+            if dims.dtype == torch.bool:
+                if dims.numel() != d:
+                    raise OptionError(f"obs_dims is a mask of {dims.numel()} dims, but the observation has {d}.")
+                mask = dims
+            else:
+                if bool(((dims < -d) | (dims >= d)).any()):
+                    raise OptionError(f"obs_dims {dims.tolist()} is out of range for an observation of {d} dims.")
+                mask = torch.zeros(d, dtype=torch.bool)
+                mask[dims] = True
+            self._mask = mask.to(obs.device)
+        return self._mask
 
     def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
         spec = self.parent.observation_spec[self.obs_key] if self.parent is not None else None
-        return self.perturb_observation(obs, spec)
+        noisy = self._perturb(obs, self.obs_noise, spec)  # drawn for every dim: a mask never shifts the stream
+        return noisy if self.obs_dims is None else torch.where(self._dim_mask(obs), noisy, obs)
 
     def _inv_apply_transform(self, act: torch.Tensor) -> torch.Tensor:
         spec = self.parent.full_action_spec[self.act_key] if self.parent is not None else None

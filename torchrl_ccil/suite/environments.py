@@ -8,6 +8,8 @@ torch.Size([4, 10, 3])
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
 
@@ -37,7 +39,7 @@ def make_env(
     obs_noise: float = 0.0,
     act_noise: float = 0.0,
     noise_mode: str = "mix",
-    obs_noise_dims=None,
+    obs_noise_dims: Sequence[int] | torch.Tensor | None = None,
     max_steps: int | None = None,
     reuse: bool = False,
     **options,
@@ -73,10 +75,8 @@ def make_env(
             raise OptionError(f"task {task!r} does not take the option(s) {sorted(options)}: {e}") from e
         raise
     transforms = [StepCounter(max_steps or spec.max_steps), InitTracker(), RewardSum()]
-    if obs_noise or act_noise:
+    if obs_noise or act_noise or obs_noise_dims is not None:  # (dims without obs_noise: Disturbance says so)
         transforms.append(Disturbance(obs_noise, act_noise, mode=noise_mode, seed=seed, obs_dims=obs_noise_dims))
-    elif obs_noise_dims is not None:
-        raise OptionError("obs_noise_dims chooses where the sensor noise goes, but obs_noise is 0: set obs_noise too.")
     if isinstance(base, TransformedEnv):  # e.g. a Gymnasium env already in DoubleToFloat: extend, don't nest
         for t in transforms:
             base.append_transform(t)

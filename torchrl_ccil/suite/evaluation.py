@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -48,7 +49,7 @@ def evaluate(
     obs_noise: float = 0.0,
     act_noise: float = 0.0,
     noise_mode: str = "mix",
-    obs_noise_dims=None,
+    obs_noise_dims: Sequence[int] | torch.Tensor | None = None,
     device: str | torch.device = "cpu",
 ) -> EvalResult:
     """Run ``episodes`` full episodes of ``policy`` (deterministic) on ``task``.

@@ -20,9 +20,9 @@ Checkpoints (networks, optimizers, alpha, frame count, RNG states) go to
 ``checkpoint_seconds`` (on this machine a DMC run makes 5-10 frames/s beside the results campaign, so 25k frames
 are over an hour of work), with the CSV logs (resume state, ignored by git); the learning curve and the config go
 to ``results/experts/<task>/``. The replay buffer is kept beside each checkpoint (``runs/experts/<task>/buffer``,
-TorchRL's ``rb.dumps``, which writes the storage's whole capacity: ~150 MB for DMC at ``buffer_size`` 1M), so a resume
-updates at once from the same transitions; without it (``--no-save-buffer``, or a checkpoint of older code) the
-buffer is refilled with ``refill_frames`` frames of the current policy before updates restart.
+TorchRL's ``rb.dumps``, which writes the storage's whole capacity: 134 MB for finger-spin at ``buffer_size``
+1M), so a resume updates at once from the same transitions; without it (``--no-save-buffer``, or a checkpoint of
+older code) the buffer is refilled with ``refill_frames`` frames of the current policy before updates restart.
 """
 
 from __future__ import annotations

@@ -36,6 +36,7 @@ ended).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -55,9 +56,7 @@ def status(tasks) -> None:
     The workers run with ``--no-progress`` (one line per finished stage, in ``runs/table/<task>/campaign.log``), so
     a stage of hours shows nothing there until it ends; its resume file (saved every minute) says how far it is.
     """
-    import json
-
-    import torch
+    import torch  # here: the campaign itself never imports it
 
     now = time.time()
     for task in tasks:

@@ -2,6 +2,7 @@
 
     nice -n 19 python results/table/tune_labels.py --task dmc-cartpole-swingup        # resumable
     python results/table/tune_labels.py --task pendulum --seeds 1 --quick              # smoke
+    python results/table/tune_labels.py --task ant --candidates config backtrack-newton  # a subset, as given
 
 For a task the paper never ran (the DeepMind Control tasks), the table's config starts from the
 nearest listed task's settings; this script is the procedure that then picks its label

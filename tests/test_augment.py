@@ -10,7 +10,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.modules import MLP, Actor
 from torchrl.objectives import BCLoss
 
-from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, ConstantObservationWarning, SolverErrorWarning
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, ConstantObservationWarning, ModelSkillWarning, SolverErrorWarning
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
 
 from conftest import jump_transitions, linear_dynamics, linear_transitions
@@ -416,9 +416,32 @@ def test_observation_dims_constant_in_the_demos_are_reported_and_warned():
     td["observation"], td["next", "observation"] = obs, nxt
     with pytest.warns(ConstantObservationWarning, match="1 observation dims never change") as caught:
         aug = CCILAugment("backtrack", **FAST).fit(make_rb(td))
-    assert len(caught) == 1 and aug.report.constant_observation_dims == [1]
+    assert sum(w.category is ConstantObservationWarning for w in caught) == 1
+    assert aug.report.constant_observation_dims == [1]
     assert aug.report.to_dict()["constant_observation_dims"] == [1]
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConstantObservationWarning)
         assert CCILAugment("backtrack", **FAST).fit(make_rb(linear_transitions(n=256, d=3, k=1)[0])).report \
             .constant_observation_dims == []
+
+
+def test_a_model_no_better_than_nothing_changes_is_measured_and_warned():
+    """``report.skill`` compares the model with predicting s' = s on the same rows; fit warns below half of it."""
+    td, A, B = linear_transitions(n=256, d=3, k=1)
+    step = (td["next", "observation"] - td["observation"]).norm(dim=-1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ModelSkillWarning)
+        exact = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False).fit(make_rb(td))
+    r = exact.report
+    assert r.skill == pytest.approx(1.0, abs=1e-5) and r.beats_no_change == 1.0
+    assert r.no_change_error["mean"] == pytest.approx(step.mean().item(), rel=1e-5)
+    assert r.to_dict()["no_change_error"] == r.no_change_error
+    # a model that predicts no motion at all is exactly the baseline; one that predicts the opposite motion is worse
+    for scale, skill in ((0.0, 0.0), (-1.0, -1.0)):
+        with pytest.warns(ModelSkillWarning, match="of the error of predicting that nothing changes"):
+            aug = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(scale * A, scale * B),
+                              progress=False).fit(make_rb(td))
+        assert aug.report.skill == pytest.approx(skill, abs=1e-5) and aug.report.beats_no_change == 0.0
+    # a trained model reports the same comparison on its validation rows
+    trained = CCILAugment("backtrack", hidden_sizes=(64, 64), epochs=60, progress=False).fit(make_rb(td))
+    assert trained.report.no_change_error["mean"] > 0 and trained.report.skill > 0.5

@@ -4,7 +4,13 @@
 >>> aug = CCILAugment("backtrack", solver="one_step", epsilon=0.5)
 """
 
-from .augment import CCIL_LABELS_KEY, CCILAugment, ConstantObservationWarning, SolverErrorWarning
+from .augment import (
+    CCIL_LABELS_KEY,
+    CCILAugment,
+    ConstantObservationWarning,
+    ModelSkillWarning,
+    SolverErrorWarning,
+)
 from .data import TransitionKeys
 from .dynamics import DynamicsConfig, DynamicsModel, DynamicsReport, ResidualMLP, fit_dynamics, measure_dynamics
 from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts, LabelSummary
@@ -17,6 +23,7 @@ __all__ = [
     "CORRECTIVE_KEY",
     "CCILAugment",
     "ConstantObservationWarning",
+    "ModelSkillWarning",
     "DynamicsConfig",
     "DynamicsModel",
     "DynamicsReport",

@@ -66,6 +66,15 @@ CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batc
 SOLVER_SHARE_WARNING = 0.5
 
 
+# fit warns when the model's validation error is more than this share of the "nothing changes" predictor's
+# (measured on the results table's seed-40 models: 0.004 - 0.34 on every task but racing, 1.32 there)
+MODEL_SKILL_WARNING = 0.5
+
+
+class ModelSkillWarning(UserWarning):
+    """The dynamics model predicts the next state hardly better than "nothing changes" (``aug.report.skill``)."""
+
+
 class ConstantObservationWarning(UserWarning):
     """Some observation dims never change in the demonstrations (``aug.report.constant_observation_dims``)."""
 
@@ -369,6 +378,20 @@ class CCILAugment(Transform):
                 self.build_label_cache(rb)
         else:
             self.calibrate(rb)
+        skill = self.report.skill if self.report is not None else None
+        if skill is not None and skill < 1.0 - MODEL_SKILL_WARNING:
+            r = self.report
+            warnings.warn(
+                f"the dynamics model's validation error (mean {r.val_error['mean']:.4g}) is "
+                f"{1.0 - skill:.0%} of the error of predicting that nothing changes (mean ‖s' − s‖ "
+                f"{r.no_change_error['mean']:.4g}; the model beats it on {r.beats_no_change:.0%} of the rows): "
+                "it has learned little of the dynamics, so its labels are the demonstrations shifted by its own "
+                "error rather than corrective states. More or more varied demonstrations, a looser Lipschitz "
+                "constraint or a larger model may help; compare aug.report.val_error with aug.report."
+                "no_change_error.",
+                ModelSkillWarning,
+                stacklevel=2,
+            )
         dims = self.report.constant_observation_dims if self.report is not None else []
         if dims:
             shown = ", ".join(map(str, dims[:20])) + (", ..." if len(dims) > 20 else "")

@@ -54,6 +54,7 @@ p.add_argument("--methods", nargs="+", default=["bc"],
 p.add_argument("--run-dir", type=Path, default=None,
                help="default runs/table/<task>: the campaign's own, whose fingerprinted model, label and policy files "
                     "are then read back instead of trained again")
+p.add_argument("--again", action="store_true", help="measure methods already in the JSON again")
 args = p.parse_args()
 if 40 <= args.seed <= 49:
     raise SystemExit("seeds 40-49 are the evaluation seeds: use a development seed (e.g. 1)")
@@ -98,6 +99,9 @@ if any(summary.get(k) != v for k, v in settings.items()):
     summary = {}  # measured under other settings: measured again
 methods = summary.get("methods", {})
 for method in args.methods:
+    if method in methods and not args.again:  # its evaluations are deterministic under the seed: not repeated
+        print(f"[dims] {method}: measured before under these settings (--again to repeat)", flush=True)
+        continue
     t0 = time.perf_counter()
     logger = CSVLogger(f"dims_{method}_s{args.seed}", log_dir=str(run_dir / "logs"))
     policy, rec = seed.run(method, hidden, logger)  # resumable; read back where the campaign trained it

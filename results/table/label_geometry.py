@@ -9,7 +9,9 @@ Cells written by the recipe from now on carry the same numbers under ``"geometry
 seed's ``ccil`` cell has a ground-truth audit, its gap (executed label vs intended next state) is
 printed beside the solve's own residual in the model (``‖s_G + f(s_G, a) − s_target‖``) and the
 model's validation error: a gap close to the residual and well above the validation error is the
-solver's error (one-step evaluates ``f`` at the wrong state), not the model's.
+solver's error (one-step evaluates ``f`` at the wrong state), not the model's. ``val_over_no_change`` sets the
+model's validation error against predicting that nothing changes (``‖s' − s‖``): near or above 1, the model
+learned no dynamics and its labels are the data shifted by its error.
 """
 
 from __future__ import annotations
@@ -52,4 +54,12 @@ for task in args.tasks:
                 "accepted": round(counts.get("accepted", 0) / max(counts.get("generated", 1), 1), 4),
                 "audit_gap_mean": audit.get("gap_mean"), "audit_gap_p50": audit.get("gap_p50"),
                 "val_error_mean": val.get("mean"), "val_error_p50": val.get("p50")}
+        # the error of predicting "nothing changes": the cell's own (validation rows) where it was recorded,
+        # else over every demonstration row (cells before 2026-12-16)
+        base = cell.get("dynamics", {}).get("no_change_error", {}).get("mean")
+        if base is None:
+            base = (expert.get(("next", "observation")).float() - expert.get("observation").float()).norm(dim=-1).mean()
+            base = float(base)
+        if val.get("mean") is not None and base > 0:
+            row |= {"no_change_mean": round(base, 6), "val_over_no_change": round(val["mean"] / base, 4)}
     print(json.dumps(row))

@@ -95,6 +95,7 @@ def summarize_task(task):
     seconds_by_seed = defaultdict(list)
     audits = defaultdict(list)
     geometry = defaultdict(list)
+    models = defaultdict(list)
     for c in cells:
         seconds[c["method"]].append(c.get("seconds", 0.0))
         if "identical_to" not in c:  # a reused twin cost nothing
@@ -103,6 +104,9 @@ def summarize_task(task):
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
         if c.get("identical_to"):  # the same labels as the cell it copies: counted once
             continue
+        dyn = c.get("dynamics") or {}
+        if dyn.get("no_change_error"):  # recorded since 2026-12-16
+            models[c["method"]].append(dyn)
         geo = c.get("geometry") or c.get("bc", {}).get("geometry")  # cells before 2026-12-15 kept it under "bc"
         if geo:
             geometry[c["method"]].append(geo)
@@ -111,7 +115,7 @@ def summarize_task(task):
                                                      max(c["label_counts"]["generated"], 1)})
     return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
             "seconds_by_seed": dict(seconds_by_seed), "audits": audits,
-            "geometry": geometry}
+            "geometry": geometry, "models": models}
 
 
 def task_section(task, s) -> list[str]:
@@ -186,6 +190,13 @@ def task_section(task, s) -> list[str]:
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
                   f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
+    for m, rows in s.get("models", {}).items():
+        val = float(np.mean([r["val_error"]["mean"] for r in rows]))
+        base = float(np.mean([r["no_change_error"]["mean"] for r in rows]))
+        beats = float(np.mean([r["beats_no_change"] for r in rows]))
+        lines += ["", f"Dynamics model ({m}, {len(rows)} seeds): validation error mean {val:.3g} against "
+                  f"{base:.3g} for predicting that nothing changes (skill 1 − ε/‖s' − s‖ = {1 - val / base:.2f}; "
+                  f"better than no change on {100 * beats:.0f} % of the validation rows)."]
     same_geo = defaultdict(list)  # methods on the same labels (ccil-states reuses ccil's): one line
     for m, rows in s["geometry"].items():
         same_geo[json.dumps(rows, sort_keys=True)].append(m)

@@ -83,8 +83,8 @@ print(f"[select] {args.task}: {len(data)} transitions, technique {technique}, me
 def row_of(options: dict, report, seconds: float) -> dict:
     eps, k = report.val_error["mean"], report.lipschitz_state["p95"]
     return {"options": options, "epsilon": eps, "epsilon_p95": report.val_error["p95"], "lipschitz": k,
-            "objective": bound_objective(technique, eps, k, step), "epochs_run": report.epochs_run,
-            "best_epoch": report.best_epoch, "seconds": seconds}
+            "objective": bound_objective(technique, eps, k, step), "skill": report.skill,
+            "epochs_run": report.epochs_run, "best_epoch": report.best_epoch, "seconds": seconds}
 
 
 t_start = time.perf_counter()

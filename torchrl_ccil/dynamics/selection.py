@@ -53,6 +53,7 @@ from .training import (
     _percentiles,
     _prediction_errors,
     _save_checkpoint,
+    _versus_no_change,
     constant_dims,
     fit_dynamics,
     load_transitions,
@@ -331,6 +332,7 @@ def fit_candidates(
                 n_val=len(val), epochs_run=epoch + 1, best_epoch=int(best_epoch[k]),
                 history=copy.deepcopy(histories[k]), constant_observation_dims=constant,
                 regularizer=make_regularizer(c.lipschitz_config(), obs_dim + act_dim),
+                **_versus_no_change(val_err, val if len(val) else train, cfg.chunk_size),
             )
             out.append((DynamicsModel(m, keys=keys).eval(), report))
     return out

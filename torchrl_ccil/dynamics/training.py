@@ -142,6 +142,12 @@ class DynamicsReport:
     history: list[dict[str, float]] = field(default_factory=list)
     disagreement: dict[str, float] = field(default_factory=dict)
     """Ensembles: percentiles of the members' spread at the data's own rows (empty for one model)."""
+    no_change_error: dict[str, float] = field(default_factory=dict)
+    """The same percentiles as ``val_error`` for the predictor "nothing changes" (``ŝ' = s``, i.e. ``‖s' − s‖``)
+    on the same rows: the error a model that learned no dynamics at all would have (see :attr:`skill`)."""
+    beats_no_change: float | None = None
+    """Share of those rows where the model's error is below ``‖s' − s‖`` (1.0: better than "nothing changes"
+    everywhere; on rows where the system barely moves a model can be worse than standing still)."""
     constant_observation_dims: list[int] = field(default_factory=list)
     """Observation dims that never change in the data: no model or label can say anything about them, and a
     policy trained on such demonstrations has never seen them vary (on MetaWorld a sensor disturbance on these
@@ -152,6 +158,17 @@ class DynamicsReport:
     def epsilon(self, percentile: int = 95, split: str = "train") -> float:
         """The fitted error ε at a percentile (``split``: ``train`` or ``val``)."""
         return (self.train_error if split == "train" else self.val_error)[f"p{percentile}"]
+
+    @property
+    def skill(self) -> float | None:
+        """``1 − ε_mean / ‖s' − s‖_mean`` on the validation rows: 1 for a perfect model, 0 for one no better
+        than predicting no change, negative for a worse one (None where not measured or nothing moves).
+        Labels of a model without skill are the data shifted by its error, not corrective states: their
+        offsets say nothing about the dynamics (``CCILAugment.fit`` warns, :class:`ModelSkillWarning`)."""
+        base = self.no_change_error.get("mean")
+        if not base or not math.isfinite(base):
+            return None
+        return 1.0 - self.val_error["mean"] / base
 
     def to_dict(self) -> dict:
         """JSON-ready numbers (the regularizer module is left out)."""
@@ -284,6 +301,20 @@ def _prediction_errors(f: ResidualFunction, data: TransitionTensors, chunk: int)
     return torch.cat(errs) if errs else torch.zeros(0)
 
 
+def _no_change_errors(data: TransitionTensors, chunk: int) -> torch.Tensor:
+    """``‖s' − s‖`` per transition: the error of predicting that nothing changes."""
+    errs = [(nxt - obs).norm(dim=-1) for obs, _, nxt in data.chunks(chunk)]
+    return torch.cat(errs) if errs else torch.zeros(0)
+
+
+def _versus_no_change(model_err: torch.Tensor, data: TransitionTensors, chunk: int) -> dict:
+    """The report's ``no_change_error`` and ``beats_no_change`` for the rows ``model_err`` was measured on."""
+    if model_err.numel() == 0:
+        return {}
+    base = _no_change_errors(data, chunk).to(model_err.device)
+    return {"no_change_error": _percentiles(base), "beats_no_change": (model_err < base).float().mean().item()}
+
+
 def _local_lipschitz(
     f: ResidualFunction, data: TransitionTensors, rows: int, seed: int, chunk: int = 1024
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -336,7 +367,8 @@ def measure_dynamics(
         dynamics.train(was_training)
     stats = _percentiles(errs)
     return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0, disagreement=spread,
-                          constant_observation_dims=constant_dims(data, chunk_size))
+                          constant_observation_dims=constant_dims(data, chunk_size),
+                          **_versus_no_change(errs, data, chunk_size))
 
 
 @torch.no_grad()
@@ -672,6 +704,7 @@ def fit_dynamics(
         disagreement=spread,
         constant_observation_dims=constant_dims(data, cfg.chunk_size),
         regularizer=reg,
+        **_versus_no_change(val_err_all, val if len(val) else train, cfg.chunk_size),
     )
     if logger is not None:
         for split, stats in (("train", report.train_error), ("val", report.val_error)):

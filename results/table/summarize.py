@@ -189,7 +189,10 @@ def task_section(task, s) -> list[str]:
                   f"within bound {100 * avg('within_bound'):.1f} %, "
                   f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
                   f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
-                  f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}."]
+                  f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}"
+                  + (f"; gap / ‖s_G − s_t‖ {avg('gap_mean') / avg('distance_mean'):.2f} (near 1: a label misses its "
+                     "promise by as much as it lies off the data, so it carries no correction)"
+                     if avg("distance_mean") else "") + "."]
     for m, rows in s.get("models", {}).items():
         val = float(np.mean([r["val_error"]["mean"] for r in rows]))
         base = float(np.mean([r["no_change_error"]["mean"] for r in rows]))

@@ -1,0 +1,71 @@
+"""Can any training of a task's dynamics model beat predicting that nothing changes? (a development seed)
+
+    nice python results/table/model_skill.py --task f1tenth          # ~5 minutes on one core
+
+Fits the task's authors' model (``recipes/configs/<task>.json``) and four variants on the demonstrations
+(without early stopping; 8× smaller batches for 4× the epochs, i.e. 32× the gradient steps; L = 10; no
+Lipschitz constraint) and prints each one's error against the "nothing changes" predictor on the same
+validation rows (``DynamicsReport.skill`` = 1 − ε/‖s' − s‖; 0: no dynamics learned). Writes
+``results/table/<task>/model_skill.json``. Nothing here trains a policy or touches an evaluation seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+
+import torch  # noqa: E402
+
+from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics  # noqa: E402
+from torchrl_ccil.suite import load_demos  # noqa: E402
+from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--task", default="f1tenth")
+p.add_argument("--seed", type=int, default=1, help="a development seed (never 40-49)")
+args = p.parse_args()
+if 40 <= args.seed <= 49:
+    raise SystemExit("seeds 40-49 are the evaluation seeds: use a development seed (e.g. 1)")
+torch.set_num_threads(1)
+warnings.simplefilter("ignore")  # the ModelSkillWarning is what this script measures
+
+authors = json.loads((ROOT / "recipes" / "configs" / f"{args.task}.json").read_text()).get("dynamics", {})
+authors = {k: (tuple(v) if isinstance(v, list) else v) for k, v in authors.items()}
+base = DynamicsConfig(seed=args.seed, progress=False, **authors)
+longer = dict(batch_size=max(base.batch_size // 8, 1), epochs=4 * base.epochs, patience=10**9)
+variants = {
+    "authors": {},
+    "authors, no early stopping": dict(patience=10**9),
+    "32x the gradient steps": longer,
+    "32x the steps, L = 10": dict(longer, L=10.0),
+    "32x the steps, unregularized": dict(longer, lipschitz="none"),
+}
+rb = load_demos(args.task, allow_pickle=True, progress=False)
+rows = []
+for name, options in variants.items():
+    t0 = time.perf_counter()
+    _, r = fit_dynamics(rb, dataclasses.replace(base, **options))
+    row = {"variant": name, "options": options, "train_error": r.train_error, "val_error": r.val_error,
+           "no_change_error": r.no_change_error, "skill": r.skill, "beats_no_change": r.beats_no_change,
+           "lipschitz_state_p95": r.lipschitz_state["p95"], "best_epoch": r.best_epoch, "epochs_run": r.epochs_run,
+           "seconds": time.perf_counter() - t0}
+    rows.append(row)
+    print(f"{name:30s} train ε {r.train_error['mean']:.4g} | val ε {r.val_error['mean']:.4g} (p50 "
+          f"{r.val_error['p50']:.4g}) | no change {r.no_change_error['mean']:.4g} | skill {r.skill:.3f}, better "
+          f"on {r.beats_no_change:.0%} of rows | K p95 {r.lipschitz_state['p95']:.3g} | best epoch "
+          f"{r.best_epoch}/{r.epochs_run} [{row['seconds']:.0f}s]", flush=True)
+out = ROOT / "results" / "table" / args.task / "model_skill.json"
+atomic_write_json(out, {"task": args.task, "seed": args.seed, "transitions": len(rb), "rows": rows,
+                        "command": "python results/table/model_skill.py " + " ".join(sys.argv[1:]),
+                        "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"})
+print(f"written {out.relative_to(ROOT)}")

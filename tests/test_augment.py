@@ -436,12 +436,15 @@ def test_a_model_no_better_than_nothing_changes_is_measured_and_warned():
     assert r.skill == pytest.approx(1.0, abs=1e-5) and r.beats_no_change == 1.0
     assert r.no_change_error["mean"] == pytest.approx(step.mean().item(), rel=1e-5)
     assert r.to_dict()["no_change_error"] == r.no_change_error
+    assert r.skill_by_dim == pytest.approx([1.0, 1.0, 1.0], abs=1e-5)
     # a model that predicts no motion at all is exactly the baseline; one that predicts the opposite motion is worse
     for scale, skill in ((0.0, 0.0), (-1.0, -1.0)):
-        with pytest.warns(ModelSkillWarning, match="of the error of predicting that nothing changes"):
+        with pytest.warns(ModelSkillWarning, match="nothing changes.*predicts the motion of 0 of the 3 moving dims"):
             aug = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(scale * A, scale * B),
                               progress=False).fit(make_rb(td))
         assert aug.report.skill == pytest.approx(skill, abs=1e-5) and aug.report.beats_no_change == 0.0
+        # per dim, 1 − Σ(predicted − true step)² / Σ(true step)²: 0 for no motion, 1 − 2² for the opposite one
+        assert aug.report.skill_by_dim == pytest.approx([1.0 - (1.0 - scale) ** 2] * 3, abs=1e-5)
     # a trained model reports the same comparison on its validation rows
     trained = CCILAugment("backtrack", hidden_sizes=(64, 64), epochs=60, progress=False).fit(make_rb(td))
     assert trained.report.no_change_error["mean"] > 0 and trained.report.skill > 0.5

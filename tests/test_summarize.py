@@ -65,7 +65,8 @@ def test_the_model_against_no_change_and_the_labels_gap_against_their_offset_are
     write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0})
     path = here / "hopper" / "cells" / "hopper_s40_ccil.json"
     cell = json.loads(path.read_text())
-    cell["dynamics"] = {"val_error": {"mean": 0.5}, "no_change_error": {"mean": 2.0}, "beats_no_change": 0.9}
+    cell["dynamics"] = {"val_error": {"mean": 0.5}, "no_change_error": {"mean": 2.0}, "beats_no_change": 0.9,
+                        "skill_by_dim": [0.9, None, 0.5, -1.0]}
     cell["label_counts"] = {"generated": 10, "accepted": 10}
     cell["audit"] = {"labels": 10, "gap_mean": 0.3, "gap_p90": 0.5, "within_bound": 1.0, "bound_mean": 3.0,
                      "tightness": 10.0, "floor_p50": 0.01, "gap_over_floor_p50": 30.0, "distance_mean": 1.2}
@@ -73,5 +74,6 @@ def test_the_model_against_no_change_and_the_labels_gap_against_their_offset_are
     summarize.main()
     table = (summarize.ROOT / "results" / "table.md").read_text()
     assert "validation error mean 0.5 against 2 for predicting that nothing changes (skill 1 − ε/‖s' − s‖ = 0.75; " \
-           "better than no change on 90 % of the validation rows)" in table
+           "better than no change on 90 % of the validation rows; per observation dim, median skill 0.50, lowest " \
+           "-1.00)" in table
     assert "gap / ‖s_G − s_t‖ 0.25 (near 1" in table

@@ -381,6 +381,11 @@ class CCILAugment(Transform):
         skill = self.report.skill if self.report is not None else None
         if skill is not None and skill < 1.0 - MODEL_SKILL_WARNING:
             r = self.report
+            by_dim = [(x, d) for d, x in enumerate(r.skill_by_dim) if x is not None]
+            poor = sorted(d for x, d in by_dim if x < 1.0 - MODEL_SKILL_WARNING)
+            dims = (f" Per dim (aug.report.skill_by_dim), it predicts the motion of {len(by_dim) - len(poor)} of the "
+                    f"{len(by_dim)} moving dims; the others ({', '.join(map(str, poor[:12]))}"
+                    f"{', ...' if len(poor) > 12 else ''}) dominate the error in data units.") if by_dim else ""
             warnings.warn(
                 f"the dynamics model's validation error (mean {r.val_error['mean']:.4g}) is "
                 f"{1.0 - skill:.0%} of the error of predicting that nothing changes (mean ‖s' − s‖ "
@@ -388,7 +393,7 @@ class CCILAugment(Transform):
                 "it has learned little of the dynamics, so its labels are the demonstrations shifted by its own "
                 "error rather than corrective states. More or more varied demonstrations, a looser Lipschitz "
                 "constraint or a larger model may help; compare aug.report.val_error with aug.report."
-                "no_change_error.",
+                f"no_change_error.{dims}",
                 ModelSkillWarning,
                 stacklevel=2,
             )

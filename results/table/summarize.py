@@ -197,9 +197,12 @@ def task_section(task, s) -> list[str]:
         val = float(np.mean([r["val_error"]["mean"] for r in rows]))
         base = float(np.mean([r["no_change_error"]["mean"] for r in rows]))
         beats = float(np.mean([r["beats_no_change"] for r in rows]))
+        per_dim = [x for r in rows for x in r.get("skill_by_dim") or [] if x is not None]
         lines += ["", f"Dynamics model ({m}, {len(rows)} seeds): validation error mean {val:.3g} against "
                   f"{base:.3g} for predicting that nothing changes (skill 1 − ε/‖s' − s‖ = {1 - val / base:.2f}; "
-                  f"better than no change on {100 * beats:.0f} % of the validation rows)."]
+                  f"better than no change on {100 * beats:.0f} % of the validation rows"
+                  + (f"; per observation dim, median skill {float(np.median(per_dim)):.2f}, lowest "
+                     f"{min(per_dim):.2f}" if per_dim else "") + ")."]
     same_geo = defaultdict(list)  # methods on the same labels (ccil-states reuses ccil's): one line
     for m, rows in s["geometry"].items():
         same_geo[json.dumps(rows, sort_keys=True)].append(m)

@@ -332,7 +332,7 @@ def fit_candidates(
                 n_val=len(val), epochs_run=epoch + 1, best_epoch=int(best_epoch[k]),
                 history=copy.deepcopy(histories[k]), constant_observation_dims=constant,
                 regularizer=make_regularizer(c.lipschitz_config(), obs_dim + act_dim),
-                **_versus_no_change(val_err, val if len(val) else train, cfg.chunk_size),
+                **_versus_no_change(f, val_err, val if len(val) else train, cfg.chunk_size),
             )
             out.append((DynamicsModel(m, keys=keys).eval(), report))
     return out

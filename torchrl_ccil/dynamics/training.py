@@ -148,6 +148,11 @@ class DynamicsReport:
     beats_no_change: float | None = None
     """Share of those rows where the model's error is below ``‖s' − s‖`` (1.0: better than "nothing changes"
     everywhere; on rows where the system barely moves a model can be worse than standing still)."""
+    skill_by_dim: list[float | None] = field(default_factory=list)
+    """Per observation dim, ``1 − Σ(ŝ'_d − s'_d)² / Σ(s'_d − s_d)²`` on the same rows (None where the dim never
+    moves): how much of each dim's own motion the model predicts, whatever the dims' units. :attr:`skill` is in
+    data units, so it follows the dims with the largest steps; on observations that mix scales (a drone's
+    millimetre positions beside its last action in RPM) read both."""
     constant_observation_dims: list[int] = field(default_factory=list)
     """Observation dims that never change in the data: no model or label can say anything about them, and a
     policy trained on such demonstrations has never seen them vary (on MetaWorld a sensor disturbance on these
@@ -307,12 +312,20 @@ def _no_change_errors(data: TransitionTensors, chunk: int) -> torch.Tensor:
     return torch.cat(errs) if errs else torch.zeros(0)
 
 
-def _versus_no_change(model_err: torch.Tensor, data: TransitionTensors, chunk: int) -> dict:
-    """The report's ``no_change_error`` and ``beats_no_change`` for the rows ``model_err`` was measured on."""
+@torch.no_grad()
+def _versus_no_change(f: ResidualFunction, model_err: torch.Tensor, data: TransitionTensors, chunk: int) -> dict:
+    """The report's ``no_change_error``, ``beats_no_change`` and ``skill_by_dim`` for the rows ``model_err`` was
+    measured on (one more pass of the model: per-dim sums, so memory stays one chunk)."""
     if model_err.numel() == 0:
         return {}
     base = _no_change_errors(data, chunk).to(model_err.device)
-    return {"no_change_error": _percentiles(base), "beats_no_change": (model_err < base).float().mean().item()}
+    sse, sst = 0.0, 0.0
+    for obs, act, nxt in data.chunks(chunk):
+        sse = sse + ((obs + f(obs, act)) - nxt).pow(2).sum(0)
+        sst = sst + (nxt - obs).pow(2).sum(0)
+    by_dim = [None if t == 0 else 1.0 - e / t for e, t in zip(sse.tolist(), sst.tolist())]
+    return {"no_change_error": _percentiles(base), "beats_no_change": (model_err < base).float().mean().item(),
+            "skill_by_dim": by_dim}
 
 
 def _local_lipschitz(
@@ -363,12 +376,13 @@ def measure_dynamics(
         errs = _prediction_errors(f, data, chunk_size)
         ks, ka = _local_lipschitz(f, data, lipschitz_rows, seed)
         spread = _disagreement(f, data, chunk_size) if f.disagreement is not None else {}
+        versus = _versus_no_change(f, errs, data, chunk_size)
     finally:
         dynamics.train(was_training)
     stats = _percentiles(errs)
     return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0, disagreement=spread,
                           constant_observation_dims=constant_dims(data, chunk_size),
-                          **_versus_no_change(errs, data, chunk_size))
+                          **versus)
 
 
 @torch.no_grad()
@@ -704,7 +718,7 @@ def fit_dynamics(
         disagreement=spread,
         constant_observation_dims=constant_dims(data, cfg.chunk_size),
         regularizer=reg,
-        **_versus_no_change(val_err_all, val if len(val) else train, cfg.chunk_size),
+        **_versus_no_change(f, val_err_all, val if len(val) else train, cfg.chunk_size),
     )
     if logger is not None:
         for split, stats in (("train", report.train_error), ("val", report.val_error)):

@@ -532,7 +532,8 @@ class Seed:
                 labels["max_disagreement"] = cfg.filter_threshold
             # a killed fit resumes from its own file (named by everything it depends on) instead of starting over
             # (new demonstrations: a new file, not an error)
-            digest = hashlib.sha1(json.dumps([dyn, self.demo_digest], sort_keys=True,
+            keyed = {k: v for k, v in dyn.items() if not (k == "val_metric" and v == "mse")}  # added later
+            digest = hashlib.sha1(json.dumps([keyed, self.demo_digest], sort_keys=True,
                                              default=str).encode()).hexdigest()[:10]
             dyn["checkpoint"] = str(self.run_dir / "dynamics" / f"{cfg.task}_s{self.seed}_{kind}_{digest}.pt")
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
@@ -553,6 +554,8 @@ class Seed:
         # options added later, at their defaults, leave the key as it was (caches of earlier runs stay valid)
         if dyn.get("ensemble") == 1:
             dyn.pop("ensemble")
+        if dyn.get("val_metric") == "mse":
+            dyn.pop("val_metric")
         dyn.pop("checkpoint"), dyn.pop("checkpoint_seconds")  # where a fit resumes from, not what it learns
         if lab.get("max_disagreement") is None:
             lab.pop("max_disagreement")

@@ -311,3 +311,50 @@ def test_a_resume_file_of_another_fit_is_an_error(tmp_path):
     fit_dynamics(td, DynamicsConfig(epochs=2, checkpoint=str(ckpt), chunk_size=64, **SMALL))
     with pytest.raises(TypeError, match="checkpoint must be a file path"):
         DynamicsConfig(checkpoint=3)
+
+
+def test_a_few_huge_steps_can_carry_the_validation_mse_and_val_metric_mean_measures_past_them():
+    """Like a drone's reset rows (last-action dims jumping from 0 RPM): a handful of rows with enormous steps."""
+    import warnings
+
+    from torchrl_ccil.dynamics import EarlyStoppingWarning
+    from torchrl_ccil.dynamics.training import _fit_fingerprint, load_transitions
+
+    td, _, _ = linear_transitions(n=600, d=3)
+    nxt = td["next", "observation"].clone()
+    nxt[::100, 0] += 1e4  # 6 rows whose step is ~1e4 against a typical 0.5
+    td["next", "observation"] = nxt
+    kw = dict(epochs=12, patience=12, **SMALL)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _, mse = fit_dynamics(td, DynamicsConfig(**kw))
+        _, mean = fit_dynamics(td, DynamicsConfig(val_metric="mean", **kw))
+    assert "val_mean" in mean.history[0] and "val_mean" not in mse.history[0]
+    chosen = min(range(len(mean.history)), key=lambda e: mean.history[e]["val_mean"])
+    assert mean.best_epoch == chosen  # the returned model is the one with the lowest mean error
+    first_best = [w for w in caught if issubclass(w.category, EarlyStoppingWarning)]
+    assert (mse.best_epoch == 0) == any("validation mse" in str(w.message) for w in first_best)
+    assert mean.val_error["mean"] <= mse.val_error["mean"] + 1e-6
+    # the option is part of what a resume file must agree on, except at its default (files written before it)
+    data = load_transitions(td)
+    default, other = DynamicsConfig(**kw), DynamicsConfig(val_metric="mean", **kw)
+    assert _fit_fingerprint(default, data) != _fit_fingerprint(other, data)
+    with pytest.raises(ValueError, match="val_metric must be one of"):
+        DynamicsConfig(val_metric="median")
+
+
+def test_a_fit_whose_first_epoch_stayed_best_warns_and_says_which_metric():
+    import warnings
+
+    from torchrl_ccil.dynamics import EarlyStoppingWarning
+    from torchrl_ccil.dynamics.training import _warn_if_first_epoch_best
+
+    with pytest.warns(EarlyStoppingWarning, match="validation mse was lowest after the first of 21 epochs.*val_metric"):
+        _warn_if_first_epoch_best(0, 21, "mse")
+    with pytest.warns(EarlyStoppingWarning, match="validation mean was lowest") as caught:
+        _warn_if_first_epoch_best(0, 21, "mean")
+    assert "val_metric" not in str(caught[0].message)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EarlyStoppingWarning)
+        _warn_if_first_epoch_best(3, 21, "mse")
+        _warn_if_first_epoch_best(0, 1, "mse")  # one epoch: nothing to compare

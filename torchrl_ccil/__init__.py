@@ -12,7 +12,15 @@ from .augment import (
     SolverErrorWarning,
 )
 from .data import TransitionKeys
-from .dynamics import DynamicsConfig, DynamicsModel, DynamicsReport, ResidualMLP, fit_dynamics, measure_dynamics
+from .dynamics import (
+    DynamicsConfig,
+    DynamicsModel,
+    DynamicsReport,
+    EarlyStoppingWarning,
+    ResidualMLP,
+    fit_dynamics,
+    measure_dynamics,
+)
 from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts, LabelSummary
 
 __version__ = "0.1.0"
@@ -27,6 +35,7 @@ __all__ = [
     "DynamicsConfig",
     "DynamicsModel",
     "DynamicsReport",
+    "EarlyStoppingWarning",
     "LabelConfig",
     "LabelCounts",
     "LabelSummary",

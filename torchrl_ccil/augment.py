@@ -67,7 +67,7 @@ SOLVER_SHARE_WARNING = 0.5
 
 
 # fit warns when the model's validation error is more than this share of the "nothing changes" predictor's
-# (measured on the results table's seed-40 models: 0.004 - 0.34 on every task but racing, 1.32 there)
+# (measured on the results table's seed-40 models: 0.004 - 0.34 on every task but racing, 1.00 there)
 MODEL_SKILL_WARNING = 0.5
 
 

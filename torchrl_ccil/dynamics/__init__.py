@@ -21,6 +21,7 @@ from .selection import SelectionResult, batchable, bound_objective, fit_candidat
 from .training import (
     DynamicsConfig,
     DynamicsReport,
+    EarlyStoppingWarning,
     StorageTransitions,
     TransitionTensors,
     bake_parametrizations,
@@ -34,6 +35,7 @@ __all__ = [
     "DynamicsConfig",
     "DynamicsModel",
     "DynamicsReport",
+    "EarlyStoppingWarning",
     "EnsembleResidualMLP",
     "JacobianPenalty",
     "LipschitzConfig",

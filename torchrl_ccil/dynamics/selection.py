@@ -54,6 +54,7 @@ from .training import (
     _prediction_errors,
     _save_checkpoint,
     _versus_no_change,
+    _warn_if_first_epoch_best,
     constant_dims,
     fit_dynamics,
     load_transitions,
@@ -236,14 +237,15 @@ def fit_candidates(
 
         losses = vmap(member, in_dims=(0, 0, 0, 0, None, None), randomness="different")
 
-        def val_mse() -> torch.Tensor:  # [K]: each candidate's mean squared error in data units
+        def val_mse() -> torch.Tensor:  # [K]: each candidate's validation score (cfg.val_metric) in data units
             check = val if len(val) else train
             total = torch.zeros(K, device=device)
             for obs, act, nxt in check.chunks(cfg.chunk_size):
                 z = net.normalize_input(obs, act)
                 outs = net.member_outputs(z.unsqueeze(0).expand(K, *z.shape))
                 pred = obs + net.out_shift + net.out_scale * outs
-                total += (pred - nxt).norm(dim=-1).pow(2).sum(-1)
+                err = (pred - nxt).norm(dim=-1)
+                total += (err.pow(2) if cfg.val_metric == "mse" else err).sum(-1)
             return total / len(check)
 
         best_val = torch.full((K,), math.inf, device=device)
@@ -302,7 +304,7 @@ def fit_candidates(
             seconds = time.perf_counter() - t0
             for k in range(K):
                 histories[k].append({"epoch": epoch, "train_loss": float(total[k]) / max(batches, 1),
-                                     "val_mse": float(v[k]), "seconds": seconds / K})
+                                     f"val_{cfg.val_metric}": float(v[k]), "seconds": seconds / K})
             if bool((bad >= cfg.patience).all()):
                 break
             if checkpoint is not None and time.monotonic() - last_save >= checkpoint_seconds:
@@ -334,6 +336,7 @@ def fit_candidates(
                 regularizer=make_regularizer(c.lipschitz_config(), obs_dim + act_dim),
                 **_versus_no_change(f, val_err, val if len(val) else train, cfg.chunk_size),
             )
+            _warn_if_first_epoch_best(int(best_epoch[k]), epoch + 1, cfg.val_metric, what=f"candidate {k}")
             out.append((DynamicsModel(m, keys=keys).eval(), report))
     return out
 

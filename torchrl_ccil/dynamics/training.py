@@ -8,6 +8,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -47,6 +48,23 @@ __all__ = [
 ]
 
 PERCENTILES = (50, 90, 95, 99, 100)
+VAL_METRICS = ("mse", "mean")
+
+
+class EarlyStoppingWarning(UserWarning):
+    """The validation error was never lower than after the first epoch: the first epoch's model is returned."""
+
+
+def _warn_if_first_epoch_best(best_epoch: int, epochs_run: int, metric: str, what: str = "the model") -> None:
+    if best_epoch == 0 and epochs_run > 1:
+        hint = (" A few rows with huge steps can carry a squared error alone (measure with val_metric='mean', the "
+                "report's ε)." if metric == "mse" else "")
+        warnings.warn(
+            f"{what}'s validation {metric} was lowest after the first of {epochs_run} epochs, so the first epoch's "
+            f"weights are returned: training made it worse on the held-out rows, or the held-out error is not "
+            f"measuring what training improves.{hint} The report's history has the per-epoch numbers.",
+            EarlyStoppingWarning, stacklevel=3,
+        )
 
 
 @dataclass
@@ -71,6 +89,11 @@ class DynamicsConfig(LipschitzParams):
     weight_decay: float = 1e-5
     val_fraction: float = 0.1
     patience: int = 20
+    val_metric: str = "mse"
+    """What early stopping and the returned model's choice minimize on the held-out rows: ``"mse"`` (the mean
+    squared error in data units) or ``"mean"`` (the mean error ``‖ŝ' − s'‖``, the report's ε). A handful of
+    rows with huge steps (a reset that zeroes part of the observation) can carry the MSE alone: on drone-hover
+    8 of 24,010 validation rows kept the MSE's best at epoch 0 while the mean error fell by a third."""
     seed: int = 0
     device: str = "cpu"
     progress: bool = True
@@ -102,6 +125,7 @@ class DynamicsConfig(LipschitzParams):
         self.lipschitz = resolve_lipschitz_name(self.lipschitz)
         self.hidden_sizes = check_sizes("hidden_sizes", self.hidden_sizes)
         check_choice("activation", self.activation, ACTIVATIONS)
+        check_choice("val_metric", self.val_metric, VAL_METRICS)
         self.val_fraction = check_float("val_fraction", self.val_fraction, minimum=0.0)
         if not self.val_fraction < 1.0:
             raise OptionError(f"val_fraction must be in [0, 1), got {self.val_fraction}.")
@@ -472,6 +496,8 @@ def split_train_val(data: TransitionTensors, cfg: DynamicsConfig):
     return data.subset(perm[:n_val]), data.subset(perm[n_val:]), g
 
 
+# options added after resume files existed: left out of the fingerprint at their default, so those files resume
+_ADDED_LATER = {"val_metric": "mse"}
 # what a resume file must agree on: everything that changes the fit's result (not where or how fast it runs)
 _NOT_FINGERPRINTED = frozenset({"progress", "device", "chunk_size", "max_in_memory_bytes", "checkpoint",
                                 "checkpoint_seconds"})
@@ -480,7 +506,8 @@ _NOT_FINGERPRINTED = frozenset({"progress", "device", "chunk_size", "max_in_memo
 def _fit_fingerprint(cfg: DynamicsConfig, data: TransitionTensors) -> str:
     """A hash of the fit's options and of every usable transition (bytes, dtype, storage row)."""
     h = hashlib.sha1()
-    opts = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _NOT_FINGERPRINTED}
+    opts = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _NOT_FINGERPRINTED
+            and not (f.name in _ADDED_LATER and getattr(cfg, f.name) == _ADDED_LATER[f.name])}
     h.update(json.dumps(opts, sort_keys=True, default=str).encode())
     first = data.get(torch.zeros(1, dtype=torch.long, device=data.device))
     h.update(f"{len(data)} {[(t.dtype, tuple(t.shape[1:])) for t in first]}".encode())
@@ -668,16 +695,20 @@ def fit_dynamics(
             net.eval()
             with torch.no_grad():
                 check = val if len(val) else train
-                val_err = _prediction_errors(f, check, cfg.chunk_size).pow(2).mean().item()
+                errs = _prediction_errors(f, check, cfg.chunk_size)
+                val_err = errs.pow(2).mean().item()
+                score = val_err if cfg.val_metric == "mse" else errs.mean().item()
             row = {"epoch": epoch, "train_loss": total / max(batches, 1), "val_mse": val_err,
                    "seconds": time.perf_counter() - t_epoch}  # training + validation of this epoch
+            if cfg.val_metric != "mse":
+                row[f"val_{cfg.val_metric}"] = score
             history.append(row)
             bar.set_postfix(loss=f"{row['train_loss']:.3g}", val=f"{val_err:.3g}")
             if logger is not None:
                 logger.log_scalar("dynamics/train_loss", row["train_loss"], step=epoch)
                 logger.log_scalar("dynamics/val_mse", val_err, step=epoch)
-            if val_err < best_val - 1e-12:
-                best_val, best_epoch, bad_epochs = val_err, epoch, 0
+            if score < best_val - 1e-12:
+                best_val, best_epoch, bad_epochs = score, epoch, 0
                 best_state = copy.deepcopy(net.state_dict())
             else:
                 bad_epochs += 1
@@ -703,6 +734,7 @@ def fit_dynamics(
     else:
         bake_parametrizations(net)
         spread = {}
+    _warn_if_first_epoch_best(best_epoch, epoch + 1, cfg.val_metric)
     model = DynamicsModel(net, keys=keys)
     model.eval()
     report = DynamicsReport(

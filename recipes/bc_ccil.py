@@ -617,8 +617,10 @@ class Seed:
     def bc_resume(self, method: str, hidden) -> Path:
         """Where one policy's training resumes from: named by everything it depends on (settings, seed, method,
         width, demonstrations), so a file of another configuration is never read."""
-        key = json.dumps([measured_config(dataclasses.asdict(self.cfg)), method, self.seed, list(hidden),
-                          self.demo_digest], sort_keys=True, default=str)
+        settings = measured_config(dataclasses.asdict(self.cfg))
+        if settings.get("dynamics.val_metric") == "mse":  # added later: at its default the name stays as it was
+            settings.pop("dynamics.val_metric")
+        key = json.dumps([settings, method, self.seed, list(hidden), self.demo_digest], sort_keys=True, default=str)
         digest = hashlib.sha1(key.encode()).hexdigest()[:10]
         return self.run_dir / "bc" / f"{self.cfg.task}_s{self.seed}_{method}_{'x'.join(map(str, hidden))}_{digest}.pt"
 

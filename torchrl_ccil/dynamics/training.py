@@ -343,10 +343,10 @@ def _versus_no_change(f: ResidualFunction, model_err: torch.Tensor, data: Transi
     if model_err.numel() == 0:
         return {}
     base = _no_change_errors(data, chunk).to(model_err.device)
-    sse, sst = 0.0, 0.0
+    sse, sst = 0.0, 0.0  # summed in float64: millions of rows stay exact enough for a ratio
     for obs, act, nxt in data.chunks(chunk):
-        sse = sse + ((obs + f(obs, act)) - nxt).pow(2).sum(0)
-        sst = sst + (nxt - obs).pow(2).sum(0)
+        sse = sse + ((obs + f(obs, act)) - nxt).double().pow(2).sum(0)
+        sst = sst + (nxt - obs).double().pow(2).sum(0)
     by_dim = [None if t == 0 else 1.0 - e / t for e, t in zip(sse.tolist(), sst.tolist())]
     return {"no_change_error": _percentiles(base), "beats_no_change": (model_err < base).float().mean().item(),
             "skill_by_dim": by_dim}

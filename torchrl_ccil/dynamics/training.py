@@ -330,23 +330,19 @@ def _prediction_errors(f: ResidualFunction, data: TransitionTensors, chunk: int)
     return torch.cat(errs) if errs else torch.zeros(0)
 
 
-def _no_change_errors(data: TransitionTensors, chunk: int) -> torch.Tensor:
-    """``‖s' − s‖`` per transition: the error of predicting that nothing changes."""
-    errs = [(nxt - obs).norm(dim=-1) for obs, _, nxt in data.chunks(chunk)]
-    return torch.cat(errs) if errs else torch.zeros(0)
-
-
 @torch.no_grad()
 def _versus_no_change(f: ResidualFunction, model_err: torch.Tensor, data: TransitionTensors, chunk: int) -> dict:
     """The report's ``no_change_error``, ``beats_no_change`` and ``skill_by_dim`` for the rows ``model_err`` was
     measured on (one more pass of the model: per-dim sums, so memory stays one chunk)."""
     if model_err.numel() == 0:
         return {}
-    base = _no_change_errors(data, chunk).to(model_err.device)
-    sse, sst = 0.0, 0.0  # summed in float64: millions of rows stay exact enough for a ratio
+    sse, sst, norms = 0.0, 0.0, []  # one pass; sums in float64: millions of rows stay exact enough for a ratio
     for obs, act, nxt in data.chunks(chunk):
+        step = nxt - obs
+        norms.append(step.norm(dim=-1))
         sse = sse + ((obs + f(obs, act)) - nxt).double().pow(2).sum(0)
-        sst = sst + (nxt - obs).double().pow(2).sum(0)
+        sst = sst + step.double().pow(2).sum(0)
+    base = torch.cat(norms).to(model_err.device)
     by_dim = [None if t == 0 else 1.0 - e / t for e, t in zip(sse.tolist(), sst.tolist())]
     return {"no_change_error": _percentiles(base), "beats_no_change": (model_err < base).float().mean().item(),
             "skill_by_dim": by_dim}

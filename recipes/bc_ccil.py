@@ -168,6 +168,9 @@ class Config:
     """0: the paper's Table 4 count"""
     demo_seed: int = 0
     """demonstrations are shared by every seed; training and evaluation vary"""
+    exclude_key: str = ""
+    """a bool key of the demonstrations whose rows train BC but are neither dynamics targets nor label sources
+    (the drones: "is_init", each episode's first step from the reset's zeroed last-RPM inputs); empty: none"""
     dynamics: DynamicsConfig = field(default_factory=lambda: DynamicsConfig(lipschitz="sampled"))
     labels: LabelConfig = field(default_factory=lambda: LabelConfig(technique="disturbed_action", epsilon=1.0))
     bc: BCConfig = field(default_factory=BCConfig)
@@ -481,9 +484,13 @@ def expert_transitions(cfg: Config, progress: bool = False) -> TensorDict:
     recipe reads, copied out of the storage."""
     rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed, allow_pickle=True, progress=progress)
     expert = rb.storage[: len(rb.storage)]
+    if cfg.exclude_key and cfg.exclude_key not in expert.keys(True):
+        raise SystemExit(f"exclude_key {cfg.exclude_key!r} is not in {cfg.task}'s demonstrations "
+                         f"(keys: {sorted(map(str, expert.keys(True, True)))}).")
     return expert.select(*[k for k in ("observation", "action", ("next", "observation"), ("next", "done"),
-                                       ("next", "terminated"), ("next", "truncated"), "episode")
-                           if k in expert.keys(True)]).clone()
+                                       ("next", "terminated"), ("next", "truncated"), "episode",
+                                       cfg.exclude_key or None)
+                           if k is not None and k in expert.keys(True)]).clone()
 
 
 def demos_digest(expert: TensorDict) -> str:
@@ -533,12 +540,14 @@ class Seed:
             # a killed fit resumes from its own file (named by everything it depends on) instead of starting over
             # (new demonstrations: a new file, not an error)
             keyed = {k: v for k, v in dyn.items() if not (k == "val_metric" and v == "mse")}  # added later
+            if cfg.exclude_key:  # added later too: in the name only when set
+                keyed["exclude_key"] = cfg.exclude_key
             digest = hashlib.sha1(json.dumps([keyed, self.demo_digest], sort_keys=True,
                                              default=str).encode()).hexdigest()[:10]
             dyn["checkpoint"] = str(self.run_dir / "dynamics" / f"{cfg.task}_s{self.seed}_{kind}_{digest}.pt")
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
             aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,
-                              device=cfg.dynamics.device, **dyn)
+                              device=cfg.dynamics.device, exclude_key=cfg.exclude_key or None, **dyn)
             t0 = time.perf_counter()
             self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
             print(f"[bc_ccil] s{self.seed} dynamics ({kind}): {time.perf_counter() - t0:.0f}s, "
@@ -560,6 +569,8 @@ class Seed:
         if lab.get("max_disagreement") is None:
             lab.pop("max_disagreement")
         parts = [dyn, lab, self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows]
+        if self.cfg.exclude_key:
+            parts.append({"exclude_key": self.cfg.exclude_key})
         if kind == "ens":
             parts.append([self.cfg.filter_ensemble, self.cfg.filter_threshold])
         if kind == "sel":
@@ -620,6 +631,8 @@ class Seed:
         settings = measured_config(dataclasses.asdict(self.cfg))
         if settings.get("dynamics.val_metric") == "mse":  # added later: at its default the name stays as it was
             settings.pop("dynamics.val_metric")
+        if settings.get("exclude_key") == "":  # the same
+            settings.pop("exclude_key")
         key = json.dumps([settings, method, self.seed, list(hidden), self.demo_digest], sort_keys=True, default=str)
         digest = hashlib.sha1(key.encode()).hexdigest()[:10]
         return self.run_dir / "bc" / f"{self.cfg.task}_s{self.seed}_{method}_{'x'.join(map(str, hidden))}_{digest}.pt"

@@ -140,3 +140,55 @@ def test_loading_a_state_that_is_not_ccil_is_a_clear_error():
     aug = CCILAugment(**OPTS)
     with pytest.raises(Exception, match="not a CCILAugment state"):
         aug.load_state_dict({"_extra_state": {"version": 99}})
+
+
+def _with_resets(n=256, resets=16):
+    """Linear transitions whose every 16th row is a 'reset': a flagged row with a jump no smooth model fits."""
+    td = linear_transitions(n)[0]
+    init = torch.zeros(n, 1, dtype=torch.bool)
+    init[:: n // resets] = True
+    td.set("is_init", init)
+    td["next", "observation"][init.squeeze(-1)] += 1000.0
+    td.set(("next", "done"), torch.zeros(n, 1, dtype=torch.bool))
+    return td, init.squeeze(-1)
+
+
+@pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
+def test_exclude_key_leaves_flagged_rows_out_of_the_model_and_the_labels_only(technique):
+    td, init = _with_resets()
+    rb = _buffer(td)
+    kw = dict(technique=technique, epsilon=1.0, num_labels=2, delta=0.1) if technique == "disturbed_action" else {}
+    plain = CCILAugment(**kw, **OPTS).fit(rb)
+    aug = CCILAugment(**kw, **OPTS, exclude_key="is_init").fit(rb)
+    assert plain.report.n_train + plain.report.n_val == 256
+    assert aug.report.n_train + aug.report.n_val == 256 - int(init.sum())  # the dynamics never saw them
+    assert aug.report.val_error["p100"] < 10 < plain.report.train_error["p100"]
+    out = aug.write_labels(rb, include_expert=True, progress=False).storage
+    written = out[: len(out)]
+    expert = written[~written["is_corrective"]]
+    for key in ("observation", "action", ("next", "observation")):
+        assert torch.equal(expert[key], td[key])  # every expert row stays, flagged or not, bit-identical
+    labels = written[written["is_corrective"]]
+    assert not init[labels["ccil", "source_index"]].any()  # no label from a flagged row
+    assert aug.counts.unusable == int(init.sum()) * aug.labels_per_row
+    twin = CCILAugment(**aug.options())
+    assert twin.keys.exclude == "is_init"
+    rb.append_transform(aug)  # the transform path leaves them out too
+    aug.reset_sample_counts()
+    batch = rb.sample()  # [64, 1 + labels]: column 0 the sampled rows
+    flagged = int(batch["is_init"][:, 0].sum())
+    assert aug.sample_counts.unusable == flagged * aug.label_ratio
+    assert not batch["ccil", "valid"][batch["is_init"][:, 0].squeeze(-1), 1:].any()  # their slots masked out
+    assert plain.counts.unusable == 0
+
+
+def test_exclude_key_errors_name_the_problem():
+    td, _ = _with_resets()
+    with pytest.raises(TransitionError, match="exclude key is_init is not in the data"):
+        CCILAugment(**OPTS, exclude_key="is_init").fit(_buffer(td.exclude("is_init")))
+    bad = td.clone()
+    bad.set("is_init", bad["is_init"].float())
+    with pytest.raises(TransitionError, match="must be bool"):
+        CCILAugment(**OPTS, exclude_key="is_init").fit(_buffer(bad))
+    assert CCILAugment(**OPTS).set_keys(exclude="is_init").keys.exclude == "is_init"
+    assert "exclude_key" not in CCILAugment(**OPTS).options()  # unset: the options stay as they were

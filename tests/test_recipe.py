@@ -338,3 +338,24 @@ def test_tanh_data_head_acts_inside_the_demonstrations_range(tmp_path, monkeypat
     far = TensorDict(observation=1e4 * torch.randn(64, 3, generator=g), batch_size=[64])
     out = policy(far)["action"]
     assert (out >= act.min() - 1e-6).all() and (out <= act.max() + 1e-6).all()
+
+
+def test_exclude_key_is_set_for_the_drones_and_names_a_missing_key(tmp_path, monkeypatch):
+    """The drones leave their reset rows out of the dynamics (is_init); another task's data without the key is
+    refused by name, and a set key gives the policy's resume file another name."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    for task in ("drone-hover", "drone-circle", "drone-gate"):
+        assert bc_ccil.parse_config(["--task", task, "--preset", "paper"]).exclude_key == "is_init"
+    base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
+    cfg = bc_ccil.parse_config(base)
+    assert cfg.exclude_key == ""
+    expert = bc_ccil.expert_transitions(cfg)
+    seed = bc_ccil.Seed(cfg, 40, expert, tmp_path / "run", tmp_path)
+    flagged = bc_ccil.Seed(bc_ccil.parse_config([*base, "--exclude-key", "step_count"]), 40, expert,
+                           tmp_path / "run", tmp_path)
+    assert seed.bc_resume("ccil", (32, 32)) != flagged.bc_resume("ccil", (32, 32))
+    with pytest.raises(SystemExit, match="exclude_key 'no_such_flag' is not in pendulum's demonstrations"):
+        bc_ccil.expert_transitions(bc_ccil.parse_config([*base, "--exclude-key", "no_such_flag"]))

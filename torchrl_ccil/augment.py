@@ -153,6 +153,10 @@ class CCILAugment(Transform):
         observation_key, action_key, next_observation_key, done_key: where the data keeps
             them (TorchRL's names by default; nested keys such as ``("robot", "state")``
             work). Labels are written under the same keys; see also :meth:`set_keys`.
+        exclude_key: a bool key marking rows that train BC but are neither dynamics
+            targets nor label sources (default: none), e.g. ``"is_init"`` where each
+            episode's first step starts from a reset state the dynamics cannot produce.
+            Their candidate labels are counted as ``unusable``; the rows themselves stay.
         **model_and_training_options: any field of
             :class:`~torchrl_ccil.dynamics.DynamicsConfig` (``hidden_sizes``,
             ``lipschitz``, ``L``, ``lam``, ``sigma``, ``epochs``, ``batch_size``, ...).
@@ -206,6 +210,7 @@ class CCILAugment(Transform):
         action_key: str | tuple[str, ...] = "action",
         next_observation_key: str | tuple[str, ...] = ("next", "observation"),
         done_key: str | tuple[str, ...] = ("next", "done"),
+        exclude_key: str | tuple[str, ...] | None = None,
         **model_and_training_options,
     ) -> None:
         # what a remote worker needs to rebuild this augmenter before loading its state dict
@@ -218,7 +223,9 @@ class CCILAugment(Transform):
             progress=progress, cache_labels=cache_labels, observation_key=observation_key, action_key=action_key,
             next_observation_key=next_observation_key, done_key=done_key, **model_and_training_options,
         )
-        keys = TransitionKeys(observation_key, action_key, next_observation_key, done_key)
+        if exclude_key is not None:  # only when set: remote workers of older versions rebuild the default
+            self._options["exclude_key"] = exclude_key
+        keys = TransitionKeys(observation_key, action_key, next_observation_key, done_key, exclude_key)
         super().__init__(in_keys=[keys.observation, keys.action], out_keys=[keys.observation, keys.action])
         self.keys = keys
         self.label_config = LabelConfig(
@@ -329,11 +336,11 @@ class CCILAugment(Transform):
 
     def set_keys(self, **keys) -> "CCILAugment":
         """Rename the data keys, as ``BCLoss.set_keys``: ``observation``, ``action``,
-        ``next_observation``, ``done`` (e.g. ``aug.set_keys(observation="state")``)."""
-        unknown = set(keys) - {"observation", "action", "next_observation", "done"}
+        ``next_observation``, ``done``, ``exclude`` (e.g. ``aug.set_keys(observation="state")``)."""
+        unknown = set(keys) - {"observation", "action", "next_observation", "done", "exclude"}
         if unknown:
             raise OptionTypeError(f"set_keys got unknown key name(s) {sorted(unknown)}; use observation, action, "
-                                  f"next_observation, done.")
+                                  f"next_observation, done, exclude.")
         self.keys = self.keys.replace(**keys)
         self.in_keys = [self.keys.observation, self.keys.action]
         self.out_keys = list(self.in_keys)
@@ -359,7 +366,8 @@ class CCILAugment(Transform):
         return {**self._options, "observation_key": k.observation, "action_key": k.action,
                 "next_observation_key": k.next_observation, "done_key": k.done, "chunk_size": self.chunk_size,
                 "seeding": self.seeding, "progress": self.progress, "device": str(self.device),
-                "slack_threshold": self.slack_threshold, "max_disagreement": self.max_disagreement}
+                "slack_threshold": self.slack_threshold, "max_disagreement": self.max_disagreement,
+                **({"exclude_key": k.exclude} if k.exclude is not None else {})}
 
     # ------------------------------------------------------------------ fitting
     def fit(self, rb) -> "CCILAugment":
@@ -710,8 +718,9 @@ class CCILAugment(Transform):
         augmented dataset: expert rows (``is_corrective=False``, bit-identical
         ``observation``/``action``/``("next", "observation")``) then their labels, chunk
         by chunk, in the label key layout. Rows without a real next state (D4RL's zeroed
-        ``done`` rows, counted as ``unusable``) are left out of both parts. ``rows`` and
-        ``index_offset``: as in :meth:`generate`. Returns ``out``.
+        ``done`` rows, counted as ``unusable``) are left out of both parts; rows marked by
+        ``exclude_key`` are expert rows like any other, with no labels (counted as
+        ``unusable``). ``rows`` and ``index_offset``: as in :meth:`generate`. Returns ``out``.
         """
         storage = storage_of(rb)
         if out is None:

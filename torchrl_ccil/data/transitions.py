@@ -40,6 +40,8 @@ __all__ = [
     "TransitionError",
     "TransitionKeys",
     "check_episode_boundaries",
+    "excluded_rows",
+    "has_next_state",
     "iter_storage_chunks",
     "num_transitions",
     "read_transitions",
@@ -80,19 +82,29 @@ class TransitionKeys:
     :class:`~torchrl_ccil.CCILAugment` use the same keys; the label fields stay under
     ``"ccil"`` and ``"is_corrective"``.
 
+    ``exclude`` (off by default) names a bool key marking rows that are real data but not
+    dynamics targets or label sources, e.g. ``"is_init"`` where an episode's first step
+    starts from a state the dynamics cannot produce (a reset's zeroed last-action inputs).
+    Such rows stay in the data for BC; see :func:`usable_rows`.
+
     Example:
         >>> keys = TransitionKeys(observation="state", next_observation=("next", "state"))
         >>> keys.observation, keys.action, keys.next_observation
         ('state', 'action', ('next', 'state'))
+        >>> TransitionKeys(exclude="is_init").exclude
+        'is_init'
     """
 
     observation: str | tuple[str, ...] = OBS_KEY
     action: str | tuple[str, ...] = ACTION_KEY
     next_observation: str | tuple[str, ...] = NEXT_OBS_KEY
     done: str | tuple[str, ...] = NEXT_DONE_KEY
+    exclude: str | tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
+            if f.name == "exclude" and self.exclude is None:
+                continue
             object.__setattr__(self, f.name, _nested_key(f"{f.name}_key", getattr(self, f.name)))
         main = (self.observation, self.action, self.next_observation)
         if len(set(main)) != 3:
@@ -239,11 +251,69 @@ def check_episode_boundaries(td: TensorDictBase, where: str = "data") -> None:
             )
 
 
-def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torch.Tensor:
-    """Bool mask of rows usable as dynamics targets.
+def has_next_state(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torch.Tensor:
+    """Bool mask of rows with a real next state.
 
     D4RL-style data zeroes ``("next", "observation")`` on ``("next", "done")`` rows; such a
-    row has no real next state, so it is excluded from dynamics training and labels.
+    row has no real next state.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(observation=torch.ones(2, 2), action=torch.zeros(2, 1),
+        ...     next=TensorDict(observation=torch.tensor([[1., 2.], [0., 0.]]),
+        ...                     done=torch.tensor([[False], [True]]), batch_size=[2]), batch_size=[2])
+        >>> has_next_state(td).tolist()
+        [True, False]
+    """
+    n = td.batch_size[0]
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    if keys.done not in present or keys.next_observation not in present:
+        return torch.ones(n, dtype=torch.bool, device=td.device)
+    done = td.get(keys.done).reshape(n, -1).any(-1)
+    zeroed = (td.get(keys.next_observation) == 0).all(-1)
+    return ~(done & zeroed)
+
+
+def excluded_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torch.Tensor:
+    """Bool mask of the rows ``keys.exclude`` marks (all False when it is not set).
+
+    Raises :class:`TransitionError` when the key is set but missing, not bool, or not one
+    flag per row.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(observation=torch.ones(3, 2), is_init=torch.tensor([[True], [False], [False]]),
+        ...                 batch_size=[3])
+        >>> excluded_rows(td, TransitionKeys(exclude="is_init")).tolist()
+        [True, False, False]
+    """
+    n = td.batch_size[0]
+    if keys.exclude is None:
+        return torch.zeros(n, dtype=torch.bool, device=td.device)
+    name = _key_str(keys.exclude)
+    if keys.exclude not in td.keys(include_nested=True, leaves_only=True):
+        raise TransitionError(
+            f"the exclude key {name} is not in the data (keys: {sorted(map(_key_str, td.keys(True, True)))}): "
+            f"store the flag with the transitions, or leave exclude unset."
+        )
+    flag = td.get(keys.exclude)
+    if flag.dtype != torch.bool:
+        raise TransitionError(f"the exclude key {name} must be bool (True: leave the row out), got {flag.dtype}.")
+    if flag.numel() != n:
+        raise TransitionError(
+            f"the exclude key {name} must hold one flag per row ({n}), got shape {tuple(flag.shape)}."
+        )
+    return flag.reshape(n)
+
+
+def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torch.Tensor:
+    """Bool mask of rows usable as dynamics targets and label sources.
+
+    A row is usable when it has a real next state (:func:`has_next_state`) and is not
+    marked by ``keys.exclude`` (:func:`excluded_rows`). Unusable rows are still data: the
+    expert rows written beside labels keep the excluded ones.
 
     Example:
         >>> import torch
@@ -254,13 +324,7 @@ def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torc
         >>> usable_rows(td).tolist()
         [True, False]
     """
-    n = td.batch_size[0]
-    present = set(td.keys(include_nested=True, leaves_only=True))
-    if keys.done not in present or keys.next_observation not in present:
-        return torch.ones(n, dtype=torch.bool, device=td.device)
-    done = td.get(keys.done).reshape(n, -1).any(-1)
-    zeroed = (td.get(keys.next_observation) == 0).all(-1)
-    return ~(done & zeroed)
+    return has_next_state(td, keys) & ~excluded_rows(td, keys)
 
 
 def storage_of(rb) -> object:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from ..data.transitions import TransitionKeys, usable_rows
+from ..data.transitions import TransitionKeys, has_next_state
 from .layout import CCIL_KEY, CORRECTIVE_KEY, LABEL_FIELDS, expert_fields
 
 __all__ = ["expert_rows", "sampled_columns"]
@@ -19,9 +19,9 @@ def expert_rows(
     rows: TensorDictBase, offset: int, epsilon: float, keys: TransitionKeys, present=None
 ) -> TensorDict:
     """Storage rows ``offset…`` in the label layout (``is_corrective`` False, the schema's expert values),
-    without those that have no real next state."""
+    without those that have no real next state (rows ``keys.exclude`` marks are expert data: kept)."""
     n = rows.batch_size[0]
-    keep = usable_rows(rows, keys)
+    keep = has_next_state(rows, keys)
     rows = rows[keep]
     n_keep = rows.batch_size[0]
     dev = rows.device

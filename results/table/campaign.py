@@ -9,15 +9,18 @@ frozen in a worktree so that editing the library never changes a campaign mid-wa
 runs/ still land in this checkout). The rows with no cell yet go first in each worker's list:
 
     git worktree add --detach /work/campaign <commit>   # the code the campaign runs
-    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-hover drone-circle \
-        drone-gate hopper walker2d ant halfcheetah pendulum > runs/table/worker_a.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-hover hopper \
+        walker2d ant halfcheetah pendulum > runs/table/worker_a.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drawer-open window-close \
-        push soccer dmc-cartpole-swingup drawer-close coffee-pull button-press-topdown coffee-push \
-        > runs/table/worker_b.out 2>&1 &
+        dmc-cartpole-swingup drawer-close coffee-pull button-press-topdown coffee-push > runs/table/worker_b.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks pendulum-wall \
         > runs/table/worker_c.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks f1tenth \
         > runs/table/worker_d.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-circle drone-gate \
+        > runs/table/worker_e.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks push soccer \
+        > runs/table/worker_f.out 2>&1 &
 
 (disjoint task lists: two workers never measure the same row; more workers than cores only share the
 cores, but a cheap row of its own lands sooner). A killed worker loses at most a minute of training and

@@ -631,8 +631,6 @@ class Seed:
         settings = measured_config(dataclasses.asdict(self.cfg))
         if settings.get("dynamics.val_metric") == "mse":  # added later: at its default the name stays as it was
             settings.pop("dynamics.val_metric")
-        if settings.get("exclude_key") == "":  # the same
-            settings.pop("exclude_key")
         key = json.dumps([settings, method, self.seed, list(hidden), self.demo_digest], sort_keys=True, default=str)
         digest = hashlib.sha1(key.encode()).hexdigest()[:10]
         return self.run_dir / "bc" / f"{self.cfg.task}_s{self.seed}_{method}_{'x'.join(map(str, hidden))}_{digest}.pt"
@@ -734,6 +732,8 @@ def measured_config(config: dict) -> dict:
             elif f"{prefix}{k}" not in RUN_ONLY:
                 flat[f"{prefix}{k}"] = v
     walk(config, "")
+    if flat.get("exclude_key") == "":  # added later: unset, every name and settings hash stays as it was
+        flat.pop("exclude_key")
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
 
 

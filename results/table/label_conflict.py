@@ -16,6 +16,8 @@ expert's standardized state space (per-dim std), the nearest expert row ``s_nn``
   same for consecutive expert steps (‖a_t − a_{t−1}‖), and ``expert_nn_action_gap`` (each expert row
   against its nearest other row outside its own step ± 1: how different the demonstrations'
   answers are at the closest place they revisit).
+- ``beyond_data_p90``: the share of labels farther from every expert row than 90 % of the expert rows
+  are from their nearest revisit (outside step ± 1): labels that reach where the data does not.
 
 Writes ``results/table/label_conflict.json`` (one row per task, with the command and machine).
 """
@@ -105,6 +107,8 @@ def conflict(task: str, seed: int, max_labels: int) -> dict | None:
         "action_gap_p50": median(a_gap),
         "expert_step_action_gap_p50": median(step_gap),
         "expert_nn_distance_p50": median(e_d), "expert_nn_action_gap_p50": median(e_gap),
+        "expert_nn_distance_p90": round(float(e_d.quantile(0.9)), 4),
+        "beyond_data_p90": round(float((d_nn > e_d.quantile(0.9)).float().mean()), 4),
     }
 
 

@@ -153,11 +153,12 @@ def _with_resets(n=256, resets=16):
     return td, init.squeeze(-1)
 
 
-@pytest.mark.parametrize("technique", ["backtrack", "disturbed_action"])
+@pytest.mark.parametrize("technique", ["backtrack", "backtrack-cached", "disturbed_action"])
 def test_exclude_key_leaves_flagged_rows_out_of_the_model_and_the_labels_only(technique):
     td, init = _with_resets()
     rb = _buffer(td)
-    kw = dict(technique=technique, epsilon=1.0, num_labels=2, delta=0.1) if technique == "disturbed_action" else {}
+    kw = {"backtrack": {}, "backtrack-cached": dict(cache_labels=True),
+          "disturbed_action": dict(technique="disturbed_action", epsilon=1.0, num_labels=2, delta=0.1)}[technique]
     plain = CCILAugment(**kw, **OPTS).fit(rb)
     aug = CCILAugment(**kw, **OPTS, exclude_key="is_init").fit(rb)
     assert plain.report.n_train + plain.report.n_val == 256

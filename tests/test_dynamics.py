@@ -358,3 +358,23 @@ def test_a_fit_whose_first_epoch_stayed_best_warns_and_says_which_metric():
         warnings.simplefilter("error", EarlyStoppingWarning)
         _warn_if_first_epoch_best(3, 21, "mse")
         _warn_if_first_epoch_best(0, 1, "mse")  # one epoch: nothing to compare
+
+
+@pytest.mark.parametrize("where", ["tensors", "memmap"])
+def test_a_few_huge_steps_are_named_by_their_storage_rows_and_ordinary_data_is_quiet(where, tmp_path):
+    import warnings
+
+    from torchrl_ccil import LargeStepWarning
+
+    td = linear_transitions(2000)[0]
+    cfg = DynamicsConfig(hidden_sizes=(16,), epochs=1, progress=False,
+                         max_in_memory_bytes=1 if where == "memmap" else 4 << 30)  # 1: read from the storage
+    source = make_replay_buffer(td, storage="memmap", scratch_dir=tmp_path) if where == "memmap" else td
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LargeStepWarning)
+        fit_dynamics(source, cfg)  # smooth data: nothing to say
+    jumped = td.clone()
+    jumped["next", "observation"][[7, 1500]] += 500.0  # two teleports
+    source = make_replay_buffer(jumped, storage="memmap", scratch_dir=tmp_path / "j") if where == "memmap" else jumped
+    with pytest.warns(LargeStepWarning, match=r"2 of 2000 transitions .* storage rows \[7, 1500\].*exclude_key"):
+        fit_dynamics(source, cfg)

@@ -1,6 +1,7 @@
 """Configurable keys (TorchRL style) and a fitted augmenter's state that round-trips."""
 
 import io
+import warnings
 
 import pytest
 import torch
@@ -8,7 +9,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import BCLoss
 
-from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, TransitionKeys
+from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, LargeStepWarning, TransitionKeys
 from torchrl_ccil.data import TransitionError
 
 from conftest import jump_transitions, linear_transitions
@@ -142,7 +143,7 @@ def test_loading_a_state_that_is_not_ccil_is_a_clear_error():
         aug.load_state_dict({"_extra_state": {"version": 99}})
 
 
-def _with_resets(n=256, resets=16):
+def _with_resets(n=1024, resets=8):
     """Linear transitions whose every 16th row is a 'reset': a flagged row with a jump no smooth model fits."""
     td = linear_transitions(n)[0]
     init = torch.zeros(n, 1, dtype=torch.bool)
@@ -159,10 +160,14 @@ def test_exclude_key_leaves_flagged_rows_out_of_the_model_and_the_labels_only(te
     rb = _buffer(td)
     kw = {"backtrack": {}, "backtrack-cached": dict(cache_labels=True),
           "disturbed_action": dict(technique="disturbed_action", epsilon=1.0, num_labels=2, delta=0.1)}[technique]
-    plain = CCILAugment(**kw, **OPTS).fit(rb)
-    aug = CCILAugment(**kw, **OPTS, exclude_key="is_init").fit(rb)
-    assert plain.report.n_train + plain.report.n_val == 256
-    assert aug.report.n_train + aug.report.n_val == 256 - int(init.sum())  # the dynamics never saw them
+    with pytest.warns(LargeStepWarning, match=r"8 of 1024 transitions step more than 100× .* storage rows "
+                                              r"\[0, 128, 256, 384, 512\]"):
+        plain = CCILAugment(**kw, **OPTS).fit(rb)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LargeStepWarning)  # flagged: nothing left to warn about
+        aug = CCILAugment(**kw, **OPTS, exclude_key="is_init").fit(rb)
+    assert plain.report.n_train + plain.report.n_val == 1024
+    assert aug.report.n_train + aug.report.n_val == 1024 - int(init.sum())  # the dynamics never saw them
     assert aug.report.val_error["p100"] < 10 < plain.report.train_error["p100"]
     out = aug.write_labels(rb, include_expert=True, progress=False).storage
     written = out[: len(out)]

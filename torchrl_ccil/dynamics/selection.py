@@ -55,6 +55,7 @@ from .training import (
     _save_checkpoint,
     _versus_no_change,
     _warn_if_first_epoch_best,
+    _warn_if_large_steps,
     constant_dims,
     fit_dynamics,
     load_transitions,
@@ -200,6 +201,7 @@ def fit_candidates(
     device = torch.device(cfg.device)
     data = load_transitions(source, chunk_size=cfg.chunk_size, device=device,
                             max_in_memory_bytes=cfg.max_in_memory_bytes, keys=keys)
+    _warn_if_large_steps(data, cfg.chunk_size, keys)
     fingerprint = ""
     if checkpoint is not None:  # every candidate's options and the data, in order
         checkpoint = os.fspath(checkpoint)

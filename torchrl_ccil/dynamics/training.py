@@ -39,6 +39,7 @@ from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
 __all__ = [
     "DynamicsConfig",
     "DynamicsReport",
+    "LargeStepWarning",
     "StorageTransitions",
     "TransitionTensors",
     "bake_parametrizations",
@@ -53,6 +54,49 @@ VAL_METRICS = ("mse", "mean")
 
 class EarlyStoppingWarning(UserWarning):
     """The validation error was never lower than after the first epoch: the first epoch's model is returned."""
+
+
+class LargeStepWarning(UserWarning):
+    """A few transitions step far more than all the others (resets, teleports): they can carry a squared-error fit."""
+
+
+LARGE_STEP_FACTOR = 100.0  # × the p99 of ‖s' − s‖: the drone's reset rows sit at ~18,000×, contact jumps far below
+_PERCENTILE_ROWS = 1 << 20  # rows the p99 is read from (a stride over the data: memory stays bounded)
+
+
+def _warn_if_large_steps(data: "TransitionTensors", chunk: int, keys: TransitionKeys = DEFAULT_KEYS) -> None:
+    """Warn when some transitions step more than ``LARGE_STEP_FACTOR`` × the p99 of ‖s' − s‖ (two chunked passes)."""
+    n = len(data)
+    if n < 100:
+        return
+    stride = max(1, math.ceil(n / _PERCENTILE_ROWS))
+    pos = torch.arange(0, n, stride, device=data.device)
+    obs, _, nxt = data.get(pos)
+    ref = float(torch.quantile((nxt - obs).norm(dim=-1).float().cpu(), 0.99))
+    if not ref > 0:
+        return
+    limit, count, largest, first = LARGE_STEP_FACTOR * ref, 0, 0.0, []
+    for lo, (obs, _, nxt) in zip(range(0, n, chunk), data.chunks(chunk)):
+        step = (nxt - obs).norm(dim=-1)
+        big = step > limit
+        k = int(big.sum())
+        if k:
+            count += k
+            largest = max(largest, float(step.max()))
+            if len(first) < 5:
+                first += data.index[lo + big.nonzero().squeeze(-1).cpu()][: 5 - len(first)].tolist()
+    if count:
+        flag = (f"exclude_key={keys.exclude!r} is set; these rows are not flagged by it" if keys.exclude is not None
+                else "if they are not dynamics, flag them with a bool key and pass exclude_key=... (CCILAugment) or "
+                     "TransitionKeys(exclude=...)")
+        warnings.warn(
+            f"{count} of {n} transitions step more than {LARGE_STEP_FACTOR:g}× the 99th percentile of ‖s' − s‖ "
+            f"({ref:.3g}; the largest {largest:.3g}), first at storage rows {first}. Resets, teleports and logging "
+            f"glitches look like this, and a squared-error fit spends itself on them (on drone-hover, 10 reset rows "
+            f"of 48,020 tripled the model's error on all the others): {flag}; if they are real dynamics, "
+            f"val_metric='mean' at least keeps them from choosing the epoch.",
+            LargeStepWarning, stacklevel=3,
+        )
 
 
 def _warn_if_first_epoch_best(best_epoch: int, epochs_run: int, metric: str, what: str = "the model") -> None:
@@ -581,6 +625,8 @@ def fit_dynamics(
     # on its own contiguous shard of the training rows with its share of the batch, and DDP averages the
     # gradients, so every rank takes the same steps and reaches the same early-stopping decisions
     rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+    if rank == 0:
+        _warn_if_large_steps(data, cfg.chunk_size, keys)
     if world > 1 and cfg.ensemble > 1:
         raise OptionError("ensembles train in one process (their members are already batched); use ensemble=1 "
                           "with fit_dynamics_ddp.")

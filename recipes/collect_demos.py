@@ -156,8 +156,13 @@ NOTES = """
   20 fresh ones (the 300k checkpoint: 824.0 ± 344.9): in 10–20 % of episodes the deterministic policy comes to rest
   6.5–13 cm from the target's centre, beyond the 6 cm (target + fingertip radii) inside which the reward is 1, or
   spins the unbounded shoulder angle out of the range it trained on (measured on 40 episodes: 7 failures), so
-  training continues to 500k frames. Finger spin and walker walk are in training (500k frames each); until
-  their weights ship `make_expert` says which are missing.
+  training continues to 500k frames. Finger spin: 311k frames at 4–9 frames/s beside the results campaign
+  (`results/experts/dmc-finger-spin/curve.png`); the kept weights are the best selection evaluation (300k frames,
+  810.6 ± 19.4 on 5 episodes), `--eval-only` gives 819.3 ± 12.5 over 10 noise-free episodes (target ≥ 800; the
+  demonstrations' own 10 episodes: 813.9 ± 19.6), so training stopped there and the weights ship. Finger spin
+  reports return only: its reward event (spinner above 15 rad/s) is held on 75–88 % of the expert's last 100
+  steps and on all of them in none of its 10 episodes, so "held to the end" is no threshold for this task. Walker walk waits behind reacher (500k frames); until its weights
+  ship `make_expert` says it is missing.
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
   (racing) and ≈ 9 s (drone) on this machine.
 """

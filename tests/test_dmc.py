@@ -85,15 +85,16 @@ def test_a_short_expert_rollout_stays_in_the_box_and_beats_random_actions(task):
     assert ret >= 10 * rand_ret + 50, (ret, rand_ret)
 
 
-def test_reacher_and_finger_succeed_on_their_reward_event_and_the_others_define_none():
+def test_reacher_succeeds_on_its_reward_event_and_the_others_define_none():
     from torchrl_ccil.envs.dmc import rewarded_tail
 
-    assert task_spec("dmc-cartpole-swingup").success is None and task_spec("dmc-walker-walk").success is None
+    for task in ("dmc-cartpole-swingup", "dmc-walker-walk", "dmc-finger-spin"):
+        assert task_spec(task).success is None, task
     env = make_env("dmc-reacher-easy", batch_size=[2], seed=3)
     ro = env.rollout(1000, break_when_any_done=False)  # random actions never hold the target for 100 steps
     assert not task_spec("dmc-reacher-easy").success(ro).any()
     ro.set(("next", "reward"), torch.ones_like(ro["next", "reward"]))
-    assert task_spec("dmc-finger-spin").success(ro).all() and rewarded_tail(ro, steps=1000).all()
+    assert task_spec("dmc-reacher-easy").success(ro).all() and rewarded_tail(ro, steps=1000).all()
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))

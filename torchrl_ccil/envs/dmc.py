@@ -45,10 +45,11 @@ DMC_TASKS: dict[str, tuple[str, str]] = {
 def rewarded_tail(rollout: TensorDictBase, steps: int = 100) -> torch.Tensor:
     """Success of the DMC tasks whose reward is an event (0 or 1 each step), ``[E]``.
 
-    Reacher's reward is 1 exactly while the fingertip is inside the target, finger-spin's while
-    the spinner turns faster than 15 rad/s: success is that event on every one of the episode's
-    last ``steps`` steps (as the pendulum's is being upright for its last 100). Cartpole's and
-    walker's rewards are smooth products of tolerances with no natural threshold: they have none.
+    Reacher's reward is 1 exactly while the fingertip is inside the target: success is that event
+    on every one of the episode's last ``steps`` steps (as the pendulum's is being upright for its
+    last 100). Cartpole's and walker's rewards are smooth products of tolerances with no natural
+    threshold, and finger spin's event (spinner above 15 rad/s) is one its expert does not hold (the
+    spinner slows between flicks: 75-88 % of the expert's last 100 steps): they have none.
 
     >>> import torch
     >>> from tensordict import TensorDict

@@ -163,9 +163,11 @@ def _make_dmc(task: str):
     return make
 
 
-# success where the reward is an event (reacher on target, finger spinning): envs.dmc.rewarded_tail
-_DMC_SUCCESS = {"dmc-reacher-easy": deferred("torchrl_ccil.envs.dmc", "rewarded_tail"),
-                "dmc-finger-spin": deferred("torchrl_ccil.envs.dmc", "rewarded_tail")}
+# success where the reward is an event that a good policy holds (reacher on target): envs.dmc.rewarded_tail.
+# Finger spin's event (spinner above 15 rad/s) is not held even by its 814-return expert: the finger flicks the
+# spinner, which slows below the line between flicks (75-88 % of the last 100 steps rewarded, 0 of 10 episodes on
+# all of them), so finger spin has no natural threshold and reports return only, like cartpole and walker.
+_DMC_SUCCESS = {"dmc-reacher-easy": deferred("torchrl_ccil.envs.dmc", "rewarded_tail")}
 
 for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"):
     register_task(TaskSpec(

@@ -12,7 +12,7 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-hover hopper \
         walker2d ant halfcheetah pendulum > runs/table/worker_a.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drawer-open window-close \
-        dmc-cartpole-swingup drawer-close coffee-pull button-press-topdown coffee-push > runs/table/worker_b.out 2>&1 &
+        drawer-close coffee-pull button-press-topdown coffee-push > runs/table/worker_b.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks pendulum-wall \
         > runs/table/worker_c.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks f1tenth \
@@ -21,6 +21,8 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
         > runs/table/worker_e.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks push soccer \
         > runs/table/worker_f.out 2>&1 &
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks dmc-cartpole-swingup \
+        dmc-finger-spin > runs/table/worker_g.out 2>&1 &
 
 (disjoint task lists: two workers never measure the same row; more workers than cores only share the
 cores, but a cheap row of its own lands sooner). A killed worker loses at most a minute of training and

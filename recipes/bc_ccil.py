@@ -73,7 +73,7 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig  # noqa: E402
-from torchrl_ccil.labels import LabelConfig  # noqa: E402
+from torchrl_ccil.labels import LabelConfig, label_novelty  # noqa: E402
 from torchrl_ccil.suite import (  # noqa: E402
     TASKS,
     evaluate,  # noqa: E402
@@ -605,6 +605,8 @@ class Seed:
                         "demos": self.demo_digest}, tmp)
             os.replace(tmp, path)
         info["geometry"] = label_geometry(labels, self.expert)  # afresh: older caches get fields added since
+        # what the labels add to the demonstrations: reach (distance to the nearest row) and a different answer
+        info["novelty"] = label_novelty(labels, self.expert, seed=self.seed).to_dict() if labels.shape[0] else {}
         self._labels[kind] = (labels, info)
         return labels, info
 
@@ -822,7 +824,8 @@ def main(argv=None) -> list[dict]:
         partial = state.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.episodes}.json")
         cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,
                 "eval": run_eval(cfg, policy, seed, cfg.eval.episodes, partial)}
-        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "geometry", "label_seconds") if k in rec}
+        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "geometry", "novelty", "label_seconds")
+                 if k in rec}
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0
         cell["config"] = current  # what these numbers were measured under, checked when a run resumes

@@ -161,8 +161,8 @@ NOTES = """
   810.6 ± 19.4 on 5 episodes), `--eval-only` gives 819.3 ± 12.5 over 10 noise-free episodes (target ≥ 800; the
   demonstrations' own 10 episodes: 813.9 ± 19.6), so training stopped there and the weights ship. Finger spin
   reports return only: its reward event (spinner above 15 rad/s) is held on 75–88 % of the expert's last 100
-  steps and on all of them in none of its 10 episodes, so "held to the end" is no threshold for this task. Walker walk waits behind reacher (500k frames); until its weights
-  ship `make_expert` says it is missing.
+  steps and on all of them in none of its 10 episodes, so "held to the end" is no threshold for this task.
+  Walker walk trains beside reacher (500k frames); until its weights ship `make_expert` says it is missing.
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
   (racing) and ≈ 9 s (drone) on this machine.
 """

@@ -70,6 +70,8 @@ def test_the_model_against_no_change_and_the_labels_gap_against_their_offset_are
     cell["label_counts"] = {"generated": 10, "accepted": 10}
     cell["audit"] = {"labels": 10, "gap_mean": 0.3, "gap_p90": 0.5, "within_bound": 1.0, "bound_mean": 3.0,
                      "tightness": 10.0, "floor_p50": 0.01, "gap_over_floor_p50": 30.0, "distance_mean": 1.2}
+    cell["novelty"] = {"labels": 10, "nn_distance": 0.4, "revisit_distance": 0.3, "revisit_distance_p90": 0.5,
+                       "beyond_revisit_p90": 0.25, "action_gap": 0.8, "revisit_action_gap": 0.9}
     path.write_text(json.dumps(cell))
     summarize.main()
     table = (summarize.ROOT / "results" / "table.md").read_text()
@@ -77,3 +79,6 @@ def test_the_model_against_no_change_and_the_labels_gap_against_their_offset_are
            "better than no change on 90 % of the validation rows; per observation dim, median skill 0.50, lowest " \
            "-1.00)" in table
     assert "gap / ‖s_G − s_t‖ 0.25 (near 1" in table
+    assert "Label novelty (ccil, 1 seeds; medians in the demonstrations' standardized units): the labels lie 0.4 " \
+           "from the nearest demonstration row against the rows' own 0.3 from their nearest revisit (25 % of the " \
+           "labels beyond its p90), and their action differs from that row's by 0.8 action std against 0.9" in table

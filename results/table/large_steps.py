@@ -24,9 +24,10 @@ import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "recipes"))
-import bc_ccil  # noqa: E402
 from torchrl_ccil.dynamics.training import LARGE_STEP_FACTOR  # noqa: E402
 from torchrl_ccil.suite import TASKS  # noqa: E402
+
+import bc_ccil  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--tasks", nargs="+", default=list(TASKS))

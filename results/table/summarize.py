@@ -95,6 +95,7 @@ def summarize_task(task):
     seconds_by_seed = defaultdict(list)
     audits = defaultdict(list)
     geometry = defaultdict(list)
+    novelty = defaultdict(list)
     models = defaultdict(list)
     for c in cells:
         seconds[c["method"]].append(c.get("seconds", 0.0))
@@ -110,12 +111,14 @@ def summarize_task(task):
         geo = c.get("geometry") or c.get("bc", {}).get("geometry")  # cells before 2026-12-15 kept it under "bc"
         if geo:
             geometry[c["method"]].append(geo)
+        if c.get("novelty") and c["method"] != "ccil-states":  # its rows carry the expert's action, not the labels'
+            novelty[c["method"]].append(c["novelty"])
         if c.get("audit", {}).get("labels"):
             audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
                                                      max(c["label_counts"]["generated"], 1)})
     return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
             "seconds_by_seed": dict(seconds_by_seed), "audits": audits,
-            "geometry": geometry, "models": models}
+            "geometry": geometry, "novelty": novelty, "models": models}
 
 
 def task_section(task, s) -> list[str]:
@@ -217,6 +220,15 @@ def task_section(task, s) -> list[str]:
                      f"{100 * g['residual_mean'] / g['distance_mean']:.0f} % of the offset (the solver's error, not "
                      "the technique's)" if g.get("residual_mean") is not None and g["distance_mean"] > 0 else "")
                   + "."]
+    for m, rows in s.get("novelty", {}).items():
+        v = {k: float(np.mean([r[k] for r in rows])) for k in ("nn_distance", "revisit_distance", "beyond_revisit_p90",
+                                                              "action_gap", "revisit_action_gap")}
+        lines += ["", f"Label novelty ({m}, {len(rows)} seeds; medians in the demonstrations' standardized units): the "
+                  f"labels lie {v['nn_distance']:.3g} from the nearest demonstration row against the rows' own "
+                  f"{v['revisit_distance']:.3g} from their nearest revisit ({100 * v['beyond_revisit_p90']:.0f} % of "
+                  f"the labels beyond its p90), and their action differs from that row's by {v['action_gap']:.3g} "
+                  f"action std against {v['revisit_action_gap']:.3g} between the rows' revisits (labels near the data "
+                  "with a gap no larger than the data's own add no answer the demonstrations lack)."]
     if any(c.get("identical_to") == "ccil" for c in s["cells"] if c["method"] == "ccil-states"):
         lines += ["", "`ccil-states` = `ccil` here by construction: backtrack labels already carry their source row's "
                   "expert action (measured bit-identical on Hopper), so on this task the matched noise is the control "

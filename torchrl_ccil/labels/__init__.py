@@ -11,6 +11,7 @@ from .generate import (
     label_tensors,
 )
 from .layout import CCIL_KEY, CCIL_MASK_KEY, CORRECTIVE_KEY, FATES, LABEL_FIELDS, NUM_FATES, LabelField
+from .novelty import LabelNovelty, label_novelty
 from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newton, solve_one_step
 
 __all__ = [
@@ -27,10 +28,12 @@ __all__ = [
     "LabelCounts",
     "LabelSummary",
     "LabelField",
+    "LabelNovelty",
     "SolverResult",
     "backtrack_bound",
     "corrective_labels",
     "disturbed_action_bound",
+    "label_novelty",
     "label_tensordict",
     "label_tensors",
     "solve",

@@ -107,13 +107,15 @@ def label_novelty(
     chunk = max(1, memory_budget // (4 * n))
     if labels.shape[0] == 0:
         return LabelNovelty(0, *([float("nan")] * 6))
-    zl = (labels.get(keys.observation)[pick].float().to(z.device) - mean) / std
+    dev = z.device  # labels and demonstrations may live on different devices: measured where the data is
+    lab_obs, lab_act = labels.get(keys.observation), labels.get(keys.action)
+    zl = (lab_obs[pick.to(lab_obs.device)].float().to(dev) - mean) / std
     nn, d_nn = _nearest(zl, z, chunk)
-    gap = ((labels.get(keys.action)[pick].float().to(act.device) - act[nn]) / a_std).norm(dim=-1)
-    rows = torch.randperm(n, generator=g)[:max_labels]
-    episode = expert.get(episode_key).reshape(n) if episode_key is not None and episode_key in expert.keys(True) \
-        else None
-    cols = torch.arange(n)
+    gap = ((lab_act[pick.to(lab_act.device)].float().to(dev) - act[nn]) / a_std).norm(dim=-1)
+    rows = torch.randperm(n, generator=g)[:max_labels].to(dev)
+    episode = expert.get(episode_key).reshape(n).to(dev) \
+        if episode_key is not None and episode_key in expert.keys(True) else None
+    cols = torch.arange(n, device=dev)
 
     def own(lo: int, hi: int) -> torch.Tensor:
         r = rows[lo:hi, None]
@@ -126,7 +128,7 @@ def label_novelty(
     finite = torch.isfinite(r_d)  # a one-row episode with nothing else in the data has no revisit
     r_d, r_gap = r_d[finite], r_gap[finite]
     if r_d.numel() == 0:
-        r_d = r_gap = torch.full((1,), float("nan"))
+        r_d = r_gap = torch.full((1,), float("nan"), device=dev)
     p90 = float(r_d.quantile(0.9))
     return LabelNovelty(
         labels=int(pick.numel()), nn_distance=float(d_nn.median()), revisit_distance=float(r_d.median()),

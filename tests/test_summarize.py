@@ -82,3 +82,19 @@ def test_the_model_against_no_change_and_the_labels_gap_against_their_offset_are
     assert "Label novelty (ccil, 1 seeds; medians in the demonstrations' standardized units): the labels lie 0.4 " \
            "from the nearest demonstration row against the rows' own 0.3 from their nearest revisit (25 % of the " \
            "labels beyond its p90), and their action differs from that row's by 0.8 action std against 0.9" in table
+
+
+def test_a_row_whose_cells_fit_no_model_yet_is_costed_by_the_estimate(summarize):
+    here = summarize.HERE
+    configs = here.parents[1] / "recipes" / "configs"
+    configs.mkdir(parents=True)
+    (configs / "hopper.json").write_text(json.dumps({"methods": ["bc", "noisebc", "ccil"],
+                                                     "labels": {"technique": "disturbed_action"}}))
+    (here / "estimate.json").write_text(json.dumps({"rows": {"hopper": {"campaign_s": 30 * 3600.0}}}))
+    write_cell(here, "hopper", 40, "bc", {"0.0": 1.0})  # 10 s: a mean that leaves out every model fit
+    lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
+    row = next(line for line in lines if line.startswith("| hopper"))
+    assert row.endswith("| 29.0 | estimate (the cells so far fit no model) |")  # 29 of 30 cells left
+    write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0})
+    lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
+    assert next(line for line in lines if line.startswith("| hopper")).endswith("seed 40's mean (upper bound) |")

@@ -285,6 +285,9 @@ def development_lines(task: str) -> list[str]:
     return [x for line in out for x in ("", line)]
 
 
+NO_MODEL = ("bc", "noisebc")  # methods whose cells need no dynamics model (the rest fit one, or use its labels)
+
+
 def estimate_lines() -> list[str]:
     path = HERE / "estimate.json"
     if not path.exists():
@@ -348,6 +351,12 @@ def cost_lines(summaries) -> list[str]:
             per = float(np.mean(first))
             remaining, source, upper = max(to_pay, 0) * per / 3600, "seed 40's mean (upper bound)", True
             shown = f"{per:.0f} / –"
+            fitted = any(c["method"] not in NO_MODEL for c in s["cells"])
+            if not fitted and task in est:  # only BC-type cells so far: their mean leaves out every model fit
+                paid = PROTOCOL_SEEDS * (len(methods) - twin)
+                by_estimate = est[task]["campaign_s"] / 3600 * max(to_pay, 0) / paid
+                if by_estimate > remaining:
+                    remaining, source = by_estimate, "estimate (the cells so far fit no model)"
         elif task in est:
             remaining, shown = est[task]["campaign_s"] / 3600, "– / –"
             source = "estimate" + (f" (its 5 methods; the config runs {len(methods)})" if len(methods) != 5 else "")

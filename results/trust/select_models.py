@@ -33,7 +33,7 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
 
-from torchrl_ccil.data import make_replay_buffer  # noqa: E402
+from torchrl_ccil.data import DEFAULT_KEYS, TransitionKeys, make_replay_buffer, usable_rows  # noqa: E402
 from torchrl_ccil.dynamics import (  # noqa: E402
     DynamicsConfig,
     SelectionResult,
@@ -65,6 +65,8 @@ arch = {k: (tuple(v) if isinstance(v, list) else v) for k, v in authors.items()
 if args.quick:
     arch.update(hidden_sizes=(32, 32), epochs=2)
 base = DynamicsConfig(seed=args.seed, progress=False, **arch)
+# the rows the task's config leaves out of its model (the drones' reset rows) are left out of every candidate's too
+keys = TransitionKeys(exclude=config["exclude_key"]) if config.get("exclude_key") else DEFAULT_KEYS
 grid = paper_grid()
 run_dir = Path(args.run_dir or (ROOT / "runs" / "trust" / f"{args.task}_select_quick" if args.quick
                                 else ROOT / "results" / "trust" / f"{args.task}_select"))
@@ -75,7 +77,8 @@ rb = load_demos(args.task, allow_pickle=True, progress=False)
 if args.quick:
     rb = make_replay_buffer(rb.storage[:][:3000])
 data = rb.storage[: len(rb.storage)]
-step = float((data["next", "observation"] - data["observation"]).norm(dim=-1).mean())
+used = usable_rows(data, keys)  # the rows the models learn from (a reset's jump would inflate the mean step)
+step = float((data["next", "observation"] - data["observation"]).norm(dim=-1)[used].mean())
 print(f"[select] {args.task}: {len(data)} transitions, technique {technique}, mean step ‖C‖ {step:.4g}, "
       f"{len(grid)} candidates in groups of {args.group}; {arch}", flush=True)
 
@@ -98,8 +101,8 @@ for g0 in range(0, len(grid), args.group):
     t0 = time.perf_counter()
     configs = [dataclasses.replace(base, **o) for o in options]
     resume = resume_dir / f"{path.stem}.pt"  # a killed group resumes from its last epoch (out of git: runs/)
-    fits = fit_candidates(rb, configs, progress=sys.stderr.isatty(), checkpoint=resume) if len(configs) > 1 else \
-        [fit_dynamics(rb, dataclasses.replace(configs[0], checkpoint=str(resume)))]
+    fits = fit_candidates(rb, configs, progress=sys.stderr.isatty(), checkpoint=resume, keys=keys) \
+        if len(configs) > 1 else [fit_dynamics(rb, dataclasses.replace(configs[0], checkpoint=str(resume)), keys=keys)]
     dt = (time.perf_counter() - t0) / len(configs)
     group = [row_of(o, r, dt) for o, (_, r) in zip(options, fits)]
     atomic_write_json(path, group)
@@ -113,7 +116,7 @@ if authors_path.exists():
 else:
     swept = {k: v for k, v in authors.items() if k not in arch}
     t0 = time.perf_counter()
-    _, rep = fit_dynamics(rb, dataclasses.replace(base, **swept, checkpoint=str(resume_dir / "authors.pt")))
+    _, rep = fit_dynamics(rb, dataclasses.replace(base, **swept, checkpoint=str(resume_dir / "authors.pt")), keys=keys)
     authors_row = row_of(swept, rep, time.perf_counter() - t0)
     atomic_write_json(authors_path, authors_row)
 

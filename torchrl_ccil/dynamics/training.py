@@ -93,8 +93,8 @@ def _warn_if_large_steps(data: "TransitionTensors", chunk: int, keys: Transition
             f"{count} of {n} transitions step more than {LARGE_STEP_FACTOR:g}× the 99th percentile of ‖s' − s‖ "
             f"({ref:.3g}; the largest {largest:.3g}), first at storage rows {first}. Resets, teleports and logging "
             f"glitches look like this, and a squared-error fit spends itself on them (on drone-hover, 10 reset rows "
-            f"of 48,020 tripled the model's error on all the others): {flag}; if they are real dynamics, "
-            f"val_metric='mean' at least keeps them from choosing the epoch.",
+            f"of 48,020 made the error on all the others 2.5× larger at the median): {flag}; if they are real "
+            f"dynamics, val_metric='mean' at least keeps them from choosing the epoch.",
             LargeStepWarning, stacklevel=3,
         )
 

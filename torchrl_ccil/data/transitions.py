@@ -116,7 +116,8 @@ class TransitionKeys:
 
     @property
     def is_default(self) -> bool:
-        return self == DEFAULT_KEYS
+        """TorchRL's names for the four fields (whatever ``exclude`` is)."""
+        return replace(self, exclude=None) == DEFAULT_KEYS
 
 
 DEFAULT_KEYS = TransitionKeys()

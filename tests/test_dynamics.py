@@ -378,3 +378,15 @@ def test_a_few_huge_steps_are_named_by_their_storage_rows_and_ordinary_data_is_q
     source = make_replay_buffer(jumped, storage="memmap", scratch_dir=tmp_path / "j") if where == "memmap" else jumped
     with pytest.warns(LargeStepWarning, match=r"2 of 2000 transitions .* storage rows \[7, 1500\].*exclude_key"):
         fit_dynamics(source, cfg)
+
+
+def test_more_large_steps_than_are_kept_are_counted_as_at_least(monkeypatch):
+    import torchrl_ccil.dynamics.training as training
+    from torchrl_ccil import LargeStepWarning
+
+    monkeypatch.setattr(training, "_TOP_ROWS", 4)  # keep 4 of the 6 teleports
+    td = linear_transitions(2000)[0]
+    td["next", "observation"][[3, 9, 700, 701, 1200, 1999]] += 500.0
+    data = training.load_transitions(td, chunk_size=256)
+    with pytest.warns(LargeStepWarning, match=r"at least 4 of 2000 transitions"):
+        training._warn_if_large_steps(data, 256)

@@ -60,41 +60,49 @@ class LargeStepWarning(UserWarning):
     """A few transitions step far more than all the others (resets, teleports): they can carry a squared-error fit."""
 
 
-LARGE_STEP_FACTOR = 100.0  # × the p99 of ‖s' − s‖: the drone's reset rows sit at ~18,000×, contact jumps far below
+LARGE_STEP_FACTOR = 100.0  # × the p99 of ‖s' − s‖: the drone's reset rows sit at ~22,000×; the suite's other
+# tasks at most 43× (the wall pendulum's bounces: results/table/large_steps.json)
 _PERCENTILE_ROWS = 1 << 20  # rows the p99 is read from (a stride over the data: memory stays bounded)
+_TOP_ROWS = 4096  # the largest steps kept while reading, with their rows (more over the line: "at least")
 
 
 def _warn_if_large_steps(data: "TransitionTensors", chunk: int, keys: TransitionKeys = DEFAULT_KEYS) -> None:
-    """Warn when some transitions step more than ``LARGE_STEP_FACTOR`` × the p99 of ‖s' − s‖ (two chunked passes)."""
+    """Warn when some transitions step more than ``LARGE_STEP_FACTOR`` × the p99 of ‖s' − s‖.
+
+    One chunked pass (a storage larger than RAM is read once, in order): a strided sample of the steps gives the
+    p99, and the largest steps are kept with their positions.
+    """
     n = len(data)
     if n < 100:
         return
     stride = max(1, math.ceil(n / _PERCENTILE_ROWS))
-    pos = torch.arange(0, n, stride, device=data.device)
-    obs, _, nxt = data.get(pos)
-    ref = float(torch.quantile((nxt - obs).norm(dim=-1).float().cpu(), 0.99))
-    if not ref > 0:
-        return
-    limit, count, largest, first = LARGE_STEP_FACTOR * ref, 0, 0.0, []
+    sample, top_v, top_i = [], None, None
     for lo, (obs, _, nxt) in zip(range(0, n, chunk), data.chunks(chunk)):
         step = (nxt - obs).norm(dim=-1)
-        big = step > limit
-        k = int(big.sum())
-        if k:
-            count += k
-            largest = max(largest, float(step.max()))
-            if len(first) < 5:
-                first += data.index[lo + big.nonzero().squeeze(-1).cpu()][: 5 - len(first)].tolist()
+        sample.append(step[(-lo) % stride :: stride])
+        pos = torch.arange(lo, lo + step.numel(), device=step.device)
+        v, i = (step, pos) if top_v is None else (torch.cat([top_v, step]), torch.cat([top_i, pos]))
+        top_v, keep = v.topk(min(_TOP_ROWS, v.numel()))
+        top_i = i[keep]
+    ref = float(torch.quantile(torch.cat(sample).float(), 0.99))
+    if not ref > 0:
+        return
+    limit = LARGE_STEP_FACTOR * ref
+    big = top_v > limit
+    count = int(big.sum())
+    at_least = "at least " if count == top_v.numel() < n else ""
+    largest = float(top_v[0])
+    first = data.index[top_i[big].cpu()].sort().values[:5].tolist()
     if count:
         flag = (f"exclude_key={keys.exclude!r} is set; these rows are not flagged by it" if keys.exclude is not None
                 else "if they are not dynamics, flag them with a bool key and pass exclude_key=... (CCILAugment) or "
                      "TransitionKeys(exclude=...)")
         warnings.warn(
-            f"{count} of {n} transitions step more than {LARGE_STEP_FACTOR:g}× the 99th percentile of ‖s' − s‖ "
-            f"({ref:.3g}; the largest {largest:.3g}), first at storage rows {first}. Resets, teleports and logging "
-            f"glitches look like this, and a squared-error fit spends itself on them (on drone-hover, 10 reset rows "
-            f"of 48,020 made the error on all the others 2.5× larger at the median): {flag}; if they are real "
-            f"dynamics, val_metric='mean' at least keeps them from choosing the epoch.",
+            f"{at_least}{count} of {n} transitions step more than {LARGE_STEP_FACTOR:g}× the 99th percentile of "
+            f"‖s' − s‖ ({ref:.3g}; the largest {largest:.3g}), first at storage rows {first}. Resets, teleports and "
+            f"logging glitches look like this, and a squared-error fit spends itself on them (on drone-hover, 10 "
+            f"reset rows of 48,020 made the error on all the others 2.5× larger at the median): {flag}; if they are "
+            f"real dynamics, val_metric='mean' at least keeps them from choosing the epoch.",
             LargeStepWarning, stacklevel=3,
         )
 

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from tensordict import TensorDictBase
+from tqdm.auto import tqdm
 
 from ..data.transitions import DEFAULT_KEYS, TransitionError, TransitionKeys
 
@@ -45,7 +46,7 @@ class LabelNovelty:
 
 
 def _nearest(query: torch.Tensor, data: torch.Tensor, chunk: int,
-             skip: Callable[[int, int], torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+             skip: Callable[[int, int], torch.Tensor] | None = None, bar=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Index and distance of each query row's nearest data row, ``chunk`` query rows at a time (bounded memory;
     ``skip(lo, hi)``: a ``[hi - lo, n]`` mask of data rows each query row must not match)."""
     idx, dist = [], []
@@ -56,6 +57,8 @@ def _nearest(query: torch.Tensor, data: torch.Tensor, chunk: int,
         v, i = d.min(1)
         idx.append(i)
         dist.append(v)
+        if bar is not None:
+            bar.update(d.shape[0])
     return torch.cat(idx), torch.cat(dist)
 
 
@@ -68,13 +71,15 @@ def label_novelty(
     keys: TransitionKeys = DEFAULT_KEYS,
     seed: int = 0,
     memory_budget: int = 64 << 20,
+    progress: bool = False,
 ) -> LabelNovelty:
     """Where labels land among their demonstrations, and whether they answer differently there.
 
     A random ``max_labels`` of the labels and of the demonstration rows are measured (exact nearest
     neighbours over all demonstration rows, in chunks of about ``memory_budget`` bytes of distances).
     ``episode_key`` (if present in ``expert``) keeps a row's own neighbouring steps out of its revisits;
-    without it only the row itself is left out, so consecutive steps count as revisits.
+    without it only the row itself is left out, so consecutive steps count as revisits. ``progress``: a bar
+    over both searches (under a minute of one CPU core on the wall pendulum's 250,000 rows).
 
     Measured on the results table's seed-40 labels (``results/table/label_conflict.py``): the pendulum's,
     where CCIL wins, stay inside the data (0.4 % beyond the revisit p90) and answer 0.45 action std
@@ -110,7 +115,8 @@ def label_novelty(
     dev = z.device  # labels and demonstrations may live on different devices: measured where the data is
     lab_obs, lab_act = labels.get(keys.observation), labels.get(keys.action)
     zl = (lab_obs[pick.to(lab_obs.device)].float().to(dev) - mean) / std
-    nn, d_nn = _nearest(zl, z, chunk)
+    bar = tqdm(total=zl.shape[0] + min(max_labels, n), desc="label novelty", unit="row", disable=not progress)
+    nn, d_nn = _nearest(zl, z, chunk, bar=bar)
     gap = ((lab_act[pick.to(lab_act.device)].float().to(dev) - act[nn]) / a_std).norm(dim=-1)
     rows = torch.randperm(n, generator=g)[:max_labels].to(dev)
     episode = expert.get(episode_key).reshape(n).to(dev) \
@@ -123,7 +129,8 @@ def label_novelty(
             return cols[None] == r
         return ((cols[None] - r).abs() <= 1) & (episode[None] == episode[r])
 
-    r_nn, r_d = _nearest(z[rows], z, chunk, skip=own)
+    r_nn, r_d = _nearest(z[rows], z, chunk, skip=own, bar=bar)
+    bar.close()
     r_gap = ((act[rows] - act[r_nn]) / a_std).norm(dim=-1)
     finite = torch.isfinite(r_d)  # a one-row episode with nothing else in the data has no revisit
     r_d, r_gap = r_d[finite], r_gap[finite]

@@ -65,11 +65,13 @@ def main() -> None:
             continue
         print(json.dumps(row), flush=True)
         out["rows"][f"{task}_s{args.seed}"] = row
-        # the command that measures every row the file holds (rows measured apart give the same numbers)
-        tasks = list(dict.fromkeys(r["task"] for r in out["rows"].values()))
-        seeds = sorted({r["seed"] for r in out["rows"].values()})
-        out["command"] = (f"python results/table/label_conflict.py --tasks {' '.join(tasks)}"
-                          + "".join(f" --seed {s}" for s in seeds[:1]) * (seeds != [40]))
+        # the command that measures every row the file holds, one per seed (rows measured apart give the same
+        # numbers: each row's draws are seeded by its seed alone)
+        rows = list(out["rows"].values())
+        commands = [f"python results/table/label_conflict.py --tasks "
+                    f"{' '.join(dict.fromkeys(r['task'] for r in rows if r['seed'] == s))} --seed {s}"
+                    for s in sorted({r["seed"] for r in rows})]
+        out["command"] = commands[0] if len(commands) == 1 else commands
         out["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
         bc_ccil.atomic_write_json(out_path, out)
 

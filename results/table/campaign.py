@@ -17,7 +17,7 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
         > runs/table/worker_c.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks f1tenth \
         > runs/table/worker_d.out 2>&1 &
-    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-circle drone-gate \
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-gate drone-circle \
         > runs/table/worker_e.out 2>&1 &
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks push soccer \
         > runs/table/worker_f.out 2>&1 &

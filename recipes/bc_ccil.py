@@ -126,6 +126,9 @@ class BCConfig:
     """tanh: actions squashed into the env's action box; tanh_data: into the demonstrations' own action range
     (d3rlpy's MinMaxActionScaler, fitted on the dataset), for tasks whose box is far wider than what the expert
     uses (the drone's [0, MAX_RPM] against ±2 % around hover); linear: unbounded"""
+    loss: Literal["l2", "l1", "smooth_l1"] = "l2"
+    """BCLoss's loss_function (the held-out loss stays the MSE, in every case): l1 for demonstrations whose few
+    outlying actions (a take-off transient) would carry a squared error"""
     val_fraction: float = 0.1
     """expert rows held out (with their labels): validation loss logged, and used by early_stopping"""
     eval_every: int = 500
@@ -368,7 +371,7 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     if cfg.bc.head == "tanh_data":  # the demonstrations' range, inside the env's box
         box = tuple(d.clamp(box[0], box[1]) for d in data_range)
     policy = make_policy(mean, std, box, hidden, cfg.bc.head)
-    loss_fn = BCLoss(policy)
+    loss_fn = BCLoss(policy, loss_function=None if cfg.bc.loss == "l2" else cfg.bc.loss)  # None: BCLoss's own l2
     loss_fn.loss_mask_key = CCIL_MASK_KEY
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.bc.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, cfg.bc.max_steps) if cfg.bc.schedule == "cosine" else None
@@ -734,8 +737,9 @@ def measured_config(config: dict) -> dict:
             elif f"{prefix}{k}" not in RUN_ONLY:
                 flat[f"{prefix}{k}"] = v
     walk(config, "")
-    if flat.get("exclude_key") == "":  # added later: unset, every name and settings hash stays as it was
-        flat.pop("exclude_key")
+    for key, default in (("exclude_key", ""), ("bc.loss", "l2")):  # added later: at their defaults every name
+        if flat.get(key) == default:                                # and settings hash stays as it was
+            flat.pop(key)
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
 
 

@@ -1,6 +1,8 @@
 """Smoke test of recipes/bc_ccil.py with tiny settings."""
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -340,9 +342,9 @@ def test_tanh_data_head_acts_inside_the_demonstrations_range(tmp_path, monkeypat
     assert (out >= act.min() - 1e-6).all() and (out <= act.max() + 1e-6).all()
 
 
-def test_exclude_key_is_set_for_the_drones_and_names_a_missing_key(tmp_path, monkeypatch):
+def test_exclude_key_and_bc_loss_options(tmp_path, monkeypatch):
     """The drones leave their reset rows out of the dynamics (is_init); another task's data without the key is
-    refused by name, and a set key gives the policy's resume file another name."""
+    refused by name; a set key, or BCLoss's l1, gives the policy's resume file another name, and l1 trains."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
     monkeypatch.syspath_prepend(str(RECIPES))
     import bc_ccil
@@ -357,5 +359,14 @@ def test_exclude_key_is_set_for_the_drones_and_names_a_missing_key(tmp_path, mon
     flagged = bc_ccil.Seed(bc_ccil.parse_config([*base, "--exclude-key", "step_count"]), 40, expert,
                            tmp_path / "run", tmp_path)
     assert seed.bc_resume("ccil", (32, 32)) != flagged.bc_resume("ccil", (32, 32))
+    l1 = bc_ccil.parse_config([*base, "--bc.loss", "l1"])  # BCLoss's l1: another policy, another resume file
+    assert bc_ccil.Seed(l1, 40, expert, tmp_path / "run", tmp_path).bc_resume("bc", (32, 32)) != \
+        seed.bc_resume("bc", (32, 32))
+    assert "bc.loss" not in bc_ccil.measured_config(dataclasses.asdict(cfg))  # at l2: names as they were
+    from torchrl.record.loggers import CSVLogger
+
+    policy, rec = bc_ccil.train_bc(l1, 40, (32, 32), seed.expert_rows(), seed.obs_stats, "bc",
+                                   CSVLogger("l1", log_dir=str(tmp_path / "logs")))
+    assert math.isfinite(rec["final_val_loss"])
     with pytest.raises(SystemExit, match="exclude_key 'no_such_flag' is not in pendulum's demonstrations"):
         bc_ccil.expert_transitions(bc_ccil.parse_config([*base, "--exclude-key", "no_such_flag"]))

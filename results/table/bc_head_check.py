@@ -41,6 +41,8 @@ p.add_argument("--seed", type=int, default=1, help="a development seed (never 40
 p.add_argument("--steps", type=int, default=10_000)
 p.add_argument("--episodes", type=int, default=10)
 p.add_argument("--heads", nargs="+", default=["tanh", "tanh_data"])
+p.add_argument("--losses", nargs="+", default=["l2"], help="BCLoss loss functions, each tried with every head")
+p.add_argument("--out", default="", help="default: results/table/<task>/bc_head.json")
 p.add_argument("--threads", type=int, default=1)
 args = p.parse_args()
 if 40 <= args.seed <= 49:
@@ -51,29 +53,30 @@ run_dir = ROOT / "runs" / "bc_head" / args.task
 base = recipe.parse_config(["--task", args.task, "--preset", "paper"])
 expert = recipe.expert_transitions(base)
 rows = []
-for head in args.heads:
-    cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head,
+for head, loss in [(h, lo) for h in args.heads for lo in args.losses]:
+    cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head, "--bc.loss", loss,
                                "--bc.max-steps", str(args.steps)])
     seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir)
     t0 = time.perf_counter()
     policy, rec = recipe.train_bc(cfg, args.seed, (256, 256), seed.expert_rows(), seed.obs_stats, "bc",
-                                  CSVLogger(f"bc_{head}", log_dir=str(run_dir / "logs")))
+                                  CSVLogger(f"bc_{head}_{loss}", log_dir=str(run_dir / "logs")))
     seconds = time.perf_counter() - t0
     # noise-free episodes on reset seeds 1000·(1 + s) + [0, episodes): far from the evaluation seeds' 50,000+
     res = evaluate(policy, args.task, episodes=args.episodes, seed=1000 * (1 + args.seed))
     with torch.no_grad():
         first_action = policy(expert[0:1].select("observation"))["action"][0]  # a demonstration's first row
-    row = {"head": head, "steps": args.steps, "bc_seconds": round(seconds, 1),
+    row = {"head": head, "loss": loss, "steps": args.steps, "bc_seconds": round(seconds, 1),
            "heldout_mse": rec["final_val_loss"], "action_variance": float(expert["action"].var(0).mean()),
            "first_row_action": first_action.tolist(), "first_row_expert_action": expert["action"][0].tolist(),
            "returns": res.returns.tolist(), "return_mean": float(res.returns.mean()),
            "success_rate": res.to_dict().get("success_rate")}
     rows.append(row)
-    print(f"{head:10s} held-out MSE {row['heldout_mse']:12.4g} (action variance {row['action_variance']:.4g})  "
+    print(f"{head:10s} {loss:9s} held-out MSE {row['heldout_mse']:12.4g} "
+          f"(action variance {row['action_variance']:.4g})  "
           f"return {row['return_mean']:14.1f}  success {row['success_rate']}  first action "
           f"{[round(x, 3) for x in row['first_row_action']]}", flush=True)
 expert_ret = json.loads((ROOT / "results" / "experts" / f"{args.task}.json").read_text())["expert_eval"]
-atomic_write_json(ROOT / "results" / "table" / args.task / "bc_head.json",
+atomic_write_json(Path(args.out) if args.out else ROOT / "results" / "table" / args.task / "bc_head.json",
                   {"task": args.task, "seed": args.seed, "rows": rows, "expert_eval": expert_ret,
                    "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
                    "command": "python results/table/bc_head_check.py " + " ".join(sys.argv[1:])})

@@ -39,3 +39,15 @@ def test_without_episodes_consecutive_steps_count_as_revisits_and_bad_input_is_n
     assert two.revisit_distance != two.revisit_distance and two.nn_distance == 0.0  # nan
     with pytest.raises(TransitionError, match="labels lacks"):
         label_novelty(TensorDict(observation=torch.zeros(3, 2), batch_size=[3]), expert)
+
+
+def test_constant_dims_are_left_out_of_the_distances_and_labels_moving_them_are_counted():
+    expert = _circle()
+    flat = torch.cat([expert["observation"], torch.full((expert.shape[0], 1), 0.5)], -1)  # a dim that never moves
+    expert = TensorDict(observation=flat, action=expert["action"], episode=expert["episode"],
+                        batch_size=expert.batch_size)
+    labels = expert.select("observation", "action").clone()
+    labels["observation"][:100, -1] += 1e-6  # a quarter of the labels nudge it
+    out = label_novelty(labels, expert)
+    assert out.constant_dims == 1 and out.moves_constant_dims == pytest.approx(0.25)
+    assert out.nn_distance == pytest.approx(0.0, abs=1e-6)  # not 1e-6 / (std 0): the dim has no scale

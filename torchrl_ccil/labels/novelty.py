@@ -31,6 +31,8 @@ class LabelNovelty:
     of labels farther from every row than that p90 (labels that reach where the data does not);
     ``action_gap``: ‖a_label − a_nearest‖; ``revisit_action_gap``: the same between a row and its
     nearest revisit (how much the demonstrations' own answers vary at the closest place they return to).
+    Observation dims the demonstrations never vary (``constant_dims`` of them) have no std to measure in: they
+    are left out of the distances, and ``moves_constant_dims`` is the share of labels that change one.
     """
 
     labels: int
@@ -40,6 +42,8 @@ class LabelNovelty:
     beyond_revisit_p90: float
     action_gap: float
     revisit_action_gap: float
+    constant_dims: int = 0
+    moves_constant_dims: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -105,16 +109,19 @@ def label_novelty(
     g = torch.Generator().manual_seed(seed)
     pick = torch.randperm(labels.shape[0], generator=g)[:max_labels]
     obs, act = expert.get(keys.observation).float(), expert.get(keys.action).float()
-    mean, std = obs.mean(0), obs.std(0).clamp_min(1e-8)
+    varies = obs.amax(0) > obs.amin(0)  # a constant dim has no std to measure distances in
+    mean, std = obs.mean(0), obs.std(0).clamp_min(1e-12)
     a_std = act.std(0).clamp_min(1e-8)
-    z = (obs - mean) / std
+    z = ((obs - mean) / std)[:, varies]
     n = z.shape[0]
     chunk = max(1, memory_budget // (4 * n))
     if labels.shape[0] == 0:
-        return LabelNovelty(0, *([float("nan")] * 6))
+        return LabelNovelty(0, *([float("nan")] * 6), constant_dims=int((~varies).sum()))
     dev = z.device  # labels and demonstrations may live on different devices: measured where the data is
     lab_obs, lab_act = labels.get(keys.observation), labels.get(keys.action)
-    zl = (lab_obs[pick.to(lab_obs.device)].float().to(dev) - mean) / std
+    picked = lab_obs[pick.to(lab_obs.device)].float().to(dev)
+    moves = (picked[:, ~varies] != obs[0, ~varies]).any(-1).float().mean() if (~varies).any() else torch.zeros(())
+    zl = ((picked - mean) / std)[:, varies]
     bar = tqdm(total=zl.shape[0] + min(max_labels, n), desc="label novelty", unit="row", disable=not progress)
     nn, d_nn = _nearest(zl, z, chunk, bar=bar)
     gap = ((lab_act[pick.to(lab_act.device)].float().to(dev) - act[nn]) / a_std).norm(dim=-1)
@@ -141,4 +148,5 @@ def label_novelty(
         labels=int(pick.numel()), nn_distance=float(d_nn.median()), revisit_distance=float(r_d.median()),
         revisit_distance_p90=p90, beyond_revisit_p90=float((d_nn > p90).float().mean()),
         action_gap=float(gap.median()), revisit_action_gap=float(r_gap.median()),
+        constant_dims=int((~varies).sum()), moves_constant_dims=float(moves),
     )

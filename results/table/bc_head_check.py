@@ -7,7 +7,8 @@ stay within a few per cent of hover, and BC with the recipe's default head (tanh
 failed to fit the demonstrations at all. For each head (``tanh``: the env's box; ``tanh_data``:
 the demonstrations' own range, d3rlpy's MinMaxActionScaler) this trains the recipe's
 ``train_bc`` (``bc`` method, 256×256, ``--steps`` steps) on the development seed's split,
-reports the held-out MSE, the policy's action on a demonstration's first row (the drone's
+reports the held-out MSE (also by the row's step within its episode), the policy's action on a
+demonstration's first row (the drone's
 last-RPM inputs are zero there), and the return and success of ``--episodes`` noise-free
 episodes (the suite's ``evaluate``) on reset seeds far from the evaluation seeds' (seed 40–49
 evaluations use 50,000–59,999). Nothing here touches an evaluation seed.
@@ -52,6 +53,10 @@ torch.set_num_threads(args.threads)
 run_dir = ROOT / "runs" / "bc_head" / args.task
 base = recipe.parse_config(["--task", args.task, "--preset", "paper"])
 expert = recipe.expert_transitions(base)
+episode = expert["episode"].reshape(-1)
+index = torch.arange(episode.numel())
+starts = torch.cat([torch.ones(1, dtype=torch.bool), episode[1:] != episode[:-1]])
+step_in_episode = index - torch.cummax(torch.where(starts, index, torch.zeros_like(index)), 0).values
 rows = []
 for head, loss in [(h, lo) for h in args.heads for lo in args.losses]:
     cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head, "--bc.loss", loss,
@@ -65,9 +70,17 @@ for head, loss in [(h, lo) for h in args.heads for lo in args.losses]:
     res = evaluate(policy, args.task, episodes=args.episodes, seed=1000 * (1 + args.seed))
     with torch.no_grad():
         first_action = policy(expert[0:1].select("observation"))["action"][0]  # a demonstration's first row
+        # where the held-out error sits: by the row's step within its episode (rows are stored episode by episode)
+        err = ((policy(expert.select("observation"))["action"] - expert["action"]) ** 2).mean(-1)
+    by_step = {}
+    for name, lo, hi in (("0", 0, 1), ("1-9", 1, 10), ("10-49", 10, 50), ("50-239", 50, 240), ("240+", 240, 10**9)):
+        m = seed.is_val & (step_in_episode >= lo) & (step_in_episode < hi)
+        by_step[name] = {"rows": int(m.sum()), "mse": float(err[m].mean()) if m.any() else None,
+                         "share": float(err[m].sum() / err[seed.is_val].sum())}
     row = {"head": head, "loss": loss, "steps": args.steps, "bc_seconds": round(seconds, 1),
            "heldout_mse": rec["final_val_loss"], "action_variance": float(expert["action"].var(0).mean()),
            "first_row_action": first_action.tolist(), "first_row_expert_action": expert["action"][0].tolist(),
+           "heldout_mse_by_step": by_step,
            "returns": res.returns.tolist(), "return_mean": float(res.returns.mean()),
            "success_rate": res.to_dict().get("success_rate")}
     rows.append(row)

@@ -319,11 +319,11 @@ def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torc
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> td = TensorDict(observation=torch.ones(2, 2), action=torch.zeros(2, 1),
-        ...     next=TensorDict(observation=torch.tensor([[1., 2.], [0., 0.]]),
-        ...                     done=torch.tensor([[False], [True]]), batch_size=[2]), batch_size=[2])
-        >>> usable_rows(td).tolist()
-        [True, False]
+        >>> td = TensorDict(observation=torch.ones(3, 2), is_init=torch.tensor([[True], [False], [False]]),
+        ...     next=TensorDict(observation=torch.tensor([[1., 2.], [1., 2.], [0., 0.]]),
+        ...                     done=torch.tensor([[False], [False], [True]]), batch_size=[3]), batch_size=[3])
+        >>> usable_rows(td).tolist(), usable_rows(td, TransitionKeys(exclude="is_init")).tolist()
+        ([True, True, False], [False, True, False])
     """
     return has_next_state(td, keys) & ~excluded_rows(td, keys)
 

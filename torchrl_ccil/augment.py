@@ -223,8 +223,6 @@ class CCILAugment(Transform):
             progress=progress, cache_labels=cache_labels, observation_key=observation_key, action_key=action_key,
             next_observation_key=next_observation_key, done_key=done_key, **model_and_training_options,
         )
-        if exclude_key is not None:  # only when set: remote workers of older versions rebuild the default
-            self._options["exclude_key"] = exclude_key
         keys = TransitionKeys(observation_key, action_key, next_observation_key, done_key, exclude_key)
         super().__init__(in_keys=[keys.observation, keys.action], out_keys=[keys.observation, keys.action])
         self.keys = keys
@@ -367,7 +365,7 @@ class CCILAugment(Transform):
                 "next_observation_key": k.next_observation, "done_key": k.done, "chunk_size": self.chunk_size,
                 "seeding": self.seeding, "progress": self.progress, "device": str(self.device),
                 "slack_threshold": self.slack_threshold, "max_disagreement": self.max_disagreement,
-                **({"exclude_key": k.exclude} if k.exclude is not None else {})}
+                **({"exclude_key": k.exclude} if k.exclude is not None else {})}  # unset: the options as before
 
     # ------------------------------------------------------------------ fitting
     def fit(self, rb) -> "CCILAugment":

@@ -24,6 +24,10 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks dmc-cartpole-swingup \
         dmc-finger-spin > runs/table/worker_g.out 2>&1 &
 
+A session's checkout starts without runs/ (resume files do not outlive it), so a stage longer than what is left
+of the session is lost: ``--methods bc noisebc noisebc-matched ccil ccil-states`` lands the core methods of one
+more seed first, with fewer workers than above.
+
 (disjoint task lists: two workers never measure the same row; more workers than cores only share the
 cores, but a cheap row of its own lands sooner). A killed worker loses at most a minute of training and
 the evaluation it was running: dynamics fits and BC trainings resume from their files, trained policies are
@@ -91,11 +95,20 @@ def status(tasks) -> None:
             print("\n".join(lines))
 
 
+def _methods_of(task: str, wanted: list[str]) -> list[str]:
+    """``wanted`` in the order of the task's config, less those the config does not run."""
+    methods = json.loads((ROOT / "recipes" / "configs" / f"{task}.json").read_text()).get("methods", [])
+    return [m for m in methods if m in wanted]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST))
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="only these methods of each task's config (default: all of them); the others' cells wait "
+                        "for a later run, so a short session can land the core methods of one more seed first")
     p.add_argument("--dry-run", action="store_true")
     p.add_argument("--status", action="store_true",
                    help="print the model fits and BC trainings in progress (from their resume files) and exit")
@@ -115,6 +128,11 @@ def main() -> None:
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
                    "--seeds", str(seed),
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
+            if args.methods:
+                methods = _methods_of(task, args.methods)
+                if not methods:
+                    continue  # none of them is this task's
+                cmd += ["--methods", *methods]
             print(" ".join(cmd), flush=True)
             if args.dry_run:
                 continue

@@ -126,6 +126,10 @@ class BCConfig:
     """tanh: actions squashed into the env's action box; tanh_data: into the demonstrations' own action range
     (d3rlpy's MinMaxActionScaler, fitted on the dataset), for tasks whose box is far wider than what the expert
     uses (the drone's [0, MAX_RPM] against ±2 % around hover); linear: unbounded"""
+    obs_clip: float = 0.0
+    """clip the standardized observation to ±obs_clip before the MLP (0: no clip; SB3's VecNormalize clips at 10):
+    for data whose few rows sit tens of standard deviations out (the drone's reset rows, last RPM 0), where a
+    saturated tanh head gives those rows no gradient and the policy's first action sticks at the range's end"""
     loss: Literal["l2", "l1", "smooth_l1"] = "l2"
     """BCLoss's loss_function (the held-out loss stays the MSE, in every case): l1 for demonstrations whose few
     outlying actions (a take-off transient) would carry a squared error"""
@@ -294,13 +298,15 @@ class Standardize(nn.Module):
     by hundreds of standard deviations and BC fell from 100 % to 0 % success (measured).
     """
 
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor):
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor, clip: float = 0.0):
         super().__init__()
         self.register_buffer("mean", mean)
         self.register_buffer("std", std + 1e-3)
+        self.clip = float(clip)
 
     def forward(self, x):
-        return (x - self.mean) / self.std
+        z = (x - self.mean) / self.std
+        return z.clamp(-self.clip, self.clip) if self.clip > 0 else z
 
 
 class SquashToBox(nn.Module):
@@ -315,10 +321,10 @@ class SquashToBox(nn.Module):
         return self.low + (self.high - self.low) * (torch.tanh(z) + 1) / 2
 
 
-def make_policy(obs_mean, obs_std, act_box, hidden, head: str) -> Actor:
+def make_policy(obs_mean, obs_std, act_box, hidden, head: str, obs_clip: float = 0.0) -> Actor:
     low, high = act_box
     layers = [
-        Standardize(obs_mean, obs_std),
+        Standardize(obs_mean, obs_std, obs_clip),
         MLP(in_features=obs_mean.numel(), out_features=low.numel(), num_cells=list(hidden), activation_class=nn.ReLU),
     ]
     if head in ("tanh", "tanh_data"):
@@ -370,7 +376,7 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     mean, std, box, data_range = obs_stats
     if cfg.bc.head == "tanh_data":  # the demonstrations' range, inside the env's box
         box = tuple(d.clamp(box[0], box[1]) for d in data_range)
-    policy = make_policy(mean, std, box, hidden, cfg.bc.head)
+    policy = make_policy(mean, std, box, hidden, cfg.bc.head, cfg.bc.obs_clip)
     loss_fn = BCLoss(policy, loss_function=None if cfg.bc.loss == "l2" else cfg.bc.loss)  # None: BCLoss's own l2
     loss_fn.loss_mask_key = CCIL_MASK_KEY
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.bc.lr)
@@ -737,8 +743,9 @@ def measured_config(config: dict) -> dict:
             elif f"{prefix}{k}" not in RUN_ONLY:
                 flat[f"{prefix}{k}"] = v
     walk(config, "")
-    for key, default in (("exclude_key", ""), ("bc.loss", "l2")):  # added later: at their defaults every name
-        if flat.get(key) == default:                                # and settings hash stays as it was
+    # added later: at their defaults every name and settings hash stays as it was
+    for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0)):
+        if flat.get(key) == default:
             flat.pop(key)
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
 

@@ -342,6 +342,30 @@ def test_tanh_data_head_acts_inside_the_demonstrations_range(tmp_path, monkeypat
     assert (out >= act.min() - 1e-6).all() and (out <= act.max() + 1e-6).all()
 
 
+def test_obs_clip_bounds_the_policy_input_and_keeps_names_at_its_default(tmp_path, monkeypatch):
+    """bc.obs_clip clamps the standardized input: a row 60 std out acts like one at the clip; 0 (the default)
+    clamps nothing and leaves every settings name as it was."""
+    import torch
+
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    std = bc_ccil.Standardize(torch.zeros(2), torch.ones(2) - 1e-3, clip=5.0)
+    x = torch.tensor([[-60.0, 1.0], [-5.0, 1.0], [80.0, -2.0]])
+    assert torch.equal(std(x), torch.tensor([[-5.0, 1.0], [-5.0, 1.0], [5.0, -2.0]]))
+    assert torch.equal(bc_ccil.Standardize(torch.zeros(2), torch.ones(2) - 1e-3)(x), x)
+    policy = bc_ccil.make_policy(torch.zeros(2), torch.ones(2) - 1e-3, (-torch.ones(1), torch.ones(1)), (8,), "tanh",
+                                 obs_clip=5.0)
+    from tensordict import TensorDict
+
+    out = policy(TensorDict(observation=x, batch_size=[3]))["action"]
+    assert torch.equal(out[0], out[1])  # beyond the clip the policy sees the clip
+    base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
+    assert "bc.obs_clip" not in bc_ccil.measured_config(dataclasses.asdict(bc_ccil.parse_config(base)))
+    clipped = bc_ccil.measured_config(dataclasses.asdict(bc_ccil.parse_config([*base, "--bc.obs-clip", "10"])))
+    assert clipped["bc.obs_clip"] == 10.0
+
+
 def test_exclude_key_and_bc_loss_options(tmp_path, monkeypatch):
     """The drones leave their reset rows out of the dynamics (is_init); another task's data without the key is
     refused by name; a set key, or BCLoss's l1, gives the policy's resume file another name, and l1 trains."""

@@ -43,6 +43,8 @@ p.add_argument("--steps", type=int, default=10_000)
 p.add_argument("--episodes", type=int, default=10)
 p.add_argument("--heads", nargs="+", default=["tanh", "tanh_data"])
 p.add_argument("--losses", nargs="+", default=["l2"], help="BCLoss loss functions, each tried with every head")
+p.add_argument("--obs-clips", type=float, nargs="+", default=[0.0],
+               help="bc.obs_clip values (standardized-input clip, 0: none), each tried with every head and loss")
 p.add_argument("--out", default="", help="default: results/table/<task>/bc_head.json")
 p.add_argument("--threads", type=int, default=1)
 args = p.parse_args()
@@ -58,13 +60,13 @@ index = torch.arange(episode.numel())
 starts = torch.cat([torch.ones(1, dtype=torch.bool), episode[1:] != episode[:-1]])
 step_in_episode = index - torch.cummax(torch.where(starts, index, torch.zeros_like(index)), 0).values
 rows = []
-for head, loss in [(h, lo) for h in args.heads for lo in args.losses]:
+for head, loss, clip in [(h, lo, c) for h in args.heads for lo in args.losses for c in args.obs_clips]:
     cfg = recipe.parse_config(["--task", args.task, "--preset", "paper", "--bc.head", head, "--bc.loss", loss,
-                               "--bc.max-steps", str(args.steps)])
+                               "--bc.max-steps", str(args.steps), "--bc.obs-clip", str(clip)])
     seed = recipe.Seed(cfg, args.seed, expert, run_dir, run_dir)
     t0 = time.perf_counter()
     policy, rec = recipe.train_bc(cfg, args.seed, (256, 256), seed.expert_rows(), seed.obs_stats, "bc",
-                                  CSVLogger(f"bc_{head}_{loss}", log_dir=str(run_dir / "logs")))
+                                  CSVLogger(f"bc_{head}_{loss}_clip{clip:g}", log_dir=str(run_dir / "logs")))
     seconds = time.perf_counter() - t0
     # noise-free episodes on reset seeds 1000·(1 + s) + [0, episodes): far from the evaluation seeds' 50,000+
     res = evaluate(policy, args.task, episodes=args.episodes, seed=1000 * (1 + args.seed))
@@ -77,14 +79,14 @@ for head, loss in [(h, lo) for h in args.heads for lo in args.losses]:
         m = seed.is_val & (step_in_episode >= lo) & (step_in_episode < hi)
         by_step[name] = {"rows": int(m.sum()), "mse": float(err[m].mean()) if m.any() else None,
                          "share": float(err[m].sum() / err[seed.is_val].sum())}
-    row = {"head": head, "loss": loss, "steps": args.steps, "bc_seconds": round(seconds, 1),
+    row = {"head": head, "loss": loss, "obs_clip": clip, "steps": args.steps, "bc_seconds": round(seconds, 1),
            "heldout_mse": rec["final_val_loss"], "action_variance": float(expert["action"].var(0).mean()),
            "first_row_action": first_action.tolist(), "first_row_expert_action": expert["action"][0].tolist(),
            "heldout_mse_by_step": by_step,
            "returns": res.returns.tolist(), "return_mean": float(res.returns.mean()),
            "success_rate": res.to_dict().get("success_rate")}
     rows.append(row)
-    print(f"{head:10s} {loss:9s} held-out MSE {row['heldout_mse']:12.4g} "
+    print(f"{head:10s} {loss:9s} clip {clip:g} held-out MSE {row['heldout_mse']:12.4g} "
           f"(action variance {row['action_variance']:.4g})  "
           f"return {row['return_mean']:14.1f}  success {row['success_rate']}  first action "
           f"{[round(x, 3) for x in row['first_row_action']]}", flush=True)

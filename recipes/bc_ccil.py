@@ -129,7 +129,9 @@ class BCConfig:
     obs_clip: float = 0.0
     """clip the standardized observation to ±obs_clip before the MLP (0: no clip; SB3's VecNormalize clips at 10):
     for data whose few rows sit tens of standard deviations out (the drone's reset rows, last RPM 0), where a
-    saturated tanh head gives those rows no gradient and the policy's first action sticks at the range's end"""
+    saturated tanh head gives those rows no gradient. Measured on the drones (results/table/reading.md): at 5 the
+    first action is right, but hovering policies fly off (the clip hides small-spread deviations they must
+    correct), so no task's config sets it"""
     loss: Literal["l2", "l1", "smooth_l1"] = "l2"
     """BCLoss's loss_function (the held-out loss stays the MSE, in every case): l1 for demonstrations whose few
     outlying actions (a take-off transient) would carry a squared error"""

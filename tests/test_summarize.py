@@ -47,8 +47,19 @@ def test_glance_row_pairs_seeds_and_counts_the_goal(summarize):
     assert "+26.7 [" in row and row.split("|")[8].strip() == "ccil"
     lo, hi = (float(x) for x in row.split("[")[1].split("]")[0].split(","))
     assert 10.0 <= lo <= 26.7 <= hi <= 40.0
+    # the paired t interval (sd 15.3, t(2) 4.30: [-11.3, +64.6]) includes zero: no ✓ however the bootstrap looks
+    assert "✓" not in row and "✗" not in row
+    assert "t [-11.3, +64.6] over 3 seeds (no difference resolved)" in table
     assert "CCIL best of BC / NoiseBC / CCIL (seed means) on 1 of them" in table
     assert "Code of the cells: abcdef1234: 9." in table
+
+
+def test_two_seeds_bootstrap_is_their_range_and_the_t_interval_is_wide(summarize):
+    mean, lo, hi, n, t_lo, t_hi = summarize.paired_bootstrap({40: 130.0, 41: 150.0}, {40: 100.0, 41: 110.0})
+    assert (mean, lo, hi, n) == (35.0, 30.0, 40.0, 2)
+    assert t_lo == pytest.approx(35.0 - 12.7062 * 5.0, abs=1e-3) and t_hi == pytest.approx(35.0 + 12.7062 * 5.0,
+                                                                                            abs=1e-3)
+    assert summarize.paired_bootstrap({40: 1.0}, {40: 0.0}) is None  # one seed pairs nothing
 
 
 def test_a_row_of_two_configurations_is_refused(summarize):

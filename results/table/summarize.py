@@ -74,14 +74,25 @@ def load(task: str):
 
 
 def paired_bootstrap(a: dict[int, float], b: dict[int, float], reps: int = 10_000, seed: int = 0):
-    """Mean of a − b over the seeds both have, with a 95 % bootstrap interval over seeds."""
+    """Mean of a − b over the seeds both have, its 95 % bootstrap interval over seeds, and the paired Student-t
+    95 % interval: ``(mean, lo, hi, seeds, t_lo, t_hi)``.
+
+    The verdicts use the t interval. At a few seeds the percentile bootstrap is no 95 % interval: at two
+    seeds it is the range of the two differences, so two wins of any size "exclude zero". The t interval
+    widens with fewer seeds as it should, and the two agree as seeds accrue.
+    """
+    from scipy.stats import t as student_t
+
     seeds = sorted(set(a) & set(b))
     if len(seeds) < 2:
         return None
     diff = np.array([a[s] - b[s] for s in seeds])
     rng = np.random.default_rng(seed)
     boots = diff[rng.integers(0, len(diff), (reps, len(diff)))].mean(1)
-    return float(diff.mean()), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5)), len(seeds)
+    half = float(student_t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / math.sqrt(len(diff)))
+    mean = float(diff.mean())
+    return (mean, float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5)), len(seeds),
+            mean - half, mean + half)
 
 
 def fmt(x, digits=1):
@@ -172,11 +183,13 @@ def task_section(task, s) -> list[str]:
             b = {k: v[0] for k, v in per[base].get(n, {}).items()}
             r = paired_bootstrap(a, b)
             if r:
-                verdict = "CCIL better" if r[1] > 0 else ("CCIL worse" if r[2] < 0 else "no difference resolved")
-                diffs.append(f"ccil − {base} at n = {n}: {r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}] over {r[3]} seeds "
-                             f"({verdict})")
+                verdict = "CCIL better" if r[4] > 0 else ("CCIL worse" if r[5] < 0 else "no difference resolved")
+                diffs.append(f"ccil − {base} at n = {n}: {r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}], t [{r[4]:+.1f}, "
+                             f"{r[5]:+.1f}] over {r[3]} seeds ({verdict})")
     if diffs:
-        lines += ["", "Paired differences of per-seed mean returns, 95 % bootstrap interval over seeds:", ""]
+        lines += ["", "Paired differences of per-seed mean returns, 95 % bootstrap interval over seeds, then the "
+                  "paired t interval, which the verdict uses (at a few seeds the bootstrap is only the seeds' range):",
+                  ""]
         lines += [f"- {d}" for d in diffs]
     same = defaultdict(list)  # methods whose cells audited the same labels (ccil-states reuses ccil's): one line
     for m, rows in s["audits"].items():
@@ -388,8 +401,9 @@ def glance_lines(summaries) -> list[str]:
     lines = ["## At a glance: BC, NoiseBC and CCIL at each task's headline noise level", "",
              "The paper's evaluation noise where it ran the task (Table 1's level), otherwise the middle of the task's "
              "levels. Mean return over seeds (success in parentheses where the task defines one); CCIL − BC: paired "
-             "over seeds, 95 % bootstrap interval (needs ≥ 2 seeds); the larger level's difference beside it. Every "
-             "method and level is in the per-task tables below.", "",
+             "over seeds, 95 % bootstrap interval (needs ≥ 2 seeds), and a ✓ / ✗ where the paired t interval also "
+             "excludes zero (at a few seeds the bootstrap is only the range of the seeds' differences); the larger "
+             "level's difference beside it. Every method and level is in the per-task tables below.", "",
              "| task | seeds | n | BC | NoiseBC | CCIL | CCIL − BC | best of the three | CCIL − BC at the largest n |",
              "|---|---|---|---|---|---|---|---|---|"]
     t1 = {"measured": 0, "resolved_loss": 0, "best": 0, "resolved": 0}
@@ -419,7 +433,8 @@ def glance_lines(summaries) -> list[str]:
             if r is None:
                 seeds = sorted(set(a) & set(b))
                 return (f"{a[seeds[0]] - b[seeds[0]]:+.1f} (1 seed)" if seeds else "–"), None
-            return f"{r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}]", r
+            mark = " ✓" if r[4] > 0 else (" ✗" if r[5] < 0 else "")
+            return f"{r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}]{mark}", r
 
         shown, r = diff(n)
         best = max(means, key=means.get)
@@ -432,7 +447,7 @@ def glance_lines(summaries) -> list[str]:
             t1["best"] += best == "ccil"
             if r is not None:
                 t1["resolved"] += 1
-                t1["resolved_loss"] += r[2] < 0
+                t1["resolved_loss"] += r[5] < 0
     goals = []
     for task in FAMILIES["Drone"]:  # the goal: CCIL within 10 % of the expert's return where BC is not
         s = summaries.get(task)
@@ -454,8 +469,8 @@ def glance_lines(summaries) -> list[str]:
                              f"{100 * np.mean(rates['bc']):.0f} % (the goal: CCIL ≥ 56.4 %, the paper's; "
                              "its BC 31.9 %)")
     lines += ["", f"Table 1's eight tasks: {t1['measured']} with cells; CCIL best of BC / NoiseBC / CCIL (seed means) "
-              f"on {t1['best']} of them (the goal: ≥ 5 of 8; the paper: 4 of 8); CCIL − BC resolved (≥ 2 seeds) on "
-              f"{t1['resolved']}, a loss whose interval excludes zero on {t1['resolved_loss']} (the goal: none).", ""]
+              f"on {t1['best']} of them (the goal: ≥ 5 of 8; the paper: 4 of 8); CCIL − BC paired (≥ 2 seeds) on "
+              f"{t1['resolved']}, a loss whose t interval excludes zero on {t1['resolved_loss']} (the goal: none).", ""]
     if goals:
         lines += [f"- {g}" for g in goals] + [""]
     return lines

@@ -12,6 +12,7 @@ from torchrl.objectives import BCLoss
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, ConstantObservationWarning, ModelSkillWarning, SolverErrorWarning
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
+from torchrl_ccil.validation import OptionError
 
 from conftest import jump_transitions, linear_dynamics, linear_transitions
 
@@ -254,6 +255,28 @@ def test_offline_write_labels(include_expert, demos, tmp_path):
     dst = TensorDictReplayBuffer(storage=LazyTensorStorage(2000), batch_size=8)
     aug.write_labels(rb, dst)
     assert len(dst) == aug.counts.accepted
+
+
+def test_write_labels_never_overwrites_rows(demos, tmp_path):
+    """A full TorchRL storage wraps around: an out too small for what a call may write, or the source buffer
+    itself, would lose rows silently, so both are refused before anything is written."""
+    td, _, _ = demos
+    rb = make_rb(td, "tensor", tmp_path / "src")
+    aug = CCILAugment("disturbed_action", num_labels=2, delta=0.05, epsilon=1.0, **FAST).fit(rb)
+    before = rb.storage[:].clone()
+    with pytest.raises(OptionError, match="out is rb's own storage"):
+        aug.write_labels(rb, rb)
+    assert len(rb) == 400 and (rb.storage[:] == before).all()
+    small = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=8)
+    small.extend(td[:10].select("observation", "action"))
+    with pytest.raises(OptionError, match=r"room for 990 more rows \(capacity 1000, 10 filled\) and this call may "
+                                          r"write 1200 \(400 rows × \(2 labels \+ the expert row\)\).*at least 1210"):
+        aug.write_labels(rb, small, include_expert=True)
+    assert len(small) == 10
+    exact = TensorDictReplayBuffer(storage=LazyTensorStorage(1200), batch_size=8)  # room for the most it may write
+    aug.write_labels(rb, exact, include_expert=True)
+    assert len(exact) == aug.counts.accepted + 400
+    assert torch.equal(exact.storage[:][~exact.storage[:]["is_corrective"]]["observation"], td["observation"])
 
 
 def test_bad_inputs_raise_clearly(demos, tmp_path):

@@ -134,6 +134,9 @@ def test_make_replay_buffer(storage, tmp_path):
     assert len(rb) == 20 and rb.sample().batch_size == (5,)
     with pytest.raises(ValueError, match="storage must be"):
         make_replay_buffer(td, storage="disk")
+    with pytest.raises(ValueError, match="max_size=10 is smaller than the 20 transitions"):  # would keep the last 10
+        make_replay_buffer(td, storage=storage, scratch_dir=tmp_path / "t", max_size=10)
+    assert len(make_replay_buffer(td, storage=storage, scratch_dir=tmp_path / "u", max_size=30)) == 20
 
 
 from hypothesis import given, settings

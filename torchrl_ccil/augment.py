@@ -719,13 +719,20 @@ class CCILAugment(Transform):
         ``done`` rows, counted as ``unusable``) are left out of both parts; rows marked by
         ``exclude_key`` are expert rows like any other, with no labels (counted as
         ``unusable``). ``rows`` and ``index_offset``: as in :meth:`generate`. Returns ``out``.
+
+        A given ``out`` must have room for every row this call may write (``rows`` ×
+        (``labels_per_row`` + ``include_expert``)) and must not be ``rb`` itself: a full TorchRL
+        storage overwrites its oldest rows, which would drop data without a word, so both are
+        refused before anything is written.
         """
         storage = storage_of(rb)
+        start, stop = self._check_rows(rows, num_transitions(storage))
+        most = (stop - start) * (self.labels_per_row + int(include_expert))
         if out is None:
-            start, stop = self._check_rows(rows, num_transitions(storage))
-            cap = (stop - start) * (self.labels_per_row + int(include_expert))
             kind = LazyMemmapStorage if isinstance(storage, LazyMemmapStorage) else LazyTensorStorage
-            out = TensorDictReplayBuffer(storage=kind(cap), batch_size=getattr(rb, "_batch_size", None) or 256)
+            out = TensorDictReplayBuffer(storage=kind(most), batch_size=getattr(rb, "_batch_size", None) or 256)
+        else:
+            self._check_room(storage, storage_of(out), most, stop - start, include_expert)
         bound_eps = None
         for offset, chunk, labels in self._iter_labels(rb, seed, progress, rows, index_offset):
             if include_expert:
@@ -739,6 +746,25 @@ class CCILAugment(Transform):
                 out.extend(labels)
         self._warn_if_solver_dominates()
         return out
+
+    def _check_room(self, source, target, most: int, rows: int, include_expert: bool) -> None:
+        """Refuse an ``out`` that would overwrite rows: the source itself, or too small a storage."""
+        if target is source:
+            raise OptionError(
+                "write_labels(rb, out): out is rb's own storage; the labels would overwrite the rows they are solved "
+                "from once it is full. Write into another buffer (out=None makes one of the same kind), then extend "
+                "or sample from both.")
+        capacity = getattr(target, "max_size", None)
+        if isinstance(capacity, int):
+            filled = num_transitions(target)
+            if filled + most > capacity:
+                expert = " + the expert row" if include_expert else ""
+                what = f"{rows} rows × ({self.labels_per_row} labels{expert})"
+                raise OptionError(
+                    f"write_labels: out has room for {capacity - filled} more rows (capacity {capacity}, {filled} "
+                    f"filled) and this call may write {most} ({what}); a full storage overwrites its oldest rows, "
+                    f"which would drop data silently. Give out a capacity of at least {filled + most}, or pass "
+                    f"out=None to get a buffer of the right size.")
 
     # ------------------------------------------------------------------ state
     # ``state_dict()`` holds the model's tensors (``dynamics.*``) and, through torch's extra-state

@@ -275,6 +275,10 @@ def make_replay_buffer(
         (8, torch.Size([4]))
     """
     cap = max_size or data.batch_size[0]
+    if cap < data.batch_size[0]:  # extend would wrap around and keep only the last `cap` rows, silently
+        raise OptionError(f"max_size={max_size} is smaller than the {data.batch_size[0]} transitions given; a full "
+                          f"storage overwrites its oldest rows. Leave max_size out, or give at least "
+                          f"{data.batch_size[0]}.")
     if storage == "tensor":
         st = LazyTensorStorage(cap, device=device)
     elif storage == "memmap":

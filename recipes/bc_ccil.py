@@ -775,6 +775,9 @@ def main(argv=None) -> list[dict]:
     cfg = parse_config(argv)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    # subnormal floats flushed to zero for the whole run (BC too): weights that decay into that range made
+    # CPU training several times slower (torchrl_ccil/dynamics/denormals.py); values below 1.2e-38 only
+    torch.set_flush_denormal(True)
     run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
     default_cells = f"results/table/{cfg.task}/cells" if cfg.preset == "paper" else run_dir / "cells"
     cells_dir = Path(cfg.cells_dir or default_cells)

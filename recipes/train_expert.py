@@ -161,6 +161,7 @@ def plot_curve(curve_path: Path, task: str) -> None:
 
 def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)  # subnormal weights slow CPU training several-fold (dynamics/denormals.py)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     run_dir, results_dir, weights_out = Path(cfg.run_dir), Path(cfg.results_dir), Path(cfg.weights_out)

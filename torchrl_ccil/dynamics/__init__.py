@@ -1,6 +1,7 @@
 """Dynamics models: the residual model, Lipschitz regularizers, training and measurement."""
 
 from .ddp import fit_dynamics_ddp
+from .denormals import flush_denormals, zero_subnormals
 from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function, batched_jacobian
 from .lipschitz import (
@@ -58,6 +59,8 @@ __all__ = [
     "batched_jacobian",
     "bound_objective",
     "fit_dynamics",
+    "flush_denormals",
+    "zero_subnormals",
     "fit_dynamics_ddp",
     "load_transitions",
     "measure_dynamics",

@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 
 from ..data.transitions import DEFAULT_KEYS, TransitionKeys
 from ..validation import OptionError, OptionTypeError, check_choice
+from .denormals import flush_denormals, zero_subnormals
 from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction
 from .lipschitz import LipschitzConfig, SampledPenalty, make_regularizer
@@ -151,6 +152,7 @@ def batchable(configs: Sequence[DynamicsConfig]) -> bool:
     return all(r == rest[0] for r in rest[1:])
 
 
+@flush_denormals()  # as fit_dynamics: subnormal weights slow CPU training several-fold
 def fit_candidates(
     source,
     configs: Sequence[DynamicsConfig],
@@ -293,6 +295,7 @@ def fit_candidates(
                 optim.step()
                 total += loss.detach()
                 batches += 1
+            zero_subnormals(net.stacked)  # as fit_dynamics: what the flush mode misses in other threads
             net.eval()
             with torch.no_grad():
                 v = val_mse()
@@ -323,6 +326,7 @@ def fit_candidates(
         for k, c in enumerate(configs):
             m = ResidualMLP(obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
             m.net.load_state_dict({n: b[k].detach().clone() for n, b in zip(names, best_params)})
+            zero_subnormals(m)
             m.set_normalization(*norm)
             m.to(device).eval()
             f = ResidualFunction(m.residual, m)

@@ -31,6 +31,7 @@ from ..data.transitions import (
     validate_transitions,
 )
 from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_sizes
+from .denormals import flush_denormals, zero_subnormals
 from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function
 from .lipschitz import LipschitzConfig, LipschitzParams, SpectralClamp, make_regularizer, resolve_lipschitz_name
@@ -588,6 +589,7 @@ def _save_checkpoint(path: str, state: dict) -> None:
     os.replace(tmp, path)  # atomic: a kill mid-write leaves the previous checkpoint intact
 
 
+@flush_denormals()  # subnormal weights slow CPU training several-fold (see dynamics/denormals.py)
 def fit_dynamics(
     source, config: DynamicsConfig | None = None, *, logger=None, keys: TransitionKeys = DEFAULT_KEYS
 ) -> tuple[DynamicsModel, DynamicsReport]:
@@ -742,6 +744,7 @@ def fit_dynamics(
                 total += loss.detach() / K  # summed on device: no host sync per step (mean over members)
                 batches += 1
             total = total.item()
+            zero_subnormals(net)  # what the flush mode misses: other threads of a multi-threaded matmul
             net.eval()
             with torch.no_grad():
                 check = val if len(val) else train
@@ -785,6 +788,7 @@ def fit_dynamics(
         bake_parametrizations(net)
         spread = {}
     _warn_if_first_epoch_best(best_epoch, epoch + 1, cfg.val_metric)
+    zero_subnormals(net)  # a fit on CUDA (or resumed from one without flushing) keeps them; CPU inference would pay
     model = DynamicsModel(net, keys=keys)
     model.eval()
     report = DynamicsReport(

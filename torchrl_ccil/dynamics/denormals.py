@@ -1,0 +1,75 @@
+"""Subnormal floats flushed to zero while a model trains on the CPU.
+
+Why by hand: torch offers only the process-wide switch :func:`torch.set_flush_denormal`, with
+no way to read it back, and no scope. Weights that weight decay or a penalty shrinks towards
+zero (dead units) pass into the subnormal range (below 1.18e-38 in float32), where x86
+arithmetic is many times slower. Measured here (x86_64, one thread): a 512×512 dynamics
+model's training step took 54 ms once 6,500 of its weights were subnormal, against 7.8 ms with
+them flushed and 7.4 ms with fresh weights, and the drone fit's epochs had slowed from 0.8 to
+3 minutes as they appeared. Flushing changes a number only where it is below 1.2e-38.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterable, Iterator
+
+import torch
+
+__all__ = ["flush_denormals", "flush_denormals_enabled", "zero_subnormals"]
+
+
+def flush_denormals_enabled() -> bool:
+    """Whether this thread flushes subnormal floats to zero (a subnormal times one reads as zero)."""
+    return bool((torch.full((1,), 1e-39) * 1.0).item() == 0.0)
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[bool]:
+    """Flush subnormals to zero inside the block (and as a decorator), restoring the previous mode after it.
+
+    Yields whether the CPU supports it (x86 with SSE3; elsewhere nothing changes). CUDA kernels
+    are unaffected by it: GPUs handle subnormals at full speed.
+
+    Example:
+        >>> with flush_denormals() as supported:
+        ...     tiny = torch.full((1,), 1e-39) * 1.0
+        >>> bool(tiny.item() == 0.0) == supported  # flushed inside, where the CPU supports it
+        True
+    """
+    before = flush_denormals_enabled()
+    supported = torch.set_flush_denormal(True)
+    try:
+        yield supported
+    finally:
+        if supported and not before:
+            torch.set_flush_denormal(False)
+
+
+@torch.no_grad()
+def zero_subnormals(module: torch.nn.Module | Iterable[torch.Tensor]) -> int:
+    """Set the subnormal entries of ``module``'s floating parameters and buffers (or of the given tensors) to
+    zero; returns how many.
+
+    The training loops call it once per epoch: :func:`flush_denormals` sets the mode of the calling thread
+    only, and the other threads of a multi-threaded matmul would still meet subnormal weights. A model
+    trained without flushing keeps them, and every later forward (labels, audits) pays for them; zeroing
+    changes each by less than 1.2e-38.
+
+    Example:
+        >>> lin = torch.nn.Linear(2, 2)
+        >>> with torch.no_grad():
+        ...     lin.weight[0, 0] = 1e-40
+        >>> zero_subnormals(lin), lin.weight[0, 0].item()
+        (1, 0.0)
+    """
+    count = 0
+    tensors = [*module.parameters(), *module.buffers()] if isinstance(module, torch.nn.Module) else list(module)
+    for t in tensors:
+        if t.is_floating_point():
+            sub = (t != 0) & (t.abs() < torch.finfo(t.dtype).tiny)
+            n = int(sub.sum())
+            if n:
+                t.masked_fill_(sub, 0.0)
+                count += n
+    return count

@@ -72,7 +72,7 @@ from torchrl.record.loggers import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
-from torchrl_ccil.dynamics import DynamicsConfig  # noqa: E402
+from torchrl_ccil.dynamics import DynamicsConfig, flush_denormals  # noqa: E402
 from torchrl_ccil.labels import LabelConfig, label_novelty  # noqa: E402
 from torchrl_ccil.suite import (  # noqa: E402
     TASKS,
@@ -771,13 +771,13 @@ def parse_width(name: str) -> tuple[int, ...]:
     return tuple(int(h) for h in name.split("x"))
 
 
+# subnormal floats flushed to zero for the whole run, BC too (and the caller's mode restored after it): weights
+# that decay into that range made CPU training several times slower (torchrl_ccil/dynamics/denormals.py)
+@flush_denormals()
 def main(argv=None) -> list[dict]:
     cfg = parse_config(argv)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    # subnormal floats flushed to zero for the whole run (BC too): weights that decay into that range made
-    # CPU training several times slower (torchrl_ccil/dynamics/denormals.py); values below 1.2e-38 only
-    torch.set_flush_denormal(True)
     run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
     default_cells = f"results/table/{cfg.task}/cells" if cfg.preset == "paper" else run_dir / "cells"
     cells_dir = Path(cfg.cells_dir or default_cells)

@@ -49,6 +49,7 @@ from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
+from torchrl_ccil.dynamics import flush_denormals  # noqa: E402
 from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
 from torchrl_ccil.experts.sac import (  # noqa: E402
     DeterministicTanhPolicy,
@@ -159,9 +160,9 @@ def plot_curve(curve_path: Path, task: str) -> None:
     plt.close(fig)
 
 
+@flush_denormals()  # subnormal weights slow CPU training several-fold (torchrl_ccil/dynamics/denormals.py)
 def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.threads)
-    torch.set_flush_denormal(True)  # subnormal weights slow CPU training several-fold (dynamics/denormals.py)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     run_dir, results_dir, weights_out = Path(cfg.run_dir), Path(cfg.results_dir), Path(cfg.weights_out)

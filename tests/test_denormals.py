@@ -24,14 +24,36 @@ def test_flush_denormals_scopes_the_mode_and_keeps_the_callers():
             torch.set_flush_denormal(False)
 
 
-def test_zero_subnormals_counts_and_zeroes_only_subnormals():
-    lin = torch.nn.Linear(3, 2)
-    with torch.no_grad():
-        lin.weight.copy_(torch.tensor([[1e-40, -2e-39, 0.5], [1e-30, 0.0, -1.0]]))
-    before = lin.weight.detach().clone()
-    assert zero_subnormals(lin) == 2
-    assert lin.weight[0, :2].eq(0).all() and torch.equal(lin.weight[0, 2:], before[0, 2:])
-    assert torch.equal(lin.weight[1], before[1])  # 1e-30 is a normal float32: kept
+def test_zero_subnormals_counts_and_zeroes_only_subnormals_in_either_mode():
+    for mode in (False, True):  # read from the bits: while flushing, float compares see subnormals as zero
+        if mode and not torch.set_flush_denormal(True):
+            continue
+        try:
+            lin = torch.nn.Linear(3, 2)
+            with torch.no_grad():
+                lin.weight.copy_(torch.tensor([[0.25, -0.5, 0.5], [1e-30, 0.0, -1.0]]))
+                bits = lin.weight.view(torch.int32)
+                bits[0, 0] = 1  # the smallest positive subnormal
+                bits[0, 1] = -(2**31) + 0x00400000  # a negative one
+            before = lin.weight.detach().clone()
+            assert zero_subnormals(lin) == 2
+            assert lin.weight.view(torch.int32)[0, :2].eq(0).all() and torch.equal(lin.weight[0, 2:], before[0, 2:])
+            assert torch.equal(lin.weight[1], before[1])  # 1e-30 is a normal float32: kept
+            half = torch.tensor([6e-8, 1.0], dtype=torch.float64).to(torch.float16) if not mode else None
+            if half is not None:
+                assert zero_subnormals([half]) == 1 and half[1] == 1  # other float types too
+        finally:
+            torch.set_flush_denormal(False)
+
+
+def test_a_decorated_function_leaves_the_mode_as_it_found_it():
+    @flush_denormals()
+    def work():
+        return flush_denormals_enabled()
+
+    supported = torch.set_flush_denormal(False)  # whether the CPU has the mode (it stays off out here)
+    assert work() is supported  # on inside, where supported
+    assert not flush_denormals_enabled()
 
 
 def test_fit_dynamics_leaves_no_subnormal_weight_and_restores_the_mode():

@@ -46,6 +46,22 @@ def flush_denormals() -> Iterator[bool]:
             torch.set_flush_denormal(False)
 
 
+# (integer view, exponent bits, mantissa bits): a subnormal has a zero exponent and a non-zero mantissa. Read from
+# the bits because float comparisons treat subnormals as zero while the flush mode is on
+_BITS = {torch.float32: (torch.int32, 0x7F800000, 0x007FFFFF),
+         torch.float64: (torch.int64, 0x7FF0000000000000, 0x000FFFFFFFFFFFFF),
+         torch.float16: (torch.int16, 0x7C00, 0x03FF),
+         torch.bfloat16: (torch.int16, 0x7F80, 0x007F)}
+
+
+def _subnormal(t: torch.Tensor) -> torch.Tensor:
+    spec = _BITS.get(t.dtype)
+    if spec is None:  # another float type: by value
+        return (t != 0) & (t.abs() < torch.finfo(t.dtype).tiny)
+    bits = t.view(spec[0])
+    return ((bits & spec[1]) == 0) & ((bits & spec[2]) != 0)
+
+
 @torch.no_grad()
 def zero_subnormals(module: torch.nn.Module | Iterable[torch.Tensor]) -> int:
     """Set the subnormal entries of ``module``'s floating parameters and buffers (or of the given tensors) to
@@ -59,15 +75,15 @@ def zero_subnormals(module: torch.nn.Module | Iterable[torch.Tensor]) -> int:
     Example:
         >>> lin = torch.nn.Linear(2, 2)
         >>> with torch.no_grad():
-        ...     lin.weight[0, 0] = 1e-40
-        >>> zero_subnormals(lin), lin.weight[0, 0].item()
-        (1, 0.0)
+        ...     lin.weight.view(torch.int32)[0, 0] = 1  # the smallest subnormal float32, written as bits
+        >>> zero_subnormals(lin), lin.weight.view(torch.int32)[0, 0].item()
+        (1, 0)
     """
     count = 0
     tensors = [*module.parameters(), *module.buffers()] if isinstance(module, torch.nn.Module) else list(module)
     for t in tensors:
         if t.is_floating_point():
-            sub = (t != 0) & (t.abs() < torch.finfo(t.dtype).tiny)
+            sub = _subnormal(t)
             n = int(sub.sum())
             if n:
                 t.masked_fill_(sub, 0.0)

@@ -3,10 +3,10 @@
 Why by hand: torch offers only the process-wide switch :func:`torch.set_flush_denormal`, with
 no way to read it back, and no scope. Weights that weight decay or a penalty shrinks towards
 zero (dead units) pass into the subnormal range (below 1.18e-38 in float32), where x86
-arithmetic is many times slower. Measured here (x86_64, one thread): a 512×512 dynamics
-model's training step took 54 ms once 6,500 of its weights were subnormal, against 7.8 ms with
-them flushed and 7.4 ms with fresh weights, and the drone fit's epochs had slowed from 0.8 to
-3 minutes as they appeared. Flushing changes a number only where it is below 1.2e-38.
+arithmetic is many times slower. Measured here (x86_64, one thread): the drone fit's epochs
+slowed from 23 s to 200 s as its 512×512 layer's weights decayed, and one training step of a
+model decayed that way takes 90 ms against 8.5 ms with flushing (``benchmarks/denormals.py``,
+``benchmarks/RESULTS.md``). Flushing changes a number only where it is below 1.2e-38.
 """
 
 from __future__ import annotations
@@ -79,13 +79,11 @@ def zero_subnormals(module: torch.nn.Module | Iterable[torch.Tensor]) -> int:
         >>> zero_subnormals(lin), lin.weight.view(torch.int32)[0, 0].item()
         (1, 0)
     """
-    count = 0
     tensors = [*module.parameters(), *module.buffers()] if isinstance(module, torch.nn.Module) else list(module)
+    counts = []
     for t in tensors:
         if t.is_floating_point():
             sub = _subnormal(t)
-            n = int(sub.sum())
-            if n:
-                t.masked_fill_(sub, 0.0)
-                count += n
-    return count
+            t.masked_fill_(sub, 0.0)
+            counts.append(sub.sum())
+    return int(sum(counts)) if counts else 0  # one host sync, not one per tensor (each epoch, on CUDA too)

@@ -100,6 +100,29 @@ def test_transform_refuses_a_buffer_that_already_holds_labels():
     assert (written.storage[:] == before).all()
 
 
+def test_labels_are_refused_as_training_data_or_label_sources():
+    """A buffer written by write_labels is BC data, not dynamics data: fitting on it would learn the model's own
+    predictions and generate() would label labels. Both are refused; exclude='is_corrective' keeps its expert rows."""
+    td, A, B = linear_transitions(n=64, d=3, k=1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=16)
+    rb.extend(td)
+    aug = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False).fit(rb)
+    written = aug.write_labels(rb, include_expert=True)
+    with pytest.raises(TransitionError, match="are CCIL labels"):
+        aug.generate(written)
+    with pytest.raises(TransitionError, match="are CCIL labels"):
+        fit_dynamics(written, DynamicsConfig(epochs=1, hidden_sizes=(8,)))
+    with pytest.raises(TransitionError, match="are CCIL labels"):
+        CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False).fit(written)
+    # opting in: only the expert rows are label sources, and they label exactly as the expert buffer does
+    again = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False)
+    again.set_keys(exclude="is_corrective").fit(written)
+    labels, expected = again.generate(written), aug.generate(rb)
+    assert again.counts.unusable == 64 and again.counts.accepted == 64
+    assert torch.equal(labels["observation"], expected["observation"])
+    assert torch.equal(labels["ccil", "source_index"], expected["ccil", "source_index"])  # the expert rows lead
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float16])
 def test_fitting_never_casts_the_callers_tensors(dtype):
     td, _, _ = linear_transitions(n=64, d=3, k=1)

@@ -514,6 +514,7 @@ class CCILAugment(Transform):
         keys = [k.observation, k.action] + ([k.next_observation] if disturbed or k.next_observation in present else [])
         # the step counters travel with the selection: validation checks episode boundaries too
         keys += [key for key in (STEP_COUNT_KEY, NEXT_STEP_COUNT_KEY) if key in present]
+        keys += [CORRECTIVE_KEY] if CORRECTIVE_KEY in present else []  # labels are refused as label sources
         sel = validate_transitions(
             rows.select(*keys).clone(False), require_next=disturbed, obs_dim=obs_dim, action_dim=act_dim,
             where=where, keys=k,

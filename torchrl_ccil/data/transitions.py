@@ -29,11 +29,15 @@ ACTION_KEY = "action"
 NEXT_OBS_KEY = ("next", "observation")
 NEXT_DONE_KEY = ("next", "done")
 STEP_COUNT_KEY = "step_count"
+# the flag CCILAugment writes on every row it adds (True: a synthesized label, not a recorded transition);
+# defined here, below the label schema that re-exports it, so validation can refuse labels as training data
+CORRECTIVE_KEY = "is_corrective"
 NEXT_STEP_COUNT_KEY = ("next", "step_count")
 
 __all__ = [
     "DEFAULT_KEYS",
     "ACTION_KEY",
+    "CORRECTIVE_KEY",
     "NEXT_DONE_KEY",
     "NEXT_OBS_KEY",
     "OBS_KEY",
@@ -216,6 +220,9 @@ def validate_transitions(
     steps = STEP_COUNT_KEY in present and NEXT_STEP_COUNT_KEY in present
     if steps:
         bad_rows.append(_crossing(td))
+    labels = CORRECTIVE_KEY in present and names.exclude != CORRECTIVE_KEY
+    if labels:
+        bad_rows.append(td.get(CORRECTIVE_KEY).reshape(td.batch_size[0], -1).any(-1))
     if not bool(torch.stack(bad_rows).any()):
         return td
     for key, bad in zip(keys, bad_rows):
@@ -226,6 +233,16 @@ def validate_transitions(
                 f"{rows[0].item()}. Clean or drop those rows before CCIL."
             )
     check_episode_boundaries(td, where)
+    if labels:
+        flagged = bad_rows[-1]
+        rows = flagged.nonzero().squeeze(-1)
+        raise TransitionError(
+            f"{where}: {rows.numel()} row(s) are CCIL labels ('{CORRECTIVE_KEY}' is True, first at row "
+            f"{rows[0].item()}), written by CCILAugment.write_labels: a dynamics model fitted on them learns its "
+            f"own predictions, and labels made from them are labels of labels. Fit and label the expert buffer "
+            f"the labels came from, or keep only this buffer's expert rows with "
+            f"aug.set_keys(exclude='{CORRECTIVE_KEY}') (TransitionKeys(exclude='{CORRECTIVE_KEY}'))."
+        )
     return td
 
 

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..data.transitions import CORRECTIVE_KEY
+
 __all__ = [
     "CCIL_KEY",
     "CCIL_MASK_KEY",
@@ -39,7 +41,6 @@ __all__ = [
     "reject_unrepresentable",
 ]
 
-CORRECTIVE_KEY = "is_corrective"
 CCIL_KEY = "ccil"
 CCIL_MASK_KEY = (CCIL_KEY, "valid")
 

@@ -471,3 +471,56 @@ def test_a_model_no_better_than_nothing_changes_is_measured_and_warned():
     # a trained model reports the same comparison on its validation rows
     trained = CCILAugment("backtrack", hidden_sizes=(64, 64), epochs=60, progress=False).fit(make_rb(td))
     assert trained.report.no_change_error["mean"] > 0 and trained.report.skill > 0.5
+
+
+def _bounded_buffer(n=256):
+    td, A, B = linear_transitions(n=n, d=3, k=2)
+    td["action"] = td["action"].clamp(-1, 1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=64)
+    rb.extend(td)
+    return td, rb, linear_dynamics(A, B)
+
+
+@pytest.mark.parametrize("bounds", ["pair", "spec"])
+def test_action_bounds_clip_disturbed_actions_on_both_paths(bounds):
+    """With action_bounds every label's action is one the env can execute, its solve uses that action (the
+    label is exactly the linear system's preimage of its target under it), and the clipped ones are counted."""
+    from torchrl.data import Bounded
+
+    td, rb, dyn = _bounded_buffer()
+    given = (-1.0, 1.0) if bounds == "pair" else Bounded(-1.0, 1.0, shape=(2,))
+    free = CCILAugment("disturbed_action", epsilon=None, num_labels=4, delta=0.5, dynamics=dyn, progress=False).fit(rb)
+    unclipped = free.generate(rb)
+    assert unclipped["action"].abs().max() > 1 and free.label_summary.clipped == 0
+    aug = CCILAugment("disturbed_action", epsilon=None, num_labels=4, delta=0.5, action_bounds=given, dynamics=dyn,
+                      solver="newton", progress=False).fit(rb)
+    labels = aug.generate(rb)
+    assert labels["action"].abs().max() <= 1
+    outside = (unclipped["action"].abs() > 1).any(-1)  # the same noise stream: the same draws
+    assert aug.label_summary.clipped == int(outside.sum()) > 0
+    assert torch.equal(labels["action"][~outside], unclipped["action"][~outside])
+    # the solve used the executed action: s_G + f(s_G, a) reaches the target
+    pred = dyn(labels.select("observation", "action").clone())["next", "observation"]
+    assert torch.allclose(pred, labels["next", "observation"], atol=1e-4)
+    # the transform path clips and counts too, and the expert column is untouched
+    rb.append_transform(aug)
+    batch = rb.sample()
+    assert batch["action"][:, 1:].abs().max() <= 1 and aug.sample_summary.clipped > 0
+    assert torch.equal(batch["action"][:, 0], td["action"][batch["index"][:, 0]])
+    width = 1 if bounds == "pair" else 2  # a spec gives one bound per dim
+    assert CCILAugment(**aug.options()).label_config.action_bounds == ((-1.0,) * width, (1.0,) * width)
+
+
+@pytest.mark.parametrize("bad, match", [((1.0, -1.0), "low > high"), ((-float("inf"), 1.0), "finite"),
+                                        ((0.0,), r"\(low, high\)"), (([-1, -1, -1], [1, 1]), "one per")])
+def test_bad_action_bounds_name_the_problem(bad, match):
+    with pytest.raises((OptionError, TypeError), match=match):
+        CCILAugment("disturbed_action", action_bounds=bad)
+
+
+def test_action_bounds_of_the_wrong_width_are_refused_at_labelling():
+    _, rb, dyn = _bounded_buffer()
+    aug = CCILAugment("disturbed_action", epsilon=None, num_labels=2, delta=0.5,
+                      action_bounds=([-1, -1, -1], [1, 1, 1]), dynamics=dyn, progress=False).fit(rb)
+    with pytest.raises(OptionError, match="3 values per side but the actions have 2"):
+        aug.generate(rb)

@@ -44,7 +44,14 @@ from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, mea
 from .labels.assemble import expert_rows, sampled_columns
 from .labels.bounds import BoundConstants
 from .labels.cache import LabelCache
-from .labels.generate import LabelConfig, LabelCounts, LabelSummary, label_tensordict, label_tensors
+from .labels.generate import (
+    LabelConfig,
+    LabelCounts,
+    LabelSummary,
+    as_action_bounds,
+    label_tensordict,
+    label_tensors,
+)
 from .labels.layout import (
     CCIL_KEY,
     CCIL_MASK_KEY,
@@ -126,6 +133,11 @@ class CCILAugment(Transform):
             (normalized units, see ``("ccil", "disagreement")``) or ``"p50"``/``"p90"``/
             ``"p95"``/``"p99"``/``"p100"``: that percentile of the spread at the expert rows
             themselves (``aug.report.disagreement``). ``None``: record, do not filter.
+        action_bounds: the env's action box, ``(low, high)`` or a TorchRL ``Bounded`` spec such as
+            ``env.action_spec``: disturbed actions ``a_t + Δ`` are clipped into it before the solve, so each
+            label pairs its state with an action the env can execute (how many were clipped:
+            ``aug.label_summary.clipped``). ``None``: actions as drawn (a large δ then makes labels whose
+            action the env would clip; the pendulum config's δ = 1 draws 12 % of them outside ±3).
         candidates: with ``dynamics="select"``: model configurations (dicts of model options
             over this augmenter's, e.g. ``torchrl_ccil.dynamics.paper_grid()``); ``fit`` trains
             each and keeps the one with the smallest bound objective for ``technique``
@@ -192,6 +204,7 @@ class CCILAugment(Transform):
         label_ratio: int = 1,
         layout: str = "columns",
         max_disagreement: float | str | None = None,
+        action_bounds=None,
         candidates: list | None = None,
         tol: float = 1e-5,
         max_iter: int = 50,
@@ -217,7 +230,8 @@ class CCILAugment(Transform):
         # (torchrl_ccil.distributed ships these and state_dict(), never a pickle of the object)
         self._options = dict(
             technique=technique, solver=solver, epsilon=epsilon, num_labels=num_labels, delta=delta,
-            label_ratio=label_ratio, layout=layout, max_disagreement=max_disagreement, tol=tol, max_iter=max_iter,
+            label_ratio=label_ratio, layout=layout, max_disagreement=max_disagreement,
+            action_bounds=as_action_bounds(action_bounds), tol=tol, max_iter=max_iter,
             compute_residual=compute_residual, bound_lipschitz=bound_lipschitz, bound_percentile=bound_percentile,
             slack_threshold=slack_threshold, chunk_size=chunk_size, seed=seed, seeding=seeding, device=str(device),
             progress=progress, cache_labels=cache_labels, observation_key=observation_key, action_key=action_key,
@@ -237,6 +251,7 @@ class CCILAugment(Transform):
             compute_residual=compute_residual,
             bound_lipschitz=bound_lipschitz,
             bound_percentile=bound_percentile,
+            action_bounds=action_bounds,
         )
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
         self.layout = check_choice("layout", layout, LAYOUTS)
@@ -323,14 +338,15 @@ class CCILAugment(Transform):
     def sample_summary(self) -> LabelSummary:
         """:attr:`label_summary` over every label the transform path accepted since the last reset
         (``sample_summary.solver_share``: how much of the sampled labels' offset is the solver's error)."""
-        n, dist, res = self._sample_sums.tolist()
-        return LabelSummary(int(n), dist, res)
+        n, dist, res, clipped = self._sample_sums.tolist()
+        return LabelSummary(int(n), dist, res, int(clipped))
 
     def reset_sample_counts(self) -> None:
         """Zero :attr:`sample_counts` and :attr:`sample_summary`."""
         self._sample_generated = 0
         self._sample_tally = torch.zeros(NUM_FATES, dtype=torch.int64, device=self.device)
-        self._sample_sums = torch.zeros(3, dtype=torch.float64, device=self.device)  # accepted, Σ distance, Σ residual
+        # accepted, Σ distance, Σ residual, clipped
+        self._sample_sums = torch.zeros(4, dtype=torch.float64, device=self.device)
 
     def set_keys(self, **keys) -> "CCILAugment":
         """Rename the data keys, as ``BCLoss.set_keys``: ``observation``, ``action``,
@@ -647,7 +663,9 @@ class CCILAugment(Transform):
                 t, tally = reject_unrepresentable(t, dtypes, tally)
                 self.counts += LabelCounts.from_tally(t["observation"].shape[0], tally)
                 out = label_tensordict(t, keys=self.keys)[t["accepted"]]
-                self.label_summary += LabelSummary.of(out.get((CCIL_KEY, "distance")), out.get((CCIL_KEY, "residual")))
+                clipped = int((t["clipped"] & t["accepted"]).sum()) if "clipped" in t else 0
+                self.label_summary += LabelSummary.of(out.get((CCIL_KEY, "distance")), out.get((CCIL_KEY, "residual")),
+                                                      clipped)
                 out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
                 out = out.to(chunk.device)
                 for name, key in (("observation", self.keys.observation), ("action", self.keys.action),
@@ -810,8 +828,9 @@ class CCILAugment(Transform):
         self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
         self._sample_tally = state["sample_tally"].to(self.device)
-        if "sample_sums" in state:  # absent in states saved before it
-            self._sample_sums = state["sample_sums"].to(self.device, torch.float64)
+        if "sample_sums" in state:  # absent in states saved before it; 3 long before the clipped count
+            sums = state["sample_sums"].to(self.device, torch.float64)
+            self._sample_sums = torch.cat([sums, sums.new_zeros(4 - sums.numel())])
         report = state.get("report")
         if report is None:
             self.report = None
@@ -884,8 +903,9 @@ class CCILAugment(Transform):
         self._sample_generated += labels["observation"].shape[0]
         self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
         acc = labels["accepted"]
+        clipped = (labels["clipped"] & acc).sum() if "clipped" in labels else acc.new_zeros((), dtype=torch.int64)
         sums = torch.stack([acc.sum(), torch.where(acc, labels["distance"], 0.0).sum(),
-                            torch.where(acc, labels["residual"], 0.0).sum()])
+                            torch.where(acc, labels["residual"], 0.0).sum(), clipped])
         self._sample_sums = self._sample_sums + sums.to(self._sample_sums)  # stays on the device: no host sync
         out = sampled_columns(tensordict, labels, k, constants.epsilon, self.keys)
         if self.layout == "columns":

@@ -23,7 +23,8 @@ from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
 from .layout import CCIL_KEY, CORRECTIVE_KEY, FATES, label_field_names
 from .solvers import SOLVERS, solve
 
-__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "corrective_labels", "label_tensordict", "label_tensors"]
+__all__ = ["TECHNIQUES", "LabelConfig", "LabelCounts", "as_action_bounds", "corrective_labels", "label_tensordict",
+           "label_tensors"]
 
 TECHNIQUES = ("backtrack", "disturbed_action")
 
@@ -48,6 +49,10 @@ class LabelConfig:
         bound_percentile: which percentile of the report's ε and constants the bounds use.
         max_disagreement: with an ensemble model, reject labels where its members' spread
             (normalized units) exceeds this (``None``: no test; counted as ``uncertain``).
+        action_bounds: ``(low, high)`` per action dim (see :func:`as_action_bounds`): a disturbed
+            action ``a_t + Δ`` is clipped into them before the solve, so every label's action is one the
+            env can execute (an env clips what it is given, so a label solved for an action outside its
+            box claims a motion the env never makes). ``None``: actions as drawn.
     """
 
     technique: str = "backtrack"
@@ -61,9 +66,11 @@ class LabelConfig:
     bound_lipschitz: str = "report"
     bound_percentile: int = 95
     max_disagreement: float | None = None
+    action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     def __post_init__(self) -> None:
         check_choice("technique", self.technique, TECHNIQUES)
+        self.action_bounds = as_action_bounds(self.action_bounds)
         check_choice("solver", self.solver, SOLVERS)
         self.num_labels = check_int("num_labels", self.num_labels, minimum=1)
         self.max_iter = check_int("max_iter", self.max_iter, minimum=1)
@@ -82,6 +89,45 @@ class LabelConfig:
             raise OptionError(f"bound_lipschitz must be 'report' or 'exact', got {self.bound_lipschitz!r}.")
         if self.bound_percentile not in (50, 90, 95, 99, 100):
             raise OptionError("bound_percentile must be one of 50, 90, 95, 99, 100.")
+
+
+def as_action_bounds(bounds) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """``(low, high)`` as two tuples of floats, from a pair of numbers / sequences / tensors or a TorchRL spec.
+
+    A TorchRL ``Bounded`` spec (e.g. ``env.action_spec``) gives its ``space.low`` / ``space.high``.
+    A number bounds every action dim alike (``(-1.0, 1.0)``); a sequence gives one bound per dim.
+
+    Example:
+        >>> as_action_bounds((-1.0, 1.0))
+        ((-1.0,), (1.0,))
+        >>> as_action_bounds(([-2.0, -1.0], [2.0, 1.0]))
+        ((-2.0, -1.0), (2.0, 1.0))
+    """
+    if bounds is None:
+        return None
+    space = getattr(bounds, "space", None)
+    if space is not None and hasattr(space, "low") and hasattr(space, "high"):
+        bounds = (space.low, space.high)
+    elif hasattr(bounds, "shape") and hasattr(bounds, "is_in"):  # a spec without a box (Unbounded, Categorical)
+        raise OptionTypeError(f"action_bounds got a {type(bounds).__name__} spec, which has no box: pass a "
+                              f"Bounded spec or (low, high).")
+    if not isinstance(bounds, (tuple, list)) or len(bounds) != 2:
+        raise OptionTypeError(f"action_bounds must be (low, high) or a TorchRL Bounded spec, got {bounds!r}.")
+    try:
+        low, high = (torch.as_tensor(b, dtype=torch.float64).detach().cpu().reshape(-1) for b in bounds)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise OptionTypeError(f"action_bounds must hold numbers, got {bounds!r} ({e}).") from None
+    if low.numel() != high.numel() and 1 not in (low.numel(), high.numel()):
+        raise OptionError(f"action_bounds: low has {low.numel()} values and high {high.numel()}; give one per "
+                          f"action dim (or one number for every dim).")
+    low, high = torch.broadcast_tensors(low, high)
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise OptionError(f"action_bounds must be finite, got low {low.tolist()}, high {high.tolist()}: leave "
+                          f"action_bounds=None for unbounded actions.")
+    if (low > high).any():
+        dim = int((low > high).nonzero()[0])
+        raise OptionError(f"action_bounds: low > high at action dim {dim} ({low[dim].item()} > {high[dim].item()}).")
+    return tuple(low.tolist()), tuple(high.tolist())
 
 
 @dataclass
@@ -146,17 +192,21 @@ class LabelSummary:
     labels: int = 0
     distance_sum: float = 0.0
     residual_sum: float = 0.0
+    clipped: int = 0
 
     def __iadd__(self, other: "LabelSummary") -> "LabelSummary":
         self.labels += other.labels
         self.distance_sum += other.distance_sum
         self.residual_sum += other.residual_sum
+        self.clipped += other.clipped
         return self
 
     @classmethod
-    def of(cls, distance: torch.Tensor, residual: torch.Tensor) -> "LabelSummary":
-        """From the accepted labels' ``("ccil", "distance")`` and ``("ccil", "residual")``."""
-        return cls(int(distance.numel()), float(distance.double().sum()), float(residual.double().sum()))
+    def of(cls, distance: torch.Tensor, residual: torch.Tensor, clipped: int = 0) -> "LabelSummary":
+        """From the accepted labels' ``("ccil", "distance")`` and ``("ccil", "residual")`` (and how many of
+        them had their disturbed action clipped into ``action_bounds``)."""
+        return cls(int(distance.numel()), float(distance.double().sum()), float(residual.double().sum()),
+                   int(clipped))
 
     @property
     def distance_mean(self) -> float:
@@ -171,8 +221,14 @@ class LabelSummary:
         d = self.distance_mean
         return self.residual_mean / d if self.labels and d > 0 else float("nan")
 
+    @property
+    def clipped_share(self) -> float:
+        """The share of accepted labels whose disturbed action was clipped into ``action_bounds``."""
+        return self.clipped / self.labels if self.labels else float("nan")
+
     def to_dict(self) -> dict[str, float]:
-        return {"labels": self.labels, "distance_sum": self.distance_sum, "residual_sum": self.residual_sum}
+        return {"labels": self.labels, "distance_sum": self.distance_sum, "residual_sum": self.residual_sum,
+                "clipped": self.clipped}
 
 
 # the tally's order is the schema's fate order (labels/layout.py): one definition, checked here
@@ -210,6 +266,7 @@ def label_tensors(
         usable = torch.ones(n, dtype=torch.bool, device=dev)
     if trusted is None:
         trusted = torch.ones(n, dtype=torch.bool, device=dev)
+    clipped = None
     if config.technique == "backtrack":
         k = 1
         ref, act, target = obs, action, obs
@@ -222,7 +279,16 @@ def label_tensors(
         target = next_obs.repeat_interleave(k, 0)
         noise = torch.randn(n * k, action.shape[-1], device=dev, generator=generator)
         dist_act = config.delta * noise
-        act = action.repeat_interleave(k, 0) + dist_act
+        base = action.repeat_interleave(k, 0)
+        act = base + dist_act
+        if config.action_bounds is not None:  # the action the env will execute; the bound uses the Δ it got
+            low, high = (torch.tensor(b, dtype=act.dtype, device=dev) for b in config.action_bounds)
+            if low.numel() not in (1, act.shape[-1]):
+                raise OptionError(f"action_bounds has {low.numel()} values per side but the actions have "
+                                  f"{act.shape[-1]} dims.")
+            clipped = ((act < low) | (act > high)).any(-1)
+            act = torch.maximum(torch.minimum(act, high), low)
+            dist_act = act - base
         delta_norm = dist_act.norm(dim=-1)
         usable = usable.repeat_interleave(k, 0)
         trusted = trusted.repeat_interleave(k, 0)
@@ -291,6 +357,8 @@ def label_tensors(
     }
     if disagreement is not None:
         out["disagreement"] = disagreement
+    if clipped is not None:  # not a schema field: counted in LabelSummary.clipped, never written
+        out["clipped"] = clipped
     return out, tally
 
 

@@ -184,6 +184,9 @@ class Config:
     labels: LabelConfig = field(default_factory=lambda: LabelConfig(technique="disturbed_action", epsilon=1.0))
     bc: BCConfig = field(default_factory=BCConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    clip_label_actions: bool = False
+    """clip disturbed label actions into the env's action box before the solve (CCILAugment's action_bounds): a
+    label then pairs its state with the action the env executes (off by default: the table's configs predate it)"""
     online_label_ratio: int = 1
     """labels per expert row in each sampled batch for ccil-online"""
     filter_ensemble: int = 5
@@ -530,6 +533,10 @@ class Seed:
         self._augs: dict[str, CCILAugment] = {}
         self.demo_digest = demos_digest(expert)  # caches built from other demonstrations are never served
 
+    def label_action_bounds(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The env's action box for CCILAugment(action_bounds=...) when ``clip_label_actions`` is set."""
+        return self.obs_stats[2] if self.cfg.clip_label_actions else None
+
     def expert_rows(self) -> dict:
         e = bc_rows(self.expert)
         return {"train": e[~self.is_val], "val": e[self.is_val]}
@@ -558,7 +565,8 @@ class Seed:
             dyn["checkpoint"] = str(self.run_dir / "dynamics" / f"{cfg.task}_s{self.seed}_{kind}_{digest}.pt")
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
             aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,
-                              device=cfg.dynamics.device, exclude_key=cfg.exclude_key or None, **dyn)
+                              device=cfg.dynamics.device, exclude_key=cfg.exclude_key or None,
+                              action_bounds=self.label_action_bounds(), **dyn)
             t0 = time.perf_counter()
             self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
             print(f"[bc_ccil] s{self.seed} dynamics ({kind}): {time.perf_counter() - t0:.0f}s, "
@@ -584,6 +592,8 @@ class Seed:
             parts.append({"exclude_key": self.cfg.exclude_key})
         if kind == "ens":
             parts.append([self.cfg.filter_ensemble, self.cfg.filter_threshold])
+        if self.cfg.clip_label_actions:  # in the key only when set: earlier caches stay valid
+            parts.append({"clip_label_actions": True})
         if kind == "sel":
             parts.append(selected_options(self.cfg.task, self.cfg.selection_file))
         key = json.dumps(parts, sort_keys=True)
@@ -604,7 +614,8 @@ class Seed:
             written = aug.write_labels(rows_buffer(self.expert, 512), progress=self.cfg.progress).storage
             labels = written[: len(written)] if len(written) else TensorDict({}, batch_size=[0])
             info = {"dynamics": {k: v for k, v in aug.report.to_dict().items() if k != "history"},
-                    "label_counts": aug.counts.to_dict(), "label_seconds": time.perf_counter() - t0}
+                    "label_counts": aug.counts.to_dict(), "label_summary": aug.label_summary.to_dict(),
+                    "label_seconds": time.perf_counter() - t0}
             info["audit"] = audit_labels(self.cfg.task, labels, self.expert, self.cfg.audit_rows, seed=self.seed)
             figure = self.figure_dir / f"labels_{kind}.png"
             if not figure.exists():  # one picture per task and model (the first seed to get there), beside the cells
@@ -677,6 +688,7 @@ class Seed:
             aug = self.augmenter("reg")
             online_aug = CCILAugment(**dataclasses.asdict(cfg.labels), dynamics=aug.dynamics, seed=self.seed,
                                      label_ratio=cfg.online_label_ratio, progress=False,
+                                     action_bounds=self.label_action_bounds(),
                                      cache_labels=cfg.labels.technique == "backtrack")
             data = self.expert_rows()
             rb = rows_buffer(self.expert[~self.is_val], cfg.bc.batch_size // (1 + cfg.online_label_ratio))
@@ -746,7 +758,7 @@ def measured_config(config: dict) -> dict:
                 flat[f"{prefix}{k}"] = v
     walk(config, "")
     # added later: at their defaults every name and settings hash stays as it was
-    for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0)):
+    for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0), ("clip_label_actions", False)):
         if flat.get(key) == default:
             flat.pop(key)
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
@@ -840,8 +852,8 @@ def main(argv=None) -> list[dict]:
         partial = state.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.episodes}.json")
         cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,
                 "eval": run_eval(cfg, policy, seed, cfg.eval.episodes, partial)}
-        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "audit", "geometry", "novelty", "label_seconds")
-                 if k in rec}
+        cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "label_summary", "audit", "geometry", "novelty",
+                                         "label_seconds") if k in rec}
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0
         cell["config"] = current  # what these numbers were measured under, checked when a run resumes

@@ -508,7 +508,7 @@ def test_action_bounds_clip_disturbed_actions_on_both_paths(bounds):
     assert batch["action"][:, 1:].abs().max() <= 1 and aug.sample_summary.clipped > 0
     assert torch.equal(batch["action"][:, 0], td["action"][batch["index"][:, 0]])
     width = 1 if bounds == "pair" else 2  # a spec gives one bound per dim
-    assert CCILAugment(**aug.options()).label_config.action_bounds == ((-1.0,) * width, (1.0,) * width)
+    assert CCILAugment(**aug.options()).action_bounds == ((-1.0,) * width, (1.0,) * width)
 
 
 @pytest.mark.parametrize("bad, match", [((1.0, -1.0), "low > high"), ((-float("inf"), 1.0), "finite"),

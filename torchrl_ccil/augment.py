@@ -251,8 +251,8 @@ class CCILAugment(Transform):
             compute_residual=compute_residual,
             bound_lipschitz=bound_lipschitz,
             bound_percentile=bound_percentile,
-            action_bounds=action_bounds,
         )
+        self.action_bounds = as_action_bounds(action_bounds)
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
         self.layout = check_choice("layout", layout, LAYOUTS)
         if isinstance(max_disagreement, str):
@@ -552,7 +552,7 @@ class CCILAugment(Transform):
             return label_tensors(
                 f, obs, act, sel.get(k.next_observation) if disturbed else None, self._solving_config(), constants,
                 usable=usable, trusted=self._trusted_rows(obs, act), source_index=source, draws=draws,
-                generator=generator,
+                generator=generator, action_bounds=self.action_bounds,
             )
         finally:
             if was_training:

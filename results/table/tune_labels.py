@@ -70,6 +70,10 @@ CANDIDATES = {
     **{f"disturbed-d{d:g}": {"technique": "disturbed_action", "solver": "one_step", "num_labels": 20, "delta": d}
        for d in (0.1, 0.3, 1.0)},
 }
+if base_labels["technique"] == "disturbed_action":
+    # the config's labels with their disturbed actions clipped into the env's action box (CCILAugment's
+    # action_bounds): is a label whose action the env would clip worse than none?
+    CANDIDATES["config-clipped"] = {"clip_label_actions": True}
 if base_labels["solver"] != "newton" and base_labels["technique"] != "backtrack":
     # the config's own labels solved exactly: is the labels' error the one-step solve's? (for backtrack configs
     # this is backtrack-newton already)
@@ -129,11 +133,15 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
     if overrides is None:
         policy, rec = recipe.train_bc(cfg, s, hidden, seed.expert_rows(), seed.obs_stats, "bc", logger)
     else:
+        overrides = dict(overrides)
+        clip = overrides.pop("clip_label_actions", False)  # a recipe option, not a LabelConfig field
         labels = {**base_labels, **overrides}
-        cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **overrides))
+        cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **overrides),
+                                       clip_label_actions=clip)
         spec = fitted_model(seed)  # one dynamics fit per seed, shared by every candidate
         kind = f"tune-{name}"
-        seed._augs[kind] = AugmenterSpec({**spec.options, **labels}, spec.state).build()
+        bounds = {"action_bounds": seed.obs_stats[2]} if clip else {}
+        seed._augs[kind] = AugmenterSpec({**spec.options, **labels, **bounds}, spec.state).build()
         seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
         try:
             rows = seed.label_rows(kind)
@@ -142,7 +150,8 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
         finally:
             seed.cfg = cfg
         audit = info.get("audit") or {}
-        record = {"labels": labels, "label_counts": info["label_counts"],
+        record = {"labels": labels | ({"clip_label_actions": True} if clip else {}),
+                  "label_counts": info["label_counts"], "label_summary": info.get("label_summary"),
                   "audit": {k: audit[k] for k in ("gap_mean", "gap_p90", "within_bound") if k in audit}}
     ev = recipe.run_eval(cfg, policy, s, episodes)
     cell = {"task": cfg.task, "seed": s, "candidate": name, "settings": SETTINGS, "score": score(ev), "eval": ev,
@@ -172,6 +181,8 @@ run(grid)
 DELTA_MIN, DELTA_MAX = 0.01, 3.0
 def disturbed_delta(name: str) -> float | None:
     labels = {**base_labels, **grid[name]}
+    if labels.get("clip_label_actions"):  # a variant of the config, not a point on the δ grid
+        return None
     return labels["delta"] if labels["technique"] == "disturbed_action" and labels["solver"] == "one_step" else None
 
 

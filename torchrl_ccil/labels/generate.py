@@ -49,10 +49,6 @@ class LabelConfig:
         bound_percentile: which percentile of the report's ε and constants the bounds use.
         max_disagreement: with an ensemble model, reject labels where its members' spread
             (normalized units) exceeds this (``None``: no test; counted as ``uncertain``).
-        action_bounds: ``(low, high)`` per action dim (see :func:`as_action_bounds`): a disturbed
-            action ``a_t + Δ`` is clipped into them before the solve, so every label's action is one the
-            env can execute (an env clips what it is given, so a label solved for an action outside its
-            box claims a motion the env never makes). ``None``: actions as drawn.
     """
 
     technique: str = "backtrack"
@@ -66,11 +62,9 @@ class LabelConfig:
     bound_lipschitz: str = "report"
     bound_percentile: int = 95
     max_disagreement: float | None = None
-    action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     def __post_init__(self) -> None:
         check_choice("technique", self.technique, TECHNIQUES)
-        self.action_bounds = as_action_bounds(self.action_bounds)
         check_choice("solver", self.solver, SOLVERS)
         self.num_labels = check_int("num_labels", self.num_labels, minimum=1)
         self.max_iter = check_int("max_iter", self.max_iter, minimum=1)
@@ -248,8 +242,14 @@ def label_tensors(
     source_index: torch.Tensor | None = None,
     draws: int | None = None,
     generator: torch.Generator | None = None,
+    action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Candidate labels as plain tensors ``[M, ...]`` (see :func:`corrective_labels`), and their tally.
+
+    ``action_bounds``: the env's action box ``(low, high)`` (:func:`as_action_bounds`); a disturbed
+    action ``a_t + Δ`` is clipped into it before the solve, so every label's action is one the env can
+    execute (an env clips what it is given: a label solved for an action outside its box claims a motion
+    the env never makes), and ``clipped`` marks those labels. ``None``: actions as drawn.
 
     Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target), the
     schema's per-label fields (:data:`~torchrl_ccil.labels.layout.LABEL_FIELDS`),
@@ -281,8 +281,8 @@ def label_tensors(
         dist_act = config.delta * noise
         base = action.repeat_interleave(k, 0)
         act = base + dist_act
-        if config.action_bounds is not None:  # the action the env will execute; the bound uses the Δ it got
-            low, high = (torch.tensor(b, dtype=act.dtype, device=dev) for b in config.action_bounds)
+        if action_bounds is not None:  # the action the env will execute; the bound uses the Δ it got
+            low, high = (torch.tensor(b, dtype=act.dtype, device=dev) for b in action_bounds)
             if low.numel() not in (1, act.shape[-1]):
                 raise OptionError(f"action_bounds has {low.numel()} values per side but the actions have "
                                   f"{act.shape[-1]} dims.")

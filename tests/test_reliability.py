@@ -197,3 +197,44 @@ def test_val_fraction_that_leaves_no_training_row_is_a_clear_error():
     td, _, _ = linear_transitions(n=20)
     with pytest.raises(OptionError, match="val_fraction"):
         CCILAugment("backtrack", hidden_sizes=(8,), epochs=1, val_fraction=0.99, progress=False).fit(td)
+
+
+def _episodes(shifted: bool, reset: bool = True):
+    """Two 50-step episodes of a slow linear system; ``shifted``: next observations made by shifting the
+    observations across the episode end (the classic concatenation bug); ``reset=False``: one continuing run
+    whose time limit flags row 49 without resetting."""
+    g = torch.Generator().manual_seed(0)
+    a = 0.1 * torch.randn(100, 1, generator=g)
+    s = torch.zeros(101, 2)
+    s[0] = torch.tensor([1.0, 0.0])
+    for t in range(100):
+        if t == 50 and reset:
+            s[t] = torch.tensor([-5.0, 3.0])  # the second episode's reset, far from where the first ended
+        s[t + 1] = s[t] + 0.05 * torch.stack([s[t, 1], -s[t, 0]]) + 0.05 * torch.cat([a[t], a[t]])
+    nxt = s[1:101].clone()
+    if not shifted and reset:
+        nxt[49] = s[49] + 0.05 * torch.stack([s[49, 1], -s[49, 0]]) + 0.05 * torch.cat([a[49], a[49]])
+    done = torch.zeros(100, 1, dtype=torch.bool)
+    done[49] = done[99] = True
+    return TensorDict(observation=s[:100], action=a, next=TensorDict(observation=nxt, done=done, batch_size=[100]),
+                      batch_size=[100])
+
+
+def test_transitions_shifted_across_an_episode_end_are_refused():
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=16)
+    rb.extend(_episodes(shifted=True))
+    with pytest.raises(TransitionError, match="shifted across the episode end"):
+        fit_dynamics(rb, DynamicsConfig(epochs=1, hidden_sizes=(8,), progress=False))
+    with pytest.raises(TransitionError, match="first at row 49"):
+        CCILAugment("disturbed_action", epsilon=None, dynamics=linear_dynamics(torch.eye(2), torch.ones(2, 1)),
+                    progress=False).fit(rb).generate(rb)
+
+
+@pytest.mark.parametrize("reset", [True, False])
+def test_proper_episode_ends_and_continuing_runs_pass(reset):
+    """Each episode's own final step, and a continuing run whose time-limit flag is followed by its next
+    ordinary step, are real transitions."""
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=16)
+    rb.extend(_episodes(shifted=False, reset=reset))
+    _, report = fit_dynamics(rb, DynamicsConfig(epochs=1, hidden_sizes=(8,), progress=False))
+    assert report is not None

@@ -28,6 +28,7 @@ from .data.transitions import (
     STEP_COUNT_KEY,
     TransitionError,
     TransitionKeys,
+    check_done_rows,
     iter_storage_chunks,
     num_transitions,
     storage_layout,
@@ -657,6 +658,7 @@ class CCILAugment(Transform):
                 if self.seeding == "chunk":
                     gen = torch.Generator(device=self.device).manual_seed(chunk_seed(base_seed, offset))
                 where = f"replay buffer rows {offset}..{offset + chunk.batch_size[0] - 1}"
+                check_done_rows(chunk, where, self.keys)  # storage order: a row's neighbour is its successor
                 t, tally = self._label_rows(chunk, offset, gen, per_row, where)
                 # labels that do not fit the buffer's dtype (float16 overflow): never written, counted
                 dtypes = dtypes_of(chunk, self.keys)

@@ -43,6 +43,7 @@ __all__ = [
     "OBS_KEY",
     "TransitionError",
     "TransitionKeys",
+    "check_done_rows",
     "check_episode_boundaries",
     "excluded_rows",
     "has_next_state",
@@ -249,6 +250,53 @@ def validate_transitions(
 def _crossing(td: TensorDictBase) -> torch.Tensor:
     now, nxt = td.get(STEP_COUNT_KEY), td.get(NEXT_STEP_COUNT_KEY)
     return (nxt != now + 1).reshape(nxt.shape[0], -1).any(-1)
+
+
+def check_done_rows(td: TensorDictBase, where: str = "data", keys: TransitionKeys = DEFAULT_KEYS) -> None:
+    """Raise where an episode's last transition ends in the next episode's first state.
+
+    Rows in storage order (a buffer's chunk, not a random sample). A transition that ends an episode
+    (``keys.done``) whose next observation *is* the following row's observation, with a step larger than
+    every within-episode step of the chunk, was built by shifting the observations across the episode
+    end (``next_obs = obs[1:]`` over concatenated episodes): its target is a reset, not a motion, and a
+    dynamics model fitted on it learns to teleport. A continuing task recorded with periodic truncation
+    flags (the next row is the same run, a normal step away) passes: its step is an ordinary one.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> obs = torch.tensor([[0.], [1.], [2.], [9.], [10.]])  # two episodes: 0 1 2 | 9 10
+        >>> nxt = torch.tensor([[1.], [2.], [9.], [10.], [11.]])  # row 2 "moves" 2 -> 9: the next reset
+        >>> done = torch.tensor([[False], [False], [True], [False], [True]])
+        >>> td = TensorDict(observation=obs, next=TensorDict(observation=nxt, done=done, batch_size=[5]),
+        ...                 batch_size=[5])
+        >>> check_done_rows(td)
+        Traceback (most recent call last):
+        ...
+        torchrl_ccil.data.transitions.TransitionError: data: 1 transition(s) that end an episode ...
+    """
+    n = td.batch_size[0]
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    if n < 3 or keys.done not in present or keys.next_observation not in present:
+        return
+    done = td.get(keys.done).reshape(n, -1).any(-1)
+    obs, nxt = td.get(keys.observation), td.get(keys.next_observation)
+    step = (nxt - obs).reshape(n, -1).norm(dim=-1)
+    inside = step[~done]
+    if inside.numel() == 0:
+        return
+    ends_in_next_row = done[:-1] & (nxt[:-1] == obs[1:]).reshape(n - 1, -1).all(-1)
+    jump = ends_in_next_row & (step[:-1] > inside.max())
+    if bool(jump.any()):  # one host sync per chunk
+        rows = jump.nonzero().squeeze(-1)
+        raise TransitionError(
+            f"{where}: {rows.numel()} transition(s) that end an episode ({_key_str(keys.done)}, first at row "
+            f"{rows[0].item()}) have as next observation the following row's observation, a step of "
+            f"{step[rows[0]].item():.4g} against at most {inside.max().item():.4g} within episodes: the "
+            f"observations were shifted across the episode end, so the target is the next episode's first "
+            f"state. Take each episode's last next observation from its own final step (or drop that row), e.g. "
+            f"with torchrl_ccil.data.transitions_from_flat(observations, actions, episode_ids)."
+        )
 
 
 def check_episode_boundaries(td: TensorDictBase, where: str = "data") -> None:

@@ -23,6 +23,7 @@ from ..data.transitions import (
     DEFAULT_KEYS,
     TransitionError,
     TransitionKeys,
+    check_done_rows,
     iter_storage_chunks,
     num_transitions,
     read_transitions,
@@ -348,7 +349,9 @@ def load_transitions(
     parts, indices, keep_data = [], [], True
     names = (keys.observation, keys.action, keys.next_observation)
     for offset, rows in chunks:
-        rows = validate_transitions(rows, where=f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}", keys=keys)
+        span = f"{where} rows {offset}..{offset + rows.batch_size[0] - 1}"
+        rows = validate_transitions(rows, where=span, keys=keys)
+        check_done_rows(rows, where=span, keys=keys)  # in storage order here: neighbouring rows are neighbours
         if offset == 0 and storage is not None:
             row_bytes = sum(rows.get(k)[:1].numel() * 4 for k in names)
             keep_data = row_bytes * num_transitions(storage) <= max_in_memory_bytes

@@ -10,7 +10,14 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.modules import MLP, Actor
 from torchrl.objectives import BCLoss
 
-from torchrl_ccil import CCIL_MASK_KEY, CCILAugment, ConstantObservationWarning, ModelSkillWarning, SolverErrorWarning
+from torchrl_ccil import (
+    CCIL_MASK_KEY,
+    CCILAugment,
+    ConstantObservationWarning,
+    ExtrapolatedActionWarning,
+    ModelSkillWarning,
+    SolverErrorWarning,
+)
 from torchrl_ccil.data import TransitionError, trajectories_to_tensordict
 from torchrl_ccil.validation import OptionError
 
@@ -490,12 +497,19 @@ def test_action_bounds_clip_disturbed_actions_on_both_paths(bounds):
     td, rb, dyn = _bounded_buffer()
     given = (-1.0, 1.0) if bounds == "pair" else Bounded(-1.0, 1.0, shape=(2,))
     free = CCILAugment("disturbed_action", epsilon=None, num_labels=4, delta=0.5, dynamics=dyn, progress=False).fit(rb)
-    unclipped = free.generate(rb)
+    with pytest.warns(ExtrapolatedActionWarning, match="outside the demonstrations' range"):
+        unclipped = free.generate(rb)
     assert unclipped["action"].abs().max() > 1 and free.label_summary.clipped == 0
+    low, high = (torch.tensor(b) for b in free.report.action_range)
+    assert torch.equal(low, td["action"].amin(0)) and torch.equal(high, td["action"].amax(0))
+    beyond = ((unclipped["action"] < low) | (unclipped["action"] > high)).any(-1)
+    assert free.label_summary.beyond_data == int(beyond.sum()) > 0
     aug = CCILAugment("disturbed_action", epsilon=None, num_labels=4, delta=0.5, action_bounds=given, dynamics=dyn,
                       solver="newton", progress=False).fit(rb)
-    labels = aug.generate(rb)
-    assert labels["action"].abs().max() <= 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ExtrapolatedActionWarning)  # the data fills the box: nothing beyond it
+        labels = aug.generate(rb)
+    assert labels["action"].abs().max() <= 1 and aug.label_summary.beyond_data <= aug.label_summary.clipped
     outside = (unclipped["action"].abs() > 1).any(-1)  # the same noise stream: the same draws
     assert aug.label_summary.clipped == int(outside.sum()) > 0
     assert torch.equal(labels["action"][~outside], unclipped["action"][~outside])

@@ -8,6 +8,7 @@ from .augment import (
     CCIL_LABELS_KEY,
     CCILAugment,
     ConstantObservationWarning,
+    ExtrapolatedActionWarning,
     ModelSkillWarning,
     SolverErrorWarning,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "CORRECTIVE_KEY",
     "CCILAugment",
     "ConstantObservationWarning",
+    "ExtrapolatedActionWarning",
     "ModelSkillWarning",
     "DynamicsConfig",
     "DynamicsModel",

@@ -70,6 +70,8 @@ SEEDINGS = ("stream", "chunk")
 CCIL_LABELS_KEY = "ccil_labels"  # layout="beside": the labels of a sampled batch [B], as [B, label_ratio]
 
 
+SAMPLE_SUMS = 5  # the transform path's running sums: accepted, Σ distance, Σ residual, clipped, beyond_data
+
 # generate/write_labels warn when this much of the one-step labels' mean offset is the solve's own error
 SOLVER_SHARE_WARNING = 0.5
 
@@ -85,6 +87,14 @@ class ModelSkillWarning(UserWarning):
 
 class ConstantObservationWarning(UserWarning):
     """Some observation dims never change in the demonstrations (``aug.report.constant_observation_dims``)."""
+
+
+class ExtrapolatedActionWarning(UserWarning):
+    """Many disturbed-action labels carry actions outside the demonstrations' range (``label_summary.beyond_data``)."""
+
+
+# generate/write_labels warn when this share of the accepted labels has an action outside the demonstrations' range
+BEYOND_DATA_WARNING = 0.05
 
 
 class SolverErrorWarning(UserWarning):
@@ -339,15 +349,14 @@ class CCILAugment(Transform):
     def sample_summary(self) -> LabelSummary:
         """:attr:`label_summary` over every label the transform path accepted since the last reset
         (``sample_summary.solver_share``: how much of the sampled labels' offset is the solver's error)."""
-        n, dist, res, clipped = self._sample_sums.tolist()
-        return LabelSummary(int(n), dist, res, int(clipped))
+        n, dist, res, clipped, beyond = self._sample_sums.tolist()
+        return LabelSummary(int(n), dist, res, int(clipped), int(beyond))
 
     def reset_sample_counts(self) -> None:
         """Zero :attr:`sample_counts` and :attr:`sample_summary`."""
         self._sample_generated = 0
         self._sample_tally = torch.zeros(NUM_FATES, dtype=torch.int64, device=self.device)
-        # accepted, Σ distance, Σ residual, clipped
-        self._sample_sums = torch.zeros(4, dtype=torch.float64, device=self.device)
+        self._sample_sums = torch.zeros(SAMPLE_SUMS, dtype=torch.float64, device=self.device)
 
     def set_keys(self, **keys) -> "CCILAugment":
         """Rename the data keys, as ``BCLoss.set_keys``: ``observation``, ``action``,
@@ -666,8 +675,9 @@ class CCILAugment(Transform):
                 self.counts += LabelCounts.from_tally(t["observation"].shape[0], tally)
                 out = label_tensordict(t, keys=self.keys)[t["accepted"]]
                 clipped = int((t["clipped"] & t["accepted"]).sum()) if "clipped" in t else 0
+                beyond = int((self._beyond_data(t["action"]) & t["accepted"]).sum())
                 self.label_summary += LabelSummary.of(out.get((CCIL_KEY, "distance")), out.get((CCIL_KEY, "residual")),
-                                                      clipped)
+                                                      clipped, beyond)
                 out.set(CCIL_MASK_KEY, torch.ones(out.shape, dtype=torch.bool, device=out.device))
                 out = out.to(chunk.device)
                 for name, key in (("observation", self.keys.observation), ("action", self.keys.action),
@@ -678,6 +688,36 @@ class CCILAugment(Transform):
                 yield offset, chunk, out
         finally:
             bar.close()
+
+    def _beyond_data(self, action: torch.Tensor) -> torch.Tensor:
+        """Rows whose action lies outside the fitted data's action range (all False for backtrack labels, whose
+        action is the expert's, or where the report has no range)."""
+        span = getattr(self.report, "action_range", None)
+        if self.label_config.technique != "disturbed_action" or not span:
+            return torch.zeros(action.shape[0], dtype=torch.bool, device=action.device)
+        low, high = (torch.tensor(b, dtype=action.dtype, device=action.device) for b in span)
+        return ((action < low) | (action > high)).any(-1)
+
+    def _warn_if_beyond_data(self, stacklevel: int = 3) -> None:
+        """One warning per labelling pass where many labels' actions lie outside the demonstrations' range."""
+        summary = self.label_summary
+        share = summary.beyond_data_share
+        if summary.labels and share >= BEYOND_DATA_WARNING:
+            low, high = self.report.action_range
+            fix = ("action_bounds=env.action_spec clips them into the env's box (the actions the env would "
+                   "execute), which may itself reach beyond the data; a smaller delta keeps them inside"
+                   if self.action_bounds is None else
+                   "action_bounds keeps them inside the env's box, which reaches beyond the data; a smaller delta "
+                   "keeps them inside the demonstrations' range")
+            warnings.warn(
+                f"{share:.0%} of the accepted labels ({summary.beyond_data} of {summary.labels}) have an action "
+                f"outside the demonstrations' range (per dim {[round(x, 4) for x in low][:6]} .. "
+                f"{[round(x, 4) for x in high][:6]}): the model has never seen such an action, so their next "
+                f"state is its extrapolation, and an env clips an action beyond its box, so such a label claims "
+                f"a motion the env never makes. {fix}. aug.label_summary.beyond_data counts them.",
+                ExtrapolatedActionWarning,
+                stacklevel=stacklevel,
+            )
 
     def _warn_if_solver_dominates(self, stacklevel: int = 3) -> None:
         """One warning per labelling pass whose one-step labels are mostly the solver's own error."""
@@ -717,6 +757,7 @@ class CCILAugment(Transform):
         """
         parts = [labels for _, _, labels in self._iter_labels(rb, seed, progress, rows, index_offset)]
         self._warn_if_solver_dominates()
+        self._warn_if_beyond_data()
         return torch.cat(parts, 0)
 
     def write_labels(
@@ -766,6 +807,7 @@ class CCILAugment(Transform):
             elif labels.shape[0]:
                 out.extend(labels)
         self._warn_if_solver_dominates()
+        self._warn_if_beyond_data()
         return out
 
     def _check_room(self, source, target, most: int, rows: int, include_expert: bool) -> None:
@@ -830,9 +872,9 @@ class CCILAugment(Transform):
         self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
         self._sample_tally = state["sample_tally"].to(self.device)
-        if "sample_sums" in state:  # absent in states saved before it; 3 long before the clipped count
+        if "sample_sums" in state:  # absent in states saved before it; shorter before the clipped counts
             sums = state["sample_sums"].to(self.device, torch.float64)
-            self._sample_sums = torch.cat([sums, sums.new_zeros(4 - sums.numel())])
+            self._sample_sums = torch.cat([sums, sums.new_zeros(SAMPLE_SUMS - sums.numel())])
         report = state.get("report")
         if report is None:
             self.report = None
@@ -907,7 +949,8 @@ class CCILAugment(Transform):
         acc = labels["accepted"]
         clipped = (labels["clipped"] & acc).sum() if "clipped" in labels else acc.new_zeros((), dtype=torch.int64)
         sums = torch.stack([acc.sum(), torch.where(acc, labels["distance"], 0.0).sum(),
-                            torch.where(acc, labels["residual"], 0.0).sum(), clipped])
+                            torch.where(acc, labels["residual"], 0.0).sum(), clipped,
+                            (self._beyond_data(labels["action"]) & acc).sum()])
         self._sample_sums = self._sample_sums + sums.to(self._sample_sums)  # stays on the device: no host sync
         out = sampled_columns(tensordict, labels, k, constants.epsilon, self.keys)
         if self.layout == "columns":

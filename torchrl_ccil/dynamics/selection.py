@@ -57,7 +57,7 @@ from .training import (
     _versus_no_change,
     _warn_if_first_epoch_best,
     _warn_if_large_steps,
-    constant_dims,
+    data_ranges,
     fit_dynamics,
     load_transitions,
     split_train_val,
@@ -322,7 +322,7 @@ def fit_candidates(
 
         out = []
         names = net._names
-        constant = constant_dims(data, cfg.chunk_size)
+        ranges = data_ranges(data, cfg.chunk_size)
         for k, c in enumerate(configs):
             m = ResidualMLP(obs_dim, act_dim, hidden_sizes=cfg.hidden_sizes, activation=cfg.activation)
             m.net.load_state_dict({n: b[k].detach().clone() for n, b in zip(names, best_params)})
@@ -338,7 +338,7 @@ def fit_candidates(
                 train_error=_percentiles(train_err), val_error=_percentiles(val_err),
                 lipschitz_state=_percentiles(ks), lipschitz_action=_percentiles(ka), n_train=len(train),
                 n_val=len(val), epochs_run=epoch + 1, best_epoch=int(best_epoch[k]),
-                history=copy.deepcopy(histories[k]), constant_observation_dims=constant,
+                history=copy.deepcopy(histories[k]), **ranges,
                 regularizer=make_regularizer(c.lipschitz_config(), obs_dim + act_dim),
                 **_versus_no_change(f, val_err, val if len(val) else train, cfg.chunk_size),
             )

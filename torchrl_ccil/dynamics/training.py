@@ -235,6 +235,9 @@ class DynamicsReport:
     """Observation dims that never change in the data: no model or label can say anything about them, and a
     policy trained on such demonstrations has never seen them vary (on MetaWorld a sensor disturbance on these
     dims alone takes BC from 100 % to 0 % success, ``results/table/reading.md``)."""
+    action_range: list[list[float]] = field(default_factory=list)
+    """``[low, high]``: the smallest and largest action per dim in the data. Beyond it the model has never seen
+    an action, so a disturbed-action label there is the model's extrapolation (``LabelSummary.beyond_data``)."""
     regularizer: Any = field(default=None, repr=False, compare=False)
     """The trained regularizer (e.g. the slack network of ``slack``); not serialized."""
 
@@ -457,7 +460,7 @@ def measure_dynamics(
         dynamics.train(was_training)
     stats = _percentiles(errs)
     return DynamicsReport(stats, stats, _percentiles(ks), _percentiles(ka), len(data), 0, disagreement=spread,
-                          constant_observation_dims=constant_dims(data, chunk_size),
+                          **data_ranges(data, chunk_size),
                           **versus)
 
 
@@ -489,14 +492,22 @@ def bake_parametrizations(net: torch.nn.Module) -> torch.nn.Module:
 
 
 @torch.no_grad()
-def constant_dims(data: TransitionTensors, chunk: int) -> list[int]:
-    """Indices of the observation dims whose value is the same in every transition (one streaming pass)."""
-    low = high = None
-    for obs, _, nxt in data.chunks(chunk):
+def data_ranges(data: TransitionTensors, chunk: int) -> dict:
+    """The report's data-range fields, in one streaming pass: ``constant_observation_dims`` (the observation
+    dims whose value is the same in every transition) and ``action_range`` (``[low, high]`` per action dim)."""
+    low = high = a_low = a_high = None
+    for obs, act, nxt in data.chunks(chunk):
         both = torch.cat([obs, nxt], 0)
-        lo, hi = both.amin(0), both.amax(0)
-        low, high = (lo, hi) if low is None else (torch.minimum(low, lo), torch.maximum(high, hi))
-    return [] if low is None else (low == high).nonzero().flatten().tolist()
+        lo, hi, a_lo, a_hi = both.amin(0), both.amax(0), act.amin(0), act.amax(0)
+        if low is None:
+            low, high, a_low, a_high = lo, hi, a_lo, a_hi
+        else:
+            low, high = torch.minimum(low, lo), torch.maximum(high, hi)
+            a_low, a_high = torch.minimum(a_low, a_lo), torch.maximum(a_high, a_hi)
+    if low is None:
+        return {"constant_observation_dims": [], "action_range": []}
+    return {"constant_observation_dims": (low == high).nonzero().flatten().tolist(),
+            "action_range": [a_low.tolist(), a_high.tolist()]}
 
 
 def _normalization(data: TransitionTensors, chunk: int) -> tuple[torch.Tensor, ...]:
@@ -805,7 +816,7 @@ def fit_dynamics(
         best_epoch=best_epoch,
         history=history,
         disagreement=spread,
-        constant_observation_dims=constant_dims(data, cfg.chunk_size),
+        **data_ranges(data, cfg.chunk_size),
         regularizer=reg,
         **_versus_no_change(f, val_err_all, val if len(val) else train, cfg.chunk_size),
     )

@@ -187,20 +187,24 @@ class LabelSummary:
     distance_sum: float = 0.0
     residual_sum: float = 0.0
     clipped: int = 0
+    beyond_data: int = 0
 
     def __iadd__(self, other: "LabelSummary") -> "LabelSummary":
         self.labels += other.labels
         self.distance_sum += other.distance_sum
         self.residual_sum += other.residual_sum
         self.clipped += other.clipped
+        self.beyond_data += other.beyond_data
         return self
 
     @classmethod
-    def of(cls, distance: torch.Tensor, residual: torch.Tensor, clipped: int = 0) -> "LabelSummary":
-        """From the accepted labels' ``("ccil", "distance")`` and ``("ccil", "residual")`` (and how many of
-        them had their disturbed action clipped into ``action_bounds``)."""
+    def of(cls, distance: torch.Tensor, residual: torch.Tensor, clipped: int = 0,
+           beyond_data: int = 0) -> "LabelSummary":
+        """From the accepted labels' ``("ccil", "distance")`` and ``("ccil", "residual")``, how many of them had
+        their disturbed action clipped into ``action_bounds``, and how many have an action outside the
+        demonstrations' range (``DynamicsReport.action_range``: the model's extrapolation)."""
         return cls(int(distance.numel()), float(distance.double().sum()), float(residual.double().sum()),
-                   int(clipped))
+                   int(clipped), int(beyond_data))
 
     @property
     def distance_mean(self) -> float:
@@ -220,9 +224,14 @@ class LabelSummary:
         """The share of accepted labels whose disturbed action was clipped into ``action_bounds``."""
         return self.clipped / self.labels if self.labels else float("nan")
 
+    @property
+    def beyond_data_share(self) -> float:
+        """The share of accepted labels whose action lies outside the demonstrations' action range."""
+        return self.beyond_data / self.labels if self.labels else float("nan")
+
     def to_dict(self) -> dict[str, float]:
         return {"labels": self.labels, "distance_sum": self.distance_sum, "residual_sum": self.residual_sum,
-                "clipped": self.clipped}
+                "clipped": self.clipped, "beyond_data": self.beyond_data}
 
 
 # the tally's order is the schema's fate order (labels/layout.py): one definition, checked here

@@ -394,3 +394,24 @@ def test_exclude_key_and_bc_loss_options(tmp_path, monkeypatch):
     assert math.isfinite(rec["final_val_loss"])
     with pytest.raises(SystemExit, match="exclude_key 'no_such_flag' is not in pendulum's demonstrations"):
         bc_ccil.expert_transitions(bc_ccil.parse_config([*base, "--exclude-key", "no_such_flag"]))
+
+
+def test_clip_label_actions_names_its_files_and_bounds_labels_by_the_env_box(tmp_path, monkeypatch):
+    """Off (the default): every settings name as it was and no bounds; on: the env's action box reaches
+    CCILAugment(action_bounds=...) and the policies' resume files get other names."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
+    cfg, on = bc_ccil.parse_config(base), bc_ccil.parse_config([*base, "--clip-label-actions"])
+    assert "clip_label_actions" not in bc_ccil.measured_config(dataclasses.asdict(cfg))
+    assert bc_ccil.measured_config(dataclasses.asdict(on))["clip_label_actions"] is True
+    expert = bc_ccil.expert_transitions(cfg)
+    plain, clipped = (bc_ccil.Seed(c, 40, expert, tmp_path / "run", tmp_path) for c in (cfg, on))
+    assert plain.label_action_bounds() is None
+    low, high = clipped.label_action_bounds()
+    assert low.tolist() == [-3.0] and high.tolist() == [3.0]  # the pendulum's torque box
+    assert plain.bc_resume("ccil", (32, 32)) != clipped.bc_resume("ccil", (32, 32))
+    aug = clipped.augmenter("reg")
+    assert aug.action_bounds == ((-3.0,), (3.0,))

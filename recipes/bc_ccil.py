@@ -367,6 +367,50 @@ def gaussian_mean_norm(dim: int) -> float:
     return math.sqrt(2.0) * math.exp(math.lgamma((dim + 1) / 2) - math.lgamma(dim / 2))
 
 
+SAMPLE_BLOCK = 64
+"""BC batches drawn per replay-buffer call (:class:`BlockSampler`; 1: one ``sample()`` per step)."""
+
+
+class BlockSampler:
+    """One replay buffer's batches, drawn ``block`` at a time: the same batches as one ``rb.sample()`` per step.
+
+    Why by hand: a ``sample()`` call costs about as much as a 64×64 policy's whole step (~1 ms of
+    TensorDict and sampler overhead); one call for 64 batches makes BC steps ~10 % faster here
+    (64×64 and 256×256). Bit-identical: ``RandomSampler`` draws ``torch.randint`` from the global
+    stream, and one draw of ``block × B`` indices equals ``block`` draws of ``B`` (tested), so the
+    policies, cells and resume files are those of per-step sampling. :meth:`rng` is the stream as
+    per-step sampling would leave it (for checkpoints), :meth:`rewind` restores it at the end.
+    """
+
+    def __init__(self, td: TensorDict, batch_size: int, block: int = 64):
+        self.rb = rows_buffer(td, batch_size * block)  # its own sample() is one block
+        self.block, self.batch = block, batch_size
+        self.rows, self.pos, self.before = None, block, None
+
+    def next(self) -> TensorDict:
+        if self.pos == self.block:
+            self.before = torch.get_rng_state()
+            self.rows, self.pos = bc_rows(self.rb.sample()), 0
+        self.pos += 1
+        return self.rows[(self.pos - 1) * self.batch: self.pos * self.batch]
+
+    def rng(self) -> torch.Tensor:
+        """The global RNG state after the batches handed out so far, had each been one ``sample()``."""
+        if self.before is None or self.pos == self.block:
+            return torch.get_rng_state()
+        now = torch.get_rng_state()
+        torch.set_rng_state(self.before)
+        # the draw of the batches handed out (a checkpoint's rare cost)
+        torch.randint(0, len(self.rb), (self.pos * self.batch,))
+        state = torch.get_rng_state()
+        torch.set_rng_state(now)
+        return state
+
+    def rewind(self) -> None:
+        torch.set_rng_state(self.rng())
+        self.rows, self.pos, self.before = None, self.block, None
+
+
 def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=None, online=None, resume=None):
     """BCLoss for ``bc.max_steps`` steps (validation loss on ``data["val"]``); returns the policy and its record.
 
@@ -389,12 +433,13 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     g = torch.Generator().manual_seed(seed)
     bs = cfg.bc.batch_size
     train = data["train"]
+    blocks = None
     if cfg.bc.balanced and "is_corrective" in train.keys():
         corrective = train["is_corrective"]
         pools = [rows_buffer(bc_rows(train[~corrective]), bs // 2),
                  rows_buffer(bc_rows(train[corrective]), bs - bs // 2)]
     elif online is None:
-        pools = [rows_buffer(bc_rows(train), bs)]
+        blocks = BlockSampler(bc_rows(train), bs, SAMPLE_BLOCK)
     val = data["val"]
 
     def val_loss() -> float:
@@ -411,7 +456,8 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
                  "bad": bad, "best_state": None}
         if not done:  # what the rest of the run draws from (a trained policy is already its best state)
             state |= {"best_state": best_state, "optim": optim.state_dict(),
-                      "sched": sched.state_dict() if sched else None, "rng": torch.get_rng_state(), "g": g.get_state(),
+                      "sched": sched.state_dict() if sched else None,
+                      "rng": blocks.rng() if blocks else torch.get_rng_state(), "g": g.get_state(),
                       "online": transform.state_dict() if transform is not None else None}
         return state
 
@@ -431,7 +477,7 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
         optim.load_state_dict(saved["optim"])
         if sched is not None:
             sched.load_state_dict(saved["sched"])
-        torch.set_rng_state(saved["rng"])
+        torch.set_rng_state(saved["rng"])  # the stream as per-batch sampling leaves it after ``start`` batches
         g.set_state(saved["g"])
         if transform is not None:
             transform.load_state_dict(saved["online"])
@@ -443,7 +489,7 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
         if online is not None:
             batch = bc_rows(online.sample().reshape(-1))  # [B, 1 + k] → rows; rejected labels masked
         else:
-            batch = torch.cat([bc_rows(p.sample()) for p in pools], 0)
+            batch = blocks.next() if blocks else torch.cat([bc_rows(p.sample()) for p in pools], 0)
         if noise is not None:
             batch.set("observation", noise(batch["observation"], g))
         loss = loss_fn(batch)["loss_bc"]
@@ -467,6 +513,8 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
         if resume is not None and time.monotonic() - last_save >= cfg.bc.checkpoint_seconds:
             save(training_state(step + 1))
             last_save = time.monotonic()
+    if blocks:
+        blocks.rewind()  # leave the global stream where per-batch sampling leaves it: later draws are unchanged
     if best_state is not None:
         policy.load_state_dict(best_state)
     final = val_loss()

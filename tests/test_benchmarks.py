@@ -13,7 +13,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 SCRIPTS = ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py",
-           "ensemble_speed.py", "augment_distributed.py", "denormals.py"]
+           "ensemble_speed.py", "augment_distributed.py", "denormals.py", "bc_step_speed.py"]
 HAS_RAY = importlib.util.find_spec("ray") is not None
 
 
@@ -39,6 +39,8 @@ def test_benchmark_quick_json(script, tmp_path):
             assert all(isinstance(row[k], float) for k in ("library_s_per_epoch", "plain_s_per_epoch", "ratio"))
         elif script == "augment_distributed.py":
             assert row["labels_per_s"] > 0 and row["identical"] is True  # Ray's labels are the single-process ones
+        elif script == "bc_step_speed.py":
+            assert row["ms_per_step_blocks"] > 0 and row["identical"] is True  # the same policy, bit for bit
         elif script == "denormals.py":
             assert row["ms_per_step"] > 0
         elif script == "ensemble_speed.py":

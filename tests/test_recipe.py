@@ -415,3 +415,30 @@ def test_clip_label_actions_names_its_files_and_bounds_labels_by_the_env_box(tmp
     assert plain.bc_resume("ccil", (32, 32)) != clipped.bc_resume("ccil", (32, 32))
     aug = clipped.augmenter("reg")
     assert aug.action_bounds == ((-3.0,), (3.0,))
+
+
+def test_block_sampling_hands_out_the_batches_of_per_step_sampling(monkeypatch):
+    """BC draws 64 batches per replay-buffer call for speed; the batches, the global stream it checkpoints
+    (after any number of batches) and the stream it leaves behind equal one ``sample()`` per step."""
+    monkeypatch.syspath_prepend(str(RECIPES))
+    from tensordict import TensorDict
+
+    import bc_ccil
+
+    n = 1000
+    td = TensorDict({"observation": torch.randn(n, 3), "action": torch.randn(n, 2)}, [n])
+    rb = bc_ccil.rows_buffer(bc_ccil.bc_rows(td), 32)
+    torch.manual_seed(0)
+    per_step, states = [], []
+    for _ in range(150):
+        per_step.append(bc_ccil.bc_rows(rb.sample()))
+        states.append(torch.get_rng_state())
+    torch.manual_seed(0)
+    blocks = bc_ccil.BlockSampler(bc_ccil.bc_rows(td), 32, block=64)
+    for k in range(150):
+        batch = blocks.next()
+        assert (batch == per_step[k]).all()
+        if k in (0, 5, 63, 64, 100):  # mid-block, a block's end and the next one's start
+            assert torch.equal(blocks.rng(), states[k])
+    blocks.rewind()
+    assert torch.equal(torch.get_rng_state(), states[-1])

@@ -525,6 +525,49 @@ def test_action_bounds_clip_disturbed_actions_on_both_paths(bounds):
     assert CCILAugment(**aug.options()).action_bounds == ((-1.0,) * width, (1.0,) * width)
 
 
+@pytest.mark.parametrize("bounds", ["pair", "spec"])
+def test_state_bounds_reject_labels_outside_the_envs_states_on_both_paths(bounds):
+    """A label whose state lies outside state_bounds is never written, counted as infeasible; every other label
+    is the one labelling without bounds gives; the counts add up; an unbounded dim (inf) bounds nothing."""
+    from torchrl.data import Bounded
+
+    td, rb, dyn = _bounded_buffer()
+    free = CCILAugment("backtrack", epsilon=None, dynamics=dyn, progress=False).fit(rb)
+    all_labels = free.generate(rb)
+    edge = float(all_labels["observation"][:, 0].quantile(0.8))  # a box that cuts off a fifth of the labels
+    low, high = [-float("inf"), -float("inf"), -float("inf")], [edge, float("inf"), float("inf")]
+    given = (low, high) if bounds == "pair" else Bounded(torch.tensor(low), torch.tensor(high), shape=(3,))
+    aug = CCILAugment("backtrack", epsilon=None, dynamics=dyn, state_bounds=given, progress=False).fit(rb)
+    labels = aug.generate(rb)
+    outside = all_labels["observation"][:, 0] > edge
+    assert aug.counts.infeasible == int(outside.sum()) > 0
+    assert labels.shape[0] == all_labels.shape[0] - aug.counts.infeasible
+    assert torch.equal(labels["observation"], all_labels["observation"][~outside])  # the others unchanged
+    c = aug.counts.to_dict()
+    assert c["generated"] == sum(v for k, v in c.items() if k != "generated")
+    # the transform path: such labels are masked out of the batch and counted; expert rows untouched
+    rb.append_transform(aug)
+    batch = rb.sample()
+    valid = batch[CCIL_MASK_KEY][:, 1:]
+    assert (batch["observation"][:, 1:, 0][valid] <= edge).all()
+    assert aug.sample_counts.infeasible == int((batch["observation"][:, 1:, 0] > edge).sum())
+    assert torch.equal(batch["observation"][:, 0], td["observation"][batch["index"][:, 0]])
+    twin = CCILAugment(**aug.options(), dynamics=dyn)  # a user-given model travels outside the options
+    assert twin.state_bounds == aug.state_bounds
+    # a state saved before this fate existed (one count fewer) loads, the new count at zero
+    state = aug.state_dict()
+    extra = next(k for k in state if k.endswith("_extra_state"))
+    state[extra]["sample_tally"] = state[extra]["sample_tally"][:-1]
+    state[extra]["counts"].pop("infeasible")
+    twin.load_state_dict(state)
+    assert twin.counts.infeasible == 0 and twin.sample_counts.infeasible == 0
+    with pytest.raises(OptionError, match="NaN"):
+        CCILAugment(state_bounds=([float("nan")], [1.0]))
+    with pytest.raises(OptionError, match="2 values per side but the observations have 3"):
+        CCILAugment("backtrack", epsilon=None, dynamics=dyn, state_bounds=([0, 0], [1, 1]), progress=False
+                    ).fit(rb).generate(rb)
+
+
 @pytest.mark.parametrize("bad, match", [((1.0, -1.0), "low > high"), ((-float("inf"), 1.0), "finite"),
                                         ((0.0,), r"\(low, high\)"), (([-1, -1, -1], [1, 1]), "one per")])
 def test_bad_action_bounds_name_the_problem(bad, match):

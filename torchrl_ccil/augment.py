@@ -50,6 +50,7 @@ from .labels.generate import (
     LabelCounts,
     LabelSummary,
     as_action_bounds,
+    as_state_bounds,
     label_tensordict,
     label_tensors,
 )
@@ -149,6 +150,11 @@ class CCILAugment(Transform):
             label pairs its state with an action the env can execute (how many were clipped:
             ``aug.label_summary.clipped``). ``None``: actions as drawn (a large δ then makes labels whose
             action the env would clip; the pendulum config's δ = 1 draws 12 % of them outside ±3).
+        state_bounds: the states the env can be in, ``(low, high)`` (``±inf``: an unbounded dim) or a TorchRL
+            spec with a box such as ``env.observation_spec["observation"]``: a label whose state lies outside
+            is never written, counted as ``infeasible`` (a solve can land where no env state is: measured on
+            MetaWorld push, 2.4 % of the config's labels hold a gripper opening outside its ``[-1, 1]``).
+            ``None``: no test.
         candidates: with ``dynamics="select"``: model configurations (dicts of model options
             over this augmenter's, e.g. ``torchrl_ccil.dynamics.paper_grid()``); ``fit`` trains
             each and keeps the one with the smallest bound objective for ``technique``
@@ -216,6 +222,7 @@ class CCILAugment(Transform):
         layout: str = "columns",
         max_disagreement: float | str | None = None,
         action_bounds=None,
+        state_bounds=None,
         candidates: list | None = None,
         tol: float = 1e-5,
         max_iter: int = 50,
@@ -243,6 +250,7 @@ class CCILAugment(Transform):
             technique=technique, solver=solver, epsilon=epsilon, num_labels=num_labels, delta=delta,
             label_ratio=label_ratio, layout=layout, max_disagreement=max_disagreement,
             action_bounds=as_action_bounds(action_bounds), tol=tol, max_iter=max_iter,
+            **({"state_bounds": as_state_bounds(state_bounds)} if state_bounds is not None else {}),
             compute_residual=compute_residual, bound_lipschitz=bound_lipschitz, bound_percentile=bound_percentile,
             slack_threshold=slack_threshold, chunk_size=chunk_size, seed=seed, seeding=seeding, device=str(device),
             progress=progress, cache_labels=cache_labels, observation_key=observation_key, action_key=action_key,
@@ -264,6 +272,7 @@ class CCILAugment(Transform):
             bound_percentile=bound_percentile,
         )
         self.action_bounds = as_action_bounds(action_bounds)
+        self.state_bounds = as_state_bounds(state_bounds)
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
         self.layout = check_choice("layout", layout, LAYOUTS)
         if isinstance(max_disagreement, str):
@@ -562,7 +571,7 @@ class CCILAugment(Transform):
             return label_tensors(
                 f, obs, act, sel.get(k.next_observation) if disturbed else None, self._solving_config(), constants,
                 usable=usable, trusted=self._trusted_rows(obs, act), source_index=source, draws=draws,
-                generator=generator, action_bounds=self.action_bounds,
+                generator=generator, action_bounds=self.action_bounds, state_bounds=self.state_bounds,
             )
         finally:
             if was_training:
@@ -871,7 +880,8 @@ class CCILAugment(Transform):
         self.counts = LabelCounts(**state["counts"])
         self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
-        self._sample_tally = state["sample_tally"].to(self.device)
+        tally = state["sample_tally"].to(self.device)  # shorter in states saved before the later fates
+        self._sample_tally = torch.cat([tally, tally.new_zeros(NUM_FATES - tally.numel())])
         if "sample_sums" in state:  # absent in states saved before it; shorter before the clipped counts
             sums = state["sample_sums"].to(self.device, torch.float64)
             self._sample_sums = torch.cat([sums, sums.new_zeros(SAMPLE_SUMS - sums.numel())])

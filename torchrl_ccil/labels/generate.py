@@ -97,30 +97,51 @@ def as_action_bounds(bounds) -> tuple[tuple[float, ...], tuple[float, ...]] | No
         >>> as_action_bounds(([-2.0, -1.0], [2.0, 1.0]))
         ((-2.0, -1.0), (2.0, 1.0))
     """
+    return _as_box(bounds, "action_bounds", "action", infinite=False)
+
+
+def as_state_bounds(bounds) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """Like :func:`as_action_bounds`, for the states the env can be in; ``±inf`` marks an unbounded dim.
+
+    A TorchRL spec with a box (``env.observation_spec["observation"]``, where ``Bounded``) gives its
+    ``space.low`` / ``space.high``: MetaWorld's, for example, bounds the hand position and the gripper.
+
+    Example:
+        >>> as_state_bounds(([-1.0, float("-inf")], [1.0, float("inf")]))
+        ((-1.0, -inf), (1.0, inf))
+    """
+    return _as_box(bounds, "state_bounds", "observation", infinite=True)
+
+
+def _as_box(bounds, name: str, what: str, infinite: bool) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
     if bounds is None:
         return None
     space = getattr(bounds, "space", None)
     if space is not None and hasattr(space, "low") and hasattr(space, "high"):
         bounds = (space.low, space.high)
     elif hasattr(bounds, "shape") and hasattr(bounds, "is_in"):  # a spec without a box (Unbounded, Categorical)
-        raise OptionTypeError(f"action_bounds got a {type(bounds).__name__} spec, which has no box: pass a "
+        raise OptionTypeError(f"{name} got a {type(bounds).__name__} spec, which has no box: pass a "
                               f"Bounded spec or (low, high).")
     if not isinstance(bounds, (tuple, list)) or len(bounds) != 2:
-        raise OptionTypeError(f"action_bounds must be (low, high) or a TorchRL Bounded spec, got {bounds!r}.")
+        raise OptionTypeError(f"{name} must be (low, high) or a TorchRL Bounded spec, got {bounds!r}.")
     try:
         low, high = (torch.as_tensor(b, dtype=torch.float64).detach().cpu().reshape(-1) for b in bounds)
     except (TypeError, ValueError, RuntimeError) as e:
-        raise OptionTypeError(f"action_bounds must hold numbers, got {bounds!r} ({e}).") from None
+        raise OptionTypeError(f"{name} must hold numbers, got {bounds!r} ({e}).") from None
     if low.numel() != high.numel() and 1 not in (low.numel(), high.numel()):
-        raise OptionError(f"action_bounds: low has {low.numel()} values and high {high.numel()}; give one per "
-                          f"action dim (or one number for every dim).")
+        raise OptionError(f"{name}: low has {low.numel()} values and high {high.numel()}; give one per "
+                          f"{what} dim (or one number for every dim).")
     low, high = torch.broadcast_tensors(low, high)
-    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
-        raise OptionError(f"action_bounds must be finite, got low {low.tolist()}, high {high.tolist()}: leave "
-                          f"action_bounds=None for unbounded actions.")
+    if infinite:
+        if low.isnan().any() or high.isnan().any():
+            raise OptionError(f"{name} holds NaN (low {low.tolist()}, high {high.tolist()}): use ±inf for an "
+                              f"unbounded {what} dim.")
+    elif not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise OptionError(f"{name} must be finite, got low {low.tolist()}, high {high.tolist()}: leave "
+                          f"{name}=None for unbounded {what}s.")
     if (low > high).any():
         dim = int((low > high).nonzero()[0])
-        raise OptionError(f"action_bounds: low > high at action dim {dim} ({low[dim].item()} > {high[dim].item()}).")
+        raise OptionError(f"{name}: low > high at {what} dim {dim} ({low[dim].item()} > {high[dim].item()}).")
     return tuple(low.tolist()), tuple(high.tolist())
 
 
@@ -133,7 +154,8 @@ class LabelCounts:
     ``unusable``: the source row has no real next state (D4RL's zeroed done rows).
     ``discontinuous``: the source row lies where the slack model found the dynamics
     discontinuous (Eq. 8), so the model is not trusted around it. ``uncertain``: an
-    ensemble's members disagree at the label by more than ``max_disagreement``.
+    ensemble's members disagree at the label by more than ``max_disagreement``. ``infeasible``:
+    the label's state lies outside ``state_bounds`` (a state the env can never be in).
     """
 
     generated: int = 0
@@ -144,6 +166,7 @@ class LabelCounts:
     unusable: int = 0
     discontinuous: int = 0
     uncertain: int = 0
+    infeasible: int = 0
 
     def __iadd__(self, other: "LabelCounts") -> "LabelCounts":
         for f in fields(self):  # not asdict(): this runs on every sampled batch
@@ -252,6 +275,7 @@ def label_tensors(
     draws: int | None = None,
     generator: torch.Generator | None = None,
     action_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+    state_bounds: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Candidate labels as plain tensors ``[M, ...]`` (see :func:`corrective_labels`), and their tally.
 
@@ -259,6 +283,8 @@ def label_tensors(
     action ``a_t + Δ`` is clipped into it before the solve, so every label's action is one the env can
     execute (an env clips what it is given: a label solved for an action outside its box claims a motion
     the env never makes), and ``clipped`` marks those labels. ``None``: actions as drawn.
+    ``state_bounds``: the states the env can be in (:func:`as_state_bounds`); a label whose state
+    ``s_G`` lies outside them is never accepted (fate ``infeasible``). ``None``: no test.
 
     Keys: ``observation`` (s_G), ``action``, ``next_observation`` (the target), the
     schema's per-label fields (:data:`~torchrl_ccil.labels.layout.LABEL_FIELDS`),
@@ -328,7 +354,14 @@ def label_tensors(
         if spread is None:
             raise OptionError("max_disagreement needs an ensemble dynamics model (ensemble=K with K >= 2).")
         certain = disagreement <= config.max_disagreement
-    accepted = finite & converged & within & usable & trusted & certain
+    if state_bounds is None:
+        feasible = torch.ones_like(finite)
+    else:
+        low, high = (torch.tensor(b, dtype=x.dtype, device=dev) for b in state_bounds)
+        if low.numel() not in (1, d):
+            raise OptionError(f"state_bounds has {low.numel()} values per side but the observations have {d} dims.")
+        feasible = ((x >= low) & (x <= high)).all(-1)  # NaN compares False: such rows are nonfinite first
+    accepted = finite & converged & within & usable & trusted & certain & feasible
 
     if config.bound_lipschitz == "exact":
         k_s, k_a = _exact_constants(f, torch.where(finite[:, None], x, ref), act)
@@ -354,6 +387,7 @@ def label_tensors(
         "unusable": unusable,
         "discontinuous": discontinuous,
         "uncertain": considered & finite & converged & within & ~certain,
+        "infeasible": considered & finite & converged & within & certain & ~feasible,
     }
     fates = torch.stack([by_fate[name] for name in FATES])
     tally = fates.sum(1)

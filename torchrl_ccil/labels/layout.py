@@ -15,7 +15,7 @@ Example:
     >>> sorted(fields), fields["bound"].tolist()
     (['bound', 'converged', 'distance', 'iterations', 'residual', 'source_index', 'valid'], [0.5, 0.5])
     >>> FATES[FATE["rejected"]], NUM_FATES
-    ('rejected', 7)
+    ('rejected', 8)
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ CCIL_MASK_KEY = (CCIL_KEY, "valid")
 
 # Why a candidate label was or was not written, in :class:`~torchrl_ccil.labels.LabelCounts` order
 # (after ``generated``); each candidate has exactly one fate, the first that applies.
-FATES = ("accepted", "rejected", "unconverged", "nonfinite", "unusable", "discontinuous", "uncertain")
+FATES = ("accepted", "rejected", "unconverged", "nonfinite", "unusable", "discontinuous", "uncertain", "infeasible")
 FATE = {name: code for code, name in enumerate(FATES)}
 NUM_FATES = len(FATES)
 

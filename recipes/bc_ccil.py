@@ -187,6 +187,10 @@ class Config:
     clip_label_actions: bool = False
     """clip disturbed label actions into the env's action box before the solve (CCILAugment's action_bounds): a
     label then pairs its state with the action the env executes (off by default: the table's configs predate it)"""
+    bound_label_states: bool = False
+    """never write a label whose state lies outside the env's observation box (CCILAugment's state_bounds; on
+    MetaWorld 0.6-2.4 % of the configs' labels hold a gripper opening beyond it; off by default: the table's
+    configs predate it)"""
     online_label_ratio: int = 1
     """labels per expert row in each sampled batch for ccil-online"""
     filter_ensemble: int = 5
@@ -585,6 +589,13 @@ class Seed:
         """The env's action box for CCILAugment(action_bounds=...) when ``clip_label_actions`` is set."""
         return self.obs_stats[2] if self.cfg.clip_label_actions else None
 
+    def label_state_bounds(self):
+        """The env's observation spec for CCILAugment(state_bounds=...) when ``bound_label_states`` is set."""
+        if not self.cfg.bound_label_states:
+            return None
+        spec = make_env(self.cfg.task).observation_spec["observation"]
+        return spec if hasattr(spec.space, "low") else None  # no box: nothing to bound
+
     def expert_rows(self) -> dict:
         e = bc_rows(self.expert)
         return {"train": e[~self.is_val], "val": e[self.is_val]}
@@ -614,7 +625,8 @@ class Seed:
             logger = CSVLogger(f"dynamics_{kind}_s{self.seed}", log_dir=str(self.run_dir / "logs"))
             aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,
                               device=cfg.dynamics.device, exclude_key=cfg.exclude_key or None,
-                              action_bounds=self.label_action_bounds(), **dyn)
+                              action_bounds=self.label_action_bounds(), state_bounds=self.label_state_bounds(),
+                              **dyn)
             t0 = time.perf_counter()
             self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
             print(f"[bc_ccil] s{self.seed} dynamics ({kind}): {time.perf_counter() - t0:.0f}s, "
@@ -642,6 +654,8 @@ class Seed:
             parts.append([self.cfg.filter_ensemble, self.cfg.filter_threshold])
         if self.cfg.clip_label_actions:  # in the key only when set: earlier caches stay valid
             parts.append({"clip_label_actions": True})
+        if self.cfg.bound_label_states:
+            parts.append({"bound_label_states": True})
         if kind == "sel":
             parts.append(selected_options(self.cfg.task, self.cfg.selection_file))
         key = json.dumps(parts, sort_keys=True)
@@ -737,6 +751,7 @@ class Seed:
             online_aug = CCILAugment(**dataclasses.asdict(cfg.labels), dynamics=aug.dynamics, seed=self.seed,
                                      label_ratio=cfg.online_label_ratio, progress=False,
                                      action_bounds=self.label_action_bounds(),
+                                     state_bounds=self.label_state_bounds(),
                                      cache_labels=cfg.labels.technique == "backtrack")
             data = self.expert_rows()
             rb = rows_buffer(self.expert[~self.is_val], cfg.bc.batch_size // (1 + cfg.online_label_ratio))
@@ -806,7 +821,8 @@ def measured_config(config: dict) -> dict:
                 flat[f"{prefix}{k}"] = v
     walk(config, "")
     # added later: at their defaults every name and settings hash stays as it was
-    for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0), ("clip_label_actions", False)):
+    for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0), ("clip_label_actions", False),
+                         ("bound_label_states", False)):
         if flat.get(key) == default:
             flat.pop(key)
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back

@@ -417,6 +417,26 @@ def test_clip_label_actions_names_its_files_and_bounds_labels_by_the_env_box(tmp
     assert aug.action_bounds == ((-3.0,), (3.0,))
 
 
+def test_bound_label_states_names_its_files_and_passes_the_envs_observation_box(tmp_path, monkeypatch):
+    """Off (the default): every settings name as it was and no bounds; on: the env's observation box reaches
+    CCILAugment(state_bounds=...) and the policies' resume files get other names."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
+    cfg, on = bc_ccil.parse_config(base), bc_ccil.parse_config([*base, "--bound-label-states"])
+    assert "bound_label_states" not in bc_ccil.measured_config(dataclasses.asdict(cfg))
+    assert bc_ccil.measured_config(dataclasses.asdict(on))["bound_label_states"] is True
+    expert = bc_ccil.expert_transitions(cfg)
+    plain, bounded = (bc_ccil.Seed(c, 40, expert, tmp_path / "run", tmp_path) for c in (cfg, on))
+    assert plain.label_state_bounds() is None
+    assert plain.bc_resume("ccil", (32, 32)) != bounded.bc_resume("ccil", (32, 32))
+    aug = bounded.augmenter("reg")
+    low, high = aug.state_bounds  # the pendulum's spec is unbounded: a box that holds every float32
+    assert len(low) == 3 and all(v <= -3e38 for v in low) and all(v >= 3e38 for v in high)
+
+
 def test_block_sampling_hands_out_the_batches_of_per_step_sampling(monkeypatch):
     """BC draws 64 batches per replay-buffer call for speed; the batches, the global stream it checkpoints
     (after any number of batches) and the stream it leaves behind equal one ``sample()`` per step."""

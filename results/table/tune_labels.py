@@ -43,6 +43,7 @@ import torch  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
 from torchrl_ccil.distributed import AugmenterSpec  # noqa: E402
+from torchrl_ccil.labels import as_state_bounds  # noqa: E402
 from torchrl_ccil.suite.report import atomic_write_json  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
@@ -74,6 +75,11 @@ if base_labels["technique"] == "disturbed_action":
     # the config's labels with their disturbed actions clipped into the env's action box (CCILAugment's
     # action_bounds): is a label whose action the env would clip worse than none?
     CANDIDATES["config-clipped"] = {"clip_label_actions": True}
+OBS_LOW = recipe.make_env(cfg.task).observation_spec["observation"].space.low
+if (OBS_LOW.abs() < torch.finfo(OBS_LOW.dtype).max).any():  # a box on some dim (Unbounded specs hold ±float max)
+    # the config's labels without those whose state lies outside the env's observation box (CCILAugment's
+    # state_bounds; MetaWorld's gripper): does a label in a state the env can never be in hurt?
+    CANDIDATES["config-bounded"] = {"bound_label_states": True}
 if base_labels["solver"] != "newton" and base_labels["technique"] != "backtrack":
     # the config's own labels solved exactly: is the labels' error the one-step solve's? (for backtrack configs
     # this is backtrack-newton already)
@@ -134,13 +140,16 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
         policy, rec = recipe.train_bc(cfg, s, hidden, seed.expert_rows(), seed.obs_stats, "bc", logger)
     else:
         overrides = dict(overrides)
-        clip = overrides.pop("clip_label_actions", False)  # a recipe option, not a LabelConfig field
+        clip = overrides.pop("clip_label_actions", False)  # recipe options, not LabelConfig fields
+        bounded = overrides.pop("bound_label_states", False)
         labels = {**base_labels, **overrides}
         cand_cfg = dataclasses.replace(cfg, labels=dataclasses.replace(cfg.labels, **overrides),
-                                       clip_label_actions=clip)
+                                       clip_label_actions=clip, bound_label_states=bounded)
         spec = fitted_model(seed)  # one dynamics fit per seed, shared by every candidate
         kind = f"tune-{name}"
         bounds = {"action_bounds": seed.obs_stats[2]} if clip else {}
+        if bounded:
+            bounds["state_bounds"] = as_state_bounds(recipe.make_env(cfg.task).observation_spec["observation"])
         seed._augs[kind] = AugmenterSpec({**spec.options, **labels, **bounds}, spec.state).build()
         seed.cfg = cand_cfg  # the label cache key and audit follow the candidate's labels
         try:
@@ -150,7 +159,8 @@ def evaluate_candidate(s: int, name: str, overrides: dict | None) -> dict:
         finally:
             seed.cfg = cfg
         audit = info.get("audit") or {}
-        record = {"labels": labels | ({"clip_label_actions": True} if clip else {}),
+        record = {"labels": labels | ({"clip_label_actions": True} if clip else {})
+                  | ({"bound_label_states": True} if bounded else {}),
                   "label_counts": info["label_counts"], "label_summary": info.get("label_summary"),
                   "audit": {k: audit[k] for k in ("gap_mean", "gap_p90", "within_bound") if k in audit}}
     ev = recipe.run_eval(cfg, policy, s, episodes)
@@ -181,7 +191,7 @@ run(grid)
 DELTA_MIN, DELTA_MAX = 0.01, 3.0
 def disturbed_delta(name: str) -> float | None:
     labels = {**base_labels, **grid[name]}
-    if labels.get("clip_label_actions"):  # a variant of the config, not a point on the δ grid
+    if labels.get("clip_label_actions") or labels.get("bound_label_states"):  # variants, not points on the δ grid
         return None
     return labels["delta"] if labels["technique"] == "disturbed_action" and labels["solver"] == "one_step" else None
 

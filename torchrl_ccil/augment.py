@@ -250,6 +250,7 @@ class CCILAugment(Transform):
             technique=technique, solver=solver, epsilon=epsilon, num_labels=num_labels, delta=delta,
             label_ratio=label_ratio, layout=layout, max_disagreement=max_disagreement,
             action_bounds=as_action_bounds(action_bounds), tol=tol, max_iter=max_iter,
+            # only when set: options() of augmenters without it stay as they were (worker specs, saved tuning cells)
             **({"state_bounds": as_state_bounds(state_bounds)} if state_bounds is not None else {}),
             compute_residual=compute_residual, bound_lipschitz=bound_lipschitz, bound_percentile=bound_percentile,
             slack_threshold=slack_threshold, chunk_size=chunk_size, seed=seed, seeding=seeding, device=str(device),

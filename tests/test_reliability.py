@@ -238,3 +238,54 @@ def test_proper_episode_ends_and_continuing_runs_pass(reset):
     rb.extend(_episodes(shifted=False, reset=reset))
     _, report = fit_dynamics(rb, DynamicsConfig(epochs=1, hidden_sizes=(8,), progress=False))
     assert report is not None
+
+
+def _build_slowly(path, barrier, out):
+    """One of two processes building the same cache at the same moment."""
+    import time
+
+    from tensordict import TensorDict
+
+    from torchrl_ccil.data import memmap_cached
+
+    def build():
+        barrier.wait()  # both are inside build(), so both will write
+        time.sleep(0.2)
+        return TensorDict({"a": torch.arange(1000)}, [1000])
+
+    td = memmap_cached(path, build)
+    out.put(td["a"].sum().item())
+
+
+def test_two_processes_building_one_cache_both_get_it_whole(tmp_path):
+    """Two campaign workers (or test workers) that build the same demonstration cache at once: each writes a
+    private copy, the first rename wins, the other reads the winner's; no temporary folder is left behind."""
+    import multiprocessing as mp
+
+    from torchrl_ccil.data.cache import atomic_write_json
+
+    ctx = mp.get_context("spawn")
+    barrier, out = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_build_slowly, args=(str(tmp_path / "demos"), barrier, out)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert [out.get(timeout=5), out.get(timeout=5)] == [499500, 499500]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
+    atomic_write_json(tmp_path / "x.json", {"a": 1})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos", "x.json"]
+
+
+def test_a_killed_writers_half_folder_is_cleared_and_never_read(tmp_path):
+    """A folder a dead process left half-written is removed on the next build, never loaded."""
+    from tensordict import TensorDict
+
+    from torchrl_ccil.data import memmap_cached
+
+    dead = tmp_path / "demos.tmp-999999999-deadbeef"  # no such pid
+    dead.mkdir()
+    (dead / "half").write_text("x")
+    td = memmap_cached(tmp_path / "demos", lambda: TensorDict({"a": torch.arange(3)}, [3]))
+    assert td["a"].tolist() == [0, 1, 2] and not dead.exists()

@@ -461,9 +461,12 @@ def glance_lines(summaries) -> list[str]:
                 s["per"].get(m, {}).get(n) for m in ("bc", "ccil")):
             continue
         exp = s["expert"]["eval"][n]["return_mean"]
-        gap = {m: abs(np.mean([v[0] for v in s["per"][m][n].values()]) - exp) / abs(exp) for m in ("bc", "ccil")}
-        goals.append(f"{task} at n = {n}: CCIL {100 * gap['ccil']:.0f} % from the expert's return, BC "
-                     f"{100 * gap['bc']:.0f} % (the goal: CCIL within 10 % where BC is not)")
+        ret = {m: float(np.mean([v[0] for v in s["per"][m][n].values()])) for m in ("bc", "ccil")}
+        gap = {m: abs(ret[m] - exp) / abs(exp) for m in ret}
+        # a policy that flies off misses by orders of magnitude: a percentage that large reads as noise
+        off = {m: f"{100 * g:.0f} %" if g < 10 else f"{g:.2g}× the expert's |return|" for m, g in gap.items()}
+        goals.append(f"{task} at n = {n}: return CCIL {ret['ccil']:.4g}, BC {ret['bc']:.4g} against the expert's "
+                     f"{exp:.4g} (off by {off['ccil']} and {off['bc']}; the goal: CCIL within 10 % where BC is not)")
     s = summaries.get("f1tenth")
     if s and s["cells"]:  # the goal: racing success ≥ 56.4 % (the paper's CCIL) against its BC 31.9 %
         for n in ("0.0002", "0.0004", "0.0008"):

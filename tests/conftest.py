@@ -2,12 +2,17 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # one worker per core: one thread each (and in the recipes they start)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(1)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REFERENCE_DATA = SHARED / "data" / "ccil-reference"

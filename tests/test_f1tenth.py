@@ -47,10 +47,9 @@ def test_r1_first_two_speeds():
 
 
 def test_r2_expert_succeeds_from_100_starts():
-    from torchrl_ccil.evaluation import evaluate
-    from torchrl_ccil.experts import make_expert
+    from torchrl_ccil.evaluation import expert_evaluation
 
-    res = evaluate(make_expert("f1tenth"), "f1tenth", episodes=100, seed=0)
+    res = expert_evaluation("f1tenth", episodes=100, seed=0)
     assert res.success_rate == 1.0
     assert abs(res.mean - 3153.37) < 0.02 * 3153.37  # f1.pkl's return
 
@@ -125,13 +124,15 @@ def test_reference_demo_loads_only_with_opt_in(tmp_path):
 
 
 def test_r5_score_pipeline():
-    """Score = return ÷ the expert's mean return (expert = 1.00 by construction); success = 800 steps."""
-    from torchrl_ccil.evaluation import evaluate, normalized_score
-    from torchrl_ccil.experts import make_expert
+    """Score = return ÷ the expert's mean return (expert = 1.00 by construction); success = 800 steps.
+    (That evaluation is deterministic in its arguments, which the reference's cache relies on, is
+    tests/test_ground_truth.py's.)"""
+    from torchrl_ccil.evaluation import evaluate, expert_evaluation, normalized_score
 
-    res = evaluate(make_expert("f1tenth"), "f1tenth", episodes=10, seed=0)
-    assert normalized_score(res, "f1tenth", expert_episodes=10, expert_seed=0) == pytest.approx(1.0, abs=1e-6)
+    # r2's run, read from the cache (one file's tests share a process, --dist loadfile), and the reference's
+    res = expert_evaluation("f1tenth", episodes=100, seed=0)
+    assert normalized_score(res, "f1tenth", expert_episodes=100, expert_seed=0) == pytest.approx(1.0, abs=1e-6)
     crash = evaluate(lambda td: td.set("action", torch.zeros(td.shape + (2,)) + torch.tensor([0.0, 8.0])),
                      "f1tenth", episodes=2, seed=0)
     assert crash.success_rate == 0.0
-    assert normalized_score(crash, "f1tenth", expert_episodes=10, expert_seed=0) < 0.5
+    assert normalized_score(crash, "f1tenth", expert_episodes=100, expert_seed=0) < 0.5

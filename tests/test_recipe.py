@@ -75,20 +75,23 @@ def test_bc_ccil_recipe_smoke_mujoco_and_metaworld(tmp_path, monkeypatch, task):
         assert by["bc"]["eval"]["0.0"]["success_rate"] is not None
 
 
-def test_bc_ccil_recipe_rejects_bad_options(tmp_path, capsys):
-    import subprocess
-    import sys
+def test_bc_ccil_recipe_rejects_bad_options(tmp_path, capsys, monkeypatch):
+    """Parsed as the command line is (one process: each recipe start costs ~10 s of imports here)."""
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
 
     def run(*a):
-        return subprocess.run([sys.executable, str(RECIPES / "bc_ccil.py"), *a], capture_output=True, text=True,
-                              timeout=120)
+        with pytest.raises(SystemExit) as e:
+            bc_ccil.parse_config(list(a))
+        code = e.value.code  # a message (Python prints it to stderr and exits 1) or a status
+        return (1, code) if isinstance(code, str) else (code, capsys.readouterr().err)
 
-    bad_task = run("--task", "nosuch")
-    assert bad_task.returncode != 0 and "hopper" in bad_task.stderr and "f1tenth" in bad_task.stderr
-    assert run("--resume", "ture").returncode != 0  # a bad bool is an error, not False
-    bad_method = run("--methods", "bc", "nope")
-    assert bad_method.returncode != 0 and "noisebc-matched" in bad_method.stderr
-    assert run("--help").returncode == 0
+    code, err = run("--task", "nosuch")
+    assert code != 0 and "hopper" in err and "f1tenth" in err
+    assert run("--resume", "ture")[0] != 0  # a bad bool is an error, not False
+    code, err = run("--methods", "bc", "nope")
+    assert code != 0 and "noisebc-matched" in err
+    assert run("--help")[0] == 0
 
 
 def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
@@ -165,7 +168,7 @@ def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
     def cmd(name, *extra):
         return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "noisebc", "ccil",
                 "ccil-online", "--dynamics.epochs", "40", "--dynamics.checkpoint-seconds", "0",
-                "--bc.max-steps", "2000", "--bc.checkpoint-seconds", "0.05", "--threads", "1", "--no-progress",
+                "--bc.max-steps", "1200", "--bc.checkpoint-seconds", "0.05", "--threads", "1", "--no-progress",
                 "--run-dir", str(tmp_path / name / "run"), "--cells-dir", str(tmp_path / name / "cells"), *extra]
 
     def content(name):
@@ -189,9 +192,9 @@ def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
 
     whole = subprocess.run(cmd("whole"), env=env, capture_output=True, text=True, timeout=400)
     assert whole.returncode == 0, whole.stderr[-2000:]
-    kills = [("noisebc", "bc/pendulum_s40_noisebc_*.pt", "done", 200, 1700, "step"),
+    kills = [("noisebc", "bc/pendulum_s40_noisebc_*.pt", "done", 150, 1000, "step"),
              ("ccil", "dynamics/pendulum_s40_reg_*.pt", "finished", 2, 30, "epoch"),
-             ("ccil-online", "bc/pendulum_s40_ccil-online_*.pt", "done", 200, 1700, "step")]
+             ("ccil-online", "bc/pendulum_s40_ccil-online_*.pt", "done", 150, 1000, "step")]
     for method, pattern, done_key, lo, hi, step_key in kills:
         proc = subprocess.Popen(cmd("killed", "--resume"), env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)

@@ -20,7 +20,7 @@ The suite's demonstrations are also a TorchRL dataset prefix:
 from . import tasks as _tasks  # noqa: F401  (registers the suite's tasks)
 from .demos import load_demos, reference_data_dir, reference_tasks
 from .environments import make_env
-from .evaluation import EvalResult, evaluate, expert_mean_return, normalized_score
+from .evaluation import EvalResult, evaluate, expert_evaluation, expert_mean_return, normalized_score
 from .experts import make_expert
 from .registry import TASKS, TaskSpec, deferred, register_task, task_spec
 
@@ -40,6 +40,7 @@ __all__ = [
     "TaskSpec",
     "deferred",
     "evaluate",
+    "expert_evaluation",
     "expert_mean_return",
     "load_demos",
     "make_env",

@@ -12,7 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from .environments import make_env
 from .registry import task_spec
 
-__all__ = ["EvalResult", "evaluate", "expert_mean_return", "normalized_score"]
+__all__ = ["EvalResult", "evaluate", "expert_evaluation", "expert_mean_return", "normalized_score"]
 
 
 @dataclass
@@ -84,11 +84,31 @@ def evaluate(
 
 
 @lru_cache(maxsize=16)
-def expert_mean_return(task: str, episodes: int = 100, seed: int = 0) -> float:
-    """The task expert's mean return over ``episodes`` noise-free episodes (cached per process)."""
+def _expert_evaluation(task: str, episodes: int, seed: int) -> EvalResult:
     from .experts import make_expert
 
-    return evaluate(make_expert(task), task, episodes=episodes, seed=seed).mean
+    return evaluate(make_expert(task), task, episodes=episodes, seed=seed)
+
+
+def expert_evaluation(task: str, episodes: int = 100, seed: int = 0) -> EvalResult:
+    """The task expert's noise-free evaluation over ``episodes`` episodes (``seed``), cached per process.
+
+    Evaluation is deterministic in its arguments, so the racing score's reference and a test of the expert
+    itself can share one run (an f1tenth evaluation takes about a minute here). Each call returns its own
+    copy: changing it never changes the cache.
+
+    Example:
+        >>> res = expert_evaluation("pendulum", episodes=2, seed=1)
+        >>> res.returns.shape, expert_evaluation("pendulum", episodes=2, seed=1).mean == res.mean
+        (torch.Size([2]), True)
+    """
+    res = _expert_evaluation(task, int(episodes), int(seed))
+    return EvalResult(res.returns.clone(), None if res.success is None else res.success.clone())
+
+
+def expert_mean_return(task: str, episodes: int = 100, seed: int = 0) -> float:
+    """The task expert's mean return over ``episodes`` noise-free episodes (cached per process)."""
+    return expert_evaluation(task, episodes, seed).mean
 
 
 def normalized_score(result: EvalResult, task: str, *, expert_episodes: int = 100, expert_seed: int = 0) -> float:

@@ -207,7 +207,7 @@ def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
         proc.wait()
         cells = tmp_path / "killed" / "cells"
         assert f"pendulum_s40_{method}.json" not in {p.name for p in cells.glob("*.json")}  # really cut short
-        assert not list(cells.glob("*.tmp"))  # atomic writes: no half-written cell
+        assert not list(cells.glob("*.tmp*"))  # atomic writes: no half-written cell
     resumed = subprocess.run(cmd("killed", "--resume"), env=env, capture_output=True, text=True, timeout=400)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert content("killed") == content("whole")  # bit-identical: same seeds, one thread

@@ -382,9 +382,10 @@ def cost_lines(summaries) -> list[str]:
               f"{total / 2:.0f} hours of wall time on the two cores (cells timed at about two jobs per core; "
               "more workers share the same cores, so they change the order, not the total)"
               + (" (upper bounds where only seed 40 has run)" if upper else "") + ".",
-              "", "Each working session here has about 3 hours on these two cores and may start from a fresh checkout "
-              "(the runs/ directory, with every resume file, carried over to the last three sessions but is not "
-              "guaranteed to), so the plan counts only stages that finish within a session: a row's seed is one session's work at most (the drones' two 512×512 "
+              "", "Each working session here has about 3 hours on these two cores and may start from a fresh "
+              "checkout (the runs/ directory, with every resume file, carried over to the last three sessions but "
+              "is not guaranteed to), so the plan counts only stages that finish within a session: a row's seed "
+              "is one session's work at most (the drones' two 512×512 "
               "fits on 216,000 rows, the longest, take about 2 hours of one core), and the total is some "
               f"{total / 5:.0f} sessions at about 5 worker-hours each."]
     return lines + [""]

@@ -125,9 +125,14 @@ def test_reference_demo_loads_only_with_opt_in(tmp_path):
 
 def test_r5_score_pipeline():
     """Score = return ÷ the expert's mean return (expert = 1.00 by construction); success = 800 steps.
-    (That evaluation is deterministic in its arguments, which the reference's cache relies on, is
-    tests/test_ground_truth.py's.)"""
+    The cached reference stands for any run with its arguments because the env is deterministic in
+    its seed: two fresh 60-step expert rollouts are compared first."""
     from torchrl_ccil.evaluation import evaluate, expert_evaluation, normalized_score
+    from torchrl_ccil.experts import make_expert
+
+    runs = [make_env("f1tenth", batch_size=[2], seed=0).rollout(60, policy=make_expert("f1tenth")) for _ in range(2)]
+    assert torch.equal(runs[0]["next", "observation"], runs[1]["next", "observation"])
+    assert torch.equal(runs[0]["next", "reward"], runs[1]["next", "reward"])
 
     # r2's run, read from the cache (one file's tests share a process, --dist loadfile), and the reference's
     res = expert_evaluation("f1tenth", episodes=100, seed=0)

@@ -161,6 +161,8 @@ class EvalConfig:
     """mix: (1-n)·x + n·u on sensors and actuators (the authors')"""
     select_episodes: int = 30
     """episodes per noise level when selecting the policy width on the development seeds"""
+    max_steps: int = 0
+    """steps per episode (0: the task's own, as every table cell uses; fewer only for quick checks)"""
 
 
 @dataclass
@@ -221,7 +223,8 @@ PRESETS: dict[str, dict] = {
               "bc": {"hidden_candidates": ("256x256",), "max_steps": 20_000},
               "dynamics": {"epochs": 20}, "eval": {"episodes": 50}},
     "tiny": {"seeds": (40,), "bc": {"hidden_candidates": ("32x32",), "max_steps": 200, "eval_every": 100},
-             "dynamics": {"epochs": 1, "hidden_sizes": (32, 32)}, "eval": {"episodes": 2, "noise": (0.0,)},
+             "dynamics": {"epochs": 1, "hidden_sizes": (32, 32)},
+             "eval": {"episodes": 2, "noise": (0.0,), "select_episodes": 4, "max_steps": 100},
              "num_trajectories": 2, "audit_rows": 200},
 }
 
@@ -538,7 +541,7 @@ def run_eval(cfg: Config, policy, seed: int, episodes: int, partial: Path | None
             continue
         # evaluation seeds never overlap: seed s runs reset seeds 10_000 + 1000·s + [0, episodes)
         res = evaluate(policy, cfg.task, episodes=episodes, seed=10_000 + 1000 * seed, obs_noise=n, act_noise=n,
-                       noise_mode=cfg.eval.noise_mode)
+                       noise_mode=cfg.eval.noise_mode, max_steps=cfg.eval.max_steps or None)
         out[str(n)] = res.to_dict() | {"returns": [round(r, 3) for r in res.returns.tolist()]}
         if partial is not None:
             atomic_write_json(partial, out)
@@ -822,7 +825,7 @@ def measured_config(config: dict) -> dict:
     walk(config, "")
     # added later: at their defaults every name and settings hash stays as it was
     for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0), ("clip_label_actions", False),
-                         ("bound_label_states", False)):
+                         ("bound_label_states", False), ("eval.max_steps", 0)):
         if flat.get(key) == default:
             flat.pop(key)
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
@@ -862,9 +865,10 @@ def main(argv=None) -> list[dict]:
     print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {list(cfg.seeds)}, methods {list(cfg.methods)}; "
           f"cells in {cells_dir}", flush=True)
     if cfg.preset != "paper":
-        print(f"[bc_ccil] {cfg.preset} preset: BC trains {cfg.bc.max_steps} steps and {cfg.eval.episodes} episodes per "
-              f"level; the table's protocol (--preset paper: 30,000 steps, width selected per method) trains BC to its "
-              f"best, see results/table.md", flush=True)
+        cut = f" of {cfg.eval.max_steps} steps (not the task's whole episode)" if cfg.eval.max_steps else ""
+        print(f"[bc_ccil] {cfg.preset} preset: BC trains {cfg.bc.max_steps} steps and {cfg.eval.episodes} "
+              f"episodes{cut} per level; the table's protocol (--preset paper: 30,000 steps, width selected per "
+              f"method) trains BC to its best, see results/table.md", flush=True)
     expert = expert_transitions(cfg, progress=cfg.progress)
     expert_path = cells_dir.parent / "expert.json"
     if not expert_path.exists() or not cfg.resume:

@@ -7,12 +7,16 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import torch
+from tensordict import LazyStackedTensorDict, TensorDictBase
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from ..validation import check_int
 from .environments import make_env
 from .registry import task_spec
 
-__all__ = ["EvalResult", "evaluate", "expert_evaluation", "expert_mean_return", "normalized_score"]
+__all__ = ["EvalResult", "evaluate", "expert_evaluation", "expert_mean_return", "normalized_score",
+           "rollout_first_episodes"]
 
 
 @dataclass
@@ -51,13 +55,17 @@ def evaluate(
     noise_mode: str = "mix",
     obs_noise_dims: Sequence[int] | torch.Tensor | None = None,
     device: str | torch.device = "cpu",
+    max_steps: int | None = None,
 ) -> EvalResult:
     """Run ``episodes`` full episodes of ``policy`` (deterministic) on ``task``.
 
     All episodes run in one batched env, seeded by ``seed`` (reset states and noise),
-    each counted up to its first ``done`` (a terminated episode's env is reset and ignored),
+    each counted up to its first ``done`` (a terminated episode's env is reset and ignored; the rollout stops
+    once every episode has ended, so a policy that crashes everywhere costs its episodes' length, not
+    ``max_steps``; ``success`` sees that rollout),
     with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`;
-    ``obs_noise_dims`` keeps the sensor noise to some observation dims).
+    ``obs_noise_dims`` keeps the sensor noise to some observation dims). ``max_steps`` caps an episode
+    (default: the task's length; shorter only for quick checks, since success tests read the episode's end).
     Gymnasium tasks reuse their simulators across calls (``make_env(..., reuse=True)``):
     the result depends only on the arguments, not on what ran before.
 
@@ -68,19 +76,54 @@ def evaluate(
         1.0
     """
     spec = task_spec(task)
+    max_steps = spec.max_steps if max_steps is None else check_int("max_steps", max_steps, minimum=1)
     env = make_env(
         task, batch_size=[episodes], seed=seed, obs_noise=obs_noise, act_noise=act_noise,
         noise_mode=noise_mode, obs_noise_dims=obs_noise_dims, device=device, reuse=True,
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(spec.max_steps, policy=policy, break_when_any_done=False, auto_reset=True)
+        rollout = rollout_first_episodes(env, policy, max_steps)
     # envs that end early (a fallen Hopper) are reset and run on: count each env's first episode only
     done = rollout.get(("next", "done")).reshape(*rollout.shape, -1).any(-1)
     first_episode = (done.cumsum(-1) - done.to(torch.long)) == 0
-    reward = rollout.get(("next", "reward")).reshape(*rollout.shape, -1).sum(-1)
-    returns = (reward * first_episode).sum(-1).cpu()
+    reward = rollout.get(("next", "reward")).reshape(*rollout.shape, -1).sum(-1) * first_episode
+    # zeros where the full rollout's masked steps were: the same sum, bit for bit, as over all max_steps
+    returns = torch.nn.functional.pad(reward, (0, max_steps - reward.shape[-1])).sum(-1).cpu()
     success = spec.success(rollout).cpu() if spec.success is not None else None
     return EvalResult(returns, success)
+
+
+def rollout_first_episodes(env: EnvBase, policy, max_steps: int) -> TensorDictBase:
+    """``env.rollout(max_steps, policy, break_when_any_done=False)``, cut short once every env has been done.
+
+    Each step is the one of TorchRL's non-stop rollout (``step_and_maybe_reset``, the last step a plain
+    ``step``), so the steps it returns are bit for bit those of the full rollout, which it stops early only
+    where every env's first episode is over (``[*env.batch_size, T]``, ``T <= max_steps``). Why by hand:
+    TorchRL's ``break_when_all_done`` stops stepping finished envs through partial steps (``"_step"``),
+    which batched simulators do not implement, and its non-stop loop cannot be cut short.
+
+    Example:
+        >>> from torchrl_ccil.suite import make_env
+        >>> env = make_env("pendulum", batch_size=[3], seed=0)
+        >>> rollout_first_episodes(env, env.rand_action, 20).shape  # the pendulum never ends early
+        torch.Size([3, 20])
+    """
+    td = env.reset()
+    steps, ended = [], None
+    for i in range(max_steps):
+        td.update(policy(td))
+        if i == max_steps - 1:
+            out = env.step(td)
+        else:
+            out, td = env.step_and_maybe_reset(td)
+        steps.append(out)
+        nxt = out.get("next")
+        for key in env.done_keys:
+            done = nxt.get(key).reshape(*out.shape, -1).any(-1)
+            ended = done if ended is None else ended | done
+        if bool(ended.all()):
+            break
+    return LazyStackedTensorDict.maybe_dense_stack(steps, len(env.batch_size)).refine_names(..., "time")
 
 
 @lru_cache(maxsize=16)

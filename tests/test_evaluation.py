@@ -1,0 +1,55 @@
+"""`evaluate` stops once every episode has ended, and measures exactly what the full rollout measured."""
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_ccil.evaluation import evaluate
+from torchrl_ccil.experts import make_expert
+from torchrl_ccil.suite import make_env, task_spec
+from torchrl_ccil.suite.evaluation import rollout_first_episodes
+
+
+def _full(policy, task, episodes, seed):
+    """The evaluation as it ran before the early stop: TorchRL's non-stop rollout over ``max_steps``."""
+    env = make_env(task, batch_size=[episodes], seed=seed, reuse=True)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(task_spec(task).max_steps, policy=policy, break_when_any_done=False, auto_reset=True)
+
+
+def _same(a, b):
+    assert a.shape == b.shape and set(a.keys(True, True)) == set(b.keys(True, True))
+    for k in a.keys(True, True):  # bit for bit (the NaN of a native autoreset's invalid observation included)
+        torch.testing.assert_close(a.get(k), b.get(k), rtol=0, atol=0, equal_nan=True, msg=str(k))
+
+
+def _full_torque(td):
+    return td.set("action", torch.ones(td.shape + (3,)))
+
+
+@pytest.mark.parametrize("case", ["hopper-falls", "pendulum-expert"])
+def test_the_cut_rollout_is_the_full_rollouts_prefix_and_gives_the_same_result(case):
+    task, kind = case.split("-")
+    if task == "hopper":
+        pytest.importorskip("mujoco")
+    policy = _full_torque if kind == "falls" else make_expert(task)
+    episodes, seed = (5, 3) if kind == "falls" else (2, 1)
+    full = _full(policy, task, episodes, seed)
+    env = make_env(task, batch_size=[episodes], seed=seed, reuse=True)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        cut = rollout_first_episodes(env, policy, task_spec(task).max_steps)
+    T = cut.shape[-1]
+    if kind == "falls":  # every hopper falls within a few dozen steps: the rest of the 1000 is never run
+        assert T < 100 and cut["next", "done"][:, :T].any(-2).all()
+    else:  # the pendulum never ends early: the whole episode
+        assert T == task_spec(task).max_steps
+    _same(full[..., :T], cut)
+    # and evaluate() reads the same returns (and success) off it
+    res = evaluate(policy, task, episodes=episodes, seed=seed)
+    done = full["next", "done"].squeeze(-1)
+    first = (done.cumsum(-1) - done.long()) == 0
+    assert torch.equal(res.returns, (full["next", "reward"].squeeze(-1) * first).sum(-1))
+    success = task_spec(task).success
+    assert (res.success is None) == (success is None)
+    if success is not None:
+        assert torch.equal(res.success, success(full))

@@ -53,3 +53,18 @@ def test_the_cut_rollout_is_the_full_rollouts_prefix_and_gives_the_same_result(c
     assert (res.success is None) == (success is None)
     if success is not None:
         assert torch.equal(res.success, success(full))
+
+
+def test_a_capped_evaluation_truncates_its_episodes_at_the_cap():
+    """``max_steps`` (the recipe's ``--eval.max-steps``, quick checks only): episodes end truncated at the cap, and
+    their returns are the first ``max_steps`` rewards of the whole episode."""
+    expert = make_expert("pendulum")
+    short = evaluate(expert, "pendulum", episodes=2, seed=4, max_steps=60)
+    env = make_env("pendulum", batch_size=[2], seed=4, max_steps=60)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ro = rollout_first_episodes(env, expert, 60)
+    assert ro.shape == (2, 60) and ro["next", "truncated"][:, -1].all() and not ro["next", "done"][:, :-1].any()
+    whole = _full(expert, "pendulum", 2, 4)
+    assert torch.allclose(short.returns, whole["next", "reward"][:, :60].sum((-2, -1)), rtol=1e-6)
+    with pytest.raises(Exception, match="max_steps"):
+        evaluate(expert, "pendulum", episodes=2, seed=4, max_steps=0)

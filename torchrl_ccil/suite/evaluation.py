@@ -80,6 +80,7 @@ def evaluate(
     env = make_env(
         task, batch_size=[episodes], seed=seed, obs_noise=obs_noise, act_noise=act_noise,
         noise_mode=noise_mode, obs_noise_dims=obs_noise_dims, device=device, reuse=True,
+        max_steps=max_steps,  # the episode's last step is truncated, as at the task's own length
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = rollout_first_episodes(env, policy, max_steps)

@@ -13,7 +13,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 SCRIPTS = ["augment_speed.py", "augment_scale.py", "train_speed.py", "env_speed.py", "sac_update_speed.py",
-           "ensemble_speed.py", "augment_distributed.py", "denormals.py", "bc_step_speed.py"]
+           "ensemble_speed.py", "augment_distributed.py", "denormals.py", "bc_step_speed.py", "eval_early_stop.py"]
 HAS_RAY = importlib.util.find_spec("ray") is not None
 
 
@@ -41,6 +41,8 @@ def test_benchmark_quick_json(script, tmp_path):
             assert row["labels_per_s"] > 0 and row["identical"] is True  # Ray's labels are the single-process ones
         elif script == "bc_step_speed.py":
             assert row["ms_per_step_blocks"] > 0 and row["identical"] is True  # the same policy, bit for bit
+        elif script == "eval_early_stop.py":
+            assert row["identical"] is True and row["steps_cut"] <= row["steps_full"]  # the same measurement, shorter
         elif script == "denormals.py":
             assert row["ms_per_step"] > 0
         elif script == "ensemble_speed.py":

@@ -109,6 +109,8 @@ def rollout_first_episodes(env: EnvBase, policy, max_steps: int) -> TensorDictBa
         >>> rollout_first_episodes(env, env.rand_action, 20).shape  # the pendulum never ends early
         torch.Size([3, 20])
     """
+    # TorchRL's "done" is "terminated" or "truncated": reading the done entries alone is enough
+    done_keys = [k for k in env.done_keys if (k if isinstance(k, str) else k[-1]) == "done"] or env.done_keys
     td = env.reset()
     steps, ended = [], None
     for i in range(max_steps):
@@ -119,7 +121,7 @@ def rollout_first_episodes(env: EnvBase, policy, max_steps: int) -> TensorDictBa
             out, td = env.step_and_maybe_reset(td)
         steps.append(out)
         nxt = out.get("next")
-        for key in env.done_keys:
+        for key in done_keys:
             done = nxt.get(key).reshape(*out.shape, -1).any(-1)
             ended = done if ended is None else ended | done
         if bool(ended.all()):

@@ -287,6 +287,8 @@ def parse_config(argv=None) -> Config:
     for name in cfg.bc.hidden_candidates:
         if not all(h.isdigit() and int(h) > 0 for h in name.split("x")):
             raise SystemExit(f"--bc.hidden-candidates: {name!r} is not a width like 64x64 or 256x256x256")
+    if cfg.eval.max_steps < 0:
+        raise SystemExit(f"--eval.max-steps must be 0 (the task's own length) or positive, got {cfg.eval.max_steps}")
     if cfg.task != task or cfg.preset != preset:
         raise SystemExit("--task and --preset must be given once")
     return cfg

@@ -91,6 +91,8 @@ def test_bc_ccil_recipe_rejects_bad_options(tmp_path, capsys, monkeypatch):
     assert run("--resume", "ture")[0] != 0  # a bad bool is an error, not False
     code, err = run("--methods", "bc", "nope")
     assert code != 0 and "noisebc-matched" in err
+    code, err = run("--eval.max-steps", "-5")
+    assert code != 0 and "--eval.max-steps" in err
     assert run("--help")[0] == 0
 
 

@@ -31,7 +31,9 @@ class TaskSpec:
         make_base: ``(batch_size=, device=, seed=, **options) -> EnvBase`` (plus ``reuse=``
             when ``reusable``): the simulator, before the suite's step counter and disturbance.
         make_expert: ``() -> TensorDictModule`` (``observation`` → ``action``).
-        success: ``rollout [E, T] -> bool [E]``; ``None`` if the task defines none.
+        success: ``rollout [E, T] -> bool [E]``; ``None`` if the task defines none. ``evaluate`` stops
+            once every episode has ended, so ``T`` is ``max_steps`` unless all ``E`` ended before it; each
+            env's steps after its first ``done`` belong to a reset episode.
         description: one line for tables and ``--help``.
         demo_collection: ``"batched"`` (fixed-length episodes of a batched env: one
             ``Collector`` batch holds them all) or ``"sequential"`` (one env whose episodes

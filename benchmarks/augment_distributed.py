@@ -1,7 +1,7 @@
 """Labels on Ray: 1 and 2 workers against the single-process ``write_labels``, side by side.
 
     python benchmarks/augment_distributed.py                  # 1M Hopper-sized rows in a memmap storage
-    python benchmarks/augment_distributed.py --quick --json   # 50k rows, 2 workers only, seconds (CI smoke)
+    python benchmarks/augment_distributed.py --quick --json   # 20k rows, 2 workers only, seconds (CI smoke)
 
 The source is one ``LazyMemmapStorage`` of synthetic Hopper-sized transitions (11-dim
 state, 3-dim action), the model the out-of-core benchmark's (512x512, backtrack one-step
@@ -51,7 +51,7 @@ p.add_argument("--json", action="store_true")
 p.add_argument("--scratch", default=None, help="folder for the memmap files (default: a temp dir)")
 args = p.parse_args()
 if args.quick:  # one Ray start: the CI smoke checks the layout and the bit-identity, not the scaling
-    args.rows, args.workers = 50_000, [2]
+    args.rows, args.workers = 20_000, [2]
 import ray  # noqa: E402
 
 from torchrl_ccil.distributed import write_labels_distributed  # noqa: E402
@@ -77,7 +77,9 @@ def same(a, b) -> bool:
 
 
 rows, references = [], {}
-for threads in sorted({1, max(args.workers)}):
+# quick: one thread only (the smoke runs beside other processes, e.g. a parallel test worker: a second
+# thread would only oversubscribe the cores)
+for threads in [1] if args.quick else sorted({1, max(args.workers)}):
     torch.set_num_threads(threads)
     out_dir = scratch / f"single_{threads}"
     out = TensorDictReplayBuffer(storage=LazyMemmapStorage(args.rows, scratch_dir=out_dir, existsok=True))

@@ -52,7 +52,7 @@ torch.manual_seed(0)
 # ---------------------------------------------------------------- data and model
 data, source = hopper_sized_data()
 if args.quick:
-    data = data[:2000]
+    data = data[:500]  # a smoke run: every path once, not a measurement
 rb = make_replay_buffer(data, batch_size=256)
 fit = CCILAugment(hidden_sizes=(512, 512), lipschitz="sampled", L=2.0, lam=5e-4, sigma=3e-4, epochs=args.epochs,
                   device=dev, progress=False).fit(rb)

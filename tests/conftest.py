@@ -14,6 +14,20 @@ from torch import nn
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
 
+# Test files by decreasing measured cost (`pytest --durations=0`, 2026-12-20). `--dist loadfile` hands each worker
+# whole files in collection order (`--no-loadscope-reorder` in pyproject.toml; by default xdist orders files by
+# their number of tests, which started the few-test, slow racing, drone and recipe-resume files last and left one
+# worker running alone for minutes): the longest start first and the short ones fill in at the end.
+SLOW_FILES_FIRST = ("test_recipe.py", "test_recipe_resume.py", "test_distributed.py", "test_benchmarks.py",
+                    "test_f1tenth.py", "test_drone.py", "test_ensemble.py", "test_property_campaign.py",
+                    "test_envs.py", "test_experts.py", "test_dmc.py", "test_ground_truth.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests stay in order
+
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REFERENCE_DATA = SHARED / "data" / "ccil-reference"
 

@@ -151,18 +151,28 @@ NOTES = """
   HalfCheetah; 10 demonstrations per task (few enough that BC suffers). Cartpole swingup: 200k frames at
   35–56 frames/s over two sessions (`results/experts/dmc-cartpole-swingup/curve.png`); the kept weights are the
   best selection evaluation (150k frames, 861.0), `--eval-only` gives 860.9 ± 0.4 over 10 noise-free episodes
-  (target ≥ 800). Reacher easy, in training (target ≥ 900, not met yet): best selection at 175k frames (980 on
-  5 episodes), but `--eval-only` gives 873.6 ± 291 over 10 noise-free episodes and `--reselect` 919.5 ± 213.5 over
-  20 fresh ones (the 300k checkpoint: 824.0 ± 344.9): in 10–20 % of episodes the deterministic policy comes to rest
-  6.5–13 cm from the target's centre, beyond the 6 cm (target + fingertip radii) inside which the reward is 1, or
-  spins the unbounded shoulder angle out of the range it trained on (measured on 40 episodes: 7 failures), so
-  training continues to 500k frames. Finger spin: 311k frames at 4–9 frames/s beside the results campaign
+  (target ≥ 800). Reacher easy (target ≥ 900): a first run's best selection at 175k frames (980 on 5 episodes)
+  gave only 873.6 ± 291 over 10 noise-free episodes and `--reselect` 919.5 ± 213.5 over 20 fresh ones (its 300k
+  checkpoint: 824.0 ± 344.9): in 10–20 % of episodes the deterministic policy came to rest 6.5–13 cm from the
+  target's centre, beyond the 6 cm (target + fingertip radii) inside which the reward is 1, or spun the unbounded
+  shoulder angle out of the range it trained on (measured on 40 episodes: 7 failures); its checkpoints were lost
+  with a session's `runs/`. A second run (seed 1, selection on 20 episodes per evaluation instead of 5, so a
+  lucky 5-episode best cannot block a better checkpoint: `python recipes/train_expert.py --task dmc-reacher-easy
+  --seed 1 --total-frames 400000 --eval-episodes 20 --weights-out runs/experts/dmc-reacher-easy/expert.pt`, 6–27
+  frames/s beside the campaign over several sessions, `results/experts/dmc-reacher-easy/curve.csv`): selection 94 /
+  363 / 501 / 396 / 782 / 778 / 886 / 955 at 25k … 200k frames (bimodal: an episode reaches the target or not;
+  ± 296 at 175k, ± 76 at 200k). At 175k `--eval-only` gave 872.3 ± 291.7 (nine episodes 904–987, one 0), so
+  training went on; the kept weights are the 200k selection best (954.9 ± 76.1 on 20 episodes), `--eval-only`
+  gives 960.9 ± 24.3 over the 10 reported episodes (911–987; the demonstrations' own 10 episodes, one batched
+  env: 980.0 ± 12.0, all on the target at the end), so training stopped there and the weights ship.
+  Finger spin: 311k frames at 4–9 frames/s beside the results campaign
   (`results/experts/dmc-finger-spin/curve.png`); the kept weights are the best selection evaluation (300k frames,
   810.6 ± 19.4 on 5 episodes), `--eval-only` gives 819.3 ± 12.5 over 10 noise-free episodes (target ≥ 800; the
   demonstrations' own 10 episodes: 813.9 ± 19.6), so training stopped there and the weights ship. Finger spin
   reports return only: its reward event (spinner above 15 rad/s) is held on 75–88 % of the expert's last 100
   steps and on all of them in none of its 10 episodes, so "held to the end" is no threshold for this task.
-  Walker walk trains beside reacher (500k frames); until its weights ship `make_expert` says it is missing.
+  Walker walk (500k frames planned) is not trained yet: no run of it is in progress; until its weights ship
+  `make_expert` says it is missing.
 - Env speed (`benchmarks/RESULTS.md`): batched over 100 episodes, a 100-episode evaluation takes ≈ 17 s
   (racing) and ≈ 9 s (drone) on this machine.
 """

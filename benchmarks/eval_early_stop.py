@@ -38,13 +38,13 @@ def constant(action):
     return lambda td: td.set("action", torch.zeros(td.shape + value.shape) + value)
 
 
-CASES = [  # (name, task, policy, episodes, seed)
-    ("hopper, full torque (falls)", "hopper", lambda: constant([1.0, 1.0, 1.0]), 5, 3),
-    ("pendulum, expert (never ends early)", "pendulum", lambda: make_expert("pendulum"), 4, 0),
+CASES = [  # (name, task, policy, episodes, seed, in the quick run)
+    ("f1tenth, full throttle (crashes)", "f1tenth", lambda: constant([0.0, 8.0]), 2, 0, False),
+    ("hopper, full torque (falls)", "hopper", lambda: constant([1.0, 1.0, 1.0]), 5, 3, True),
+    ("hopper, expert (stays up)", "hopper", lambda: make_expert("hopper"), 3, 3, False),
+    ("pendulum, expert (never ends early)", "pendulum", lambda: make_expert("pendulum"), 4, 0, True),
 ]
-if not args.quick:
-    CASES = [("f1tenth, full throttle (crashes)", "f1tenth", lambda: constant([0.0, 8.0]), 2, 0),
-             *CASES[:1], ("hopper, expert (stays up)", "hopper", lambda: make_expert("hopper"), 3, 3), *CASES[1:]]
+CASES = [case[:5] for case in CASES if case[5] or not args.quick]
 
 
 def prefix_equal(full, cut) -> bool:

@@ -206,6 +206,12 @@ def test_buffers(case, technique, solver, epsilon):
         if batch is not None:
             valid = batch.get(CCIL_MASK_KEY)
             assert torch.isfinite(batch["observation"][valid].float()).all()
+            # TorchRL writes the sampler's index after the transform: it must still name each column's source row
+            expert, index = batch[:, 0], batch["index"]
+            assert index.shape[:2] == batch.shape and (index == index[:, :1]).all(), "the sampled index is wrong"
+            stored = rb2.storage[:]["observation"]
+            rows = stored[tuple(expert["index"].unbind(-1))] if stored.ndim == 3 else stored[expert["index"]]
+            assert torch.equal(expert["observation"], rows), "the sampled index names other rows"
 
 
 # ------------------------------------------------------------------ options

@@ -115,3 +115,45 @@ def test_columns_layout_with_slices_fails_in_torchrl_and_beside_is_the_documente
     rb.append_transform(aug)
     with pytest.raises(RuntimeError, match="Failed to set the metadata"):
         rb.sample()
+
+
+def _ndim2_buffer():
+    data = _data().reshape(N // 4, 4)  # as a batched collector writes: [T, envs]
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N, ndim=2), batch_size=40)
+    rb.extend(data)
+    return rb, rb.storage[:]  # the storage's own [dim0, dim1] layout, which the sampler's index addresses
+
+
+def test_ndim2_storage_with_columns_refuses_the_silently_wrong_index_and_beside_keeps_it():
+    """On an ndim=2 storage TorchRL sets each batch's [B, 2] "index" after the transform. With label_ratio=1 the
+    [B, 2] columns batch took it without an error, as one number per element: column 0 got the index's first
+    coordinate, the label column its second (measured before the fix: [1, 50] for storage row (1, 50)). Now sampling
+    refuses; ``layout="beside"`` keeps the batch [B] and its index, and a batch sampled first and augmented by
+    hand gets its index repeated in every label column."""
+    rb, data = _ndim2_buffer()
+    with pytest.warns(UserWarning, match="layout='beside'"):
+        aug = CCILAugment("disturbed_action", epsilon=1.0, delta=0.1, label_ratio=1, **OPTS).fit(rb)
+    plain = rb.sample()  # no transform yet: TorchRL's own [B, 2] index
+    hand = plain.clone()
+    rb.append_transform(aug)
+    with pytest.raises(ValueError, match="ndim=2 storage.*layout='beside'"):
+        rb.sample()
+    # the refusal survives a save and load (a restored augmenter samples the same buffer)
+    restored = CCILAugment("disturbed_action", epsilon=1.0, delta=0.1, label_ratio=1, progress=False)
+    restored.load_state_dict(aug.state_dict())
+    with pytest.raises(ValueError, match="layout='beside'"):
+        restored(plain.set("index", plain["index"][:, 0]))  # a flat index, as TorchRL's sample hands it over
+    # by hand, on a batch that already carries its index: every column points at the row it came from
+    out = aug(hand.clone())
+    assert out.shape == (40, 2) and torch.equal(out["index"], hand["index"].unsqueeze(1).expand(40, 2, 2))
+    i, j = hand["index"].unbind(-1)
+    assert torch.equal(out[:, 0]["observation"], data["observation"][i, j])
+
+    rb, data = _ndim2_buffer()
+    beside = CCILAugment("disturbed_action", epsilon=1.0, delta=0.1, label_ratio=3, layout="beside", **OPTS).fit(rb)
+    rb.append_transform(beside)
+    batch = rb.sample()
+    assert batch.shape == (40,) and batch["index"].shape == (40, 2)
+    i, j = batch["index"].unbind(-1)
+    assert torch.equal(batch["observation"], data["observation"][i, j])  # the index names the rows returned
+    _check_labels(batch, batch.get(CCIL_LABELS_KEY), 3, beside)

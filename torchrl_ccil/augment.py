@@ -276,6 +276,7 @@ class CCILAugment(Transform):
         self.state_bounds = as_state_bounds(state_bounds)
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
         self.layout = check_choice("layout", layout, LAYOUTS)
+        self._columns_blocked: str | None = None  # set by fit: the buffer whose metadata [B, 1 + k] cannot carry
         if isinstance(max_disagreement, str):
             check_choice("max_disagreement", max_disagreement, ("p50", "p90", "p95", "p99", "p100"))
         else:
@@ -459,12 +460,18 @@ class CCILAugment(Transform):
             return
         sampler = getattr(rb, "_sampler", None)
         ndim = len(getattr(storage_of(rb), "shape", ()) or ()) if len(storage_of(rb)) else 1
+        self._columns_blocked = None
         if isinstance(sampler, SliceSampler) or ndim > 1:
             what = "a SliceSampler" if isinstance(sampler, SliceSampler) else f"an ndim={ndim} storage"
+            # TorchRL sets each batch's [B, ndim] "index" after the transform; it fits a [B, 2] batch (label_ratio=1)
+            # as one number per element, i.e. wrong rows with no error, so sampling such a storage refuses (forward).
+            # A slice's [B, 1] flags never fit: TorchRL raises its own error there.
+            self._columns_blocked = what if ndim > 1 else None
             warnings.warn(
                 f"this buffer has {what}: TorchRL writes its sampling metadata into each batch after the "
-                f"transform, which the [B, 1 + label_ratio] layout cannot take (or takes wrongly). Use "
-                f"CCILAugment(..., layout='beside') to sample through it.", stacklevel=3,
+                f"transform, which the [B, 1 + label_ratio] layout cannot take (or takes wrongly), so sampling "
+                f"it through this transform fails. Use CCILAugment(..., layout='beside') to sample through it "
+                f"(generate/write_labels work with either layout).", stacklevel=3,
             )
 
     def build_label_cache(self, rb) -> "CCILAugment":
@@ -853,6 +860,7 @@ class CCILAugment(Transform):
             "sample_generated": int(self._sample_generated),
             "sample_tally": self._sample_tally.detach().cpu(),
             "sample_sums": self._sample_sums.detach().cpu(),
+            "columns_blocked": self._columns_blocked or "",
         }
         if isinstance(self.dynamics, DynamicsModel):
             net = self.dynamics.residual_net
@@ -881,6 +889,7 @@ class CCILAugment(Transform):
         self.counts = LabelCounts(**state["counts"])
         self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
+        self._columns_blocked = state.get("columns_blocked") or None  # absent in states saved before it
         tally = state["sample_tally"].to(self.device)  # shorter in states saved before the later fates
         self._sample_tally = torch.cat([tally, tally.new_zeros(NUM_FATES - tally.numel())])
         if "sample_sums" in state:  # absent in states saved before it; shorter before the clipped counts
@@ -926,6 +935,19 @@ class CCILAugment(Transform):
             )
         if tensordict.batch_size[0] == 0:
             raise TransitionError("CCILAugment got an empty batch: the replay buffer is empty.")
+        # inside TensorDictReplayBuffer.sample the batch holds the flat "index" stored at extend, replaced by the
+        # sampler's [B, ndim] one after the transform; a batch sampled first and passed in by hand has the latter,
+        # which the columns layout repeats in every label column (correct), and a plain ReplayBuffer writes none
+        index = tensordict.get("index", None)
+        if (self.layout == "columns" and self._columns_blocked is not None and isinstance(index, torch.Tensor)
+                and index.ndim == 1):
+            raise TransitionError(
+                f"this CCILAugment was fitted on a buffer with {self._columns_blocked}, whose [B, ndim] 'index' "
+                f"TorchRL writes into each sampled batch after the transform: a [B, 1 + label_ratio] batch cannot "
+                f"take it, or (label_ratio=1) takes it as one wrong number per element. Use CCILAugment(..., "
+                f"layout='beside'): the batch stays [B] with its index, the labels [B, label_ratio] under "
+                f"'ccil_labels'."
+            )
         if CORRECTIVE_KEY in tensordict.keys() or CCIL_KEY in tensordict.keys() or CCIL_LABELS_KEY in tensordict.keys():
             raise TransitionError(
                 "CCILAugment got a batch that already holds CCIL fields ('is_corrective' / 'ccil'): this buffer "

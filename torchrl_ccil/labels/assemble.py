@@ -42,8 +42,9 @@ def sampled_columns(
 ) -> TensorDictBase:
     """A sampled batch ``[B]`` and its labels (solver tensors) as ``[B, 1 + k]``: column 0 the rows, untouched.
 
-    A rejected label's slot repeats its expert row, masked out by ``("ccil", "valid")``; keys
-    outside the label layout (reward, done, ...) are zeros in label columns.
+    A rejected label's slot repeats its expert row, masked out by ``("ccil", "valid")``; a sampler's
+    ``"index"`` is repeated (each label column points at its source row); other keys outside the label
+    layout (reward, done, ...) are zeros in label columns.
     """
     # Built leaf by leaf (one where/cat per key) rather than with TensorDict indexing and
     # stacking: at a few hundred rows per sampled batch the per-op overhead of the latter
@@ -62,6 +63,8 @@ def sampled_columns(
             lab = labels[layout[key]].to(leaf.dtype).reshape(b, k, *leaf.shape[1:])
             acc_b = acc.reshape(b, k, *([1] * (leaf.ndim - 1)))
             lab = torch.where(acc_b, lab, leaf.unsqueeze(1))
+        elif key == "index":  # the sampler's row index: each label stands for the row it came from (as TorchRL
+            lab = leaf.unsqueeze(1).expand(b, k, *leaf.shape[1:])  # expands a flat index over the columns)
         else:  # keys outside the CCIL layout (reward, done, ...) are unknown for a label: zeros
             lab = leaf.new_zeros(b, k, *leaf.shape[1:])
         return torch.cat([leaf.unsqueeze(1), lab], 1)

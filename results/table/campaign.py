@@ -57,6 +57,8 @@ TABLE1 = ("hopper", "walker2d", "ant", "halfcheetah",
           "coffee-pull", "button-press-topdown", "coffee-push", "drawer-close")
 REST = ("pendulum", "pendulum-wall", "f1tenth", "drone-hover", "drone-circle", "drone-gate",
         "drawer-open", "window-close", "push", "soccer")
+# issue 16's Control Suite rows; dmc-walker-walk has no trained expert yet (results/experts.md), so no demos to run on
+DMC = ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin")
 
 
 def status(tasks) -> None:
@@ -103,7 +105,7 @@ def _methods_of(task: str, wanted: list[str]) -> list[str]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST))
+    p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST + DMC))
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--methods", nargs="+", default=None,

@@ -100,6 +100,50 @@ def test_transform_refuses_a_buffer_that_already_holds_labels():
     assert (written.storage[:] == before).all()
 
 
+def test_buffer_transforms_that_change_the_rows_run_after_the_augmenter_or_not_at_all():
+    """fit/generate read the raw storage, a sampled batch has been through the transforms appended before the
+    augmenter: with a normalizer there, labels were solved by the raw-space model on normalized rows, with no
+    error. Now fit warns and sampling refuses; first in the buffer (or behind a mere dtype cast) it samples."""
+    from torchrl.envs.transforms import DoubleToFloat, ObservationNorm
+
+    td, A, B = linear_transitions(n=64, d=3, k=1)
+    keys = ["observation", ("next", "observation")]
+
+    def buffer(*transforms):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=16)
+        rb.extend(td.double() if transforms and isinstance(transforms[0], DoubleToFloat) else td)
+        for t in transforms:
+            rb.append_transform(t)
+        return rb
+
+    def fitted(rb):
+        return CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False).fit(rb)
+
+    rb = buffer(ObservationNorm(loc=1.0, scale=0.5, in_keys=keys, standard_normal=True))
+    with pytest.warns(UserWarning, match="ObservationNorm.*insert_transform"):
+        aug = fitted(rb)
+    rb.append_transform(aug)
+    with pytest.raises(TransitionError, match="ObservationNorm.*raw storage"):
+        rb.sample()
+    restored = CCILAugment("backtrack", epsilon=None, dynamics=linear_dynamics(A, B), progress=False)
+    restored.load_state_dict(aug.state_dict())
+    assert restored._foreign_space == aug._foreign_space  # the refusal survives a save and load
+
+    rb = buffer(ObservationNorm(loc=1.0, scale=0.5, in_keys=keys, standard_normal=True))
+    with pytest.warns(UserWarning, match="ObservationNorm"):
+        aug = fitted(rb)
+    rb.insert_transform(0, aug)  # labels first, in the model's space; the normalizer then maps rows and labels
+    batch = rb.sample()
+    assert batch.shape == (16, 2) and torch.isfinite(batch["observation"]).all()
+
+    rb = buffer(DoubleToFloat(in_keys=["observation", "action", ("next", "observation")]))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*change what CCIL reads")
+        aug = fitted(rb)
+    rb.append_transform(aug)
+    assert rb.sample()["observation"].dtype == torch.float32
+
+
 def test_labels_are_refused_as_training_data_or_label_sources():
     """A buffer written by write_labels is BC data, not dynamics data: fitting on it would learn the model's own
     predictions and generate() would label labels. Both are refused; exclude='is_corrective' keeps its expert rows."""

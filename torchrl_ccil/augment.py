@@ -14,13 +14,14 @@ Two ways to use it, both on the same fitted object:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
 from tqdm.auto import tqdm
 
 from .data.transitions import (
@@ -277,6 +278,7 @@ class CCILAugment(Transform):
         label_ratio = check_int("label_ratio", label_ratio, minimum=1)
         self.layout = check_choice("layout", layout, LAYOUTS)
         self._columns_blocked: str | None = None  # set by fit: the buffer whose metadata [B, 1 + k] cannot carry
+        self._foreign_space: str | None = None  # set by fit: the buffer's own transforms that change what CCIL reads
         if isinstance(max_disagreement, str):
             check_choice("max_disagreement", max_disagreement, ("p50", "p90", "p95", "p99", "p100"))
         else:
@@ -409,6 +411,7 @@ class CCILAugment(Transform):
         """Train the dynamics model on ``rb``'s expert transitions (or, if a model was
         passed in, measure its ε and local Lipschitz constants on them) and return ``self``."""
         self._check_layout(rb)
+        self._check_buffer_transforms(rb)
         if self.dynamics is None and self._candidates is not None:
             self.selection = select_dynamics(rb, self._candidates, technique=self.label_config.technique,
                                              base=self.dynamics_config, keys=self.keys, progress=self.progress)
@@ -472,6 +475,42 @@ class CCILAugment(Transform):
                 f"transform, which the [B, 1 + label_ratio] layout cannot take (or takes wrongly), so sampling "
                 f"it through this transform fails. Use CCILAugment(..., layout='beside') to sample through it "
                 f"(generate/write_labels work with either layout).", stacklevel=3,
+            )
+
+    def _check_buffer_transforms(self, rb) -> None:
+        """Note which of ``rb``'s transforms change the keys CCIL reads (fit reads the raw storage; a sampled batch
+        has been through every transform appended before this one), and warn."""
+        self._foreign_space = None
+        if isinstance(rb, TensorDictBase):
+            return
+        compose = getattr(rb, "_transform", None)
+        others = [t for t in (compose.transforms if isinstance(compose, Compose) else [])
+                  if not isinstance(t, CCILAugment)]  # another augmenter adds labels; it does not move the rows
+        if not others or not len(storage_of(rb)):
+            return
+        _, raw = next(iter_storage_chunks(rb, 64))
+        seen = raw.clone()
+        try:
+            for t in others:  # copies: a transform with state (VecNorm's running stats) keeps it untouched
+                seen = copy.deepcopy(t)(seen)
+        except Exception as e:  # noqa: BLE001 - a transform that cannot run on raw rows: say so, do not guess
+            changed = [f"(they fail on the raw rows: {type(e).__name__}: {e})"]
+        else:
+            def same(key) -> bool:
+                a, b = raw.get(key), seen.get(key, None)
+                # a dtype cast (DoubleToFloat) keeps the space; a shift, a scale or a new shape does not
+                return (isinstance(b, torch.Tensor) and a.shape == b.shape
+                        and torch.allclose(a.double(), b.double(), rtol=1e-5, atol=1e-6, equal_nan=True))
+            keys = (self.keys.observation, self.keys.action, self.keys.next_observation)
+            changed = [repr(key) for key in keys if key in raw.keys(True) and not same(key)]
+        if changed:
+            names = ", ".join(type(t).__name__ for t in others)
+            self._foreign_space = f"{names} (changing {', '.join(changed)})"
+            warnings.warn(
+                f"this buffer's transforms {self._foreign_space} change what CCIL reads: fit, generate and "
+                f"write_labels read the raw storage, so rb.append_transform(aug) after them would label rows in "
+                f"another space than the model's (and will raise). Put the augmenter first, "
+                f"rb.insert_transform(0, aug), or store the rows as the policy sees them.", stacklevel=3,
             )
 
     def build_label_cache(self, rb) -> "CCILAugment":
@@ -861,6 +900,7 @@ class CCILAugment(Transform):
             "sample_tally": self._sample_tally.detach().cpu(),
             "sample_sums": self._sample_sums.detach().cpu(),
             "columns_blocked": self._columns_blocked or "",
+            "foreign_space": self._foreign_space or "",
         }
         if isinstance(self.dynamics, DynamicsModel):
             net = self.dynamics.residual_net
@@ -890,6 +930,7 @@ class CCILAugment(Transform):
         self.label_summary = LabelSummary(**state.get("label_summary", {}))  # absent in states saved before it
         self._sample_generated = int(state["sample_generated"])
         self._columns_blocked = state.get("columns_blocked") or None  # absent in states saved before it
+        self._foreign_space = state.get("foreign_space") or None
         tally = state["sample_tally"].to(self.device)  # shorter in states saved before the later fates
         self._sample_tally = torch.cat([tally, tally.new_zeros(NUM_FATES - tally.numel())])
         if "sample_sums" in state:  # absent in states saved before it; shorter before the clipped counts
@@ -938,6 +979,12 @@ class CCILAugment(Transform):
         # inside TensorDictReplayBuffer.sample the batch holds the flat "index" stored at extend, replaced by the
         # sampler's [B, ndim] one after the transform; a batch sampled first and passed in by hand has the latter,
         # which the columns layout repeats in every label column (correct), and a plain ReplayBuffer writes none
+        if self._foreign_space is not None and self._preceded_in_buffer():
+            raise TransitionError(
+                f"CCILAugment runs after this buffer's transforms {self._foreign_space}, but its model was fit "
+                f"on the raw storage: its labels would be solved in another space than the batch's. Put it first "
+                f"(rb.insert_transform(0, aug)), or store the rows as the policy sees them and fit again."
+            )
         index = tensordict.get("index", None)
         if (self.layout == "columns" and self._columns_blocked is not None and isinstance(index, torch.Tensor)
                 and index.ndim == 1):
@@ -993,6 +1040,15 @@ class CCILAugment(Transform):
                 if key in out.keys(True)]
         tensordict.set(CCIL_LABELS_KEY, out[:, 1:].select(*kept, CORRECTIVE_KEY, CCIL_KEY))
         return tensordict
+
+    def _preceded_in_buffer(self) -> bool:
+        """Whether a transform other than an augmenter runs before this one in the Compose holding it."""
+        ref = self.__dict__.get("_container")
+        compose = ref() if ref is not None else None
+        if not isinstance(compose, Compose):
+            return False  # called by hand: the caller hands over the rows it means
+        before = next((list(compose.transforms)[:i] for i, t in enumerate(compose.transforms) if t is self), [])
+        return any(not isinstance(t, CCILAugment) for t in before)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # writing to the buffer stores the expert data untouched

@@ -976,15 +976,15 @@ class CCILAugment(Transform):
             )
         if tensordict.batch_size[0] == 0:
             raise TransitionError("CCILAugment got an empty batch: the replay buffer is empty.")
-        # inside TensorDictReplayBuffer.sample the batch holds the flat "index" stored at extend, replaced by the
-        # sampler's [B, ndim] one after the transform; a batch sampled first and passed in by hand has the latter,
-        # which the columns layout repeats in every label column (correct), and a plain ReplayBuffer writes none
         if self._foreign_space is not None and self._preceded_in_buffer():
             raise TransitionError(
                 f"CCILAugment runs after this buffer's transforms {self._foreign_space}, but its model was fit "
                 f"on the raw storage: its labels would be solved in another space than the batch's. Put it first "
                 f"(rb.insert_transform(0, aug)), or store the rows as the policy sees them and fit again."
             )
+        # inside TensorDictReplayBuffer.sample the batch holds the flat "index" stored at extend, replaced by the
+        # sampler's [B, ndim] one after the transform; a batch sampled first and passed in by hand has the latter,
+        # which the columns layout repeats in every label column (correct), and a plain ReplayBuffer writes none
         index = tensordict.get("index", None)
         if (self.layout == "columns" and self._columns_blocked is not None and isinstance(index, torch.Tensor)
                 and index.ndim == 1):

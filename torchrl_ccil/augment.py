@@ -137,7 +137,8 @@ class CCILAugment(Transform):
             ``BCLoss`` trains on directly). ``"beside"``: the batch stays ``[B]`` and
             untouched, its labels ``[B, label_ratio]`` under :data:`CCIL_LABELS_KEY`; for
             ``SliceSampler`` (a slice stays a contiguous piece of one trajectory, and TorchRL
-            can write the sampler's ``[B, 1]`` metadata) and for ``ndim=2`` storages.
+            can write the sampler's ``[B, 1]`` metadata) and for ``ndim=2`` storages (``"columns"``
+            refuses to sample those: TorchRL's ``[B, 2]`` index would not fit, or fit wrongly).
         tol, max_iter: Newton's tolerance on the residual norm and its step budget.
         compute_residual: report the residual of one-step labels (one more model call).
         bound_lipschitz, bound_percentile: see :class:`~torchrl_ccil.labels.LabelConfig`.
@@ -459,11 +460,11 @@ class CCILAugment(Transform):
 
     def _check_layout(self, rb) -> None:
         """Warn where TorchRL could not write the sampler's metadata into a ``[B, 1 + k]`` batch."""
+        self._columns_blocked = None  # a new fit judges its own buffer
         if self.layout != "columns" or isinstance(rb, TensorDictBase):
             return
         sampler = getattr(rb, "_sampler", None)
         ndim = len(getattr(storage_of(rb), "shape", ()) or ()) if len(storage_of(rb)) else 1
-        self._columns_blocked = None
         if isinstance(sampler, SliceSampler) or ndim > 1:
             what = "a SliceSampler" if isinstance(sampler, SliceSampler) else f"an ndim={ndim} storage"
             # TorchRL sets each batch's [B, ndim] "index" after the transform; it fits a [B, 2] batch (label_ratio=1)
@@ -1043,12 +1044,14 @@ class CCILAugment(Transform):
 
     def _preceded_in_buffer(self) -> bool:
         """Whether a transform other than an augmenter runs before this one in the Compose holding it."""
+        # Transform.container walks up to an env and raises for a replay buffer's Compose, so read its weakref
         ref = self.__dict__.get("_container")
         compose = ref() if ref is not None else None
         if not isinstance(compose, Compose):
             return False  # called by hand: the caller hands over the rows it means
-        before = next((list(compose.transforms)[:i] for i, t in enumerate(compose.transforms) if t is self), [])
-        return any(not isinstance(t, CCILAugment) for t in before)
+        transforms = list(compose.transforms)
+        mine = next((i for i, t in enumerate(transforms) if t is self), 0)
+        return any(not isinstance(t, CCILAugment) for t in transforms[:mine])
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # writing to the buffer stores the expert data untouched

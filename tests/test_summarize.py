@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 TABLE = Path(__file__).resolve().parents[1] / "results" / "table"
 
@@ -109,3 +110,21 @@ def test_a_row_whose_cells_fit_no_model_yet_is_costed_by_the_estimate(summarize)
     write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0})
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
     assert next(line for line in lines if line.startswith("| hopper")).endswith("seed 40's mean (upper bound) |")
+
+
+def test_label_scatter_draws_labels_whose_distances_agree_to_float32_precision(tmp_path):
+    """A tiny model's labels can all sit at one distance (seen: halfcheetah's smoke run, 8.22101 ± 1e-5): the
+    histogram must still draw, not raise numpy's "Too many bins for data range" from float32 bin edges."""
+    pytest.importorskip("matplotlib")
+    from tensordict import TensorDict
+
+    from torchrl_ccil.suite.report import label_scatter
+
+    g = torch.Generator().manual_seed(0)
+    expert = TensorDict({"observation": torch.randn(50, 3, generator=g)}, [50])
+    distance = 8.221003 + 2e-5 * torch.rand(40, generator=g)
+    labels = TensorDict({"observation": torch.randn(40, 3, generator=g),
+                         "ccil": TensorDict({"distance": distance.float()}, [40])}, [40])
+    path = tmp_path / "scatter.png"
+    assert label_scatter("pendulum", expert, labels, path)
+    assert path.stat().st_size > 0

@@ -233,7 +233,9 @@ def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, pat
         lab = pick(labels)
         x, y = spec.scatter(lab["observation"])
         axes[0].scatter(x, y, s=1, c="tab:red", alpha=0.5, label="label states")
-        axes[1].hist(lab["ccil", "distance"].reshape(-1).numpy(), bins=60)
+        # float64: 60 float32 bin edges cannot be told apart when every distance agrees to ~1e-6 (numpy raises
+        # "Too many bins for data range"), which a tiny model's labels do
+        axes[1].hist(lab["ccil", "distance"].reshape(-1).double().numpy(), bins=60)
         axes[1].set_yscale("log")
     axes[0].set_xlabel(spec.scatter_labels[0])
     axes[0].set_ylabel(spec.scatter_labels[1])

@@ -18,6 +18,10 @@ at each disturbance level. Methods:
   CCIL label distance (is it just noise?).
 - ``ccil``: expert rows plus accepted labels. ``ccil-states``: the same label states with
   the source transition's expert action (is it the corrective *pairing*, or smoothing?).
+  ``ccil-isotropic``: each label's displacement from its source state turned to a random
+  direction, same length in standardized units, with the source's expert action (is it *where*
+  the label lies, or any state that near?: the control for backtrack labels, whose states-only
+  twin is the label itself).
   ``ccil-unreg``: labels from an unregularized model. ``ccil-online``:
   ``rb.append_transform(CCILAugment(...))``, fresh labels in every sampled batch.
   ``ccil-filtered``: labels from an ensemble of ``filter_ensemble`` such models, without those
@@ -93,8 +97,8 @@ from torchrl_ccil.suite.report import (  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
-METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online", "ccil-filtered",
-           "ccil-selected")
+METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg", "ccil-online",
+           "ccil-filtered", "ccil-selected")
 SELECTION_DIR = Path(__file__).resolve().parents[1] / "results" / "trust"
 SWEPT = ("lipschitz", "L", "lam", "sigma")  # what the bound's selection chooses (paper_grid)
 
@@ -374,6 +378,27 @@ def bc_rows(td: TensorDict) -> TensorDict:
 def gaussian_mean_norm(dim: int) -> float:
     """E‖z‖ for z ~ N(0, I_dim): √2·Γ((d+1)/2)/Γ(d/2)."""
     return math.sqrt(2.0) * math.exp(math.lgamma((dim + 1) / 2) - math.lgamma(dim / 2))
+
+
+def isotropic_states(source: torch.Tensor, label: torch.Tensor, std: torch.Tensor, seed: int) -> torch.Tensor:
+    """``ccil-isotropic``'s states: each label's displacement from its source state, turned to a uniformly random
+    direction and kept at its length, both in the demonstrations' standardized units.
+
+    Dims that never change in the demonstrations (``std`` 0) stay at the source's value: a displacement there would
+    be novelty no label brings. Deterministic in ``seed``; one draw for all labels (no loop).
+
+    Example:
+        >>> src, lab = torch.zeros(3, 2), torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 4.0]])
+        >>> out = isotropic_states(src, lab, torch.ones(2), seed=0)
+        >>> torch.allclose(out.norm(dim=-1), lab.norm(dim=-1))
+        True
+    """
+    varies = std > 0
+    scale = torch.where(varies, std, torch.ones_like(std))
+    length = ((label - source) / scale * varies).norm(dim=-1, keepdim=True)
+    g = torch.randn(source.shape, generator=torch.Generator().manual_seed(seed), dtype=source.dtype) * varies
+    direction = g / g.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(source.dtype).tiny)
+    return source + length * direction * scale
 
 
 SAMPLE_BLOCK = 64
@@ -699,16 +724,30 @@ class Seed:
         self._labels[kind] = (labels, info)
         return labels, info
 
-    def label_rows(self, kind: str, states_only: bool = False) -> dict:
-        """Expert rows plus labels, split by the source row's held-out flag."""
+    def label_rows(self, kind: str, states_only: bool = False, isotropic: bool = False) -> dict:
+        """Expert rows plus labels, split by the source row's held-out flag (``states_only``: the source's expert
+        action; ``isotropic``: that too, and each label's state moved to a random direction, see
+        :func:`isotropic_states`)."""
         labels, _ = self.labels(kind)
+        self.isotropic_summary = {"rows": 0}
         if labels.shape[0] == 0:
             rows = self.expert_rows()
             return rows
         lab = bc_rows(labels)
         src = labels["ccil", "source_index"].reshape(-1)
-        if states_only:  # the label state with the source transition's expert action
+        if states_only or isotropic:  # the label state with the source transition's expert action
             lab.set("action", self.expert["action"][src])
+        if isotropic:
+            std, source = self.expert["observation"].std(0), self.expert["observation"][src]
+            moved = isotropic_states(source, lab["observation"], std, seed=self.seed)
+            scale = torch.where(std > 0, std, torch.ones_like(std))
+            was, now = (lab["observation"] - source) / scale, (moved - source) / scale
+            # what the control keeps (the length) and what it changes (the direction: cosine ≈ 0 in high dims)
+            self.isotropic_summary = {
+                "rows": int(src.numel()), "mean_length_std": float(now.norm(dim=-1).mean()),
+                "label_mean_length_std": float(was.norm(dim=-1).mean()),
+                "cosine_with_label_median": float(torch.nn.functional.cosine_similarity(was, now, dim=-1).median())}
+            lab.set("observation", moved)
         lab.set("is_corrective", torch.ones(lab.shape, dtype=torch.bool))
         e = bc_rows(self.expert)
         e.set("is_corrective", torch.zeros(e.shape, dtype=torch.bool))
@@ -767,9 +806,12 @@ class Seed:
             extra["sample_counts"] = online_aug.sample_counts.to_dict()
         else:
             kind = {"ccil-unreg": "unreg", "ccil-filtered": "ens", "ccil-selected": "sel"}.get(method, "reg")
-            data = self.label_rows(kind, states_only=method == "ccil-states")
+            data = self.label_rows(kind, states_only=method == "ccil-states", isotropic=method == "ccil-isotropic")
             policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, resume=resume)
             _, info = self.labels(kind)
+            if method == "ccil-isotropic":  # not the labels' own states: their audit, geometry and novelty don't apply
+                info = {k: v for k, v in info.items() if k not in ("audit", "geometry", "novelty")}
+                info["isotropic"] = self.isotropic_summary
             extra.update(info)
         rec["train_rows"] = int(data["train"].shape[0])
         return policy, rec | extra
@@ -923,7 +965,7 @@ def main(argv=None) -> list[dict]:
         cell = {"task": cfg.task, "seed": seed, "method": method, "preset": cfg.preset,
                 "eval": run_eval(cfg, policy, seed, cfg.eval.episodes, partial)}
         cell |= {k: rec.pop(k) for k in ("dynamics", "label_counts", "label_summary", "audit", "geometry", "novelty",
-                                         "label_seconds") if k in rec}
+                                         "label_seconds", "isotropic") if k in rec}
         cell["bc"] = rec | {"selection": selection}
         cell["seconds"] = time.perf_counter() - t0
         cell["config"] = current  # what these numbers were measured under, checked when a run resumes

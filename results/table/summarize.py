@@ -23,8 +23,8 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(HERE))
 from campaign import REST, TABLE1  # noqa: E402
 
-METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-unreg", "ccil-online",
-                "ccil-filtered", "ccil-selected")
+METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg",
+                "ccil-online", "ccil-filtered", "ccil-selected")
 PROTOCOL_SEEDS = 10
 FAMILIES = {
     "MuJoCo locomotion": ("hopper", "walker2d", "halfcheetah", "ant"),
@@ -175,7 +175,7 @@ def task_section(task, s) -> list[str]:
                      + " |" * (len(noises) - 1))
     # CCIL − baseline, paired over seeds
     diffs = []
-    for base in ("bc", "noisebc", "noisebc-matched", "ccil-states"):
+    for base in ("bc", "noisebc", "noisebc-matched", "ccil-states", "ccil-isotropic"):
         if "ccil" not in per or base not in per:
             continue
         for n in noises:
@@ -244,8 +244,9 @@ def task_section(task, s) -> list[str]:
                   "with a gap no larger than the data's own add no answer the demonstrations lack)."]
     if any(c.get("identical_to") == "ccil" for c in s["cells"] if c["method"] == "ccil-states"):
         lines += ["", "`ccil-states` = `ccil` here by construction: backtrack labels already carry their source row's "
-                  "expert action (measured bit-identical on Hopper), so on this task the matched noise is the control "
-                  "that tells correction from smoothing."]
+                  "expert action (measured bit-identical on Hopper), so on this task `ccil-isotropic` (the same "
+                  "labels' displacements turned to random directions) and the matched noise are the controls that "
+                  "tell correction from smoothing."]
     scatters = [f"![{task} {kind} labels](table/{task}/labels_{kind}.png)" for kind in ("reg", "unreg")
                 if (HERE / task / f"labels_{kind}.png").exists()]
     if scatters:
@@ -561,7 +562,10 @@ def main() -> None:
         "",
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
         "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "
-        "`ccil-states` (CCIL's label states with the source transition's expert action); `ccil-unreg` "
+        "`ccil-states` (CCIL's label states with the source transition's expert action); `ccil-isotropic` (each "
+        "label's displacement from its source state turned to a random direction, same standardized length, with the "
+        "source's expert action: where backtrack labels make `ccil-states` = `ccil`, it tells *where* the labels lie "
+        "from any state as near); `ccil-unreg` "
         "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch); "
         "`ccil-filtered` (an ensemble of 5 of the same model; labels whose members disagree more than at the p95 of "
         "the expert rows are dropped, counted `uncertain`; on the rows where plain CCIL did not beat BC at seed 40 "

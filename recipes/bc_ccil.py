@@ -77,7 +77,7 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig, flush_denormals  # noqa: E402
-from torchrl_ccil.labels import LabelConfig, label_novelty  # noqa: E402
+from torchrl_ccil.labels import LabelConfig, control_labels, label_novelty, observation_scale  # noqa: E402
 from torchrl_ccil.suite import (  # noqa: E402
     TASKS,
     evaluate,  # noqa: E402
@@ -378,27 +378,6 @@ def bc_rows(td: TensorDict) -> TensorDict:
 def gaussian_mean_norm(dim: int) -> float:
     """E‖z‖ for z ~ N(0, I_dim): √2·Γ((d+1)/2)/Γ(d/2)."""
     return math.sqrt(2.0) * math.exp(math.lgamma((dim + 1) / 2) - math.lgamma(dim / 2))
-
-
-def isotropic_states(source: torch.Tensor, label: torch.Tensor, std: torch.Tensor, seed: int) -> torch.Tensor:
-    """``ccil-isotropic``'s states: each label's displacement from its source state, turned to a uniformly random
-    direction and kept at its length, both in the demonstrations' standardized units.
-
-    Dims that never change in the demonstrations (``std`` 0) stay at the source's value: a displacement there would
-    be novelty no label brings. Deterministic in ``seed``; one draw for all labels (no loop).
-
-    Example:
-        >>> src, lab = torch.zeros(3, 2), torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 4.0]])
-        >>> out = isotropic_states(src, lab, torch.ones(2), seed=0)
-        >>> torch.allclose(out.norm(dim=-1), lab.norm(dim=-1))
-        True
-    """
-    varies = std > 0
-    scale = torch.where(varies, std, torch.ones_like(std))
-    length = ((label - source) / scale * varies).norm(dim=-1, keepdim=True)
-    g = torch.randn(source.shape, generator=torch.Generator().manual_seed(seed), dtype=source.dtype) * varies
-    direction = g / g.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(source.dtype).tiny)
-    return source + length * direction * scale
 
 
 SAMPLE_BLOCK = 64
@@ -725,9 +704,8 @@ class Seed:
         return labels, info
 
     def label_rows(self, kind: str, states_only: bool = False, isotropic: bool = False) -> dict:
-        """Expert rows plus labels, split by the source row's held-out flag (``states_only``: the source's expert
-        action; ``isotropic``: that too, and each label's state moved to a random direction, see
-        :func:`isotropic_states`)."""
+        """Expert rows plus labels, split by the source row's held-out flag; ``states_only`` / ``isotropic``: the
+        labels' control of that name instead (``torchrl_ccil.labels.control_labels``)."""
         labels, _ = self.labels(kind)
         self.isotropic_summary = {"rows": 0}
         if labels.shape[0] == 0:
@@ -735,19 +713,18 @@ class Seed:
             return rows
         lab = bc_rows(labels)
         src = labels["ccil", "source_index"].reshape(-1)
-        if states_only or isotropic:  # the label state with the source transition's expert action
-            lab.set("action", self.expert["action"][src])
-        if isotropic:
-            std, source = self.expert["observation"].std(0), self.expert["observation"][src]
-            moved = isotropic_states(source, lab["observation"], std, seed=self.seed)
-            scale = torch.where(std > 0, std, torch.ones_like(std))
-            was, now = (lab["observation"] - source) / scale, (moved - source) / scale
-            # what the control keeps (the length) and what it changes (the direction: cosine ≈ 0 in high dims)
-            self.isotropic_summary = {
-                "rows": int(src.numel()), "mean_length_std": float(now.norm(dim=-1).mean()),
-                "label_mean_length_std": float(was.norm(dim=-1).mean()),
-                "cosine_with_label_median": float(torch.nn.functional.cosine_similarity(was, now, dim=-1).median())}
-            lab.set("observation", moved)
+        if states_only or isotropic:
+            std = observation_scale(self.expert)
+            ctl = control_labels(labels, self.expert, "isotropic" if isotropic else "states", seed=self.seed, std=std)
+            if isotropic:  # what the control keeps (the length) and what it changes (the direction)
+                source, scale = self.expert["observation"][src], torch.where(std > 0, std, torch.ones_like(std))
+                was, now = (lab["observation"] - source) / scale, (ctl["observation"] - source) / scale
+                self.isotropic_summary = {
+                    "rows": int(src.numel()), "mean_length_std": float(now.norm(dim=-1).mean()),
+                    "label_mean_length_std": float(was.norm(dim=-1).mean()),
+                    "cosine_with_label_median": float(torch.nn.functional.cosine_similarity(was, now, -1).median())}
+            lab.set("observation", ctl["observation"])
+            lab.set("action", ctl["action"])
         lab.set("is_corrective", torch.ones(lab.shape, dtype=torch.bool))
         e = bc_rows(self.expert)
         e.set("is_corrective", torch.zeros(e.shape, dtype=torch.bool))

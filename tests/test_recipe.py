@@ -341,28 +341,3 @@ def test_block_sampling_hands_out_the_batches_of_per_step_sampling(monkeypatch):
     blocks.rewind()
     assert torch.equal(torch.get_rng_state(), states[-1])
 
-
-def test_isotropic_states_keep_each_labels_length_and_randomize_only_its_direction(monkeypatch):
-    """ccil-isotropic's states: per label the same standardized distance from its source, a direction spread
-    evenly (no pull toward the label's own), constant dims untouched, the same draw for the same seed."""
-    monkeypatch.syspath_prepend(str(RECIPES))
-    from bc_ccil import isotropic_states
-
-    g = torch.Generator().manual_seed(0)
-    n, d = 4000, 6
-    std = torch.tensor([1.0, 10.0, 0.1, 0.0, 2.0, 5.0])  # dim 3 never changes in the data
-    source = torch.randn(n, d, generator=g) * std
-    label = source + torch.randn(n, d, generator=g) * std * 0.3 + torch.tensor([0.5, 5.0, 0.05, 0.0, 1.0, 2.5])
-    out = isotropic_states(source, label, std, seed=3)
-    varies = std > 0
-    was = (label - source)[:, varies] / std[varies]
-    now = (out - source)[:, varies] / std[varies]
-    torch.testing.assert_close(now.norm(dim=-1), was.norm(dim=-1), rtol=1e-5, atol=1e-6)
-    assert torch.equal(out[:, 3], source[:, 3])
-    cos = torch.nn.functional.cosine_similarity(was, now, dim=-1)
-    assert abs(float(cos.mean())) < 0.05  # the labels' shared drift (a mean cosine ~0.6 here) is gone
-    assert float(torch.nn.functional.cosine_similarity(was, was.mean(0, keepdim=True), dim=-1).mean()) > 0.4
-    unit = now / now.norm(dim=-1, keepdim=True)
-    assert unit.mean(0).abs().max() < 0.05  # no preferred direction
-    assert torch.equal(out, isotropic_states(source, label, std, seed=3))
-    assert not torch.equal(out, isotropic_states(source, label, std, seed=4))

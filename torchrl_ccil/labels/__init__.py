@@ -1,6 +1,7 @@
 """Corrective labels: batched solvers, rejection, and the paper's error bounds."""
 
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
+from .controls import CONTROLS, control_labels, isotropic_states, observation_scale
 from .generate import (
     TECHNIQUES,
     LabelConfig,
@@ -18,6 +19,7 @@ from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newt
 
 __all__ = [
     "CCIL_KEY",
+    "CONTROLS",
     "CCIL_MASK_KEY",
     "CORRECTIVE_KEY",
     "FATES",
@@ -35,9 +37,12 @@ __all__ = [
     "as_action_bounds",
     "as_state_bounds",
     "backtrack_bound",
+    "control_labels",
     "corrective_labels",
     "disturbed_action_bound",
+    "isotropic_states",
     "label_novelty",
+    "observation_scale",
     "label_tensordict",
     "label_tensors",
     "solve",

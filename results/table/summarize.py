@@ -108,6 +108,7 @@ def summarize_task(task):
     geometry = defaultdict(list)
     novelty = defaultdict(list)
     models = defaultdict(list)
+    isotropic = []
     for c in cells:
         seconds[c["method"]].append(c.get("seconds", 0.0))
         if "identical_to" not in c:  # a reused twin cost nothing
@@ -124,12 +125,14 @@ def summarize_task(task):
             geometry[c["method"]].append(geo)
         if c.get("novelty") and c["method"] != "ccil-states":  # its rows carry the expert's action, not the labels'
             novelty[c["method"]].append(c["novelty"])
+        if c.get("isotropic", {}).get("rows"):
+            isotropic.append(c["isotropic"])
         if c.get("audit", {}).get("labels"):
             audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
                                                      max(c["label_counts"]["generated"], 1)})
     return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
             "seconds_by_seed": dict(seconds_by_seed), "audits": audits,
-            "geometry": geometry, "novelty": novelty, "models": models}
+            "geometry": geometry, "novelty": novelty, "models": models, "isotropic": isotropic}
 
 
 def task_section(task, s) -> list[str]:
@@ -209,7 +212,11 @@ def task_section(task, s) -> list[str]:
                   + (f"; gap / ‖s_G − s_t‖ {avg('gap_mean') / avg('distance_mean'):.2f} (near 1: a label misses its "
                      "promise by as much as it lies off the data, so it carries no correction)"
                      if avg("distance_mean") else "") + "."]
+    same_model = defaultdict(list)  # methods trained on one model's labels (ccil-states, ccil-isotropic): one line
     for m, rows in s.get("models", {}).items():
+        same_model[json.dumps(rows, sort_keys=True)].append(m)
+    for names in same_model.values():
+        m, rows = ", ".join(names), s["models"][names[0]]
         val = float(np.mean([r["val_error"]["mean"] for r in rows]))
         base = float(np.mean([r["no_change_error"]["mean"] for r in rows]))
         beats = float(np.mean([r["beats_no_change"] for r in rows]))
@@ -219,6 +226,14 @@ def task_section(task, s) -> list[str]:
                   f"better than no change on {100 * beats:.0f} % of the validation rows"
                   + (f"; per observation dim, median skill {float(np.median(per_dim)):.2f}, lowest "
                      f"{min(per_dim):.2f}" if per_dim else "") + ")."]
+    if s.get("isotropic"):
+        rows = s["isotropic"]
+        lines += ["", f"Direction control (ccil-isotropic, {len(rows)} seeds): "
+                  f"{np.mean([r['rows'] for r in rows]):.0f} labels per seed moved to random directions at their own "
+                  f"standardized distance (mean "
+                  f"{np.mean([r['mean_length_std'] for r in rows]):.3g} against the labels' "
+                  f"{np.mean([r['label_mean_length_std'] for r in rows]):.3g}); median cosine with the label's own "
+                  f"displacement {np.mean([r['cosine_with_label_median'] for r in rows]):+.2f} (0: no direction kept)."]
     same_geo = defaultdict(list)  # methods on the same labels (ccil-states reuses ccil's): one line
     for m, rows in s["geometry"].items():
         same_geo[json.dumps(rows, sort_keys=True)].append(m)

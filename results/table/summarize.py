@@ -533,7 +533,9 @@ def figures(summaries) -> list[str]:
                             xs.append(i + (k - len(methods) / 2) * 0.08)
                             ys.append(np.mean(vals) * (100 if idx else 1))
                             es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * (100 if idx else 1))
-                    axes[row, j].errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=m, ms=4)
+                    # one colour per method in every panel (the legend sits in the last one only)
+                    axes[row, j].errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=m, ms=4,
+                                          color=f"C{METHOD_ORDER.index(m) % 10}")
             if s["expert"]:
                 ev = [s["expert"]["eval"].get(n) for n in noises]
                 axes[0, j].plot(range(len(noises)), [e["return_mean"] if e else np.nan for e in ev], "k--", lw=1,
@@ -547,11 +549,15 @@ def figures(summaries) -> list[str]:
                 axes[1, 0].set_ylabel("success % (mean ± std)")
                 if not has_success[t]:
                     axes[1, j].axis("off")
-        axes[0, -1].legend(fontsize=6, loc="best")
+        legend = {}  # every method of the family, whichever panel has it
+        for ax in axes.flat:
+            for handle, label in zip(*ax.get_legend_handles_labels()):
+                legend.setdefault(label, handle)
+        fig.legend(list(legend.values()), list(legend), fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
         fig.suptitle(f"{fam} (mean ± std over seeds; dashed: expert)", fontsize=9)
         fig.tight_layout()
         name = "fig_" + fam.split()[0].lower() + ".png"
-        fig.savefig(HERE / name, dpi=110)
+        fig.savefig(HERE / name, dpi=110, bbox_inches="tight")  # the legend sits right of the panels
         plt.close(fig)
         out.append(f"![{fam}](table/{name})")
     return out

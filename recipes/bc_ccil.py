@@ -100,6 +100,9 @@ warnings.filterwarnings("ignore", message="The name target_actor_network_params"
 METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg", "ccil-online",
            "ccil-filtered", "ccil-selected")
 SELECTION_DIR = Path(__file__).resolve().parents[1] / "results" / "trust"
+# which labels (Seed.labels kind) each method trains on; "online" fits the regularized model only
+LABEL_KIND = {"noisebc-matched": "reg", "ccil": "reg", "ccil-states": "reg", "ccil-isotropic": "reg",
+              "ccil-unreg": "unreg", "ccil-filtered": "ens", "ccil-selected": "sel", "ccil-online": "online"}
 SWEPT = ("lipschitz", "L", "lam", "sigma")  # what the bound's selection chooses (paper_grid)
 
 
@@ -215,6 +218,10 @@ class Config:
     run_dir: str = ""
     """default: runs/bc_ccil/<task>-<preset> (logs, label caches, selection cells)"""
     resume: bool = False
+    labels_only: bool = False
+    """fit each seed's models and cache its labels (and audits) in run_dir for every method that needs them, then
+    stop: no BC, no cell. One process per seed (the development seed's too, passed in --seeds) fits a row's
+    models side by side on separate cores; the run that measures the cells then reads them back"""
     progress: bool = sys.stderr.isatty()
     """progress bars (default: on a terminal); else one line per finished stage"""
 
@@ -782,7 +789,7 @@ class Seed:
                                    resume=resume)
             extra["sample_counts"] = online_aug.sample_counts.to_dict()
         else:
-            kind = {"ccil-unreg": "unreg", "ccil-filtered": "ens", "ccil-selected": "sel"}.get(method, "reg")
+            kind = LABEL_KIND[method]
             data = self.label_rows(kind, states_only=method == "ccil-states", isotropic=method == "ccil-isotropic")
             policy, rec = train_bc(cfg, self.seed, hidden, data, self.obs_stats, method, logger, resume=resume)
             _, info = self.labels(kind)
@@ -824,7 +831,7 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
 
 
 # where and how a run goes, not what it measures: a cell stays valid when only these change
-RUN_ONLY = frozenset({"seeds", "methods", "threads", "cells_dir", "run_dir", "resume", "progress",
+RUN_ONLY = frozenset({"seeds", "methods", "threads", "cells_dir", "run_dir", "resume", "labels_only", "progress",
                       "dynamics.progress", "dynamics.device", "dynamics.chunk_size", "dynamics.max_in_memory_bytes",
                       "dynamics.checkpoint", "dynamics.checkpoint_seconds", "bc.checkpoint_seconds"})
 
@@ -915,6 +922,18 @@ def main(argv=None) -> list[dict]:
     seeds: dict[int, Seed] = {}
     widths = {}
     cells = []
+    if cfg.labels_only:
+        kinds = list(dict.fromkeys(LABEL_KIND[m] for m in cfg.methods if m in LABEL_KIND))
+        for seed in cfg.seeds:
+            state = Seed(cfg, seed, expert, run_dir, cells_dir.parent)
+            for kind in kinds:
+                if kind == "online":  # fresh labels every batch: only its model is fitted ahead
+                    state.augmenter("reg")
+                    continue
+                labels, _ = state.labels(kind)
+                print(f"[bc_ccil] s{seed} labels ({kind}): {labels.shape[0]} cached in {run_dir / 'labels'}",
+                      flush=True)
+        return []
     todo = [(s, m) for s in cfg.seeds for m in cfg.methods]
     for seed, method in tqdm(todo, desc="cells", disable=not cfg.progress):
         path = cells_dir / f"{cfg.task}_s{seed}_{method}.json"

@@ -341,3 +341,22 @@ def test_block_sampling_hands_out_the_batches_of_per_step_sampling(monkeypatch):
     blocks.rewind()
     assert torch.equal(torch.get_rng_state(), states[-1])
 
+
+
+def test_labels_only_caches_each_seeds_labels_and_the_cells_run_reads_them_back(tmp_path, monkeypatch):
+    """--labels-only (the campaign's --prefit, one process per seed): models fitted and labels cached for every
+    method that needs them, no BC and no cell; the run that measures the cells then reads those labels back."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run"),
+            "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--bc.hidden-candidates", "16x16"]
+    assert bc_ccil.main(base + ["--methods", "bc", "ccil", "ccil-unreg", "--seeds", "40", "--labels-only"]) == []
+    cached = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run" / "labels").glob("*.pt")}
+    assert sorted(n.split("_")[2] for n in cached) == ["reg", "unreg"]  # seed 40's two models; bc needs none
+    assert not list((tmp_path / "out" / "cells").glob("*.json"))
+    cells = bc_ccil.main(base + ["--methods", "ccil", "ccil-unreg", "--seeds", "40", "--resume"])
+    assert [c["method"] for c in cells] == ["ccil", "ccil-unreg"] and all(c["label_counts"]["accepted"] for c in cells)
+    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run" / "labels").glob("*.pt")}
+    assert {n: after[n] for n in cached} == cached  # read back, not rebuilt

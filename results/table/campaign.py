@@ -24,6 +24,13 @@ runs/ still land in this checkout). The rows with no cell yet go first in each w
     nohup nice -n 15 python results/table/campaign.py --root /work/campaign --tasks dmc-cartpole-swingup \
         dmc-finger-spin > runs/table/worker_g.out 2>&1 &
 
+A row whose model fits take hours (the drones: ~70 min per seed on a core, for the development seed and each
+evaluation seed) fits them side by side first, one process per seed on each core, then runs as usual:
+
+    nohup nice -n 15 python results/table/campaign.py --root /work/campaign --prefit --tasks drone-gate --seeds 40 \
+        > runs/table/prefit.out 2>&1 &        # seeds 1 and 40 at once (bc_ccil.py --labels-only)
+    nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-gate --seeds 40
+
 A session's checkout starts without runs/ (resume files do not outlive it), so a stage longer than what is left
 of the session is lost: ``--methods bc noisebc noisebc-matched ccil ccil-states`` lands the core methods of one
 more seed first, with fewer workers than above.
@@ -103,6 +110,41 @@ def _methods_of(task: str, wanted: list[str]) -> list[str]:
     return [m for m in methods if m in wanted]
 
 
+def prefit(args, env: dict, log: Path) -> None:
+    """Every (task, seed)'s labels, development seeds first, ``args.jobs`` recipe processes at a time."""
+    queue = [(task, seed) for task in args.tasks for seed in dict.fromkeys([*args.dev_seeds, *args.seeds])]
+    running: list[tuple[subprocess.Popen, str, float, object]] = []
+    while queue or running:
+        while queue and len(running) < args.jobs:
+            task, seed = queue.pop(0)
+            cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
+                   "--seeds", str(seed), "--labels-only", "--resume", "--threads", str(args.threads),
+                   "--run-dir", f"runs/table/{task}", "--no-progress"]
+            if args.methods:
+                methods = _methods_of(task, args.methods)
+                if not methods:
+                    continue
+                cmd += ["--methods", *methods]
+            print(" ".join(cmd), flush=True)
+            if args.dry_run:
+                continue
+            task_log = ROOT / "runs" / "table" / task / f"prefit_s{seed}.log"  # one file per process: no interleaving
+            task_log.parent.mkdir(parents=True, exist_ok=True)
+            f = task_log.open("a")
+            with log.open("a") as g:
+                g.write(f"# {time.strftime('%F %T')} {' '.join(cmd)}\n")
+            running.append((subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT),
+                            f"{task} seed {seed}", time.time(), f))
+        time.sleep(0 if args.dry_run else 5)
+        for item in [r for r in running if r[0].poll() is not None]:
+            proc, name, t0, f = item
+            f.close()
+            running.remove(item)
+            with log.open("a") as g:
+                g.write(f"# rc {proc.returncode} after {time.time() - t0:.0f}s: prefit {name}\n")
+            print(f"  prefit {name}: rc {proc.returncode} after {time.time() - t0:.0f}s", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST + DMC))
@@ -111,6 +153,14 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", default=None,
                    help="only these methods of each task's config (default: all of them); the others' cells wait "
                         "for a later run, so a short session can land the core methods of one more seed first")
+    p.add_argument("--prefit", action="store_true",
+                   help="only fit each (task, seed)'s models and cache its labels, the development seed's too, one "
+                        "process per seed, --jobs at a time (bc_ccil.py --labels-only), then stop: for rows whose "
+                        "model fits take hours (the drones' 240k transitions), so both cores fit side by side; the "
+                        "campaign's normal run then reads them back")
+    p.add_argument("--jobs", type=int, default=2, help="--prefit: processes at a time (default: the two cores)")
+    p.add_argument("--dev-seeds", type=int, nargs="+", default=[1],
+                   help="--prefit: the development seeds the recipe's width selection uses (its select_seeds)")
     p.add_argument("--dry-run", action="store_true")
     p.add_argument("--status", action="store_true",
                    help="print the model fits and BC trainings in progress (from their resume files) and exit")
@@ -125,6 +175,9 @@ def main() -> None:
 
     log = ROOT / "runs" / "table" / "campaign.log"
     log.parent.mkdir(parents=True, exist_ok=True)
+    if args.prefit:
+        prefit(args, env, log)
+        return
     for seed in args.seeds:
         for task in args.tasks:
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",

@@ -5,7 +5,7 @@ import torch
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_ccil import CCILAugment
-from torchrl_ccil.data import TransitionError
+from torchrl_ccil.data import TransitionError, read_transitions
 from torchrl_ccil.labels import control_labels, isotropic_states, observation_scale
 from torchrl_ccil.validation import OptionError
 
@@ -13,6 +13,10 @@ from conftest import linear_dynamics, linear_transitions
 
 
 def make_rb(td, storage, tmp_path):
+    if storage == "ndim2":  # a batched collector's [envs, time] layout: labels number it by one flat index
+        rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(len(td), ndim=2, scratch_dir=tmp_path), batch_size=32)
+        rb.extend(td.reshape(3, len(td) // 3))
+        return rb
     st = LazyTensorStorage(len(td)) if storage == "tensor" else LazyMemmapStorage(len(td), scratch_dir=tmp_path)
     rb = TensorDictReplayBuffer(storage=st, batch_size=32)
     rb.extend(td)
@@ -44,20 +48,25 @@ def test_isotropic_states_keep_each_labels_length_and_randomize_only_its_directi
         isotropic_states(source, label[:, :2], std, seed=0)
 
 
-@pytest.mark.parametrize("storage", ["tensor", "memmap"])
+@pytest.mark.parametrize("storage", ["tensor", "memmap", "ndim2"])
 def test_controls_of_real_labels_on_a_buffer_and_on_its_rows(storage, tmp_path):
     """From CCILAugment's own labels: the states control keeps each label's state and takes its source's expert
     action (a backtrack label's own action already, bit for bit); the isotropic one moves the state, keeps its
     standardized distance; a buffer (chunked, memmap included) and its rows as a TensorDict give the same."""
     td, A, B = linear_transitions(n=300, d=3, k=2, seed=2)
     rb = make_rb(td, storage, tmp_path)
+    # the buffer's transitions in the numbering labels use (on an ndim=2 storage not the order they came in)
+    flat = read_transitions(rb.storage, torch.arange(len(td)))
+    before = flat.clone()
+    if storage != "ndim2":
+        assert torch.equal(flat["observation"], td["observation"])
     dyn = linear_dynamics(A, B)
     for technique in ("backtrack", "disturbed_action"):
         aug = CCILAugment(technique, dynamics=dyn, solver="newton", epsilon=10.0, num_labels=2, delta=0.1,
-                          progress=False).fit(rb)
+                          layout="beside" if storage == "ndim2" else "columns", progress=False).fit(rb)
         labels = aug.generate(rb)
         src = labels["ccil", "source_index"]
-        rows = td[src]
+        rows = flat[src]
         states = control_labels(labels, rb, "states")
         assert torch.equal(states["observation"], labels["observation"])
         assert torch.equal(states["action"], rows["action"])
@@ -67,7 +76,7 @@ def test_controls_of_real_labels_on_a_buffer_and_on_its_rows(storage, tmp_path):
         else:
             assert not torch.equal(labels["action"], rows["action"])
         iso = control_labels(labels, rb, "isotropic", seed=7)
-        std = observation_scale(td)
+        std = observation_scale(flat)
         torch.testing.assert_close(observation_scale(rb, chunk_size=64), std)  # chunked over the storage
         was = ((labels["observation"] - rows["observation"]) / std).norm(dim=-1)
         now = ((iso["observation"] - rows["observation"]) / std).norm(dim=-1)
@@ -75,8 +84,12 @@ def test_controls_of_real_labels_on_a_buffer_and_on_its_rows(storage, tmp_path):
         assert not torch.allclose(iso["observation"], labels["observation"])
         assert torch.equal(iso["action"], rows["action"])
         for key in ("observation", "action"):  # a buffer and its rows: the same control
-            assert torch.equal(control_labels(labels, td, "isotropic", seed=7)[key], iso[key])
-        assert torch.equal(td["observation"], rb.storage[:len(td)]["observation"])  # nothing written back
+            assert torch.equal(control_labels(labels, flat, "isotropic", seed=7)[key], iso[key])
+    if storage == "ndim2":  # the data in the order it was collected is not the labels' numbering: refused
+        with pytest.raises(TransitionError, match="numbering"):
+            control_labels(labels, td, "states")
+    after = read_transitions(rb.storage, torch.arange(len(td)))
+    assert all(torch.equal(before[k], after[k]) for k in ("observation", "action"))  # nothing written back
 
 
 def test_controls_refuse_labels_they_cannot_trace_and_unknown_names():

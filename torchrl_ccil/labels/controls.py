@@ -93,6 +93,30 @@ def observation_scale(expert, *, keys: TransitionKeys = DEFAULT_KEYS, chunk_size
     return torch.where(hi > lo, var.sqrt(), torch.zeros_like(var)).float()
 
 
+def _check_sources(labels: TensorDictBase, rows: TensorDictBase, source_obs: torch.Tensor, keys) -> None:
+    """Each label's target (its next observation) is its source row's state (backtrack) or next state (disturbed
+    action): rows in another order than the labels' numbering (an ``ndim=2`` buffer's data as it was collected,
+    a shuffled copy) would pair labels with strangers' actions, so they are refused instead."""
+    if keys.next_observation not in labels.keys(True):
+        return
+    target = labels.get(keys.next_observation).reshape(source_obs.shape).to(source_obs.dtype)
+
+    def close(x: torch.Tensor) -> torch.Tensor:
+        return ((target - x).abs() <= 1e-6 + 1e-5 * x.abs()).all(-1)
+
+    ok = close(source_obs)
+    if keys.next_observation in rows.keys(True):
+        ok |= close(rows.get(keys.next_observation).to(source_obs.device, source_obs.dtype).reshape(target.shape))
+    if not bool(ok.all()):
+        bad = int((~ok).sum())
+        raise TransitionError(
+            f"control_labels: {bad} of {ok.numel()} labels do not lead to the transition at their source_index "
+            "(their next observation is neither its state nor its next state): the demonstrations are not in the "
+            "labels' numbering. Pass the replay buffer the labels came from, or its rows in storage order "
+            "(torchrl_ccil.data.read_transitions(rb.storage, torch.arange(len(rb))): an ndim=2 storage numbers "
+            "its rows along its own layout, not the order the data was collected in).")
+
+
 def control_labels(
     labels: TensorDictBase,
     expert,
@@ -143,6 +167,7 @@ def control_labels(
     dev = labels.get(keys.observation).device
     label_obs = labels.get(keys.observation)
     source_obs = rows.get(keys.observation).to(dev, label_obs.dtype).reshape(label_obs.shape)
+    _check_sources(labels, rows, source_obs, keys)
     if control == "states":
         obs = label_obs.clone()
     else:

@@ -6,7 +6,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 
 from torchrl_ccil import CCILAugment
 from torchrl_ccil.data import TransitionError, read_transitions
-from torchrl_ccil.labels import control_labels, isotropic_states, observation_scale
+from torchrl_ccil.labels import ControlPrecisionWarning, control_labels, isotropic_states, observation_scale
 from torchrl_ccil.validation import OptionError
 
 from conftest import linear_dynamics, linear_transitions
@@ -46,6 +46,30 @@ def test_isotropic_states_keep_each_labels_length_and_randomize_only_its_directi
     assert not torch.equal(out, isotropic_states(source, label, std, seed=4))
     with pytest.raises(TransitionError, match="must be"):
         isotropic_states(source, label[:, :2], std, seed=0)
+
+
+def test_isotropic_states_say_when_float32_rounds_the_length_away():
+    """A dim that varies by about one float32 step of its own value (drone-hover's dim 6: std 2 steps of its
+    largest value) cannot hold a fraction of a std: the control says how much length it kept and which dims
+    cost it, and with those dims held fixed (std 0 there) the length is kept on the others, silently."""
+    import warnings
+
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    std = torch.tensor([1e-3, 1.0, 1.0])  # dim 0 sits at 1e4: its float32 step is 1e-3, about its std
+    source = torch.randn(n, 3, generator=g) * std + torch.tensor([1e4, 0.0, 0.0])
+    label = source + torch.randn(n, 3, generator=g) * std * 0.05
+    with pytest.warns(ControlPrecisionWarning, match=r"on dims \[0\]") as record:
+        isotropic_states(source, label, std, seed=0)
+    kept = float(str(record[0].message).split("kept ")[1].split("%")[0])
+    assert kept < 99.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ControlPrecisionWarning)
+        fixed = std.clone()
+        fixed[0] = 0.0
+        out = isotropic_states(source, label, fixed, seed=0)
+        assert torch.equal(out[:, 0], source[:, 0])
+        isotropic_states(source[:, 1:], label[:, 1:], std[1:], seed=0)  # ordinary dims: no warning
 
 
 @pytest.mark.parametrize("storage", ["tensor", "memmap", "ndim2"])

@@ -1,7 +1,7 @@
 """Corrective labels: batched solvers, rejection, and the paper's error bounds."""
 
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
-from .controls import CONTROLS, control_labels, isotropic_states, observation_scale
+from .controls import CONTROLS, ControlPrecisionWarning, control_labels, isotropic_states, observation_scale
 from .generate import (
     TECHNIQUES,
     LabelConfig,
@@ -28,6 +28,7 @@ __all__ = [
     "SOLVERS",
     "TECHNIQUES",
     "BoundConstants",
+    "ControlPrecisionWarning",
     "LabelConfig",
     "LabelCounts",
     "LabelSummary",

@@ -17,6 +17,7 @@ The results table runs both (``recipes/bc_ccil.py``'s ``ccil-states`` and ``ccil
 
 from __future__ import annotations
 
+import warnings
 from typing import Literal
 
 import torch
@@ -33,9 +34,15 @@ from ..data.transitions import (
 from ..validation import check_choice, check_int
 from .layout import CCIL_KEY
 
-__all__ = ["CONTROLS", "control_labels", "isotropic_states", "observation_scale"]
+__all__ = ["CONTROLS", "ControlPrecisionWarning", "control_labels", "isotropic_states", "observation_scale"]
 
 CONTROLS = ("states", "isotropic")
+
+
+class ControlPrecisionWarning(UserWarning):
+    """The isotropic control's states could not keep the labels' length: on some dims the demonstrations vary
+    by less than a few float32 steps of the values themselves, so a fraction of a standard deviation there
+    rounds away."""
 
 
 def isotropic_states(source: torch.Tensor, label: torch.Tensor, std: torch.Tensor, seed: int) -> torch.Tensor:
@@ -61,7 +68,29 @@ def isotropic_states(source: torch.Tensor, label: torch.Tensor, std: torch.Tenso
     g = torch.Generator().manual_seed(seed)  # drawn on the CPU: the same states on every device
     noise = torch.randn(source.shape, generator=g, dtype=source.dtype).to(source.device) * varies
     direction = noise / noise.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(source.dtype).tiny)
-    return source + length * direction * scale
+    out = source + length * direction * scale
+    _warn_if_rounded(out, source, scale, varies, length)
+    return out
+
+
+def _warn_if_rounded(out, source, scale, varies, length) -> None:
+    """Warn when rounding to the states' dtype lost more than 1 % of the asked length: the control would
+    otherwise lie nearer the data than the labels it stands for, and nothing would say so."""
+    asked = float(length.sum())
+    if not asked > 0:
+        return
+    kept = float(((out - source) / scale * varies).norm(dim=-1).sum()) / asked
+    if kept >= 0.99:
+        return
+    ulp = torch.finfo(source.dtype).eps * source.abs().amax(0).clamp_min(torch.finfo(source.dtype).tiny)
+    coarse = ((scale / ulp < 100) & varies).nonzero().flatten().tolist()
+    warnings.warn(
+        f"isotropic_states kept {kept:.1%} of the labels' standardized length: the {source.dtype} states cannot "
+        f"hold a fraction of a standard deviation on dims {coarse} (their spread in the demonstrations is under "
+        "100 float steps of their values), so displacements there round away. The control lies nearer the data "
+        "than the labels on those dims; to keep them fixed and the length on the others instead, pass std= with "
+        "them set to 0.",
+        ControlPrecisionWarning, stacklevel=3)
 
 
 def observation_scale(expert, *, keys: TransitionKeys = DEFAULT_KEYS, chunk_size: int = 65_536) -> torch.Tensor:

@@ -128,3 +128,21 @@ def test_label_scatter_draws_labels_whose_distances_agree_to_float32_precision(t
     path = tmp_path / "scatter.png"
     assert label_scatter("pendulum", expert, labels, path)
     assert path.stat().st_size > 0
+
+
+def test_campaign_status_reads_a_fits_pace_from_its_resume_file(tmp_path, monkeypatch, capsys):
+    """`campaign.py --status`: a fit in progress shows its last epochs' pace and the minutes left, from all its
+    epochs down to early stopping's patience running out; a stage no worker is on shows none."""
+    monkeypatch.syspath_prepend(str(TABLE))
+    campaign = importlib.import_module("campaign")
+    monkeypatch.setattr(campaign, "ROOT", tmp_path)
+    run = tmp_path / "runs" / "table" / "hopper"
+    (run / "dynamics").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"dynamics": {"epochs": 100, "patience": 20}, "bc": {}}))
+    history = [{"epoch": e, "seconds": 60.0 if e < 5 else 30.0} for e in range(10)]
+    state = {"epoch": 10, "best_val": 0.5, "best_epoch": 8, "bad_epochs": 2, "history": history, "finished": False}
+    torch.save(state, run / "dynamics" / "hopper_s40_reg_x.pt")
+    campaign.status(["hopper"])
+    out = capsys.readouterr().out
+    assert "epoch 10 of 100" in out and "30 s/epoch, 9–45 min left" in out  # 18 epochs × 30 s … 90 × 30 s
+    sys.modules.pop("campaign", None)

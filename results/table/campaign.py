@@ -94,7 +94,8 @@ def status(tasks) -> None:
             idle = "" if age < 15 else "  [not advancing]"
             if "epoch" in state:
                 lines.append(f"  fit {path.stem}: epoch {state['epoch']} of {cfg['dynamics']['epochs']} (best val "
-                             f"{state['best_val']:.3g} at {state['best_epoch']}), saved {age:.0f} min ago{idle}")
+                             f"{state['best_val']:.3g} at {state['best_epoch']}), saved {age:.0f} min ago{idle}"
+                             + ("" if idle else _fit_eta(state, cfg["dynamics"])))
             else:
                 lines.append(f"  bc  {path.stem}: step {state['step']} of {cfg['bc']['max_steps']}, "
                              f"saved {age:.0f} min ago{idle}")
@@ -102,6 +103,19 @@ def status(tasks) -> None:
         print(f"{task}: {cells} cells" + ("" if lines else ", nothing in progress"))
         if lines:
             print("\n".join(lines))
+
+
+def _fit_eta(state: dict, dyn: dict) -> str:
+    """Minutes left at the last five epochs' pace: at most (every epoch run), at least (early stopping's
+    patience running out from here, if no later epoch improves)."""
+    secs = [h["seconds"] for h in state.get("history", [])[-5:] if "seconds" in h]
+    if not secs:
+        return ""
+    per_epoch = sum(secs) / len(secs)
+    left = max(dyn["epochs"] - state["epoch"], 0)
+    patience = dyn.get("patience")
+    soonest = min(left, max(patience - state.get("bad_epochs", 0), 0)) if patience else left
+    return f"; {per_epoch:.0f} s/epoch, {soonest * per_epoch / 60:.0f}–{left * per_epoch / 60:.0f} min left"
 
 
 def _methods_of(task: str, wanted: list[str]) -> list[str]:

@@ -125,6 +125,9 @@ def test_controls_refuse_labels_they_cannot_trace_and_unknown_names():
     with pytest.raises(TransitionError, match="hold 50 transitions"):
         control_labels(labels, td, "states")  # labels of another (larger) buffer, or of a shard
     labels.set(("ccil", "source_index"), torch.arange(5))
+    with pytest.warns(UserWarning, match="cannot be checked"):  # no target state: the pairing is taken on trust
+        control_labels(labels, td, "states")
+    labels.set(("next", "observation"), td["observation"][:5].clone())
     with pytest.raises(OptionError, match="control"):
         control_labels(labels, td, "shuffled")
     with pytest.raises(TransitionError, match="lack"):

@@ -127,6 +127,11 @@ def _check_sources(labels: TensorDictBase, rows: TensorDictBase, source_obs: tor
     action): rows in another order than the labels' numbering (an ``ndim=2`` buffer's data as it was collected,
     a shuffled copy) would pair labels with strangers' actions, so they are refused instead."""
     if keys.next_observation not in labels.keys(True):
+        warnings.warn(
+            f"control_labels: the labels carry no {keys.next_observation!r}, so whether the rows at their "
+            "source_index are the transitions they came from cannot be checked (labels from CCILAugment carry "
+            "it). Rows in another order would pair labels with other transitions' actions; add the labels' "
+            "target states under that key to have it checked.", UserWarning, stacklevel=3)
         return
     target = labels.get(keys.next_observation).reshape(source_obs.shape).to(source_obs.dtype)
 
@@ -169,6 +174,7 @@ def control_labels(
         >>> expert = TensorDict(observation=torch.randn(8, 3), action=torch.randn(8, 1), batch_size=[8])
         >>> src = torch.tensor([0, 3, 5])
         >>> labels = TensorDict(observation=expert["observation"][src] + 0.1, action=torch.zeros(3, 1),
+        ...                     next=TensorDict(observation=expert["observation"][src], batch_size=[3]),
         ...                     ccil=TensorDict(source_index=src, batch_size=[3]), batch_size=[3])
         >>> rows = control_labels(labels, expert, "isotropic", seed=0)
         >>> torch.equal(rows["action"], expert["action"][src]), rows.shape

@@ -2,7 +2,9 @@
 
 import importlib
 import json
+import os
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -145,4 +147,9 @@ def test_campaign_status_reads_a_fits_pace_from_its_resume_file(tmp_path, monkey
     campaign.status(["hopper"])
     out = capsys.readouterr().out
     assert "epoch 10 of 100" in out and "30 s/epoch, 9–45 min left" in out  # 18 epochs × 30 s … 90 × 30 s
+    old = time.time() - 30 * 60  # saved half an hour ago: no worker is on it
+    os.utime(run / "dynamics" / "hopper_s40_reg_x.pt", (old, old))
+    campaign.status(["hopper"])
+    out = capsys.readouterr().out
+    assert "[not advancing]" in out and "min left" not in out
     sys.modules.pop("campaign", None)

@@ -153,3 +153,27 @@ def test_campaign_status_reads_a_fits_pace_from_its_resume_file(tmp_path, monkey
     out = capsys.readouterr().out
     assert "[not advancing]" in out and "min left" not in out
     sys.modules.pop("campaign", None)
+
+
+def test_a_prefit_fits_time_is_recorded_and_costed_for_every_seed_still_without_one(summarize, monkeypatch):
+    """A `--prefit` fit runs in its own process, so no cell's seconds hold it: `campaign.py` records its time
+    beside the cells (a resumed fit adds up its runs) and the cost table charges one fit per seed left."""
+    campaign = importlib.import_module("campaign")
+    monkeypatch.setattr(campaign, "ROOT", summarize.ROOT)
+    here = summarize.HERE
+    configs = here.parents[1] / "recipes" / "configs"
+    configs.mkdir(parents=True)
+    (configs / "hopper.json").write_text(json.dumps({"methods": ["bc", "ccil"],
+                                                     "labels": {"technique": "disturbed_action"}}))
+    campaign.record_prefit("hopper", 40, 1800.0, "cmd")
+    path = campaign.record_prefit("hopper", 40, 1800.0, "cmd")  # killed once and resumed: both runs count
+    assert json.loads(path.read_text())["seconds"] == 3600.0 and json.loads(path.read_text())["runs"] == 2
+    campaign.record_prefit("hopper", 1, 99999.0, "cmd")  # the development seed's: paid once, not per seed
+    for method in ("bc", "ccil"):
+        write_cell(here, "hopper", 40, method, {"0.0": 1.0})  # 10 s each, the fit in neither
+    lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
+    row = next(line for line in lines if line.startswith("| hopper")).split("|")
+    # 18 cells × 10 s left, and seeds 41-49's nine fits at seed 40's hour
+    assert float(row[5]) == pytest.approx((18 * 10 + 9 * 3600) / 3600, abs=0.05)
+    assert "+ 9 prefit fits at 60 min" in row[6] and "estimated" not in row[6]
+    sys.modules.pop("campaign", None)

@@ -31,6 +31,9 @@ evaluation seed) fits them side by side first, one process per seed on each core
         > runs/table/prefit.out 2>&1 &        # seeds 1 and 40 at once (bc_ccil.py --labels-only)
     nice -n 15 python results/table/campaign.py --root /work/campaign --tasks drone-gate --seeds 40
 
+(each finished prefit leaves its wall time in ``results/table/<task>/prefit/``: commit it with the cells, since
+the cost table in ``results/table.md`` counts it, and no cell's seconds hold it)
+
 A session's checkout starts without runs/ (resume files do not outlive it), so a stage longer than what is left
 of the session is lost: ``--methods bc noisebc noisebc-matched ccil ccil-states`` lands the core methods of one
 more seed first, with fewer workers than above.
@@ -54,6 +57,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import subprocess
 import sys
 import time
@@ -124,10 +128,28 @@ def _methods_of(task: str, wanted: list[str]) -> list[str]:
     return [m for m in methods if m in wanted]
 
 
+def record_prefit(task: str, seed: int, seconds: float, command: str) -> Path:
+    """Keep a prefit's wall time beside the cells, ``results/table/<task>/prefit/<task>_s<seed>.json``.
+
+    A cell's ``seconds`` holds the model fit only when the fit ran inside it; a prefit ran in its own
+    process, so without this record the campaign's cost table would leave the longest stage out. A
+    fit resumed over several runs adds each run's time (``runs`` counts them).
+    """
+    path = ROOT / "results" / "table" / task / "prefit" / f"{task}_s{seed}.json"
+    old = json.loads(path.read_text()) if path.exists() else {"seconds": 0.0, "runs": 0}
+    rec = {"task": task, "seed": seed, "seconds": old["seconds"] + seconds, "runs": old["runs"] + 1,
+           "command": command, "machine": f"{platform.machine()}, {os.cpu_count()} cores"}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(rec, indent=1) + "\n")
+    tmp.replace(path)  # never a half-written record
+    return path
+
+
 def prefit(args, env: dict, log: Path) -> None:
     """Every (task, seed)'s labels, development seeds first, ``args.jobs`` recipe processes at a time."""
     queue = [(task, seed) for task in args.tasks for seed in dict.fromkeys([*args.dev_seeds, *args.seeds])]
-    running: list[tuple[subprocess.Popen, str, float, object]] = []
+    running: list[tuple[subprocess.Popen, str, float, object, tuple[str, int]]] = []
     while queue or running:
         while queue and len(running) < args.jobs:
             task, seed = queue.pop(0)
@@ -148,15 +170,17 @@ def prefit(args, env: dict, log: Path) -> None:
             with log.open("a") as g:
                 g.write(f"# {time.strftime('%F %T')} {' '.join(cmd)}\n")
             running.append((subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT),
-                            f"{task} seed {seed}", time.time(), f))
+                            f"{task} seed {seed}", time.time(), f, (task, seed)))
         time.sleep(0 if args.dry_run else 5)
         for item in [r for r in running if r[0].poll() is not None]:
-            proc, name, t0, f = item
+            proc, name, t0, f, key = item
             f.close()
             running.remove(item)
             with log.open("a") as g:
                 g.write(f"# rc {proc.returncode} after {time.time() - t0:.0f}s: prefit {name}\n")
             print(f"  prefit {name}: rc {proc.returncode} after {time.time() - t0:.0f}s", flush=True)
+            if proc.returncode == 0:
+                record_prefit(*key, time.time() - t0, " ".join(proc.args))
 
 
 def main() -> None:

@@ -26,6 +26,7 @@ from campaign import REST, TABLE1  # noqa: E402
 METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg",
                 "ccil-online", "ccil-filtered", "ccil-selected")
 PROTOCOL_SEEDS = 10
+FIRST_SEED = 40  # the protocol's seeds are 40-49; lower ones are development seeds
 FAMILIES = {
     "MuJoCo locomotion": ("hopper", "walker2d", "halfcheetah", "ant"),
     "MetaWorld": ("coffee-pull", "button-press-topdown", "coffee-push", "drawer-close", "drawer-open",
@@ -130,8 +131,13 @@ def summarize_task(task):
         if c.get("audit", {}).get("labels"):
             audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
                                                      max(c["label_counts"]["generated"], 1)})
+    # model fits run by `campaign.py --prefit` in their own process: their time is in no cell's seconds
+    records = [json.loads(q.read_text()) for q in sorted((HERE / task / "prefit").glob("*.json"))]
+    prefit = {r["seed"]: r["seconds"] for r in records}
+    prefit_estimated = sorted(r["seed"] for r in records if r.get("estimated"))  # a lost log's fit, estimated
     return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
-            "seconds_by_seed": dict(seconds_by_seed), "audits": audits,
+            "seconds_by_seed": dict(seconds_by_seed), "prefit": prefit,
+            "prefit_estimated": prefit_estimated, "audits": audits,
             "geometry": geometry, "novelty": novelty, "models": models, "isotropic": isotropic}
 
 
@@ -352,9 +358,11 @@ def cost_lines(summaries) -> list[str]:
     """
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
     lines = ["## Campaign progress (cells' own wall time, `nice`, beside the campaign's other jobs)", "",
-             "A task's first seed also selects each method's BC width on the development seed and fits its models, so "
-             "while only seed 40 has run, its mean cell time overstates the later seeds' (an upper bound); tasks with "
-             "no cell yet take the estimate above.", "",
+             "A cell's time holds its own seed's model fit when the fit ran inside it; the BC width selection on the "
+             "development seed runs before any cell's clock starts (paid once, with seed 40) and is in none. Fits "
+             "that ran by `campaign.py --prefit` are in no cell: their recorded times (`<task>/prefit/`) are added, "
+             "one fit per protocol seed still without one. While only seed 40 has run, its mean is an upper bound "
+             "(those cells often ran beside two other jobs); tasks with no cell yet take the estimate above.", "",
              "| task | cells done | of | mean s/cell (seed 40 / later seeds) | remaining worker-hours | from |",
              "|---|---|---|---|---|---|"]
     total, upper = 0.0, False
@@ -364,7 +372,7 @@ def cost_lines(summaries) -> list[str]:
         if not path.exists():
             continue
         config = json.loads(path.read_text())  # the methods and labels the campaign runs now
-        s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}}
+        s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}, "prefit": {}}
         methods = config.get("methods", list(METHOD_ORDER[:5]))
         want, done = PROTOCOL_SEEDS * len(methods), len(s["cells"])
         # with backtrack labels ccil-states reuses ccil's cell (no cost): only the paid cells are left to run
@@ -392,6 +400,15 @@ def cost_lines(summaries) -> list[str]:
         else:
             lines.append(f"| {task} | 0 | {want} | – / – | not estimated yet | – |")
             continue
+        fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
+        if fits:  # each protocol seed still without its fit pays one more, at the measured fits' mean
+            fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s["prefit"])
+            left = PROTOCOL_SEEDS - len({seed for seed in fitted if seed >= FIRST_SEED})
+            remaining += max(left, 0) * float(np.mean(fits)) / 3600
+            guessed = [seed for seed in s.get("prefit_estimated", []) if seed >= FIRST_SEED]
+            source += (f" + {max(left, 0)} prefit fits at {np.mean(fits) / 60:.0f} min"
+                       + (f" (seed {', '.join(map(str, guessed))}'s fit time estimated, not measured)" if guessed
+                          else ""))
         total += remaining
         lines.append(f"| {task} | {done} | {want} | {shown} | {remaining:.1f} | {source} |")
     lines += ["", f"Remaining: about {total:.0f} worker-hours (cells' wall time under the campaign's load), about "

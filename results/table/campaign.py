@@ -41,8 +41,8 @@ more seed first, with fewer workers than above.
 (disjoint task lists: two workers never measure the same row; more workers than cores only share the
 cores, but a cheap row of its own lands sooner). Not for the long model fits: three 5-model ensemble fits (512×512,
 25,000 rows) on the two cores ran 33–36 s/epoch each against 17–19 s with two (2026-12-21), 27 % less work done
-in all (the processes evict each other's caches), so a third fit waits (``kill -STOP``/``-CONT``) rather than
-shares. A killed worker loses at most a minute of training and
+in all (not profiled; likely cache misses from the time slicing), so a third fit waits (``kill -STOP``/``-CONT``)
+rather than shares. A killed worker loses at most a minute of training and
 the evaluation it was running: dynamics fits and BC trainings resume from their files, trained policies are
 read back.
 

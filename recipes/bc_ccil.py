@@ -76,7 +76,8 @@ from torchrl.record.loggers import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
-from torchrl_ccil.dynamics import DynamicsConfig, flush_denormals  # noqa: E402
+from torchrl_ccil.dynamics import SLACK_FORMULATIONS, DynamicsConfig, flush_denormals  # noqa: E402
+from torchrl_ccil.dynamics.lipschitz import resolve_lipschitz_name  # noqa: E402
 from torchrl_ccil.labels import LabelConfig, control_labels, label_novelty, observation_scale  # noqa: E402
 from torchrl_ccil.suite import (  # noqa: E402
     TASKS,
@@ -104,6 +105,13 @@ SELECTION_DIR = Path(__file__).resolve().parents[1] / "results" / "trust"
 LABEL_KIND = {"noisebc-matched": "reg", "ccil": "reg", "ccil-states": "reg", "ccil-isotropic": "reg",
               "ccil-unreg": "unreg", "ccil-filtered": "ens", "ccil-selected": "sel", "ccil-online": "online"}
 SWEPT = ("lipschitz", "L", "lam", "sigma")  # what the bound's selection chooses (paper_grid)
+
+
+def slack_formulation(lipschitz: str) -> dict:
+    """``{"slack_formulation": ...}`` for the slack options whose meaning is the authors' (0.2), else ``{}``:
+    caches and resume files of 0.1's ``slack`` (now ``slack_lipschitz``) are never served under the new meaning."""
+    name = SLACK_FORMULATIONS.get(resolve_lipschitz_name(lipschitz))
+    return {"slack_formulation": name} if name not in (None, "v0") else {}
 
 
 def selected_options(task: str, selection_file: str = "") -> dict:
@@ -635,6 +643,7 @@ class Seed:
             keyed = {k: v for k, v in dyn.items() if not (k == "val_metric" and v == "mse")}  # added later
             if cfg.exclude_key:  # added later too: in the name only when set
                 keyed["exclude_key"] = cfg.exclude_key
+            keyed.update(slack_formulation(dyn["lipschitz"]))
             digest = hashlib.sha1(json.dumps([keyed, self.demo_digest], sort_keys=True,
                                              default=str).encode()).hexdigest()[:10]
             dyn["checkpoint"] = str(self.run_dir / "dynamics" / f"{cfg.task}_s{self.seed}_{kind}_{digest}.pt")
@@ -666,6 +675,8 @@ class Seed:
         parts = [dyn, lab, self.cfg.num_trajectories, self.cfg.demo_seed, self.cfg.audit_rows]
         if self.cfg.exclude_key:
             parts.append({"exclude_key": self.cfg.exclude_key})
+        if slack_formulation(self.cfg.dynamics.lipschitz):  # "slack" changed meaning in 0.2: no stale cache
+            parts.append(slack_formulation(self.cfg.dynamics.lipschitz))
         if kind == "ens":
             parts.append([self.cfg.filter_ensemble, self.cfg.filter_threshold])
         if self.cfg.clip_label_actions:  # in the key only when set: earlier caches stay valid

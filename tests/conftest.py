@@ -82,3 +82,24 @@ def linear_data():
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+def entry_point_calls(aug, model, arg) -> dict:
+    """Every public entry point that reads transitions, called with ``arg`` where a buffer belongs (``aug``: a fitted
+    augmenter, ``model``: a dynamics model): the non-buffer checks of the campaign and of the regression tests."""
+    from torchrl_ccil import CCILAugment
+    from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics, measure_dynamics, select_dynamics
+
+    tiny = dict(hidden_sizes=(4,), epochs=1, progress=False)
+    return {
+        "fit": lambda: CCILAugment(**tiny).fit(arg),
+        "generate": lambda: aug.generate(arg),
+        "write_labels": lambda: aug.write_labels(arg),
+        "row_ranges": lambda: aug.row_ranges(arg, 2),
+        "build_label_cache": lambda: aug.build_label_cache(arg),
+        "calibrate": lambda: aug.calibrate(arg),
+        "forward": lambda: aug(arg),
+        "fit_dynamics": lambda: fit_dynamics(arg, DynamicsConfig(**tiny)),
+        "measure_dynamics": lambda: measure_dynamics(model, arg),
+        "select_dynamics": lambda: select_dynamics(arg, [dict(epochs=1)], technique="backtrack", progress=False),
+    }

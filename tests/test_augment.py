@@ -316,12 +316,12 @@ def test_bad_inputs_raise_clearly(demos, tmp_path):
         aug.forward(td[:8].reshape(2, 4))
 
 
-def test_slack_model_discards_discontinuous_regions():
+def test_the_01_slack_model_discards_discontinuous_regions():
     td = jump_transitions()
     n = td.shape[0]
     rb = make_rb(td)
     opts = dict(
-        lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
+        lipschitz="slack_lipschitz", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
         hidden_sizes=(64, 64), epochs=100, patience=1000, progress=False,
     )
     aug = CCILAugment("backtrack", **opts).fit(rb)

@@ -94,11 +94,12 @@ def test_penalties_lower_the_local_constant_at_similar_fit(fitted, kind):
     assert reg.val_error["mean"] < 1.5 * base.val_error["mean"]
 
 
-def test_slack_finds_the_discontinuity():
+def test_the_01_slack_formulation_still_finds_the_discontinuity():
+    """``slack_lipschitz`` (0.1's ``slack``) is kept so its cells reproduce: its behaviour stays as it was."""
     td = jump_transitions()
     s, a = td["observation"], td["action"]
     cfg = DynamicsConfig(
-        lipschitz="slack", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
+        lipschitz="slack_lipschitz", L=0.5, sigma=0.2, slack_baseline=1.0, beta=1.0, slack_weight=0.1,
         epochs=100, patience=1000, **SMALL,
     )
     model, report = fit_dynamics(td, cfg)
@@ -274,9 +275,10 @@ class _KillAtEpoch:
 
 @pytest.mark.parametrize("options", [dict(lipschitz="sampled", L=0.5, lam=1.0, sigma=0.1),
                                      dict(lipschitz="spectral", L=1.0),
-                                     dict(lipschitz="slack", lam=1.0),
+                                     dict(lipschitz="slack", slack_weight=0.1),
+                                     dict(lipschitz="sampled_slack", lam=1.0),
                                      dict(lipschitz="sampled", L=0.5, lam=1.0, ensemble=3)],
-                         ids=["sampled", "spectral", "slack", "ensemble"])
+                         ids=["sampled", "spectral", "slack", "sampled_slack", "ensemble"])
 def test_a_killed_fit_resumes_to_the_uninterrupted_model(tmp_path, options):
     td = noisy_smooth(n=300)
     cfg = dict(epochs=8, patience=1000, seed=5, **SMALL, **options)

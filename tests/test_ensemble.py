@@ -115,7 +115,7 @@ def test_a_slack_ensemble_shares_its_slack_network_and_still_flags_the_discontin
     aug = CCILAugment("backtrack", ensemble=3, hidden_sizes=(32, 32), epochs=40, lipschitz="slack", progress=False,
                       max_disagreement="p99").fit(rb)
     reg = aug.report.regularizer
-    assert type(reg).__name__ == "SlackPenalty" and isinstance(aug.dynamics.residual_net, EnsembleResidualMLP)
+    assert type(reg).__name__ == "SlackWeights" and isinstance(aug.dynamics.residual_net, EnsembleResidualMLP)
     aug.generate(rb)
     c = aug.counts
     assert c.generated == sum(getattr(c, f) for f in FATES)

@@ -109,7 +109,7 @@ def test_state_dict_round_trips_into_an_unfitted_augmenter(case):
     assert fresh.report.to_dict() == aug.report.to_dict()
     assert (fresh._cache is None) == (aug._cache is None)
     if kw.get("lipschitz") == "slack":
-        assert type(fresh.report.regularizer).__name__ == "SlackPenalty"
+        assert type(fresh.report.regularizer).__name__ == "SlackWeights"
     # the sample-time stream continues where the original's was
     rb.append_transform(aug)
     rb2 = _buffer(data())

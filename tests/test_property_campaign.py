@@ -40,7 +40,7 @@ from torchrl_ccil.data import load_pickle_trajectories  # noqa: E402
 from torchrl_ccil.envs import make_env  # noqa: E402
 from torchrl_ccil.validation import CCILError  # noqa: E402
 
-from conftest import linear_dynamics  # noqa: E402
+from conftest import entry_point_calls, linear_dynamics  # noqa: E402
 
 SCALE = 10 if os.environ.get("HYPOTHESIS_PROFILE") == "long" else 1
 # CI (CI=true) explores the same inputs every run, so a landing never hinges on a new random draw;
@@ -108,6 +108,10 @@ def buffers(draw):
     if n and draw(st.integers(0, 6)) == 0:
         del td[draw(st.sampled_from(["observation", "action"]))]
         faults.append("missing")
+    if n and draw(st.integers(0, 6)) == 0:  # a next observation of another width (with or without a done key)
+        td.set(("next", "observation"), torch.randn(n, d + draw(st.sampled_from([-1, 1, 2])), generator=g)
+               if d > 1 else torch.randn(n, 2, generator=g))
+        faults.append("next_shape")
     if n and draw(st.booleans()):  # done flags, some D4RL-style zeroed next states
         done = torch.rand(n, 1, generator=g) < 0.2
         td.set(("next", "done"), done)
@@ -173,7 +177,7 @@ def test_buffers(case, technique, solver, epsilon):
         assert same(td, caller), "the caller's data was mutated"
         if res is None:
             return
-        assert not {"dtype", "missing"} & set(faults), f"bad input {faults} accepted silently"
+        assert not {"dtype", "missing", "next_shape"} & set(faults), f"bad input {faults} accepted silently"
         aug, labels, again, out = res
         flat = rb.storage[:].reshape(-1)
         assert same(rb.storage[:], before), "the storage was mutated"
@@ -199,19 +203,56 @@ def test_buffers(case, technique, solver, epsilon):
             e_src = expert["ccil", "source_index"]
             for key in ("observation", "action"):
                 assert torch.equal(expert[key], flat[key][e_src]), "expert rows changed"
-        # the transform path on the same buffer
-        rb2 = make_rb(td, storage, ndim, os.path.join(tmp, "second"))
-        rb2.append_transform(aug)
-        batch = outcome("buffers: transform", lambda: rb2.sample())
-        if batch is not None:
-            valid = batch.get(CCIL_MASK_KEY)
-            assert torch.isfinite(batch["observation"][valid].float()).all()
-            # TorchRL writes the sampler's index after the transform: it must still name each column's source row
-            expert, index = batch[:, 0], batch["index"]
-            assert index.shape[:2] == batch.shape and (index == index[:, :1]).all(), "the sampled index is wrong"
-            stored = rb2.storage[:]["observation"]
-            rows = stored[tuple(expert["index"].unbind(-1))] if stored.ndim == 3 else stored[expert["index"]]
-            assert torch.equal(expert["observation"], rows), "the sampled index names other rows"
+        # the transform path on the same buffer, with this augmenter and with one fitted elsewhere (a flat
+        # TensorDict of the same rows: the layout checks must hold on the buffer sampled, not the one fitted)
+        elsewhere = CCILAugment(technique, solver=solver, epsilon=epsilon, num_labels=2, delta=0.1,
+                                dynamics=linear_dynamics(A, B), chunk_size=7, seed=3, progress=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            elsewhere.fit(flat.clone())
+        for name, transform in (("transform", aug), ("fitted elsewhere", elsewhere)):
+            rb2 = make_rb(td, storage, ndim, os.path.join(tmp, name.replace(" ", "-")))
+            rb2.append_transform(transform)
+            check_sampled(rb2, outcome(f"buffers: {name}", lambda: rb2.sample()))
+
+
+def check_sampled(rb2, batch) -> None:
+    """A sampled [B, 1 + k] batch: finite valid labels, and TorchRL's index naming each column's source row."""
+    if batch is not None:
+        valid = batch.get(CCIL_MASK_KEY)
+        assert torch.isfinite(batch["observation"][valid].float()).all()
+        # TorchRL writes the sampler's index after the transform: it must still name each column's source row
+        expert, index = batch[:, 0], batch["index"]
+        assert index.shape[:2] == batch.shape and (index == index[:, :1]).all(), "the sampled index is wrong"
+        stored = rb2.storage[:]["observation"]
+        rows = stored[tuple(expert["index"].unbind(-1))] if stored.ndim == 3 else stored[expert["index"]]
+        assert torch.equal(expert["observation"], rows), "the sampled index names other rows"
+
+
+# ------------------------------------------------------------------ non-buffers
+NOT_BUFFERS = st.one_of(
+    st.text(max_size=8), st.binary(max_size=4), st.lists(st.floats(allow_nan=False), max_size=3),
+    st.dictionaries(st.sampled_from(["observation", "action"]), st.just(np.zeros((4, 2)))),
+    st.builds(lambda r, c: np.zeros((r, c)), st.integers(0, 5), st.integers(1, 3)), st.integers(), st.none(),
+    st.just(torch.zeros(4, 3)), st.just(object()),
+)
+ENTRY_POINTS = ["fit", "generate", "write_labels", "row_ranges", "build_label_cache", "calibrate", "forward",
+                "fit_dynamics", "measure_dynamics", "select_dynamics"]
+
+
+@settings(max_examples=150 * SCALE, **CAMPAIGN)
+@given(st.sampled_from(ENTRY_POINTS), NOT_BUFFERS)
+def test_non_buffers(entry, arg):
+    """Whatever is passed where a buffer or TensorDict belongs, the entry point names it before any work."""
+    n, d = 16, 2
+    s_, a_ = torch.randn(n, d), torch.randn(n, 1)
+    td = TensorDict(observation=s_, action=a_, next=TensorDict(observation=s_ + 0.1 * a_, batch_size=[n]),
+                    batch_size=[n])
+    model = linear_dynamics(0.1 * torch.eye(d), 0.1 * torch.ones(d, 1))
+    aug = CCILAugment("backtrack", dynamics=model, progress=False).fit(td)
+    calls = entry_point_calls(aug, model, arg)
+    result = outcome("non-buffers", calls[entry])
+    assert result is None, f"{entry}({type(arg).__name__}) was accepted"
 
 
 # ------------------------------------------------------------------ options

@@ -13,6 +13,7 @@ from torchrl.data import (
 from torchrl.objectives import BCLoss
 
 from torchrl_ccil import CCIL_LABELS_KEY, CCIL_MASK_KEY, CCILAugment
+from torchrl_ccil.data import TransitionError
 
 from conftest import linear_transitions
 
@@ -104,16 +105,17 @@ def test_every_sampler_gives_labelled_batches(sampler, technique):
     assert torch.isfinite(loss(rows)["loss_bc"])
 
 
-def test_columns_layout_with_slices_fails_in_torchrl_and_beside_is_the_documented_fix():
+def test_columns_layout_with_slices_is_refused_and_beside_is_the_documented_fix():
     """TorchRL writes SliceSampler's [B, 1] metadata into the batch after the transform: a [B, 1 + k] batch
-    cannot take it. This pins the reason ``layout="beside"`` exists (remove if TorchRL changes)."""
+    cannot take it (TorchRL's "Failed to set the metadata"). The augmenter refuses first, naming the fix
+    ``layout="beside"``, on the buffer being sampled."""
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N), sampler=SliceSampler(slice_len=10, traj_key="episode"),
                                 batch_size=80)
     rb.extend(_data())
     with pytest.warns(UserWarning, match="layout='beside'"):
         aug = CCILAugment("backtrack", **OPTS).fit(rb)
     rb.append_transform(aug)
-    with pytest.raises(RuntimeError, match="Failed to set the metadata"):
+    with pytest.raises(TransitionError, match="SliceSampler.*layout='beside'"):
         rb.sample()
 
 

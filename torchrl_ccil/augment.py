@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import sys
+import threading
 import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.transforms import Compose, Transform
 from tqdm.auto import tqdm
 
@@ -39,7 +41,7 @@ from .data.transitions import (
 )
 from .dynamics.ensemble import EnsembleResidualMLP
 from .dynamics.functional import as_residual_function, check_dynamics_module
-from .dynamics.lipschitz import LipschitzConfig, SlackPenalty, make_regularizer
+from .dynamics.lipschitz import LearnedSlack, LipschitzConfig, make_regularizer
 from .dynamics.model import ACTIVATIONS, DynamicsModel, ResidualMLP
 from .dynamics.selection import SelectionResult, select_dynamics
 from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
@@ -63,7 +65,7 @@ from .labels.layout import (
     dtypes_of,
     reject_unrepresentable,
 )
-from .validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int
+from .validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_seed
 
 __all__ = ["CCIL_LABELS_KEY", "CCIL_MASK_KEY", "CORRECTIVE_KEY", "LAYOUTS", "SEEDINGS", "CCILAugment", "chunk_seed"]
 
@@ -162,9 +164,11 @@ class CCILAugment(Transform):
             each and keeps the one with the smallest bound objective for ``technique``
             (App. E.9; :func:`~torchrl_ccil.dynamics.select_dynamics`), report in ``aug.selection``.
         slack_threshold: with a model trained with ``lipschitz="slack"``, labels are not
-            made from rows whose slack ``λ_j`` fell below ``slack_threshold · λ̄``: the
-            model found the dynamics discontinuous there (the paper discards those
-            regions). Counted as ``discontinuous``. ``None`` disables it.
+            made from rows whose learned weight ``sigmoid(λ(s, a))`` fell below ``slack_threshold``:
+            the model found the dynamics discontinuous there and stopped fitting them (the paper
+            discards those regions). Counted as ``discontinuous``. (``"slack_lipschitz"``, the
+            0.1 formulation: its slack over the baseline, ``λ_j / λ̄`` in ``[0, 2]``.) ``None``
+            disables it.
         chunk_size: labels solved at once (bounds memory on large storages). Chunks lie on a
             fixed grid over the storage's rows (``chunk_size // num_labels`` rows each for
             ``disturbed_action``), which is also the grain of ``rows=`` ranges.
@@ -287,7 +291,7 @@ class CCILAugment(Transform):
                                            allow_none=True)
         self.max_disagreement = max_disagreement
         chunk_size = check_int("chunk_size", chunk_size, minimum=1)
-        seed = check_int("seed", seed)
+        seed = check_seed("seed", seed)
         self.seeding = check_choice("seeding", seeding, SEEDINGS)
         check_bool("progress", progress)
         check_bool("cache_labels", cache_labels)
@@ -333,7 +337,8 @@ class CCILAugment(Transform):
             device=str(device), seed=seed, progress=progress, **model_and_training_options
         )
         if slack_threshold is not None and not 0 <= slack_threshold <= 2:
-            raise OptionError(f"slack_threshold must be in [0, 2] (slack lies in [0, 2λ̄]), got {slack_threshold}.")
+            raise OptionError(f"slack_threshold must be in [0, 2] (a slack model's weight lies in (0, 1); the "
+                              f"0.1 formulation's λ_j / λ̄ in [0, 2]), got {slack_threshold}.")
         self.slack_threshold = slack_threshold
         self.label_ratio = int(label_ratio)
         self.chunk_size = int(chunk_size)
@@ -341,6 +346,8 @@ class CCILAugment(Transform):
         self.device = torch.device(device)
         self.progress = progress
         self.logger = logger
+        if isinstance(dynamics, (ResidualMLP, EnsembleResidualMLP)):  # a bare residual net: as_residual_function
+            dynamics = DynamicsModel(dynamics, keys=keys)  # takes it; the module form reads and writes the keys
         self.dynamics = dynamics.to(self.device) if dynamics is not None else None
         self.selection: SelectionResult | None = None  # dynamics="select": every candidate's numbers
         self.report: DynamicsReport | None = None
@@ -348,6 +355,7 @@ class CCILAugment(Transform):
         self.label_summary = LabelSummary()
         self.cache_labels = bool(cache_labels)
         self._cache: LabelCache | None = None
+        self._count_lock = threading.Lock()
         self.reset_sample_counts()
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
 
@@ -530,8 +538,8 @@ class CCILAugment(Transform):
         gen = torch.Generator(device=self.device).manual_seed(self.seed)
 
         def solve(rows, offset):
-            where = f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}"
-            return self._label_rows(rows, offset, gen, 1, where)
+            sel = self._validated(rows, f"replay buffer rows {offset}..{offset + rows.batch_size[0] - 1}")
+            return self._label_rows(rows, sel, offset, gen, 1)
 
         self._cache = LabelCache.build(iter_storage_chunks(storage, self.chunk_size), solve, storage_layout(storage))
         return self
@@ -585,23 +593,34 @@ class CCILAugment(Transform):
         return getattr(dyn, "obs_dim", None), getattr(dyn, "action_dim", None)
 
     # --------------------------------------------------------------- labelling
-    def _label_rows(
-        self, rows: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int, where: str
-    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Candidate labels of ``rows`` as solver tensors, and their fate tally (see ``label_tensors``)."""
-        constants = self._ready()
+    def _validated(self, rows: TensorDictBase, where: str, *, require_next: bool = False) -> TensorDictBase:
+        """The keys labelling reads, checked (:func:`~torchrl_ccil.data.validate_transitions`) before any work.
+
+        Every path runs it first: sampled, cached, offline, distributed. ``require_next``: the caller also writes
+        the rows' next observation (disturbed-action targets, ``write_labels(include_expert=True)``)."""
+        if not isinstance(rows, TensorDictBase):
+            raise TransitionError(f"{where}: expected a TensorDict of transitions, got {type(rows).__name__}.")
         k = self.keys
-        disturbed = self.label_config.technique == "disturbed_action"
         obs_dim, act_dim = self._dims
+        require_next = require_next or self.label_config.technique == "disturbed_action"
         present = set(rows.keys(include_nested=True, leaves_only=True))
-        keys = [k.observation, k.action] + ([k.next_observation] if disturbed or k.next_observation in present else [])
+        keys = [k.observation, k.action] + ([k.next_observation] if require_next or k.next_observation in present
+                                            else [])
         # the step counters travel with the selection: validation checks episode boundaries too
         keys += [key for key in (STEP_COUNT_KEY, NEXT_STEP_COUNT_KEY) if key in present]
         keys += [CORRECTIVE_KEY] if CORRECTIVE_KEY in present else []  # labels are refused as label sources
-        sel = validate_transitions(
-            rows.select(*keys).clone(False), require_next=disturbed, obs_dim=obs_dim, action_dim=act_dim,
-            where=where, keys=k,
+        return validate_transitions(
+            rows.select(*(key for key in keys if key in present)).clone(False), require_next=require_next,
+            obs_dim=obs_dim, action_dim=act_dim, where=where, keys=k,
         )
+
+    def _label_rows(
+        self, rows: TensorDictBase, sel: TensorDictBase, offset: int | None, generator: torch.Generator, draws: int
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Candidate labels of ``rows`` (validated as ``sel``) as solver tensors, and their fate tally."""
+        constants = self._ready()
+        k = self.keys
+        disturbed = self.label_config.technique == "disturbed_action"
         usable = usable_rows(rows, k).to(self.device)
         sel = sel.to(self.device)
         n = rows.batch_size[0]
@@ -629,12 +648,12 @@ class CCILAugment(Transform):
     def _trusted_rows(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
         """Rows outside the discontinuities found by a slack model (``None``: all rows)."""
         reg = getattr(self.report, "regularizer", None)
-        if self.slack_threshold is None or not isinstance(reg, SlackPenalty):
+        if self.slack_threshold is None or not isinstance(reg, LearnedSlack):
             return None
         if not isinstance(self.dynamics, DynamicsModel):
             return None
-        z = self.dynamics.residual_net.normalize_input(obs, action)
-        return reg.slack(z) >= self.slack_threshold * reg.config.slack_baseline
+        trust = reg.trust(self.dynamics.residual_net.normalize_input(obs, action))
+        return None if trust is None else trust >= self.slack_threshold
 
     @property
     def labels_per_row(self) -> int:
@@ -699,14 +718,17 @@ class CCILAugment(Transform):
         return start, stop
 
     def _iter_labels(self, rb, seed: int | None, progress: bool | None, rows: slice | None = None,
-                     index_offset: int = 0):
+                     index_offset: int = 0, require_next: bool = False):
         """Yield ``(offset, raw rows, accepted labels)`` chunk by chunk over the storage (or ``rows``).
 
         ``index_offset`` shifts ``source_index`` (and the chunk seeds): a shard of a larger
-        dataset labels its rows under their global indices.
+        dataset labels its rows under their global indices. ``require_next``: every row must carry a valid
+        next observation (the caller writes it).
         """
-        self._ready()
         storage = storage_of(rb)
+        seed = None if seed is None else check_seed("seed", seed)
+        index_offset = check_int("index_offset", index_offset, minimum=0)
+        self._ready()
         per_row = self.labels_per_row
         rows_per_chunk = self.rows_per_chunk
         base_seed = self.seed if seed is None else seed
@@ -724,8 +746,9 @@ class CCILAugment(Transform):
                 if self.seeding == "chunk":
                     gen = torch.Generator(device=self.device).manual_seed(chunk_seed(base_seed, offset))
                 where = f"replay buffer rows {offset}..{offset + chunk.batch_size[0] - 1}"
+                sel = self._validated(chunk, where, require_next=require_next)
                 check_done_rows(chunk, where, self.keys)  # storage order: a row's neighbour is its successor
-                t, tally = self._label_rows(chunk, offset, gen, per_row, where)
+                t, tally = self._label_rows(chunk, sel, offset, gen, per_row)
                 # labels that do not fit the buffer's dtype (float16 overflow): never written, counted
                 dtypes = dtypes_of(chunk, self.keys)
                 t, tally = reject_unrepresentable(t, dtypes, tally)
@@ -845,6 +868,7 @@ class CCILAugment(Transform):
         refused before anything is written.
         """
         storage = storage_of(rb)
+        check_bool("include_expert", include_expert)
         start, stop = self._check_rows(rows, num_transitions(storage))
         most = (stop - start) * (self.labels_per_row + int(include_expert))
         if out is None:
@@ -853,7 +877,8 @@ class CCILAugment(Transform):
         else:
             self._check_room(storage, storage_of(out), most, stop - start, include_expert)
         bound_eps = None
-        for offset, chunk, labels in self._iter_labels(rb, seed, progress, rows, index_offset):
+        for offset, chunk, labels in self._iter_labels(rb, seed, progress, rows, index_offset,
+                                                       require_next=include_expert):
             if include_expert:
                 if bound_eps is None:
                     bound_eps = BoundConstants.from_report(self.report, self.label_config.bound_percentile).epsilon
@@ -912,7 +937,7 @@ class CCILAugment(Transform):
         if self.report is not None:
             state["report"] = self.report.to_dict()
             reg = self.report.regularizer
-            if isinstance(reg, SlackPenalty):  # the only regularizer with state that labelling reads
+            if isinstance(reg, LearnedSlack):  # the only regularizers with state that labelling reads
                 cfg = reg.config
                 state["regularizer"] = {
                     "config": {**cfg.lipschitz_params(), "kind": cfg.kind, "slack_hidden": list(cfg.slack_hidden)},
@@ -970,6 +995,10 @@ class CCILAugment(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Sample-time augmentation: ``[B] -> [B, 1 + label_ratio]`` (``layout="columns"``), or the
         batch ``[B]`` with its labels ``[B, label_ratio]`` under ``"ccil_labels"`` (``"beside"``)."""
+        if not isinstance(tensordict, TensorDictBase):
+            raise TransitionError(
+                f"CCILAugment expects a sampled TensorDict batch [B], got {type(tensordict).__name__}."
+            )
         if tensordict.batch_dims != 1:
             raise TransitionError(
                 f"CCILAugment expects sampled batches of shape [B], got {tuple(tensordict.batch_size)}; "
@@ -983,19 +1012,8 @@ class CCILAugment(Transform):
                 f"on the raw storage: its labels would be solved in another space than the batch's. Put it first "
                 f"(rb.insert_transform(0, aug)), or store the rows as the policy sees them and fit again."
             )
-        # inside TensorDictReplayBuffer.sample the batch holds the flat "index" stored at extend, replaced by the
-        # sampler's [B, ndim] one after the transform; a batch sampled first and passed in by hand has the latter,
-        # which the columns layout repeats in every label column (correct), and a plain ReplayBuffer writes none
-        index = tensordict.get("index", None)
-        if (self.layout == "columns" and self._columns_blocked is not None and isinstance(index, torch.Tensor)
-                and index.ndim == 1):
-            raise TransitionError(
-                f"this CCILAugment was fitted on a buffer with {self._columns_blocked}, whose [B, ndim] 'index' "
-                f"TorchRL writes into each sampled batch after the transform: a [B, 1 + label_ratio] batch cannot "
-                f"take it, or (label_ratio=1) takes it as one wrong number per element. Use CCILAugment(..., "
-                f"layout='beside'): the batch stays [B] with its index, the labels [B, label_ratio] under "
-                f"'ccil_labels'."
-            )
+        if self.layout == "columns":
+            self._check_columns_fit(tensordict)
         if CORRECTIVE_KEY in tensordict.keys() or CCIL_KEY in tensordict.keys() or CCIL_LABELS_KEY in tensordict.keys():
             raise TransitionError(
                 "CCILAugment got a batch that already holds CCIL fields ('is_corrective' / 'ccil'): this buffer "
@@ -1005,34 +1023,36 @@ class CCILAugment(Transform):
         k = self.label_ratio
         b = tensordict.batch_size[0]
         constants = self._ready()
+        sel = self._validated(tensordict, "sampled batch")  # before any work, the cache's lookup included
         rows_per_chunk = max(1, self.chunk_size // k)
         cached = None
         if self._cache is not None:  # backtrack with cache_labels: a gather, no model call
-            cached = self._cache.lookup(tensordict, tensordict.get(self.keys.observation),
-                                        tensordict.get(self.keys.action))
+            cached = self._cache.lookup(tensordict, sel.get(self.keys.observation), sel.get(self.keys.action))
         if cached is not None:
             labels, tally = cached
         elif b <= rows_per_chunk:  # the usual case: one sampled batch, one solve
-            labels, tally = self._label_rows(tensordict, None, self._generator, k, "sampled batch")
+            labels, tally = self._label_rows(tensordict, sel, None, self._generator, k)
         else:
             parts, tally = [], 0
             for lo in range(0, b, rows_per_chunk):
-                part, t_i = self._label_rows(tensordict[lo : lo + rows_per_chunk], None, self._generator, k,
-                                             "sampled batch")
+                part, t_i = self._label_rows(tensordict[lo : lo + rows_per_chunk], sel[lo : lo + rows_per_chunk],
+                                             None, self._generator, k)
                 parts.append(part)
                 tally = tally + t_i
             labels = {key: torch.cat([p_[key] for p_ in parts], 0) for key in parts[0]}
         if labels["observation"].device != tensordict.device and tensordict.device is not None:
             labels = {key: v.to(tensordict.device) for key, v in labels.items()}
         labels, tally = reject_unrepresentable(labels, dtypes_of(tensordict, self.keys), tally)
-        self._sample_generated += labels["observation"].shape[0]
-        self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
         acc = labels["accepted"]
         clipped = (labels["clipped"] & acc).sum() if "clipped" in labels else acc.new_zeros((), dtype=torch.int64)
         sums = torch.stack([acc.sum(), torch.where(acc, labels["distance"], 0.0).sum(),
                             torch.where(acc, labels["residual"], 0.0).sum(), clipped,
                             (self._beyond_data(labels["action"]) & acc).sum()])
-        self._sample_sums = self._sample_sums + sums.to(self._sample_sums)  # stays on the device: no host sync
+        # a prefetching buffer samples from several threads at once: no count is lost between them
+        with self._count_lock:
+            self._sample_generated += labels["observation"].shape[0]
+            self._sample_tally = self._sample_tally + tally.to(self._sample_tally.device)
+            self._sample_sums = self._sample_sums + sums.to(self._sample_sums)  # stays on the device: no host sync
         out = sampled_columns(tensordict, labels, k, constants.epsilon, self.keys)
         if self.layout == "columns":
             return out
@@ -1041,6 +1061,54 @@ class CCILAugment(Transform):
                 if key in out.keys(True)]
         tensordict.set(CCIL_LABELS_KEY, out[:, 1:].select(*kept, CORRECTIVE_KEY, CCIL_KEY))
         return tensordict
+
+    def _host_buffer(self):
+        """The replay buffer sampling through this transform right now, or ``None`` (called by hand).
+
+        TorchRL gives a transform no reference to its buffer (``append_transform`` only appends it to a
+        ``Compose``), and the layout's safety depends on the buffer's storage and sampler, whatever buffer ``fit``
+        saw. So read it from the caller: ``ReplayBuffer._sample`` is a few frames up (in its own thread under
+        ``prefetch``), and the buffer is the one whose transforms hold this augmenter.
+        """
+        frame = sys._getframe(2)
+        for _ in range(16):
+            if frame is None:
+                return None
+            owner = frame.f_locals.get("self")
+            if isinstance(owner, ReplayBuffer):
+                compose = getattr(owner, "_transform", None)
+                transforms = compose.transforms if isinstance(compose, Compose) else []
+                return owner if any(t is self for t in transforms) else None
+            frame = frame.f_back
+        return None
+
+    def _check_columns_fit(self, tensordict: TensorDictBase) -> None:
+        """Refuse to sample where TorchRL's metadata cannot fit a ``[B, 1 + label_ratio]`` batch (or fits wrongly).
+
+        TorchRL writes each batch's ``[B, ndim]`` ``index`` after the transform: a ``[B, 2]`` batch
+        (``label_ratio=1``) takes it as one wrong number per element, silently; a SliceSampler's ``[B, 1]`` flags
+        never fit. Checked on the buffer being sampled (an augmenter fitted elsewhere is appended anywhere);
+        without one (a batch passed by hand), on what ``fit`` saw."""
+        rb = self._host_buffer()
+        if rb is not None:
+            storage = rb.storage
+            ndim = len(getattr(storage, "shape", ()) or ()) if len(storage) else 1
+            if isinstance(getattr(rb, "_sampler", None), SliceSampler):
+                blocked = "a SliceSampler"
+            else:
+                blocked = f"an ndim={ndim} storage" if ndim > 1 else None
+        else:
+            index = tensordict.get("index", None)
+            # a batch sampled first and passed in by hand carries the sampler's [B, ndim] index, which the columns
+            # layout repeats in every label column (correct); inside a buffer it is the flat one stored at extend
+            blocked = self._columns_blocked if isinstance(index, torch.Tensor) and index.ndim == 1 else None
+        if blocked is not None:
+            raise TransitionError(
+                f"this buffer has {blocked}, whose sampling metadata ([B, ndim] 'index', a slice's flags) TorchRL "
+                f"writes into each batch after the transform: a [B, 1 + label_ratio] batch cannot take it, or "
+                f"(label_ratio=1) takes it as one wrong number per element. Use CCILAugment(..., layout='beside'): "
+                f"the batch stays [B] with its metadata, the labels [B, label_ratio] under 'ccil_labels'."
+            )
 
     def _preceded_in_buffer(self) -> bool:
         """Whether a transform other than an augmenter runs before this one in the Compose holding it."""
@@ -1052,6 +1120,16 @@ class CCILAugment(Transform):
         transforms = list(compose.transforms)
         mine = next((i for i, t in enumerate(transforms) if t is self), 0)
         return any(not isinstance(t, CCILAugment) for t in transforms[:mine])
+
+    def __getstate__(self) -> dict:  # a lock neither pickles nor deep-copies: a copy gets its own
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else dict(self.__dict__)
+        state = dict(state)
+        state.pop("_count_lock", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        self._count_lock = threading.Lock()
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict  # writing to the buffer stores the expert data untouched

@@ -46,7 +46,7 @@ from .data.cache import atomic_write_json
 from .data.transitions import storage_of
 from .dynamics.model import DynamicsModel
 from .labels.generate import LabelCounts, LabelSummary
-from .validation import OptionError, OptionTypeError, check_float, check_int
+from .validation import OptionError, OptionTypeError, check_bool, check_float, check_int, check_seed
 
 
 def _ray():
@@ -149,6 +149,10 @@ class StorageSource:
         if isinstance(source, (str, os.PathLike)):
             source = [source]
         if isinstance(source, Sequence) and not isinstance(source, str):
+            wrong = [p for p in source if not isinstance(p, (str, os.PathLike))]
+            if wrong:
+                raise OptionTypeError(f"a list of sources holds shard folders (paths), got {type(wrong[0]).__name__} "
+                                      f"{wrong[0]!r}; pass a LazyMemmapStorage, its buffer, a folder or folders.")
             paths = [Path(p) for p in source]
             if not paths:
                 raise OptionError("no shard folders given.")
@@ -332,6 +336,8 @@ def write_labels_distributed(
     parts_per_worker = check_int("parts_per_worker", parts_per_worker, minimum=1)
     threads_per_worker = check_int("threads_per_worker", threads_per_worker, minimum=1)
     gpus_per_worker = check_float("gpus_per_worker", gpus_per_worker, minimum=0.0)
+    seed = None if seed is None else check_seed("seed", seed)
+    check_bool("include_expert", include_expert)
     if aug.device.type == "cuda" and gpus_per_worker == 0:
         raise OptionError("the augmenter runs on CUDA: give its workers GPUs (gpus_per_worker=1, or a fraction to "
                           "share one), or move it to the CPU (CCILAugment(..., device='cpu')).")

@@ -28,6 +28,7 @@ __all__ = [
     "OptionTypeError",
     "check_bool",
     "check_choice",
+    "check_seed",
     "check_float",
     "check_int",
     "check_sizes",
@@ -61,6 +62,19 @@ def check_int(name: str, value, *, minimum: int | None = None, maximum: int | No
         raise OptionError(f"{name} must be >= {minimum}, got {value}.")
     if maximum is not None and value > maximum:
         raise OptionError(f"{name} must be <= {maximum}, got {value}.")
+    return value
+
+
+SEED_RANGE = (-(1 << 63), (1 << 64) - 1)  # what torch.Generator.manual_seed takes
+
+
+def check_seed(name: str, value) -> int:
+    """An integer seed that torch's generators take (``-2**63 .. 2**64 - 1``), or a clear error."""
+    value = check_int(name, value)
+    low, high = SEED_RANGE
+    if not low <= value <= high:
+        raise OptionError(f"{name} must be an integer in [-2**63, 2**64 - 1] (what torch's generators take), got "
+                          f"{value}; pass e.g. {name}={value % (1 << 63)}.")
     return value
 
 

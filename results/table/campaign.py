@@ -125,6 +125,27 @@ def _fit_eta(state: dict, dyn: dict) -> str:
     return f"; {per_epoch:.0f} s/epoch, {soonest * per_epoch / 60:.0f}–{left * per_epoch / 60:.0f} min left"
 
 
+# The protocols. "table" (the default, fixed before any of its results, issue 36): seeds 40-44 of every row's core
+# methods and its control; racing 40-59 (its per-seed outcomes are bimodal: 0 % or > 50 %). "paper": the paper's
+# ten seeds of every method a row's config lists (its price is in results/table.md).
+CORE = ("bc", "noisebc", "ccil")
+CONTROL = {"disturbed_action": "ccil-states", "backtrack": "ccil-isotropic"}  # which ingredient does the work
+PROTOCOLS = ("table", "paper")
+RACING_SEEDS = tuple(range(40, 60))
+
+
+def protocol(task: str, name: str = "table") -> tuple[tuple[int, ...], tuple[str, ...]]:
+    """``(seeds, methods)`` a protocol runs on ``task`` (methods in the order of the task's config)."""
+    cfg = json.loads((ROOT / "recipes" / "configs" / f"{task}.json").read_text())
+    listed = cfg.get("methods", [])
+    if name == "paper":
+        return tuple(range(40, 50)), tuple(listed)
+    control = CONTROL[cfg.get("labels", {}).get("technique", "backtrack")]
+    wanted = (*CORE, control)
+    seeds = RACING_SEEDS if task == "f1tenth" else tuple(range(40, 45))
+    return seeds, tuple(m for m in listed if m in wanted) + tuple(m for m in wanted if m not in listed)
+
+
 def _methods_of(task: str, wanted: list[str]) -> list[str]:
     """``wanted`` in the order of the task's config, less those the config does not run."""
     methods = json.loads((ROOT / "recipes" / "configs" / f"{task}.json").read_text()).get("methods", [])
@@ -151,7 +172,8 @@ def record_prefit(task: str, seed: int, seconds: float, command: str) -> Path:
 
 def prefit(args, env: dict, log: Path) -> None:
     """Every (task, seed)'s labels, development seeds first, ``args.jobs`` recipe processes at a time."""
-    queue = [(task, seed) for task in args.tasks for seed in dict.fromkeys([*args.dev_seeds, *args.seeds])]
+    queue = [(task, seed) for task in args.tasks
+             for seed in dict.fromkeys([*args.dev_seeds, *(args.seeds or protocol(task, args.protocol)[0])])]
     running: list[tuple[subprocess.Popen, str, float, object, tuple[str, int]]] = []
     while queue or running:
         while queue and len(running) < args.jobs:
@@ -159,11 +181,9 @@ def prefit(args, env: dict, log: Path) -> None:
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
                    "--seeds", str(seed), "--labels-only", "--resume", "--threads", str(args.threads),
                    "--run-dir", f"runs/table/{task}", "--no-progress"]
-            if args.methods:
-                methods = _methods_of(task, args.methods)
-                if not methods:
-                    continue
-                cmd += ["--methods", *methods]
+            methods = [m for m in protocol(task, args.protocol)[1] if not args.methods or m in args.methods]
+            methods = _methods_of(task, methods) or methods  # the config's order; a control it does not list
+            cmd += ["--methods", *methods]
             print(" ".join(cmd), flush=True)
             if args.dry_run:
                 continue
@@ -189,7 +209,10 @@ def prefit(args, env: dict, log: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(TABLE1 + REST + DMC))
-    p.add_argument("--seeds", type=int, nargs="+", default=list(range(40, 50)))
+    p.add_argument("--protocol", choices=PROTOCOLS, default="table",
+                   help="table (default): seeds 40-44 of each row's bc, noisebc, ccil and control (racing 40-59); "
+                        "paper: seeds 40-49 of every method a row's config lists")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="only these of the protocol's seeds")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--methods", nargs="+", default=None,
                    help="only these methods of each task's config (default: all of them); the others' cells wait "
@@ -219,16 +242,21 @@ def main() -> None:
     if args.prefit:
         prefit(args, env, log)
         return
-    for seed in args.seeds:
+    plans = {task: protocol(task, args.protocol) for task in args.tasks}
+    seeds = sorted({s for seeds, _ in plans.values() for s in seeds if args.seeds is None or s in args.seeds})
+    for seed in seeds:
         for task in args.tasks:
+            task_seeds, methods = plans[task]
+            methods = [m for m in methods if not args.methods or m in args.methods]
+            if seed not in task_seeds or not methods:
+                continue  # not in this row's protocol, or none of the methods asked for
+            cells = ROOT / "results" / "table" / task / "cells"
+            methods = [m for m in methods if not (cells / f"{task}_s{seed}_{m}.json").exists()]
+            if not methods:
+                continue  # every cell already landed
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
-                   "--seeds", str(seed),
+                   "--seeds", str(seed), "--methods", *methods,
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
-            if args.methods:
-                methods = _methods_of(task, args.methods)
-                if not methods:
-                    continue  # none of them is this task's
-                cmd += ["--methods", *methods]
             print(" ".join(cmd), flush=True)
             if args.dry_run:
                 continue

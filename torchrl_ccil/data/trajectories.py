@@ -104,11 +104,17 @@ def trajectories_to_tensordict(
         if T < 1:
             continue
         rewards = traj.get("rewards")
-        reward = (
-            torch.zeros(T, 1)
-            if rewards is None
-            else _as_f32(rewards, "rewards", i)[:T].reshape(T, 1)
-        )
+        if rewards is None:
+            reward = torch.zeros(T, 1)
+        else:
+            reward = _as_f32(rewards, "rewards", i)  # [T', 1] or a [T', dim] array
+            if reward.shape[1] != 1:
+                raise TransitionError(f"trajectory {i}: 'rewards' must be one number per step, got shape "
+                                      f"{tuple(reward.shape)}.")
+            if reward.shape[0] < T:
+                raise TransitionError(f"trajectory {i}: {reward.shape[0]} rewards for {T} transitions; give one "
+                                      f"reward per action (or leave 'rewards' out).")
+            reward = reward[:T].reshape(T, 1)
         terminal = traj.get("terminals", traj.get("terminated", False))
         term = torch.zeros(T, 1, dtype=torch.bool)
         if np.ndim(terminal) == 0:

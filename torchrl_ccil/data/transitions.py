@@ -21,6 +21,8 @@ from dataclasses import dataclass, fields, replace
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
+from torchrl.data.replay_buffers.storages import Storage
 
 from ..validation import CCILError, OptionError, OptionTypeError
 
@@ -146,7 +148,8 @@ def validate_transitions(
     Args:
         td: a TensorDict with batch dims ``[N]`` holding ``"observation"``, ``"action"``
             and, if ``require_next``, ``("next", "observation")``.
-        require_next: whether ``("next", "observation")`` must be present.
+        require_next: whether ``("next", "observation")`` must be present (when present it is checked
+            either way: shape, dtype, finite values).
         obs_dim, action_dim: expected trailing sizes (e.g. a model's), if known.
         where: a name for the data used in error messages.
         keys: where observation, action and next observation live (:class:`TransitionKeys`).
@@ -168,8 +171,10 @@ def validate_transitions(
             f"{tuple(td.batch_size)}. Flatten it first, e.g. td.reshape(-1)."
         )
     names = keys
-    keys = [names.observation, names.action] + ([names.next_observation] if require_next else [])
     present = set(td.keys(include_nested=True, leaves_only=True))
+    # a next observation that is there is checked even where not required: labels and expert rows carry it
+    with_next = require_next or names.next_observation in present
+    keys = [names.observation, names.action] + ([names.next_observation] if with_next else [])
     missing = [k for k in keys if k not in present]
     if missing:
         hint = ("build it with torchrl_ccil.data.trajectories_to_tensordict, or name your keys with "
@@ -202,7 +207,7 @@ def validate_transitions(
             stacklevel=2,
         )
     obs, act = td.get(names.observation), td.get(names.action)
-    if require_next and td.get(names.next_observation).shape != obs.shape:
+    if with_next and td.get(names.next_observation).shape != obs.shape:
         raise TransitionError(
             f"{where}: {_key_str(names.next_observation)} has shape {tuple(td.get(names.next_observation).shape)} "
             f"but {_key_str(names.observation)} has {tuple(obs.shape)}."
@@ -394,13 +399,33 @@ def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torc
 
 
 def storage_of(rb) -> object:
-    """The storage of a TorchRL replay buffer (or a storage itself), with a clear error."""
-    storage = getattr(rb, "storage", rb)
-    if not hasattr(storage, "__getitem__") or not hasattr(storage, "__len__"):
-        raise OptionTypeError(
-            f"expected a TorchRL ReplayBuffer or Storage, got {type(rb).__name__}."
-        )
-    return storage
+    """The storage behind ``rb``: a TorchRL replay buffer's, a TorchRL storage itself, or a TensorDict of
+    transitions (itself). Anything else gets a clear error before any work: the one check every entry point that
+    reads transitions (``CCILAugment.fit``/``generate``/``write_labels``, ``fit_dynamics``, ``measure_dynamics``,
+    ``select_dynamics``, ``write_labels_distributed``) runs first.
+
+    Example:
+        >>> try:
+        ...     storage_of("demos.pkl")
+        ... except Exception as e:
+        ...     print(str(e)[:69])
+        expected a TorchRL ReplayBuffer, Storage or TensorDict of transitions
+    """
+    if isinstance(rb, (TensorDictBase, Storage)):
+        return rb
+    if isinstance(rb, ReplayBuffer):
+        return rb.storage
+    if isinstance(rb, (str, bytes)) or hasattr(rb, "__fspath__"):
+        hint = (" To read a file of demonstrations, load it first: torchrl_ccil.data.load_pickle_trajectories(path, "
+                "allow_pickle=True), then torchrl_ccil.data.make_replay_buffer(td).")
+    elif isinstance(rb, dict) or hasattr(rb, "__array__"):
+        hint = (" Wrap arrays in a TensorDict: TensorDict(observation=obs, action=act, next=TensorDict("
+                "observation=next_obs, batch_size=[N]), batch_size=[N]) (torch.as_tensor for NumPy arrays).")
+    else:
+        hint = ""
+    raise OptionTypeError(
+        f"expected a TorchRL ReplayBuffer, Storage or TensorDict of transitions, got {type(rb).__name__}.{hint}"
+    )
 
 
 def storage_layout(storage) -> tuple[tuple[int, ...], tuple[int, ...]]:

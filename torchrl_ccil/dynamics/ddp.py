@@ -20,7 +20,7 @@ import torch.multiprocessing as mp
 
 from ..data.transitions import DEFAULT_KEYS, TransitionKeys
 from ..validation import OptionError, check_int
-from .lipschitz import SlackPenalty, make_regularizer
+from .lipschitz import LearnedSlack, make_regularizer
 from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
 from .training import DynamicsConfig, DynamicsReport, fit_dynamics
 
@@ -92,7 +92,7 @@ def fit_dynamics_ddp(
     net.load_state_dict(saved["net"])
     net.to(cfg.device)
     reg = make_regularizer(cfg.lipschitz_config(), a["obs_dim"] + a["action_dim"])
-    if isinstance(reg, SlackPenalty):
+    if isinstance(reg, LearnedSlack):
         reg.load_state_dict(saved["regularizer"])
     report = DynamicsReport(**saved["report"], regularizer=reg)
     return DynamicsModel(net, keys=keys).eval(), report

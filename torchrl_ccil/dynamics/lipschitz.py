@@ -26,8 +26,12 @@ __all__ = [
     "LipschitzParams",
     "LipschitzRegularizer",
     "NoRegularizer",
+    "LearnedSlack",
     "SampledPenalty",
+    "SampledSlackPenalty",
+    "SLACK_FORMULATIONS",
     "SlackPenalty",
+    "SlackWeights",
     "SpectralClamp",
     "SpectralRegularizer",
     "make_regularizer",
@@ -44,8 +48,16 @@ ALIASES = {
     "jacobian": "jacobian",
     "soft_jac": "jacobian",
     "slack": "slack",
+    "sampled_slack": "sampled_slack",
+    "soft_sampling_slack": "sampled_slack",
+    "slack_lipschitz": "slack_lipschitz",
 }
-LIPSCHITZ_OPTIONS = ("none", "spectral", "sampled", "jacobian", "slack")
+LIPSCHITZ_OPTIONS = ("none", "spectral", "sampled", "jacobian", "slack", "sampled_slack", "slack_lipschitz")
+
+# The options with a learned per-row slack, and which formulation of it the name means. Fingerprints of fits and
+# caches carry it, so a model trained under an option's earlier meaning is never resumed or served under the new one
+# (until 0.1.x "slack" named what is now "slack_lipschitz").
+SLACK_FORMULATIONS = {"slack": "authors-weighted-mse", "sampled_slack": "authors-sampled", "slack_lipschitz": "v0"}
 
 
 @dataclass
@@ -60,7 +72,7 @@ class LipschitzParams:
         beta: sharpness β of the smooth-L0 surrogate ``1 - exp(-β|λ_j - λ̄|)`` (``slack``).
         slack_baseline: λ̄, the slack every sample is pulled toward (``slack``).
         slack_weight: weight of the smooth-L0 term (``slack``).
-        slack_hidden: hidden sizes of the slack network (``slack``).
+        slack_hidden: hidden sizes of the slack network (``slack``; the authors use the model's own sizes).
         jacobian_rows: rows per batch on which ``jacobian`` evaluates its penalty (cost control).
     """
 
@@ -98,8 +110,9 @@ def resolve_lipschitz_name(name: str) -> str:
 class LipschitzConfig(LipschitzParams):
     """A Lipschitz option and its numbers (see :class:`LipschitzParams`).
 
-    ``kind``: ``none``, ``spectral``, ``sampled``, ``jacobian`` or ``slack`` (the authors'
-    names ``spectral_normalization``, ``soft_sampling``, ``soft_jac`` also work).
+    ``kind``: ``none``, ``spectral``, ``sampled``, ``jacobian``, ``slack``, ``sampled_slack`` or
+    ``slack_lipschitz`` (the authors' names ``spectral_normalization``, ``soft_sampling``, ``soft_jac``,
+    ``soft_sampling_slack`` also work).
 
     Example:
         >>> LipschitzConfig(kind="soft_sampling", L=3.0).kind
@@ -245,13 +258,11 @@ class JacobianPenalty(LipschitzRegularizer):
         return mse + self.config.lam * pen, {"mse": mse.detach(), "penalty": pen.detach()}
 
 
-class SlackPenalty(SampledPenalty):
-    """``slack`` (Eq. 8): per-sample slack ``λ_j = g(s, a)`` weighs the sampled penalty.
+class LearnedSlack(SampledPenalty):
+    """Base of the slack options: a second network ``λ(z)`` (normalized state-action in, one value per row out),
+    trained with the model. Subclasses say how it enters the loss and what it says about a row (:meth:`trust`)."""
 
-    ``loss_j = MSE_j + λ_j·Lip_j + w·(1 − exp(−β|λ_j − λ̄|))``: where continuity cannot hold
-    (a discontinuity in the data), paying the bounded L0 cost and dropping ``λ_j`` is
-    cheaper than violating the fit, so the model stays smooth everywhere else.
-    """
+    restore_with_best = True  # early stopping returns the slack network of the chosen epoch with its model
 
     def __init__(self, config: LipschitzConfig, in_features: int) -> None:
         super().__init__(config)
@@ -261,19 +272,92 @@ class SlackPenalty(SampledPenalty):
             num_cells=list(config.slack_hidden),
             activation_class=nn.ReLU,
         )
+
+    def raw(self, z: torch.Tensor) -> torch.Tensor:
+        """The network's output per row, ``[B]``."""
+        return self.slack_net(z).squeeze(-1)
+
+    def trust(self, z: torch.Tensor) -> torch.Tensor | None:
+        """Per-row trust (higher: the model found the dynamics continuous there), ``[B]``, what
+        ``CCILAugment(slack_threshold=...)`` is compared with; ``None``: this option says nothing per row."""
+        return None
+
+
+class SlackWeights(LearnedSlack):
+    """``slack``, as the authors' code computes it: a learned per-row weight on the squared error.
+
+    ``w_j = sigmoid(λ(z_j)) ∈ (0, 1)``, ``loss = mean_j ‖w_j · (f(z_j) − y_j)²‖₂ − slack_weight · mean_j w_j``:
+    a row whose error norm exceeds ``slack_weight`` is cheaper to down-weight than to fit, so a few
+    discontinuous rows (a bounce off a wall) stop pulling the fit, and the model stays smooth everywhere
+    else. No Lipschitz penalty term (the authors' choice). ``L``, ``lam``, ``sigma`` are unused.
+
+    Example:
+        >>> import torch
+        >>> reg = make_regularizer(LipschitzConfig(kind="slack", slack_weight=0.1, slack_hidden=(8,)), in_features=3)
+        >>> loss, logs = reg(torch.nn.Linear(3, 2), torch.randn(16, 3), torch.randn(16, 2))
+        >>> sorted(logs)
+        ['mse', 'weight_mean']
+    """
+
+    def weight(self, z: torch.Tensor) -> torch.Tensor:
+        """The learned weight of each row's error, ``[B]`` in (0, 1)."""
+        return torch.sigmoid(self.raw(z))
+
+    def trust(self, z: torch.Tensor) -> torch.Tensor:
+        return self.weight(z)
+
+    def forward(self, net, z, y):
+        err = (net(z) - y).pow(2)
+        w = self.weight(z)
+        loss = (w * err.norm(dim=-1)).mean() - self.config.slack_weight * w.mean()
+        return loss, {"mse": err.detach().mean(), "weight_mean": w.detach().mean()}
+
+
+class SampledSlackPenalty(LearnedSlack):
+    """``sampled_slack`` (the authors' ``soft_sampling_slack``): plain MSE plus the sampled penalty scaled per row.
+
+    ``loss = MSE + λ·mean_j(s_j·Lip_j + 1 − exp(−0.1·mean|s|))`` with ``s_j = λ(z_j)`` unbounded (no sigmoid)
+    and ``Lip_j`` the sampled violation of :class:`SampledPenalty`. (The authors' tensors broadcast ``[B, 1]``
+    slacks against ``[B·n_samples]`` violations, which makes ``s_j·Lip_j`` a product of means; here each row's
+    slack meets its own violations, as the equation reads.) The slack is unbounded below, so it carries no
+    per-row trust (:meth:`trust` is ``None``).
+    """
+
+    def forward(self, net, z, y):
+        out = net(z)
+        mse = _mse_per_sample(out, y).mean()
+        lip_j = self.violation(net, z, out)
+        s = self.raw(z)
+        pen = (s * lip_j).mean() + 1.0 - torch.exp(-0.1 * s.abs().mean())
+        return mse + self.config.lam * pen, {"mse": mse.detach(), "penalty": lip_j.detach().mean(),
+                                             "slack_mean": s.detach().mean()}
+
+
+class SlackPenalty(LearnedSlack):
+    """``slack_lipschitz``: this library's 0.1 reading of Eq. 8, a per-row slack ``λ_j`` on the sampled penalty.
+
+    ``loss_j = MSE_j + λ_j·Lip_j + w·(1 − exp(−β|λ_j − λ̄|))``, ``λ_j = 2λ̄·sigmoid(g(z_j))``. Not the authors':
+    the squared error stays unweighted, so a few discontinuous rows still dominate the fit (on a synthetic wall
+    its error on the smooth rows is 4.5× a model's trained without the bounce rows, worse than plain MSE;
+    ``tests/test_slack.py``). Kept so that the cells made with it (marked as such in the results) reproduce.
+    """
+
+    restore_with_best = False  # 0.1 returned the last epoch's slack network beside the best epoch's model
+
+    def __init__(self, config: LipschitzConfig, in_features: int) -> None:
+        super().__init__(config, in_features)
         # every slack starts at the baseline λ̄ (sigmoid(0) = 1/2)
         with torch.no_grad():
             self.slack_net[-1].weight.mul_(0.01)
             self.slack_net[-1].bias.zero_()
 
     def slack(self, z: torch.Tensor) -> torch.Tensor:
-        """Per-sample slack ``λ_j ∈ [0, 2λ̄]``, ``[B]``.
+        """Per-sample slack ``λ_j ∈ [0, 2λ̄]``, ``[B]`` (bounded: an unbounded one collapses to 0 early on)."""
+        return 2.0 * self.config.slack_baseline * torch.sigmoid(self.raw(z))
 
-        Bounded around λ̄ (``2λ̄·sigmoid``): early in training, when every sample violates
-        the constraint, an unbounded softplus slack collapses to 0 everywhere and its
-        gradient vanishes; this one recovers where the violation later disappears.
-        """
-        return 2.0 * self.config.slack_baseline * torch.sigmoid(self.slack_net(z)).squeeze(-1)
+    def trust(self, z: torch.Tensor) -> torch.Tensor:
+        """``λ_j / λ̄`` in ``[0, 2]`` (the baseline slack reads 1)."""
+        return self.slack(z) / self.config.slack_baseline
 
     def forward(self, net, z, y):
         c = self.config
@@ -307,4 +391,8 @@ def make_regularizer(config: LipschitzConfig, in_features: int) -> LipschitzRegu
         return SampledPenalty(config)
     if kind == "jacobian":
         return JacobianPenalty(config)
+    if kind == "slack":
+        return SlackWeights(config, in_features)
+    if kind == "sampled_slack":
+        return SampledSlackPenalty(config, in_features)
     return SlackPenalty(config, in_features)

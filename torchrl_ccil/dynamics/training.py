@@ -31,11 +31,28 @@ from ..data.transitions import (
     usable_rows,
     validate_transitions,
 )
-from ..validation import OptionError, OptionTypeError, check_bool, check_choice, check_float, check_int, check_sizes
+from ..validation import (
+    OptionError,
+    OptionTypeError,
+    check_bool,
+    check_choice,
+    check_float,
+    check_int,
+    check_seed,
+    check_sizes,
+)
 from .denormals import flush_denormals, zero_subnormals
 from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function
-from .lipschitz import LipschitzConfig, LipschitzParams, SpectralClamp, make_regularizer, resolve_lipschitz_name
+from .lipschitz import (
+    SLACK_FORMULATIONS,
+    LipschitzConfig,
+    LipschitzParams,
+    SlackWeights,
+    SpectralClamp,
+    make_regularizer,
+    resolve_lipschitz_name,
+)
 from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
 
 __all__ = [
@@ -188,7 +205,7 @@ class DynamicsConfig(LipschitzParams):
         for name in ("epochs", "batch_size", "patience", "lipschitz_rows", "chunk_size", "max_in_memory_bytes",
                      "ensemble"):
             setattr(self, name, check_int(name, getattr(self, name), minimum=1))
-        self.seed = check_int("seed", self.seed)
+        self.seed = check_seed("seed", self.seed)
         check_bool("progress", self.progress)
 
     def lipschitz_config(self) -> LipschitzConfig:
@@ -389,6 +406,14 @@ def _prediction_errors(f: ResidualFunction, data: TransitionTensors, chunk: int)
     return torch.cat(errs) if errs else torch.zeros(0)
 
 
+def _slack_weights(reg, net, data: TransitionTensors, chunk: int) -> torch.Tensor | None:
+    """The learned weight of each row of ``data`` under the ``slack`` option, ``None`` under any other."""
+    if not isinstance(reg, SlackWeights):
+        return None
+    parts = [reg.weight(net.normalize_input(obs, act)) for obs, act, _ in data.chunks(chunk)]
+    return torch.cat(parts) if parts else torch.zeros(0)
+
+
 @torch.no_grad()
 def _versus_no_change(f: ResidualFunction, model_err: torch.Tensor, data: TransitionTensors, chunk: int) -> dict:
     """The report's ``no_change_error``, ``beats_no_change`` and ``skill_by_dim`` for the rows ``model_err`` was
@@ -571,6 +596,9 @@ def _fit_fingerprint(cfg: DynamicsConfig, data: TransitionTensors) -> str:
     h = hashlib.sha1()
     opts = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _NOT_FINGERPRINTED
             and not (f.name in _ADDED_LATER and getattr(cfg, f.name) == _ADDED_LATER[f.name])}
+    formulation = SLACK_FORMULATIONS.get(resolve_lipschitz_name(cfg.lipschitz))
+    if formulation is not None and formulation != "v0":  # "slack" changed meaning in 0.2: never resume an old fit
+        opts["slack_formulation"] = formulation
     h.update(json.dumps(opts, sort_keys=True, default=str).encode())
     first = data.get(torch.zeros(1, dtype=torch.long, device=data.device))
     h.update(f"{len(data)} {[(t.dtype, tuple(t.shape[1:])) for t in first]}".encode())
@@ -764,7 +792,12 @@ def fit_dynamics(
                 check = val if len(val) else train
                 errs = _prediction_errors(f, check, cfg.chunk_size)
                 val_err = errs.pow(2).mean().item()
-                score = val_err if cfg.val_metric == "mse" else errs.mean().item()
+                w = _slack_weights(reg, net, check, cfg.chunk_size)
+                if w is None:
+                    score = val_err if cfg.val_metric == "mse" else errs.mean().item()
+                else:  # slack: held-out rows weigh as in training, or the rows it gave up on pick the epoch
+                    w = w / w.sum().clamp_min(1e-12)
+                    score = float((w * errs.pow(2)).sum()) if cfg.val_metric == "mse" else float((w * errs).sum())
             row = {"epoch": epoch, "train_loss": total / max(batches, 1), "val_mse": val_err,
                    "seconds": time.perf_counter() - t_epoch}  # training + validation of this epoch
             if cfg.val_metric != "mse":
@@ -777,6 +810,8 @@ def fit_dynamics(
             if score < best_val - 1e-12:
                 best_val, best_epoch, bad_epochs = score, epoch, 0
                 best_state = copy.deepcopy(net.state_dict())
+                if getattr(reg, "restore_with_best", False):  # the slack weights that go with these weights
+                    best_state = {"net": best_state, "reg": copy.deepcopy(reg.state_dict())}
             else:
                 bad_epochs += 1
                 if bad_epochs >= cfg.patience:
@@ -788,6 +823,9 @@ def fit_dynamics(
         if cfg.checkpoint is not None and not finished:
             snapshot(done=True)
         if best_state is not None:
+            if "net" in best_state and "reg" in best_state:
+                reg.load_state_dict(best_state["reg"])
+                best_state = best_state["net"]
             net.load_state_dict(best_state)
         net.eval()
 

@@ -31,7 +31,7 @@ from ..data.transitions import (
     num_transitions,
     read_transitions,
 )
-from ..validation import check_choice, check_int
+from ..validation import check_choice, check_seed
 from .layout import CCIL_KEY
 
 __all__ = ["CONTROLS", "ControlPrecisionWarning", "control_labels", "isotropic_states", "observation_scale"]
@@ -181,7 +181,7 @@ def control_labels(
         (True, torch.Size([3]))
     """
     control = check_choice("control", control, CONTROLS)
-    seed = check_int("seed", seed)
+    seed = check_seed("seed", seed)
     index_key = (CCIL_KEY, "source_index")
     missing = [k for k in (keys.observation, index_key) if k not in labels.keys(True)]
     if missing:

@@ -17,7 +17,9 @@ from ..envs.disturbance import Disturbance
 from ..validation import OptionError, OptionTypeError, check_int
 from .registry import task_spec
 
-__all__ = ["make_env"]
+__all__ = ["ENV_SEED_MAX", "make_env"]
+
+ENV_SEED_MAX = (1 << 32) - 1  # the largest seed every simulator here takes (MetaWorld, dm-control: below 2**32)
 
 
 def _check_batch_size(batch_size) -> torch.Size:
@@ -50,7 +52,7 @@ def make_env(
         task: a name in :data:`~torchrl_ccil.suite.TASKS` (``pendulum``, ``pendulum-wall``, ``hopper``,
             ``walker2d``, ``halfcheetah``, ``ant``, the MetaWorld names such as ``coffee-pull``).
         batch_size: batch of independent episodes simulated together (batched envs only).
-        seed: seeds the reset distribution and the disturbance noise.
+        seed: seeds the reset distribution and the disturbance noise (``0 .. 2**32 - 1``, for every task).
         obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
             (``"mix"``: ``(1 − n)·x + n·u``, the authors'; ``"gaussian"``: ``x + n·N(0, I)``).
         obs_noise_dims: the observation dims the sensor noise reaches (indices or a boolean
@@ -64,8 +66,9 @@ def make_env(
     """
     spec = task_spec(task)
     batch_size = _check_batch_size(batch_size)
-    if seed is not None:
-        seed = check_int("seed", seed)
+    if seed is not None:  # one range for every task, so a seed good for one is good for all: MetaWorld and
+        # dm-control take seeds below 2**32, Gymnasium none below 0
+        seed = check_int("seed", seed, minimum=0, maximum=ENV_SEED_MAX)
     if spec.reusable:
         options["reuse"] = bool(reuse)
     try:

@@ -87,6 +87,7 @@ from torchrl_ccil.suite import (  # noqa: E402
     make_expert,  # noqa: E402
     task_spec,
 )
+from torchrl_ccil.suite.cells import comparable_settings  # noqa: E402
 from torchrl_ccil.suite.report import (  # noqa: E402
     atomic_write_json,
     audit_labels,
@@ -134,7 +135,10 @@ class BCConfig:
     lr: float = 1e-3
     batch_size: int = 512
     max_steps: int = 30_000
-    """gradient steps (the length of the cosine schedule)"""
+    """gradient steps (the length of the cosine schedule), when epochs is 0"""
+    epochs: int = 0
+    """> 0: train epochs passes over the method's own training rows instead (steps = ceil(epochs·rows/batch_size)),
+    the authors' d3rlpy budget, under which a method with more rows (expert + labels) trains longer"""
     schedule: Literal["cosine", "constant"] = "cosine"
     """learning rate: cosine-annealed to 0 over max_steps, or constant"""
     head: Literal["tanh", "tanh_data", "linear"] = "tanh"
@@ -186,6 +190,9 @@ class Config:
     """one of the suite's tasks (see the list in --help's epilog)"""
     preset: Literal["quick", "paper", "tiny"] = "quick"
     """quick: one seed, shorter training (minutes); paper: the table's protocol; tiny: a smoke test"""
+    config: str = ""
+    """a JSON file of settings merged over the task's own recipes/configs/<task>.json (same keys), before the
+    preset and the command line: a variant of a row (e.g. recipes/configs/f1tenth-paper-budget.json)"""
     seeds: tuple[int, ...] = tuple(range(40, 50))
     select_seeds: tuple[int, ...] = (1,)
     """development seeds for the width selection (never evaluation seeds)"""
@@ -298,6 +305,15 @@ def parse_config(argv=None) -> Config:
     # and saved beside the cells
     base = _merge(Config(task=task, preset=preset), {"eval": {"noise": task_spec(task).eval_noise}})
     base = _merge(base, json.loads(task_file.read_text()))
+    variant = _flag(argv, "--config", "")
+    if variant:
+        if not Path(variant).is_file():
+            raise SystemExit(f"--config {variant}: no such file")
+        try:
+            extra = json.loads(Path(variant).read_text())
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"--config {variant}: not JSON ({e})") from None
+        base = _merge(base, {k: v for k, v in extra.items() if k not in ("task", "_comment")})
     base = _merge(base, PRESETS[preset])
     cfg = tyro.cli(Config, args=argv, default=base, description=__doc__.split("\n")[0] + "\n\n" + epilog)
     bad = set(cfg.methods) - set(METHODS)
@@ -457,10 +473,12 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     loss_fn = BCLoss(policy, loss_function=None if cfg.bc.loss == "l2" else cfg.bc.loss)  # None: BCLoss's own l2
     loss_fn.loss_mask_key = CCIL_MASK_KEY
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.bc.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, cfg.bc.max_steps) if cfg.bc.schedule == "cosine" else None
-    g = torch.Generator().manual_seed(seed)
     bs = cfg.bc.batch_size
     train = data["train"]
+    # the budget: a fixed number of steps, or (bc.epochs) passes over this method's own rows
+    total = cfg.bc.max_steps if cfg.bc.epochs == 0 else math.ceil(cfg.bc.epochs * train.shape[0] / bs)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, total) if cfg.bc.schedule == "cosine" else None
+    g = torch.Generator().manual_seed(seed)
     blocks = None
     if cfg.bc.balanced and "is_corrective" in train.keys():
         corrective = train["is_corrective"]
@@ -511,8 +529,8 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
             transform.load_state_dict(saved["online"])
     last_save = time.monotonic()
     step = start - 1
-    bar = tqdm(range(start, cfg.bc.max_steps), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False,
-               initial=start, total=cfg.bc.max_steps)
+    bar = tqdm(range(start, total), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False,
+               initial=start, total=total)
     for step in bar:
         if online is not None:
             batch = bc_rows(online.sample().reshape(-1))  # [B, 1 + k] → rows; rejected labels masked
@@ -526,7 +544,7 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
         optim.step()
         if sched is not None:
             sched.step()
-        if (step + 1) % cfg.bc.eval_every == 0 or step + 1 == cfg.bc.max_steps:
+        if (step + 1) % cfg.bc.eval_every == 0 or step + 1 == total:
             v = val_loss()
             logger.log_scalar("bc/val_loss", v, step=step)
             logger.log_scalar("bc/loss", loss.item(), step=step)
@@ -843,6 +861,7 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
 
 # where and how a run goes, not what it measures: a cell stays valid when only these change
 RUN_ONLY = frozenset({"seeds", "methods", "threads", "cells_dir", "run_dir", "resume", "labels_only", "progress",
+                      "config",
                       "dynamics.progress", "dynamics.device", "dynamics.chunk_size", "dynamics.max_in_memory_bytes",
                       "dynamics.checkpoint", "dynamics.checkpoint_seconds", "bc.checkpoint_seconds"})
 
@@ -864,7 +883,7 @@ def measured_config(config: dict) -> dict:
     walk(config, "")
     # added later: at their defaults every name and settings hash stays as it was
     for key, default in (("exclude_key", ""), ("bc.loss", "l2"), ("bc.obs_clip", 0.0), ("clip_label_actions", False),
-                         ("bound_label_states", False), ("eval.max_steps", 0)):
+                         ("bound_label_states", False), ("eval.max_steps", 0), ("bc.epochs", 0)):
         if flat.get(key) == default:
             flat.pop(key)
     return json.loads(json.dumps(flat))  # tuples as lists, as a cell reads back
@@ -927,7 +946,11 @@ def main(argv=None) -> list[dict]:
                                           for s in cfg.seeds for m in cfg.methods}
     for path in sorted([*cells_dir.glob("*.json"), *(cells_dir.parent / "select").glob("*.json")]):
         if path not in rewritten:
-            check_same_config(path, json.loads(path.read_text()).get("config", legacy), current)
+            cell = json.loads(path.read_text())
+            saved = cell.get("config", legacy)
+            method = cell.get("method")  # a BC cell depends on no model or label setting
+            check_same_config(path, None if saved is None else comparable_settings(method, saved),
+                              comparable_settings(method, current))
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
     code = code_version(Path(__file__).resolve().parent)  # the checkout this recipe runs from (a frozen worktree)
     seeds: dict[int, Seed] = {}

@@ -360,3 +360,23 @@ def test_labels_only_caches_each_seeds_labels_and_the_cells_run_reads_them_back(
     assert [c["method"] for c in cells] == ["ccil", "ccil-unreg"] and all(c["label_counts"]["accepted"] for c in cells)
     after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run" / "labels").glob("*.pt")}
     assert {n: after[n] for n in cached} == cached  # read back, not rebuilt
+
+
+def test_a_variant_config_and_the_authors_epoch_budget(tmp_path, monkeypatch):
+    """``--config`` merges a variant over the task's file; ``bc.epochs`` trains each method for that many passes
+    over its own rows, so CCIL (expert rows + labels) takes more steps than BC: the authors' racing budget."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    variant = tmp_path / "variant.json"
+    variant.write_text(json.dumps({"_comment": "x", "bc": {"epochs": 2, "batch_size": 64, "schedule": "constant"}}))
+    args = ["--task", "pendulum", "--preset", "tiny", "--methods", "bc", "ccil", "--run-dir", str(tmp_path / "run"),
+            "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--config", str(variant)]
+    by = {c["method"]: c for c in bc_ccil.main(args)}
+    for c in by.values():
+        assert c["config"]["bc.epochs"] == 2 and "config" not in c["config"]
+        assert c["bc"]["steps_run"] == math.ceil(2 * c["bc"]["train_rows"] / 64)
+    assert by["ccil"]["bc"]["steps_run"] > by["bc"]["bc"]["steps_run"]
+    with pytest.raises(SystemExit, match="no such file"):
+        bc_ccil.parse_config(["--task", "pendulum", "--config", str(tmp_path / "nope.json")])

@@ -37,7 +37,7 @@ def write_cell(here, task, seed, method, returns, config=None, code=None):
     (cells / f"{task}_s{seed}_{method}.json").write_text(json.dumps(cell))
 
 
-def test_glance_row_pairs_seeds_and_counts_the_goal(summarize):
+def test_glance_row_pairs_seeds_and_gives_the_verdict(summarize):
     here = summarize.HERE
     code = {"commit": "abcdef1234567890", "dirty": False}
     for seed, (bc, nbc, ccil) in {40: (100.0, 90.0, 130.0), 41: (110.0, 95.0, 150.0), 42: (90.0, 80.0, 100.0)}.items():
@@ -45,16 +45,47 @@ def test_glance_row_pairs_seeds_and_counts_the_goal(summarize):
             write_cell(here, "hopper", seed, method, {"0.0": r + 50, "0.01": r, "0.03": r - 50}, code=code)
     summarize.main()
     table = (summarize.ROOT / "results" / "table.md").read_text()
-    row = next(line for line in table.splitlines() if line.startswith("| hopper | 3 | 0.01 |"))
-    # paired over seeds: mean of (130-100, 150-110, 100-90) = 26.7; every resampled mean lies in [10, 40]
-    assert "+26.7 [" in row and row.split("|")[8].strip() == "ccil"
-    lo, hi = (float(x) for x in row.split("[")[1].split("]")[0].split(","))
-    assert 10.0 <= lo <= 26.7 <= hi <= 40.0
-    # the paired t interval (sd 15.3, t(2) 4.30: [-11.3, +64.6]) includes zero: no ✓ however the bootstrap looks
-    assert "✓" not in row and "✗" not in row
+    row = next(line for line in table.splitlines() if line.startswith("| hopper | 0.01 | 3 |")).split("|")
+    assert [c.strip() for c in row[4:7]] == ["100.0", "88.3", "126.7"]
+    # paired over seeds: mean of (130-100, 150-110, 100-90) = 26.7; the t interval (sd 15.3, t(2) 4.30)
+    assert row[7].strip() == "+26.7 [-11.3, +64.6] (3)"
+    assert row[8].strip() == "*unresolved*"  # no expert to say "level" by, and zero inside the interval
     assert "t [-11.3, +64.6] over 3 seeds (no difference resolved)" in table
-    assert "CCIL best of BC / NoiseBC / CCIL (seed means) on 1 of them" in table
     assert "Code of the cells: abcdef1234: 9." in table
+
+
+def test_glance_means_are_over_the_seeds_all_compared_methods_share(summarize):
+    """Walker2d's BC once included a seed CCIL lacked; every mean compared at a glance is over shared seeds."""
+    here = summarize.HERE
+    for seed, (bc, nbc, ccil) in {40: (100.0, 90.0, 130.0), 41: (110.0, 95.0, 150.0)}.items():
+        for method, r in (("bc", bc), ("noisebc", nbc), ("ccil", ccil)):
+            write_cell(here, "hopper", seed, method, {"0.01": r})
+    write_cell(here, "hopper", 43, "bc", {"0.01": 10_000.0})  # BC only: in no shared mean
+    write_cell(here, "hopper", 42, "bc", {"0.01": 120.0})
+    write_cell(here, "hopper", 42, "ccil", {"0.01": 120.0})  # BC and CCIL, no NoiseBC
+    (here / "hopper" / "expert.json").write_text(json.dumps({"eval": {"0.01": {"return_mean": 1000.0}}}))
+    summarize.main()
+    table = (summarize.ROOT / "results" / "table.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| hopper | 0.01 |")).split("|")
+    assert row[3].strip() == "2"  # the seeds BC, NoiseBC and CCIL share
+    assert [c.strip() for c in row[4:7]] == ["105.0", "92.5", "140.0"]
+    # CCIL − BC over the three seeds both have (30, 40, 0: mean 23.3), t interval [-28.6, +75.3] within ±5 % of
+    # the expert's 1000? no: 75.3 > 50, so unresolved
+    assert row[7].strip().startswith("+23.3 [") and row[7].strip().endswith("(3)")
+    assert row[8].strip() == "*unresolved*"
+    # the per-task table's unpaired means say so, and BC's there includes seed 43
+    assert "unpaired" in table and "| bc | 4 |" in table
+
+
+def test_level_needs_the_whole_interval_inside_five_percent_of_the_expert(summarize):
+    here = summarize.HERE
+    for seed, (bc, ccil) in {40: (1000.0, 1004.0), 41: (1000.0, 998.0), 42: (1000.0, 1003.0)}.items():
+        write_cell(here, "hopper", seed, "bc", {"0.01": bc})
+        write_cell(here, "hopper", seed, "ccil", {"0.01": ccil})
+    (here / "hopper" / "expert.json").write_text(json.dumps({"eval": {"0.01": {"return_mean": 3000.0}}}))
+    summarize.main()
+    table = (summarize.ROOT / "results" / "table.md").read_text()
+    assert "| *level* |" in next(line for line in table.splitlines() if line.startswith("| hopper | 0.01 |"))
 
 
 def test_two_seeds_bootstrap_is_their_range_and_the_t_interval_is_wide(summarize):
@@ -67,9 +98,21 @@ def test_two_seeds_bootstrap_is_their_range_and_the_t_interval_is_wide(summarize
 
 def test_a_row_of_two_configurations_is_refused(summarize):
     here = summarize.HERE
-    write_cell(here, "hopper", 40, "bc", {"0.0": 1.0}, config={"labels.delta": 0.1})
-    write_cell(here, "hopper", 41, "bc", {"0.0": 1.0}, config={"labels.delta": 0.3})
+    write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0}, config={"labels.delta": 0.1})
+    write_cell(here, "hopper", 41, "ccil", {"0.0": 1.0}, config={"labels.delta": 0.3})
     with pytest.raises(SystemExit, match="labels.delta"):
+        summarize.main()
+
+
+def test_bc_cells_depend_on_no_model_or_label_setting(summarize):
+    """A change of the slack loss (or any model or label setting) leaves a row's BC cells valid, not its CCIL ones."""
+    here = summarize.HERE
+    write_cell(here, "hopper", 40, "bc", {"0.0": 1.0}, config={"labels.delta": 0.1, "bc.lr": 1e-3})
+    write_cell(here, "hopper", 41, "bc", {"0.0": 1.0}, config={"labels.delta": 0.3, "bc.lr": 1e-3})
+    write_cell(here, "hopper", 41, "ccil", {"0.0": 1.0}, config={"labels.delta": 0.3, "bc.lr": 1e-3})
+    summarize.main()
+    write_cell(here, "hopper", 42, "bc", {"0.0": 1.0}, config={"labels.delta": 0.3, "bc.lr": 1e-2})
+    with pytest.raises(SystemExit, match="bc.lr"):
         summarize.main()
 
 
@@ -108,10 +151,12 @@ def test_a_row_whose_cells_fit_no_model_yet_is_costed_by_the_estimate(summarize)
     write_cell(here, "hopper", 40, "bc", {"0.0": 1.0})  # 10 s: a mean that leaves out every model fit
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
     row = next(line for line in lines if line.startswith("| hopper"))
-    assert row.endswith("| 29.0 | estimate (the cells so far fit no model) |")  # 29 of 30 cells left
+    # the table's protocol: seeds 40-44 of bc, noisebc, ccil and the control ccil-states, 19 of 20 left at the
+    # estimate's 30 h over its 10 seeds × 5 methods
+    assert row.endswith("| 11.4 | estimate (the cells so far fit no model) |") and "| 1 | 20 |" in row
     write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0})
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
-    assert next(line for line in lines if line.startswith("| hopper")).endswith("seed 40's mean (upper bound) |")
+    assert next(line for line in lines if line.startswith("| hopper")).endswith("first seed's mean (upper bound) |")
 
 
 def test_label_scatter_draws_labels_whose_distances_agree_to_float32_precision(tmp_path):
@@ -173,7 +218,8 @@ def test_a_prefit_fits_time_is_recorded_and_costed_for_every_seed_still_without_
         write_cell(here, "hopper", 40, method, {"0.0": 1.0})  # 10 s each, the fit in neither
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
     row = next(line for line in lines if line.startswith("| hopper")).split("|")
-    # 18 cells × 10 s left, and seeds 41-49's nine fits at seed 40's hour
-    assert float(row[5]) == pytest.approx((18 * 10 + 9 * 3600) / 3600, abs=0.05)
-    assert "+ 9 prefit fits at 60 min" in row[6] and "estimated" not in row[6]
+    # the table's protocol (bc, noisebc, ccil, ccil-states at seeds 40-44): 18 cells × 10 s left, and seeds
+    # 41-44's four fits at seed 40's hour
+    assert float(row[5]) == pytest.approx((18 * 10 + 4 * 3600) / 3600, abs=0.05)
+    assert "+ 4 prefit fits at 60 min" in row[6] and "estimated" not in row[6]
     sys.modules.pop("campaign", None)

@@ -69,7 +69,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 TABLE1 = ("hopper", "walker2d", "ant", "halfcheetah",
           "coffee-pull", "button-press-topdown", "coffee-push", "drawer-close")
-REST = ("pendulum", "pendulum-wall", "f1tenth", "drone-hover", "drone-circle", "drone-gate",
+REST = ("pendulum", "pendulum-wall", "f1tenth", "f1tenth-paper-budget", "drone-hover", "drone-circle", "drone-gate",
         "drawer-open", "window-close", "push", "soccer")
 # issue 16's Control Suite rows; dmc-walker-walk has no trained expert yet (results/experts.md), so no demos to run on
 DMC = ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin")
@@ -125,6 +125,10 @@ def _fit_eta(state: dict, dyn: dict) -> str:
     return f"; {per_epoch:.0f} s/epoch, {soonest * per_epoch / 60:.0f}–{left * per_epoch / 60:.0f} min left"
 
 
+# Rows that are a variant of a task: run as `bc_ccil.py --task <task> --config recipes/configs/<row>.json`, their
+# cells in results/table/<row>/cells/ (named by the task, as every cell)
+VARIANTS = {"f1tenth-paper-budget": "f1tenth"}
+
 # The protocols. "table" (the default, fixed before any of its results, issue 36): seeds 40-44 of every row's core
 # methods and its control; racing 40-59 (its per-seed outcomes are bimodal: 0 % or > 50 %). "paper": the paper's
 # ten seeds of every method a row's config lists (its price is in results/table.md).
@@ -134,15 +138,19 @@ PROTOCOLS = ("table", "paper")
 RACING_SEEDS = tuple(range(40, 60))
 
 
-def protocol(task: str, name: str = "table") -> tuple[tuple[int, ...], tuple[str, ...]]:
-    """``(seeds, methods)`` a protocol runs on ``task`` (methods in the order of the task's config)."""
-    cfg = json.loads((ROOT / "recipes" / "configs" / f"{task}.json").read_text())
+def protocol(task: str, name: str = "table", configs: Path | None = None) -> tuple[tuple[int, ...], tuple[str, ...]]:
+    """``(seeds, methods)`` a protocol runs on ``task`` (methods in the order of the task's config, then the
+    protocol's that it does not list). ``configs``: the folder of task configs (default: this checkout's)."""
+    folder = configs or ROOT / "recipes" / "configs"
+    cfg = json.loads((folder / f"{VARIANTS.get(task, task)}.json").read_text())
+    if task in VARIANTS:  # the variant's file overrides its task's, key by key
+        cfg = {**cfg, **json.loads((folder / f"{task}.json").read_text())}
     listed = cfg.get("methods", [])
     if name == "paper":
         return tuple(range(40, 50)), tuple(listed)
     control = CONTROL[cfg.get("labels", {}).get("technique", "backtrack")]
     wanted = (*CORE, control)
-    seeds = RACING_SEEDS if task == "f1tenth" else tuple(range(40, 45))
+    seeds = RACING_SEEDS if VARIANTS.get(task, task) == "f1tenth" else tuple(range(40, 45))
     return seeds, tuple(m for m in listed if m in wanted) + tuple(m for m in wanted if m not in listed)
 
 
@@ -250,13 +258,17 @@ def main() -> None:
             methods = [m for m in methods if not args.methods or m in args.methods]
             if seed not in task_seeds or not methods:
                 continue  # not in this row's protocol, or none of the methods asked for
-            cells = ROOT / "results" / "table" / task / "cells"
-            methods = [m for m in methods if not (cells / f"{task}_s{seed}_{m}.json").exists()]
+            row, task_name = task, VARIANTS.get(task, task)
+            cells = ROOT / "results" / "table" / row / "cells"
+            methods = [m for m in methods if not (cells / f"{task_name}_s{seed}_{m}.json").exists()]
             if not methods:
                 continue  # every cell already landed
-            cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
-                   "--seeds", str(seed), "--methods", *methods,
-                   "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{task}", "--no-progress"]
+            cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task_name, "--preset",
+                   "paper", "--seeds", str(seed), "--methods", *methods,
+                   "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{row}", "--no-progress"]
+            if row in VARIANTS:
+                cmd += ["--config", str(args.root / "recipes" / "configs" / f"{row}.json"),
+                        "--cells-dir", f"results/table/{row}/cells"]
             print(" ".join(cmd), flush=True)
             if args.dry_run:
                 continue

@@ -18,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_ccil.suite.cells import MODEL_FREE_METHODS, comparable_settings
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(HERE))
-from campaign import REST, TABLE1  # noqa: E402
+from campaign import REST, TABLE1, protocol  # noqa: E402
 
 METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg",
                 "ccil-online", "ccil-filtered", "ccil-selected")
@@ -32,7 +34,7 @@ FAMILIES = {
     "MetaWorld": ("coffee-pull", "button-press-topdown", "coffee-push", "drawer-close", "drawer-open",
                   "window-close", "push", "soccer"),
     "Drone": ("drone-hover", "drone-circle", "drone-gate"),
-    "Racing": ("f1tenth",),
+    "Racing": ("f1tenth", "f1tenth-paper-budget"),
     "Pendulum": ("pendulum", "pendulum-wall"),
     "DeepMind Control": ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"),
 }
@@ -62,13 +64,20 @@ def load(task: str):
     d = HERE / task
     cells = [json.loads(p.read_text()) for p in sorted((d / "cells").glob("*.json"))]
     recorded = [c for c in cells if "config" in c]
-    for c in recorded[1:]:  # the recipe refuses to write such a row; a hand-copied cell could still make one
-        first = recorded[0]["config"]
-        odd = sorted(k for k in first.keys() & c["config"].keys() if first[k] != c["config"][k])
-        if odd:
-            raise SystemExit(f"{d / 'cells'}: seed {c['seed']} {c['method']} was measured under other settings "
-                             f"({', '.join(odd)}) than seed {recorded[0]['seed']} {recorded[0]['method']}; a row is "
-                             f"one configuration: move the odd cells out.")
+    # the recipe refuses to write such a row; a hand-copied cell could still make one. A BC cell depends on no
+    # model or label setting (torchrl_ccil.suite.cells): every cell is compared with the row's first on the
+    # settings BC reads, and each model-using cell with the first model-using cell on all of them
+    with_model = [c for c in recorded if c["method"] not in MODEL_FREE_METHODS]
+    for c in recorded[1:]:
+        for first, names in ((recorded[0], "bc"), (with_model[0] if with_model else None, c["method"])):
+            if first is None or first is c:
+                continue
+            a, b = comparable_settings(names, first["config"]), comparable_settings(names, c["config"])
+            odd = sorted(k for k in a.keys() & b.keys() if a[k] != b[k])
+            if odd:
+                raise SystemExit(f"{d / 'cells'}: seed {c['seed']} {c['method']} was measured under other settings "
+                                 f"({', '.join(odd)}) than seed {first['seed']} {first['method']}; a row is one "
+                                 f"configuration: move the odd cells out.")
     expert = json.loads((d / "expert.json").read_text()) if (d / "expert.json").exists() else None
     config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
     return cells, expert, config
@@ -146,7 +155,8 @@ def task_section(task, s) -> list[str]:
     noises = list(config["eval"]["noise"]) if config else sorted({n for m in per.values() for n in m}, key=float)
     noises = [str(float(n)) for n in noises]
     has_success = any(v[1] is not None for m in per.values() for nn in m.values() for v in nn.values())
-    lines = [f"### {task}", ""]
+    lines = [f"### {task}", "", "Each method's mean ± std over its own seeds (unpaired: methods may have different "
+             "seeds; the paired differences below and the verdicts above use shared seeds only).", ""]
     head = "| method | seeds | " + " | ".join(f"n = {n}" for n in noises) + " |"
     lines += [head, "|---|---|" + "---|" * len(noises)]
     if expert:
@@ -349,79 +359,74 @@ def estimate_lines() -> list[str]:
     return lines
 
 
-def cost_lines(summaries) -> list[str]:
-    """What is done and what is left, in worker-hours, for every task of the campaign.
+def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[int, int, float, str, str]:
+    """``(cells done, cells wanted, worker-hours left, per-cell shown, source)`` of one row under a protocol.
 
-    A worker-hour is an hour of one campaign worker as it runs here (one thread, nice, beside the
-    other worker and whatever else shares the two cores): cells record their wall time, so the
-    remaining time is in the campaign's own units, not in quiet-machine CPU time.
-    """
+    Cells still missing are priced at the row's measured mean seconds per cell (seeds after the first where there
+    are some: the first seed's cells also paid its fits), else the estimate; a seed still without a model fit pays
+    one more at the recorded prefit fits' mean."""
+    seeds, methods = protocol(task, protocol_name, HERE.parents[1] / "recipes" / "configs")
+    have = {(c["seed"], c["method"]) for c in s["cells"]}
+    want = [(seed, m) for seed in seeds for m in methods]
+    done = sum(k in have for k in want)
+    missing = [k for k in want if k not in have]
+    first = [x for seed, xs in s["seconds_by_seed"].items() if seed == min(s["seconds_by_seed"]) for x in xs]
+    later = [x for seed, xs in s["seconds_by_seed"].items() if seed != min(s["seconds_by_seed"]) for x in xs]
+    if later:
+        per, source = float(np.mean(later)), "later seeds' mean"
+        shown = f"{np.mean(first):.0f} / {per:.0f}"
+    elif first:
+        per, source, shown = float(np.mean(first)), "first seed's mean (upper bound)", f"{np.mean(first):.0f} / –"
+        by_estimate = est[task]["campaign_s"] / (PROTOCOL_SEEDS * 5) if task in est else 0.0
+        if not any(c["method"] not in NO_MODEL for c in s["cells"]) and by_estimate > per:
+            per, source = by_estimate, "estimate (the cells so far fit no model)"  # their mean leaves out every fit
+    elif task in est:
+        per = est[task]["campaign_s"] / max(PROTOCOL_SEEDS * 5, 1)  # the estimate's 10 seeds × 5 methods
+        source, shown = "estimate", "– / –"
+    else:
+        return done, len(want), math.nan, "– / –", "not estimated yet"
+    hours = len(missing) * per / 3600
+    fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
+    if fits:
+        fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s["prefit"])
+        left = len({seed for seed, m in missing if m not in NO_MODEL and seed not in fitted})
+        hours += left * float(np.mean(fits)) / 3600
+        source += f" + {left} prefit fits at {np.mean(fits) / 60:.0f} min"
+    return done, len(want), hours, shown, source
+
+
+def cost_lines(summaries) -> list[str]:
+    """What is done and what is left of the table's protocol, in worker-hours, and the paper protocol's price.
+
+    A worker-hour is an hour of one campaign worker as it runs here (one thread, nice): cells record their wall
+    time, so the remaining time is in the campaign's own units. Cells timed before the table's protocol ran at
+    about two jobs per core; the protocol's own run keeps one process per core, so those means are upper bounds."""
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
-    lines = ["## Campaign progress (cells' own wall time, `nice`, beside the campaign's other jobs)", "",
-             "A cell's time holds its own seed's model fit when the fit ran inside it; the BC width selection on the "
-             "development seed runs before any cell's clock starts (paid once, with seed 40) and is in none. Fits "
-             "that ran by `campaign.py --prefit` are in no cell: their recorded times (`<task>/prefit/`) are added, "
-             "one fit per protocol seed still without one. While only seed 40 has run, its mean is an upper bound "
-             "(those cells often ran beside two other jobs); tasks with no cell yet take the estimate above.", "",
-             "| task | cells done | of | mean s/cell (seed 40 / later seeds) | remaining worker-hours | from |",
+    lines = ["## Campaign progress: the table's protocol (cells' own wall time)", "",
+             "Cells done and wanted under the table's protocol (`campaign.py --protocol table`), and the worker-hours "
+             "left at each row's measured mean seconds per cell (cells timed before this protocol ran beside other "
+             "jobs, about two per core: upper bounds; the protocol runs one single-thread process per core). A "
+             "cell's time holds its seed's model fit when the fit ran inside it; fits run by `campaign.py --prefit` "
+             "are added from their records (`<task>/prefit/`).", "",
+             "| task | cells done | of | mean s/cell (first seed / later seeds) | remaining worker-hours | from |",
              "|---|---|---|---|---|---|"]
-    total, upper = 0.0, False
+    totals = {"table": 0.0, "paper": 0.0}
     configs = HERE.parents[1] / "recipes" / "configs"
     for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
-        path = configs / f"{task}.json"
-        if not path.exists():
+        if not (configs / f"{task}.json").exists():
             continue
-        config = json.loads(path.read_text())  # the methods and labels the campaign runs now
         s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}, "prefit": {}}
-        methods = config.get("methods", list(METHOD_ORDER[:5]))
-        want, done = PROTOCOL_SEEDS * len(methods), len(s["cells"])
-        # with backtrack labels ccil-states reuses ccil's cell (no cost): only the paid cells are left to run
-        twin = config.get("labels", {}).get("technique") == "backtrack" and "ccil-states" in methods
-        to_pay = PROTOCOL_SEEDS * (len(methods) - twin) - sum("identical_to" not in c for c in s["cells"])
-        first = [x for seed, xs in s["seconds_by_seed"].items() if seed == min(s["seconds_by_seed"]) for x in xs]
-        later = [x for seed, xs in s["seconds_by_seed"].items() if seed != min(s["seconds_by_seed"]) for x in xs]
-        if later:
-            per = float(np.mean(later))
-            remaining, source = max(to_pay, 0) * per / 3600, "later seeds' mean"
-            shown = f"{np.mean(first):.0f} / {per:.0f}"
-        elif first:
-            per = float(np.mean(first))
-            remaining, source, upper = max(to_pay, 0) * per / 3600, "seed 40's mean (upper bound)", True
-            shown = f"{per:.0f} / –"
-            fitted = any(c["method"] not in NO_MODEL for c in s["cells"])
-            if not fitted and task in est:  # only BC-type cells so far: their mean leaves out every model fit
-                paid = PROTOCOL_SEEDS * (len(methods) - twin)
-                by_estimate = est[task]["campaign_s"] / 3600 * max(to_pay, 0) / paid
-                if by_estimate > remaining:
-                    remaining, source = by_estimate, "estimate (the cells so far fit no model)"
-        elif task in est:
-            remaining, shown = est[task]["campaign_s"] / 3600, "– / –"
-            source = "estimate" + (f" (its 5 methods; the config runs {len(methods)})" if len(methods) != 5 else "")
-        else:
-            lines.append(f"| {task} | 0 | {want} | – / – | not estimated yet | – |")
-            continue
-        fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
-        if fits:  # each protocol seed still without its fit pays one more, at the measured fits' mean
-            fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s["prefit"])
-            left = PROTOCOL_SEEDS - len({seed for seed in fitted if seed >= FIRST_SEED})
-            remaining += max(left, 0) * float(np.mean(fits)) / 3600
-            guessed = [seed for seed in s.get("prefit_estimated", []) if seed >= FIRST_SEED]
-            source += (f" + {max(left, 0)} prefit fits at {np.mean(fits) / 60:.0f} min"
-                       + (f" (seed {', '.join(map(str, guessed))}'s fit time estimated, not measured)" if guessed
-                          else ""))
-        total += remaining
-        lines.append(f"| {task} | {done} | {want} | {shown} | {remaining:.1f} | {source} |")
-    lines += ["", f"Remaining: about {total:.0f} worker-hours (cells' wall time under the campaign's load), about "
-              f"{total / 2:.0f} hours of wall time on the two cores (cells timed at about two jobs per core; "
-              "more workers share the same cores, so they change the order, not the total)"
-              + (" (upper bounds where only seed 40 has run)" if upper else "") + ".",
-              "", "Each working session here has about 3 hours on these two cores and may start from a fresh "
-              "checkout (the runs/ directory, with every resume file, carried over to the last three sessions but "
-              "is not guaranteed to), so the plan counts only stages that finish within a session: a row's seed "
-              "is one session's work at most (the drones' two 512×512 "
-              "fits on 216,000 rows, the longest, take about 2 hours of one core), and the total is some "
-              f"{total / 5:.0f} sessions at about 5 worker-hours each."]
-    return lines + [""]
+        done, want, hours, shown, source = remaining_hours(task, s, est, "table")
+        totals["table"] += 0.0 if math.isnan(hours) else hours
+        paper = remaining_hours(task, s, est, "paper")[2]
+        totals["paper"] += 0.0 if math.isnan(paper) else paper
+        lines.append(f"| {task} | {done} | {want} | {shown} | {fmt(hours)} | {source} |")
+    lines += ["", f"Remaining under the table's protocol: about {totals['table']:.0f} worker-hours, "
+              f"{totals['table'] / 2:.0f} hours of wall time on the two cores. The paper's protocol "
+              f"(`campaign.py --protocol paper`: seeds 40–49 of every method a row's config lists) would cost "
+              f"about {totals['paper']:.0f} worker-hours more from here ({totals['paper'] / 2:.0f} hours on two "
+              "cores), at the same per-cell means.", ""]
+    return lines
 
 
 def level_of(task: str, noises: list[str]) -> str | None:
@@ -431,91 +436,149 @@ def level_of(task: str, noises: list[str]) -> str | None:
     return noises[len(noises) // 2] if noises else None
 
 
-def glance_lines(summaries) -> list[str]:
-    """One line per task with cells: BC, NoiseBC and CCIL at the task's headline level, CCIL − BC with its interval.
+LEVEL_BAND = 0.05  # "level": the whole paired t interval within ±5 % of the expert's |return| (5 points of success)
+MIN_IQM_SEEDS = 2  # tasks in the cross-task interval estimate need at least this many seeds of both methods
 
-    The issue's goals as measured statements: "CCIL ≥ BC" holds for a task unless the 95 % interval of the
-    paired difference lies below zero; "best of three" is the highest seed-mean return among BC, NoiseBC, CCIL.
-    """
-    lines = ["## At a glance: BC, NoiseBC and CCIL at each task's headline noise level", "",
-             "The paper's evaluation noise where it ran the task (Table 1's level), otherwise the middle of the task's "
-             "levels. Mean return over seeds (success in parentheses where the task defines one); CCIL − BC: paired "
-             "over seeds, 95 % bootstrap interval (needs ≥ 2 seeds), and a ✓ / ✗ where the paired t interval also "
-             "excludes zero (at a few seeds the bootstrap is only the range of the seeds' differences); the larger "
-             "level's difference beside it. Every method and level is in the per-task tables below.", "",
-             "| task | seeds | n | BC | NoiseBC | CCIL | CCIL − BC | best of the three | CCIL − BC at the largest n |",
+
+def shared_seeds(per, methods, n) -> list[int]:
+    """The seeds at noise level ``n`` that every one of ``methods`` has a cell for."""
+    sets = [set(per.get(m, {}).get(n, {})) for m in methods]
+    return sorted(set.intersection(*sets)) if sets else []
+
+
+def headline(task: str, per, noises) -> tuple[str | None, int]:
+    """``(noise level, value index)`` a row's verdict is read at: return (index 0), success (1) on racing."""
+    return level_of(task, noises), 1 if task.startswith("f1tenth") else 0
+
+
+def verdict(task: str, s: dict) -> dict | None:
+    """The row's CCIL − BC verdict at its headline level, over the seeds both methods share.
+
+    *helps* / *hurts*: the paired Student-t 95 % interval lies above / below zero; *level*: it includes zero and
+    lies within ±``LEVEL_BAND`` of the expert's |score| at that level; otherwise *unresolved* (one seed is always
+    unresolved)."""
+    per = s["per"]
+    noises = sorted({n for m in per.values() for n in m}, key=float)
+    n, idx = headline(task, per, noises)
+    seeds = shared_seeds(per, ("bc", "ccil"), n) if n in noises else []
+    if not seeds:
+        return None
+    scale = 100.0 if idx else 1.0
+    a = {k: per["ccil"][n][k][idx] * scale for k in seeds}
+    b = {k: per["bc"][n][k][idx] * scale for k in seeds}
+    out = {"n": n, "seeds": len(seeds), "unit": "success points" if idx else "return",
+           "mean": float(np.mean([a[k] - b[k] for k in seeds]))}
+    r = paired_bootstrap(a, b)
+    if r is None:
+        return {**out, "word": "unresolved", "lo": None, "hi": None}
+    lo, hi = r[4], r[5]
+    expert = (s["expert"] or {}).get("eval", {}).get(n)
+    band = (LEVEL_BAND * 100.0 if idx else LEVEL_BAND * abs(expert["return_mean"])) if expert else None
+    if lo > 0:
+        word = "helps"
+    elif hi < 0:
+        word = "hurts"
+    elif band is not None and max(abs(lo), abs(hi)) <= band:
+        word = "level"
+    else:
+        word = "unresolved"
+    return {**out, "word": word, "lo": lo, "hi": hi}
+
+
+def reasons() -> dict:
+    """The measured reason, one sentence and a link, for each row where CCIL does not help (hand-written data)."""
+    path = HERE / "reasons.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def glance_lines(summaries) -> list[str]:
+    """One line per row: BC, NoiseBC, CCIL at the headline level over the seeds all three share, and the verdict.
+
+    Every mean compared here uses the seeds all compared methods share (the count is shown); each method's own
+    unpaired mean over all its seeds is only in the per-task tables."""
+    why = reasons()
+    lines = ["## Verdicts: does CCIL help BC? (paired over shared seeds)", "",
+             "At each row's headline noise level (the paper's where it ran the task, otherwise the middle of the "
+             "row's levels; racing: success rate, every other row: return). BC, NoiseBC and CCIL are means over the "
+             "seeds all three share (*seeds*); CCIL − BC is paired over the seeds BC and CCIL share (its count in "
+             "parentheses) with the paired Student-t 95 % interval (`scipy.stats.t`). Verdict: *helps* / *hurts* "
+             "where the interval excludes zero, *level* where it includes zero and lies within ±5 % of the "
+             "expert's |score| (±5 success points), else *unresolved*. For each row where CCIL does not help, the "
+             "measured reason (`results/table/reasons.json`, linking the measurement). Unpaired per-method "
+             "means over all their seeds are in the per-task tables below, labelled so.", "",
+             "| task | n | seeds | BC | NoiseBC | CCIL | CCIL − BC [t 95 %] (seeds) | verdict "
+             "| where CCIL does not help |",
              "|---|---|---|---|---|---|---|---|---|"]
-    t1 = {"measured": 0, "resolved_loss": 0, "best": 0, "resolved": 0}
+    words = defaultdict(list)
     for task in ALL_TASKS:
         s = summaries.get(task)
         if not s or not s["cells"]:
             continue
-        per = s["per"]
-        noises = sorted({n for m in per.values() for n in m}, key=float)
-        n = level_of(task, noises)
-        if n not in noises or not all(m in per and per[m].get(n) for m in ("bc", "ccil")):
+        v = verdict(task, s)
+        if v is None:
             continue
-        means, cols = {}, []
+        per, n = s["per"], v["n"]
+        idx = 1 if v["unit"] == "success points" else 0
+        three = shared_seeds(per, [m for m in ("bc", "noisebc", "ccil") if m in per], n)
+        cols = []
         for m in ("bc", "noisebc", "ccil"):
-            vals = list(per.get(m, {}).get(n, {}).values())
+            vals = [per[m][n][k] for k in three] if m in per and three else []
             if not vals:
                 cols.append("–")
                 continue
-            means[m] = float(np.mean([v[0] for v in vals]))
-            succ = [v[1] for v in vals if v[1] is not None]
-            cols.append(fmt(means[m]) + (f" ({100 * np.mean(succ):.0f} %)" if succ else ""))
+            ret = float(np.mean([x[0] for x in vals]))
+            succ = [x[1] for x in vals if x[1] is not None]
+            cols.append(fmt(ret) + (f" ({100 * np.mean(succ):.0f} %)" if succ else ""))
+        diff = (f"{v['mean']:+.1f} [{v['lo']:+.1f}, {v['hi']:+.1f}] ({v['seeds']})" if v["lo"] is not None
+                else f"{v['mean']:+.1f} ({v['seeds']})")
+        if idx:
+            diff += " pts"
+        note = "" if v["word"] == "helps" else why.get(task, "not measured yet")
+        words[v["word"]].append(task)
+        lines.append(f"| {task} | {n} | {len(three)} | " + " | ".join(cols) + f" | {diff} | *{v['word']}* | {note} |")
+    lines += ["", "Rows by verdict: " + "; ".join(f"*{w}* {len(ts)} ({', '.join(ts)})"
+                                                  for w, ts in sorted(words.items())) + ".", ""]
+    return lines + iqm_lines(summaries)
 
-        def diff(level):
-            a = {k: v[0] for k, v in per["ccil"].get(level, {}).items()}
-            b = {k: v[0] for k, v in per["bc"].get(level, {}).items()}
-            r = paired_bootstrap(a, b)
-            if r is None:
-                seeds = sorted(set(a) & set(b))
-                return (f"{a[seeds[0]] - b[seeds[0]]:+.1f} (1 seed)" if seeds else "–"), None
-            mark = " ✓" if r[4] > 0 else (" ✗" if r[5] < 0 else "")
-            return f"{r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}]{mark}", r
 
-        shown, r = diff(n)
-        best = max(means, key=means.get)
-        nseeds = len(set(per["ccil"][n]) & set(per["bc"][n]))
-        largest = noises[-1]
-        lines.append(f"| {task} | {nseeds} | {n} | " + " | ".join(cols) + f" | {shown} | {best} | "
-                     + (diff(largest)[0] if largest != n else "–") + " |")
-        if task in TABLE1:
-            t1["measured"] += 1
-            t1["best"] += best == "ccil"
-            if r is not None:
-                t1["resolved"] += 1
-                t1["resolved_loss"] += r[5] < 0
-    goals = []
-    for task in FAMILIES["Drone"]:  # the goal: CCIL within 10 % of the expert's return where BC is not
+def iqm_lines(summaries) -> list[str]:
+    """The one claim across rows: rliable's IQM of expert-normalized returns, stratified bootstrap over rows.
+
+    A row enters where its expert's return at the headline level is positive (returns that are costs, the
+    pendulums' and the drones', have no such normalization) and BC and CCIL share at least ``MIN_IQM_SEEDS``
+    seeds there; every row contributes the same number of seeds (the smallest shared count), the first ones."""
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        return ["Across rows: rliable is not installed (`pip install 'torchrl_ccil[analysis]'`), so no interval "
+                "estimate is printed.", ""]
+    rows = {}
+    for task in ALL_TASKS:
         s = summaries.get(task)
-        n = str(float(PAPER_NOISE[task]))
-        if not s or not s["expert"] or n not in s["expert"]["eval"] or not all(
-                s["per"].get(m, {}).get(n) for m in ("bc", "ccil")):
+        if not s or not s["cells"] or not s["expert"]:
             continue
-        exp = s["expert"]["eval"][n]["return_mean"]
-        ret = {m: float(np.mean([v[0] for v in s["per"][m][n].values()])) for m in ("bc", "ccil")}
-        gap = {m: abs(ret[m] - exp) / abs(exp) for m in ret}
-        # a policy that flies off misses by orders of magnitude: a percentage that large reads as noise
-        off = {m: f"{100 * g:.0f} %" if g < 10 else f"{g:.2g}× the expert's |return|" for m, g in gap.items()}
-        goals.append(f"{task} at n = {n}: return CCIL {ret['ccil']:.4g}, BC {ret['bc']:.4g} against the expert's "
-                     f"{exp:.4g} (off by {off['ccil']} and {off['bc']}; the goal: CCIL within 10 % where BC is not)")
-    s = summaries.get("f1tenth")
-    if s and s["cells"]:  # the goal: racing success ≥ 56.4 % (the paper's CCIL) against its BC 31.9 %
-        for n in ("0.0002", "0.0004", "0.0008"):
-            rates = {m: [v[1] for v in s["per"].get(m, {}).get(n, {}).values() if v[1] is not None]
-                     for m in ("bc", "ccil")}
-            if all(rates.values()):
-                goals.append(f"f1tenth at n = {n}: success CCIL {100 * np.mean(rates['ccil']):.0f} %, BC "
-                             f"{100 * np.mean(rates['bc']):.0f} % (the goal: CCIL ≥ 56.4 %, the paper's; "
-                             "its BC 31.9 %)")
-    lines += ["", f"Table 1's eight tasks: {t1['measured']} with cells; CCIL best of BC / NoiseBC / CCIL (seed means) "
-              f"on {t1['best']} of them (the goal: ≥ 5 of 8; the paper: 4 of 8); CCIL − BC paired (≥ 2 seeds) on "
-              f"{t1['resolved']}, a loss whose t interval excludes zero on {t1['resolved_loss']} (the goal: none).", ""]
-    if goals:
-        lines += [f"- {g}" for g in goals] + [""]
-    return lines
+        v = verdict(task, s)
+        if v is None or v["seeds"] < MIN_IQM_SEEDS:
+            continue
+        exp = s["expert"]["eval"].get(v["n"], {}).get("return_mean")
+        if exp is None or exp <= 0:
+            continue
+        seeds = shared_seeds(s["per"], ("bc", "ccil"), v["n"])
+        rows[task] = {m: [s["per"][m][v["n"]][k][0] / exp for k in seeds] for m in ("bc", "ccil")}
+    if len(rows) < 2:
+        return ["Across rows: fewer than two rows have the seeds for an interval estimate yet.", ""]
+    k = min(len(r["bc"]) for r in rows.values())
+    scores = {m: np.array([r[m][:k] for r in rows.values()]).T for m in ("bc", "ccil")}  # [seeds, rows]
+    point, ci = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=5000)
+    pair = {"ccil,bc": (scores["ccil"], scores["bc"])}
+    p_point, p_ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=5000)
+    return [f"Across rows ({len(rows)} rows, {k} seeds each: {', '.join(rows)}): IQM of the expert-normalized "
+            f"return, BC {point['bc'][0]:.3f} [{ci['bc'][0][0]:.3f}, {ci['bc'][1][0]:.3f}], CCIL "
+            f"{point['ccil'][0]:.3f} [{ci['ccil'][0][0]:.3f}, {ci['ccil'][1][0]:.3f}]; probability that CCIL "
+            f"improves on BC {np.ravel(p_point['ccil,bc'])[0]:.2f} [{np.ravel(p_ci['ccil,bc'])[0]:.2f}, "
+            f"{np.ravel(p_ci['ccil,bc'])[1]:.2f}] (rliable, stratified bootstrap, 95 %; rows with returns that are "
+            "costs are left out).", ""]
 
 
 def figures(summaries) -> list[str]:
@@ -590,13 +653,19 @@ def main() -> None:
         "(written by `nice -n 10 python results/table/campaign.py`, i.e. `python recipes/bc_ccil.py --task T "
         "--preset paper --seeds S --resume` per task and seed). Do not edit by hand.",
         "",
-        "Protocol: evaluation seeds 40–49 (the table fills one seed of every task at a time), 100 episodes per seed "
-        "and noise level, disturbance `(1 − n)·x + n·u` on sensors and actuators; per-task settings and every "
-        "deviation from the authors' in `recipes/configs/<task>.json` (and `config.json` beside the cells). "
-        "BC width chosen per method among 64×64 and 256×256 on development seed 1; every BC policy has a tanh head "
-        "into the action box and trains 30,000 steps on a cosine schedule (validation loss on a held-out 10 % of "
-        "each method's own rows is recorded). Returns: mean ± sample std over seeds of each seed's mean episode "
-        "return; success rates (in parentheses) where the task defines one.",
+        "**Protocol** (fixed before any of its results, issue 36; `python results/table/campaign.py`, i.e. "
+        "`--protocol table`): on every row, seeds 40–44 of `bc`, `noisebc`, `ccil` and the row's control "
+        "(`ccil-states` where the labels are disturbed-action, `ccil-isotropic` where they are backtrack); racing "
+        "(`f1tenth`) seeds 40–59 of the same four, whose per-seed outcomes are bimodal (0 % or > 50 %). The other "
+        "methods stay at the seeds they have. Each seed is 100 episodes per noise level, disturbance "
+        "`(1 − n)·x + n·u` on sensors and actuators; per-task settings and every deviation from the authors' in "
+        "`recipes/configs/<task>.json` (and `config.json` beside the cells). BC width chosen per method among "
+        "64×64 and 256×256 on development seed 1; every BC policy has a tanh head into the action box and trains "
+        "30,000 steps on a cosine schedule (validation loss on a held-out 10 % of each method's own rows is "
+        "recorded). The paper's protocol (seeds 40–49 of every method) stays available as `campaign.py "
+        "--protocol paper`, priced below. Returns: mean ± sample std over seeds of each seed's mean episode "
+        "return; success rates (in parentheses) where the task defines one. The slack rows' cells made with 0.1's "
+        "`slack` are kept apart (`results/table/cells_slack_v0.md`).",
         "",
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
         "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "

@@ -948,7 +948,8 @@ def main(argv=None) -> list[dict]:
         if path not in rewritten:
             cell = json.loads(path.read_text())
             saved = cell.get("config", legacy)
-            method = cell.get("method")  # a BC cell depends on no model or label setting
+            method = cell.get("method")  # a BC cell depends on no model or label setting, ccil-unreg on no
+            # Lipschitz option, only noisebc on NoiseBC's scale (torchrl_ccil.suite.cells)
             check_same_config(path, None if saved is None else comparable_settings(method, saved),
                               comparable_settings(method, current))
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_ccil.suite.cells import MODEL_FREE_METHODS, comparable_settings
+from torchrl_ccil.suite.cells import comparable_settings
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -64,15 +64,16 @@ def load(task: str):
     d = HERE / task
     cells = [json.loads(p.read_text()) for p in sorted((d / "cells").glob("*.json"))]
     recorded = [c for c in cells if "config" in c]
-    # the recipe refuses to write such a row; a hand-copied cell could still make one. A BC cell depends on no
-    # model or label setting (torchrl_ccil.suite.cells): every cell is compared with the row's first on the
-    # settings BC reads, and each model-using cell with the first model-using cell on all of them
-    with_model = [c for c in recorded if c["method"] not in MODEL_FREE_METHODS]
-    for c in recorded[1:]:
-        for first, names in ((recorded[0], "bc"), (with_model[0] if with_model else None, c["method"])):
-            if first is None or first is c:
+    # the recipe refuses to write such a row; a hand-copied cell could still make one. A cell depends only on some
+    # settings (a BC cell on no model or label setting: torchrl_ccil.suite.cells), so each cell is compared with
+    # the first cell of every method on the settings both depend on
+    firsts = list({c["method"]: c for c in reversed(recorded)}.values())
+    for c in recorded:
+        for first in firsts:
+            if first is c:
                 continue
-            a, b = comparable_settings(names, first["config"]), comparable_settings(names, c["config"])
+            a = comparable_settings(first["method"], first["config"], c["method"])
+            b = comparable_settings(first["method"], c["config"], c["method"])
             odd = sorted(k for k in a.keys() & b.keys() if a[k] != b[k])
             if odd:
                 raise SystemExit(f"{d / 'cells'}: seed {c['seed']} {c['method']} was measured under other settings "

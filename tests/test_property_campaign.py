@@ -37,6 +37,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.data import load_pickle_trajectories  # noqa: E402
+from torchrl_ccil.data.transitions import usable_rows  # noqa: E402
 from torchrl_ccil.envs import make_env  # noqa: E402
 from torchrl_ccil.validation import CCILError  # noqa: E402
 
@@ -176,6 +177,11 @@ def test_buffers(case, technique, solver, epsilon):
         res = outcome("buffers", run)
         assert same(td, caller), "the caller's data was mutated"
         if res is None:
+            # a clear error is right for a bad input or a buffer with no usable row (empty, or every row a
+            # D4RL-style zeroed done row), never for a good one
+            if not faults and td.shape[0] > 0 and bool(usable_rows(td).any()):
+                TALLY[("buffers", "valid input rejected")] += 1
+                raise AssertionError(f"a valid buffer was refused ({technique}, {solver}, epsilon={epsilon})")
             return
         assert not {"dtype", "missing", "next_shape"} & set(faults), f"bad input {faults} accepted silently"
         aug, labels, again, out = res

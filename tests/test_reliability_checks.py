@@ -239,3 +239,14 @@ def test_an_augmenter_copies_and_pickles_with_its_own_lock(data):
     assert twin._count_lock is not aug._count_lock
     again = pickle.loads(pickle.dumps(aug))
     assert torch.equal(again.generate(buffer(td))["observation"], aug.generate(buffer(td))["observation"])
+
+
+def test_trajectories_of_different_sizes_are_refused_naming_them(tmp_path):
+    """Found by the long campaign after issue 35's fixes: a pickle whose trajectories differ in observation size
+    crashed in torch.cat."""
+    path = os.path.join(tmp_path, "demo.pkl")
+    with open(path, "wb") as f:
+        pickle.dump([{"observations": np.zeros((3, 2), np.float32), "actions": np.zeros((3, 2), np.float32)},
+                     {"observations": np.zeros((3, 1)), "actions": np.zeros((3, 2), np.float32)}], f)
+    with pytest.raises(TransitionError, match="trajectory 1: observations of size 1, but trajectory 0's have size 2"):
+        load_pickle_trajectories(path, allow_pickle=True)

@@ -365,17 +365,25 @@ class CCILAugment(Transform):
 
         Accumulated on the model's device; reading them is the only host sync they cost.
         """
-        return LabelCounts.from_tally(self._sample_generated, self._sample_tally)
+        with self._count_lock:  # a prefetch thread may be adding a batch's counts right now
+            generated, tally = self._sample_generated, self._sample_tally
+        return LabelCounts.from_tally(generated, tally)
 
     @property
     def sample_summary(self) -> LabelSummary:
         """:attr:`label_summary` over every label the transform path accepted since the last reset
         (``sample_summary.solver_share``: how much of the sampled labels' offset is the solver's error)."""
-        n, dist, res, clipped, beyond = self._sample_sums.tolist()
+        with self._count_lock:
+            sums = self._sample_sums
+        n, dist, res, clipped, beyond = sums.tolist()
         return LabelSummary(int(n), dist, res, int(clipped), int(beyond))
 
     def reset_sample_counts(self) -> None:
         """Zero :attr:`sample_counts` and :attr:`sample_summary`."""
+        with self._count_lock:
+            self._reset_sample_counts()
+
+    def _reset_sample_counts(self) -> None:
         self._sample_generated = 0
         self._sample_tally = torch.zeros(NUM_FATES, dtype=torch.int64, device=self.device)
         self._sample_sums = torch.zeros(SAMPLE_SUMS, dtype=torch.float64, device=self.device)

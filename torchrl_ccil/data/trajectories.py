@@ -155,6 +155,15 @@ def trajectories_to_tensordict(
         )
     if not parts:
         raise TransitionError("every trajectory is too short to hold one transition.")
+    first = parts[0]
+    for part in parts[1:]:  # one dataset: every trajectory with the same observation and action sizes
+        for key in ("observation", "action"):
+            if part.get(key).shape[-1] != first.get(key).shape[-1]:
+                raise TransitionError(
+                    f"trajectory {int(part['episode'][0])}: {key}s of size {part.get(key).shape[-1]}, but trajectory "
+                    f"{int(first['episode'][0])}'s have size {first.get(key).shape[-1]}; every trajectory of one "
+                    f"dataset must have the same {key} size."
+                )
     return torch.cat(parts, 0)
 
 

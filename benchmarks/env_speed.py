@@ -29,11 +29,11 @@ import torch  # noqa: E402
 from torchrl.envs import SerialEnv  # noqa: E402
 from torchrl.modules import MLP, Actor  # noqa: E402
 
-from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
-from torchrl_ccil.envs.dmc import DMC_TASKS  # noqa: E402
-from torchrl_ccil.envs.dmc import _single as _dmc_single  # noqa: E402
-from torchrl_ccil.envs.gym_tasks import LOCOMOTION, METAWORLD, _make_gymnasium, _make_single  # noqa: E402
-from torchrl_ccil.experts import make_expert  # noqa: E402
+from torchrl_ccil.suite import make_env, task_spec  # noqa: E402
+from torchrl_ccil.suite.envs.dmc import DMC_TASKS  # noqa: E402
+from torchrl_ccil.suite.envs.dmc import _single as _dmc_single  # noqa: E402
+from torchrl_ccil.suite.envs.gym_tasks import LOCOMOTION, METAWORLD, _make_gymnasium, _make_single  # noqa: E402
+from torchrl_ccil.suite.experts import make_expert  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--tasks", nargs="+", default=["hopper", "coffee-pull", "f1tenth", "pendulum", "drone-hover"])

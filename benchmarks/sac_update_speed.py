@@ -24,7 +24,7 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.data import Bounded  # noqa: E402
 from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 
-from torchrl_ccil.experts.sac import make_qvalue, make_sac_actor  # noqa: E402
+from torchrl_ccil.suite.experts.sac import make_qvalue, make_sac_actor  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--obs_dim", type=int, default=27)

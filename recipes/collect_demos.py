@@ -7,7 +7,7 @@
 
 For each task: ``load_demos`` (Collector + cache, or the reference subset), the dataset's
 size and per-episode returns/success, and the expert's own evaluation over 10 noise-free
-episodes (env seeds 0..9, ``torchrl_ccil.evaluation.evaluate``). ``results/experts.md``
+episodes (env seeds 0..9, ``torchrl_ccil.suite.evaluation.evaluate``). ``results/experts.md``
 is rebuilt from every JSON present.
 """
 
@@ -26,12 +26,16 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from torchrl_ccil.data import load_demos  # noqa: E402
-from torchrl_ccil.envs import METAWORLD, TASKS, task_spec  # noqa: E402
-from torchrl_ccil.envs.drone import DRONE_TASKS  # noqa: E402
-from torchrl_ccil.evaluation import evaluate  # noqa: E402
-from torchrl_ccil.experts import NEURAL_EXPERTS, expert_weights_path, make_expert  # noqa: E402
-from torchrl_ccil.suite import reference_tasks  # noqa: E402
+from torchrl_ccil.suite import (  # noqa: E402
+    TASKS,
+    load_demos,  # noqa: E402
+    reference_tasks,  # noqa: E402
+    task_spec,
+)
+from torchrl_ccil.suite.envs import METAWORLD  # noqa: E402
+from torchrl_ccil.suite.envs.drone import DRONE_TASKS  # noqa: E402
+from torchrl_ccil.suite.evaluation import evaluate  # noqa: E402
+from torchrl_ccil.suite.experts import NEURAL_EXPERTS, expert_weights_path, make_expert  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results" / "experts"
@@ -125,7 +129,7 @@ NOTES = """
 - **MetaWorld**: MT1 with the goal observable, 500 steps, no stop on success; scripted v3 policies. The
   demos use env seed 0 (one env, 50 consecutive episodes); the expert evaluation uses 10 envs seeded 0..9.
   Success = `info["success"]` at any step.
-- **F1TENTH** (re-implemented, `torchrl_ccil/envs/f1tenth.py`): faithful to f1tenth_gym as the authors ran
+- **F1TENTH** (re-implemented, `torchrl_ccil/suite/envs/f1tenth.py`): faithful to f1tenth_gym as the authors ran
   it: RK4 single-track model with default parameters, 2-step steering delay, low-level PID, action repeat 5,
   1080-beam ray-marched LiDAR with the per-reset noise sequence, iTTC collision with the half-wheelbase
   box, the 62-dim observation, 800 steps, the start sampler (seeded here). Fixed or chosen: the reward's
@@ -135,7 +139,7 @@ NOTES = """
   return 3153.1 ± 0.9 over 100 random starts (the authors' `f1.pkl`: 3153.4), checked by
   `tests/test_f1tenth.py` (R1–R4). `load_demos("f1tenth", source="reference", allow_pickle=True)` gives
   the authors' single demonstration.
-- **Drone** (re-implemented in MuJoCo, `torchrl_ccil/envs/drone.py`, model `envs/assets/cf2x.xml`):
+- **Drone** (re-implemented in MuJoCo, `torchrl_ccil/suite/envs/drone.py`, model `envs/assets/cf2x.xml`):
   cf2x constants, 240 Hz physics and control, thrust kf·rpm² per rotor, the original's yaw mixing and
   Bullet's default base damping through `xfrc_applied`; no drone–ground contact; the gate as static geoms
   (the original's cubes are dynamic); the 20-dim state observation; raw unclipped RPM actions. Choices:
@@ -146,7 +150,7 @@ NOTES = """
   < 5 cm after the first second; gate crossing y = −1 inside the opening without touching it. Checked by
   `tests/test_drone.py` (D1–D3). The circle expert's tracking error peaks at ≈ 5 cm (a PID with zero
   target velocity lags the moving via point), above the facts' suggested 2 cm tolerance.
-- **DeepMind Control** (`torchrl_ccil/envs/dmc.py`: TorchRL `DMControlEnv`, observations concatenated into one
+- **DeepMind Control** (`torchrl_ccil/suite/envs/dmc.py`: TorchRL `DMControlEnv`, observations concatenated into one
   float32 `observation` by `CatTensors`, 1000 steps): SAC experts from `recipes/train_expert.py`, as for
   HalfCheetah; 10 demonstrations per task (few enough that BC suffers). Cartpole swingup: 200k frames at
   35–56 frames/s over two sessions (`results/experts/dmc-cartpole-swingup/curve.png`); the kept weights are the

@@ -9,7 +9,7 @@ here. ``make_expert("hopper")`` still has to return a policy (to regenerate more
 demonstrations, to compare against), so this recipe fits one by behaviour cloning on the
 subset: a standardized-input 256×256 ReLU MLP with a tanh head (TorchRL ``MLP`` +
 ``BCLoss``), saved with ``weights_only``-loadable state to
-``torchrl_ccil/experts/weights/<task>.pt`` and evaluated over 10 noise-free episodes in
+``torchrl_ccil/suite/experts/weights/<task>.pt`` and evaluated over 10 noise-free episodes in
 Gymnasium ``-v4`` (seeds 0..9). Training uses seed ``--seed``; nothing is tuned on the
 evaluation seeds.
 """
@@ -31,10 +31,10 @@ from tensordict.nn import TensorDictModule  # noqa: E402
 from torchrl.objectives import BCLoss  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from torchrl_ccil.data import load_demos  # noqa: E402
-from torchrl_ccil.evaluation import evaluate  # noqa: E402
-from torchrl_ccil.experts import expert_weights_path  # noqa: E402
-from torchrl_ccil.experts.sac import DeterministicTanhPolicy, mlp_backbone  # noqa: E402
+from torchrl_ccil.suite import load_demos  # noqa: E402
+from torchrl_ccil.suite.evaluation import evaluate  # noqa: E402
+from torchrl_ccil.suite.experts import expert_weights_path  # noqa: E402
+from torchrl_ccil.suite.experts.sac import DeterministicTanhPolicy, mlp_backbone  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,7 +50,7 @@ class Config:
     hidden_sizes: tuple[int, ...] = (256, 256)
     eval_episodes: int = 10
     weights_out: str = ""
-    """default: torchrl_ccil/experts/weights/<task>.pt"""
+    """default: torchrl_ccil/suite/experts/weights/<task>.pt"""
     progress: bool = sys.stderr.isatty()
     """progress bar (default: on a terminal)"""
 

@@ -8,7 +8,7 @@
 TorchRL pieces: ``GymEnv`` + ``Collector`` (exploration with the stochastic actor),
 ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``SACLoss`` + ``SoftUpdate``,
 ``CSVLogger``. The expert is the deterministic policy ``tanh(loc)``; its trunk
-``state_dict`` is written to ``torchrl_ccil/experts/weights/<task>.pt`` whenever the
+``state_dict`` is written to ``torchrl_ccil/suite/experts/weights/<task>.pt`` whenever the
 selection evaluation improves (selection episodes use seeds 10_000+, never the seeds of
 the reported evaluation, which ``--eval-only`` runs on seeds 0..9). Five selection episodes
 are noisy on tasks that can fall (Ant); ``--reselect`` compares the saved expert with the
@@ -50,8 +50,8 @@ from torchrl.record.loggers import CSVLogger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil.dynamics import flush_denormals  # noqa: E402
-from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
-from torchrl_ccil.experts.sac import (  # noqa: E402
+from torchrl_ccil.suite import make_env, task_spec  # noqa: E402
+from torchrl_ccil.suite.experts.sac import (  # noqa: E402
     DeterministicTanhPolicy,
     actor_backbone,
     load_expert_file,
@@ -97,7 +97,7 @@ class Config:
     results_dir: str = ""
     """the committed learning curve (curve.csv/png) and config; default: results/experts/<task>"""
     weights_out: str = ""
-    """the shipped expert; default: torchrl_ccil/experts/weights/<task>.pt"""
+    """the shipped expert; default: torchrl_ccil/suite/experts/weights/<task>.pt"""
     resume: bool = True
     eval_only: bool = False
     """only evaluate the saved expert over 10 noise-free episodes (seeds 0..9)"""

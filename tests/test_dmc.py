@@ -8,8 +8,8 @@ pytest.importorskip("mujoco")
 
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
-from torchrl_ccil.envs.dmc import DMC_TASKS  # noqa: E402
 from torchrl_ccil.suite import make_env, task_spec  # noqa: E402
+from torchrl_ccil.suite.envs.dmc import DMC_TASKS  # noqa: E402
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
@@ -54,7 +54,7 @@ def _shipped(task: str) -> bool:
     """Whether the task's weights are committed: recipes/train_expert.py writes an expert in training in place."""
     import subprocess
 
-    from torchrl_ccil.experts import expert_weights_path
+    from torchrl_ccil.suite.experts import expert_weights_path
 
     weights = expert_weights_path(task)
     try:
@@ -86,7 +86,7 @@ def test_a_short_expert_rollout_stays_in_the_box_and_beats_random_actions(task):
 
 
 def test_reacher_succeeds_on_its_reward_event_and_the_others_define_none():
-    from torchrl_ccil.envs.dmc import rewarded_tail
+    from torchrl_ccil.suite.envs.dmc import rewarded_tail
 
     for task in ("dmc-cartpole-swingup", "dmc-walker-walk", "dmc-finger-spin"):
         assert task_spec(task).success is None, task
@@ -101,7 +101,7 @@ def test_reacher_succeeds_on_its_reward_event_and_the_others_define_none():
 def test_vector_env_gives_the_serial_env_episodes_bit_for_bit(task):
     from torchrl.envs import SerialEnv
 
-    from torchrl_ccil.envs.dmc import DMCVectorEnv, _single
+    from torchrl_ccil.suite.envs.dmc import DMCVectorEnv, _single
 
     steps = 1003 if task == "dmc-cartpole-swingup" else 40  # cartpole: across the time limit and the reset after
     serial, vector = SerialEnv(2, lambda: _single(task)), DMCVectorEnv(task, 2)

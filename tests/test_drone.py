@@ -10,9 +10,9 @@ from torchrl.envs.utils import check_env_specs
 
 pytest.importorskip("mujoco")
 
-from torchrl_ccil.envs import TASKS, make_env  # noqa: E402
-from torchrl_ccil.envs.drone import DRONE_TASKS, HOVER_RPM, MAX_RPM, DroneEnv  # noqa: E402
-from torchrl_ccil.experts import make_expert  # noqa: E402
+from torchrl_ccil.suite import TASKS, make_env  # noqa: E402
+from torchrl_ccil.suite.envs.drone import DRONE_TASKS, HOVER_RPM, MAX_RPM, DroneEnv  # noqa: E402
+from torchrl_ccil.suite.experts import make_expert  # noqa: E402
 
 
 def test_d1_constants():
@@ -45,7 +45,7 @@ def test_specs(task):
 
 
 def test_d2_episode_and_demo_shapes(tmp_path):
-    from torchrl_ccil.data import load_demos
+    from torchrl_ccil.suite import load_demos
 
     td = load_demos("drone-gate", num_trajectories=2, seed=1, cache_dir=tmp_path).storage[:]
     obs, act = td["observation"].reshape(2, 4802, 20), td["action"].reshape(2, 4802, 4)

@@ -6,11 +6,12 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_ccil.data import load_demos, validate_transitions
-from torchrl_ccil.envs import Disturbance, PendulumEnv, make_env
-from torchrl_ccil.envs import pendulum as P
-from torchrl_ccil.evaluation import evaluate
-from torchrl_ccil.experts import make_expert, pendulum_expert_action
+from torchrl_ccil.data import validate_transitions
+from torchrl_ccil.suite import load_demos, make_env
+from torchrl_ccil.suite.envs import Disturbance, PendulumEnv
+from torchrl_ccil.suite.envs import pendulum as P
+from torchrl_ccil.suite.evaluation import evaluate
+from torchrl_ccil.suite.experts import make_expert, pendulum_expert_action
 
 
 def rk4_state_space(s, a, dt=P.DT):

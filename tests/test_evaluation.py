@@ -4,10 +4,9 @@ import pytest
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_ccil.evaluation import evaluate
-from torchrl_ccil.experts import make_expert
 from torchrl_ccil.suite import make_env, task_spec
-from torchrl_ccil.suite.evaluation import rollout_first_episodes
+from torchrl_ccil.suite.evaluation import evaluate, rollout_first_episodes
+from torchrl_ccil.suite.experts import make_expert
 
 
 def _full(policy, task, episodes, seed):

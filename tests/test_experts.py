@@ -9,10 +9,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_ccil.data import TransitionError, check_episode_boundaries, convert_offline_dataset, load_demos
-from torchrl_ccil.envs import LOCOMOTION, METAWORLD, TASKS, make_env
-from torchrl_ccil.experts import NEURAL_EXPERTS, expert_weights_path, make_expert
-from torchrl_ccil.suite import reference_data_dir
+from torchrl_ccil.data import TransitionError, check_episode_boundaries, convert_offline_dataset
+from torchrl_ccil.suite import TASKS, load_demos, make_env, reference_data_dir
+from torchrl_ccil.suite.envs import LOCOMOTION, METAWORLD
+from torchrl_ccil.suite.experts import NEURAL_EXPERTS, expert_weights_path, make_expert
 
 pytest.importorskip("gymnasium")
 mujoco = pytest.importorskip("mujoco")

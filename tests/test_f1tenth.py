@@ -7,8 +7,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_ccil.envs import make_env, task_spec
-from torchrl_ccil.envs.f1tenth import F1TenthEnv, f1tenth_data_dir
+from torchrl_ccil.suite import make_env, task_spec
+from torchrl_ccil.suite.envs.f1tenth import F1TenthEnv, f1tenth_data_dir
 
 pytest.importorskip("scipy")
 pytest.importorskip("PIL")
@@ -47,7 +47,7 @@ def test_r1_first_two_speeds():
 
 
 def test_r2_expert_succeeds_from_100_starts():
-    from torchrl_ccil.evaluation import expert_evaluation
+    from torchrl_ccil.suite.evaluation import expert_evaluation
 
     res = expert_evaluation("f1tenth", episodes=100, seed=0)
     assert res.success_rate == 1.0
@@ -55,7 +55,7 @@ def test_r2_expert_succeeds_from_100_starts():
 
 
 def test_r3_observation_statistics_match_the_authors_demo():
-    from torchrl_ccil.experts import make_expert
+    from torchrl_ccil.suite.experts import make_expert
 
     env = make_env("f1tenth", seed=1)
     ro = env.rollout(task_spec("f1tenth").max_steps, policy=make_expert("f1tenth"))
@@ -114,7 +114,7 @@ def test_a_diverging_car_ends_its_episode_with_finite_numbers():
 
 
 def test_reference_demo_loads_only_with_opt_in(tmp_path):
-    from torchrl_ccil.data import load_demos
+    from torchrl_ccil.suite import load_demos
 
     with pytest.raises(ValueError, match="allow_pickle=True"):
         load_demos("f1tenth", source="reference", cache_dir=tmp_path)
@@ -127,8 +127,8 @@ def test_r5_score_pipeline():
     """Score = return ÷ the expert's mean return (expert = 1.00 by construction); success = 800 steps.
     The cached reference stands for any run with its arguments because the env is deterministic in
     its seed: two fresh 60-step expert rollouts are compared first."""
-    from torchrl_ccil.evaluation import evaluate, expert_evaluation, normalized_score
-    from torchrl_ccil.experts import make_expert
+    from torchrl_ccil.suite.evaluation import evaluate, expert_evaluation, normalized_score
+    from torchrl_ccil.suite.experts import make_expert
 
     runs = [make_env("f1tenth", batch_size=[2], seed=0).rollout(60, policy=make_expert("f1tenth")) for _ in range(2)]
     assert torch.equal(runs[0]["next", "observation"], runs[1]["next", "observation"])

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from torchrl_ccil.envs import TASKS, make_env
-from torchrl_ccil.evaluation import evaluate
-from torchrl_ccil.experts import make_expert
+from torchrl_ccil.suite import TASKS, make_env
+from torchrl_ccil.suite.evaluation import evaluate
+from torchrl_ccil.suite.experts import make_expert
 
 pytest.importorskip("mujoco")
 
@@ -43,7 +43,7 @@ def test_evaluation_reuses_simulators_and_depends_only_on_its_arguments(task):
     """A reused vector env gives the same episodes as a fresh one; other seeds give other episodes."""
     if task == "drawer-close":
         pytest.importorskip("metaworld")
-    from torchrl_ccil.envs import gym_tasks
+    from torchrl_ccil.suite.envs import gym_tasks
 
     spec = TASKS[task]
     policy = make_expert(task)

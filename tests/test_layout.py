@@ -19,7 +19,7 @@ def test_importing_the_core_pulls_in_no_suite_collector_or_simulator():
         "import torchrl_ccil\n"
         "new = sorted(set(sys.modules) - before)\n"
         "bad = [m for m in new if m.split('.')[0] in ('gymnasium', 'mujoco', 'metaworld', 'dm_control') or "
-        "m.startswith(('torchrl.collectors', 'torchrl_ccil.envs', 'torchrl_ccil.experts', 'torchrl_ccil.suite'))]\n"
+        "m.startswith(('torchrl.collectors', 'torchrl_ccil.suite'))]\n"
         "print(bad)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -27,17 +27,23 @@ def test_importing_the_core_pulls_in_no_suite_collector_or_simulator():
     assert out.stdout.strip() == "[]", out.stdout
 
 
-def test_public_names_of_the_suite_are_re_exported_where_they_used_to_be():
-    from torchrl_ccil import suite
-    from torchrl_ccil.data import load_demos
-    from torchrl_ccil.envs import TASKS, make_env, task_spec
-    from torchrl_ccil.envs.pendulum import transition  # noqa: F401
-    from torchrl_ccil.evaluation import evaluate
-    from torchrl_ccil.experts import make_expert
+def test_the_suite_holds_its_simulators_and_experts_and_the_old_shims_are_gone():
+    """0.2 moved ``torchrl_ccil.envs``/``experts`` under the suite, with no compatibility shims (CHANGELOG)."""
+    import importlib
 
-    assert make_env is suite.make_env and TASKS is suite.TASKS and task_spec is suite.task_spec
-    assert make_expert is suite.make_expert and load_demos is suite.load_demos and evaluate is suite.evaluate
-    assert len(TASKS) == 22  # the paper's 18 and four DeepMind Control tasks
+    from torchrl_ccil import suite
+    from torchrl_ccil.suite.envs.pendulum import transition  # noqa: F401  (the simulators' home, a contract)
+    from torchrl_ccil.suite.evaluation import evaluate
+    from torchrl_ccil.suite.experts import make_expert
+
+    assert make_expert is suite.make_expert and evaluate is suite.evaluate
+    assert len(suite.TASKS) == 22  # the paper's 18 and four DeepMind Control tasks
+    for gone in ("torchrl_ccil.envs", "torchrl_ccil.experts", "torchrl_ccil.evaluation"):
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(gone)
+    import torchrl_ccil.data
+
+    assert not hasattr(torchrl_ccil.data, "load_demos")
 
 
 def test_every_record_is_complete():

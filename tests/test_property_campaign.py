@@ -38,7 +38,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment  # noqa: E402
 from torchrl_ccil.data import load_pickle_trajectories  # noqa: E402
 from torchrl_ccil.data.transitions import usable_rows  # noqa: E402
-from torchrl_ccil.envs import make_env  # noqa: E402
+from torchrl_ccil.suite import make_env  # noqa: E402
 from torchrl_ccil.validation import CCILError  # noqa: E402
 
 from conftest import entry_point_calls, linear_dynamics  # noqa: E402

@@ -61,7 +61,7 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
         assert blob["meta"]["selection"].startswith("--reselect") and blob["meta"]["frames"] == 700
     else:
         assert "selection" not in blob["meta"]
-    from torchrl_ccil.experts.sac import load_expert_file
+    from torchrl_ccil.suite.experts.sac import load_expert_file
 
     expert = load_expert_file(tmp_path / "expert.pt")
     assert expert.in_keys == ["observation"]

@@ -15,7 +15,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl_ccil import CCIL_MASK_KEY, CCILAugment
 from torchrl_ccil.data import TransitionError, load_pickle_trajectories
 from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics, measure_dynamics
-from torchrl_ccil.envs import make_env
+from torchrl_ccil.suite import make_env
 from torchrl_ccil.validation import CCILError, OptionError, OptionTypeError
 
 from conftest import linear_dynamics, linear_transitions

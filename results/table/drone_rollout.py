@@ -28,7 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
 from torchrl_ccil.dynamics import flush_denormals  # noqa: E402
-from torchrl_ccil.envs import make_env  # noqa: E402
+from torchrl_ccil.suite import make_env  # noqa: E402
 
 import bc_ccil as recipe  # noqa: E402
 

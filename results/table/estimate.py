@@ -32,9 +32,12 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(HERE))
-from torchrl_ccil.data import load_demos  # noqa: E402
 from torchrl_ccil.dynamics import DynamicsConfig, fit_dynamics  # noqa: E402
-from torchrl_ccil.envs import make_env, task_spec  # noqa: E402
+from torchrl_ccil.suite import (  # noqa: E402
+    load_demos,  # noqa: E402
+    make_env,
+    task_spec,
+)
 
 import bc_ccil  # noqa: E402
 from campaign import REST, TABLE1  # noqa: E402

@@ -1,8 +1,6 @@
 """Transition data in TorchRL's layout: builders, loaders, validation, chunked access.
 
-Part of the core: it knows no task. ``load_demos`` (demonstrations by task name) and
-``reference_data_dir`` belong to the task suite and are re-exported from
-:mod:`torchrl_ccil.suite` on first use, for compatibility.
+Part of the core: it knows no task (demonstrations by task name are :func:`torchrl_ccil.suite.load_demos`).
 """
 
 from . import transitions as _transitions
@@ -27,12 +25,3 @@ __all__ = [
     "trajectories_to_tensordict",
     "transitions_from_flat",
 ]
-
-
-def __getattr__(name: str):
-    # compatibility: these read the task registry, which the core never imports eagerly
-    if name in ("load_demos", "reference_data_dir"):
-        from .. import suite
-
-        return getattr(suite, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,8 +2,8 @@
 
 The core (``dynamics/``, ``labels/``, ``augment.py``, ``data/``) knows no task; this
 package knows all of them, through one registry (:class:`TaskSpec` records in
-:mod:`~torchrl_ccil.suite.tasks`). Simulators live in :mod:`torchrl_ccil.envs`, expert
-policies in :mod:`torchrl_ccil.experts`. Arrows go from the suite to the core, never back.
+:mod:`~torchrl_ccil.suite.tasks`). Simulators live in :mod:`torchrl_ccil.suite.envs`, expert
+policies in :mod:`torchrl_ccil.suite.experts`. Arrows go from the suite to the core, never back.
 
 >>> from torchrl_ccil.suite import TASKS, make_env, make_expert
 >>> len(TASKS)  # the paper's 18 and four DeepMind Control tasks

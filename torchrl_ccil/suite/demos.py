@@ -14,10 +14,9 @@ from ..data.cache import default_cache_dir, memmap_cached
 from ..data.external import EXTERNAL_SOURCES, load_external_dataset
 from ..data.trajectories import load_pickle_trajectories
 from ..data.transitions import check_episode_boundaries
-from ..experts import expert_weights_path
 from ..validation import OptionError, check_bool, check_choice, check_int
 from .environments import make_env
-from .experts import make_expert
+from .experts import expert_weights_path, make_expert
 from .registry import TASKS, TaskSpec, task_spec
 from .tasks import reference_data_dir
 

@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import torch
 from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
 
-from ..envs.disturbance import Disturbance
 from ..validation import OptionError, OptionTypeError, check_int
+from .envs.disturbance import Disturbance
 from .registry import task_spec
 
 __all__ = ["ENV_SEED_MAX", "make_env"]
@@ -56,7 +56,7 @@ def make_env(
         obs_noise, act_noise, noise_mode: sensor/actuator disturbance of size ``n``
             (``"mix"``: ``(1 − n)·x + n·u``, the authors'; ``"gaussian"``: ``x + n·N(0, I)``).
         obs_noise_dims: the observation dims the sensor noise reaches (indices or a boolean
-            mask; default all), see :class:`~torchrl_ccil.envs.disturbance.Disturbance`.
+            mask; default all), see :class:`~torchrl_ccil.suite.envs.disturbance.Disturbance`.
         max_steps: episode length (default: the task's).
         reuse: keep expensive simulators (gymnasium/MetaWorld vector envs) of an earlier
             call with the same task and batch, reseeded by ``seed``. For sequential use

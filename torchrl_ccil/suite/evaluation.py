@@ -63,7 +63,7 @@ def evaluate(
     each counted up to its first ``done`` (a terminated episode's env is reset and ignored; the rollout stops
     once every episode has ended, so a policy that crashes everywhere costs its episodes' length, not
     ``max_steps``; ``success`` sees that rollout),
-    with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.envs.make_env`;
+    with the disturbance ``obs_noise``/``act_noise`` (see :func:`torchrl_ccil.suite.envs.make_env`;
     ``obs_noise_dims`` keeps the sensor noise to some observation dims). ``max_steps`` caps an episode
     (default: the task's length; shorter only for quick checks, since success tests read the episode's end).
     Gymnasium tasks reuse their simulators across calls (``make_env(..., reuse=True)``):

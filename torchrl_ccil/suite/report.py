@@ -8,7 +8,7 @@ state the label promised.
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from torchrl_ccil.envs import pendulum
+    >>> from torchrl_ccil.suite.envs import pendulum
     >>> s = torch.tensor([[0.0, -1.0, 0.0]]).repeat(8, 1); a = torch.zeros(8, 1)
     >>> expert = TensorDict(observation=s, action=a, batch_size=[8],
     ...                     next=TensorDict(observation=pendulum.transition(s, a), batch_size=[8]))
@@ -58,7 +58,7 @@ def label_gaps(step, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_ccil.envs import pendulum
+        >>> from torchrl_ccil.suite.envs import pendulum
         >>> s, a = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.5]]), torch.zeros(2, 1)
         >>> td = TensorDict(observation=s, action=a, batch_size=[2],
         ...                 next=TensorDict(observation=pendulum.transition(s, a), batch_size=[2]))

@@ -1,6 +1,6 @@
 """The suite's eighteen tasks, one record each (see :class:`~torchrl_ccil.suite.TaskSpec`).
 
-Simulators live in :mod:`torchrl_ccil.envs`, experts in :mod:`torchrl_ccil.experts`; a
+Simulators live in :mod:`torchrl_ccil.suite.envs`, experts in :mod:`torchrl_ccil.suite.experts`; a
 record names them through :func:`deferred`, so building the registry imports neither
 MuJoCo nor MetaWorld. Evaluation noise: n = 0, the paper's level for the task, and one
 larger level per task family fixed before any result (locomotion 0.03, MetaWorld 0.01,
@@ -12,9 +12,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..envs import pendulum
-from ..envs.gym_tasks import LOCOMOTION, METAWORLD, make_gym_task, metaworld_success
-from ..experts import expert_weights_path
+from .envs import pendulum
+from .envs.gym_tasks import LOCOMOTION, METAWORLD, make_gym_task, metaworld_success
+from .experts import expert_weights_path
 from .registry import TaskSpec, deferred, register_task
 
 __all__ = ["reference_data_dir"]
@@ -33,7 +33,7 @@ def _reference(name: str):
 
 
 def _f1tenth_reference() -> Path:
-    from ..envs.f1tenth import f1tenth_data_dir
+    from .envs.f1tenth import f1tenth_data_dir
 
     return f1tenth_data_dir() / "f1.pkl"  # the authors' single racing demonstration lives with the track
 
@@ -62,7 +62,7 @@ def _make_gym(task: str):
 
 def _make_drone(task: str):
     def make(batch_size=(), device="cpu", seed=None, **options):
-        from ..envs.drone import DroneEnv  # MuJoCo: imported when a drone task is built
+        from .envs.drone import DroneEnv  # MuJoCo: imported when a drone task is built
 
         return DroneEnv(task, batch_size=batch_size, device=device, seed=seed, **options)
 
@@ -75,7 +75,7 @@ def _neural_expert(task: str):
         if not path.exists():
             raise FileNotFoundError(f"no trained expert for {task!r} at {path}: train one with "
                                     f"`python recipes/train_expert.py --task {task}`.")
-        return deferred("torchrl_ccil.experts.sac", "load_expert_file")(path)
+        return deferred("torchrl_ccil.suite.experts.sac", "load_expert_file")(path)
 
     return make
 
@@ -85,7 +85,7 @@ for _name, _wall, _n, _what in (("pendulum", False, 50, "pendulum swing-up (App.
                                 ("pendulum-wall", True, 500, "discontinuous pendulum: elastic wall at θ = π/3")):
     register_task(TaskSpec(
         _name, pendulum.MAX_STEPS, _n, _make_pendulum(_wall),
-        deferred("torchrl_ccil.experts.pendulum", "pendulum_expert"),
+        deferred("torchrl_ccil.suite.experts.pendulum", "pendulum_expert"),
         pendulum.success, _what, demo_collection="batched", eval_noise=(0.0, 0.01, 0.03),
         ground_truth=_pendulum_truth(_wall), scatter=pendulum.scatter_axes,
         scatter_labels=("θ (rad, π = upright)", "θ̇ (rad/s)"),
@@ -105,14 +105,14 @@ for _name, (_n, _paper_noise, _axes, _labels, _subset) in _LOCOMOTION.items():
         f"MuJoCo locomotion, Gymnasium {LOCOMOTION[_name][0]}",
         reference=_reference(_subset) if _subset else None, reference_by_default=_subset is not None,
         eval_noise=tuple(sorted({0.0, _paper_noise, 0.03})), reusable=True,
-        ground_truth=(lambda _t=_name: deferred("torchrl_ccil.envs.ground_truth", "MujocoGroundTruth")(_t)),
+        ground_truth=(lambda _t=_name: deferred("torchrl_ccil.suite.envs.ground_truth", "MujocoGroundTruth")(_t)),
         scatter=_columns(*_axes), scatter_labels=_labels,
     ))
 
 # ---------------------------------------------------------------- MetaWorld v3 (MT1, goal observable)
 for _name in METAWORLD:
     register_task(TaskSpec(
-        _name, 500, 50, _make_gym(_name), (lambda _t=_name: deferred("torchrl_ccil.experts.metaworld",
+        _name, 500, 50, _make_gym(_name), (lambda _t=_name: deferred("torchrl_ccil.suite.experts.metaworld",
                                                                      "metaworld_expert")(_t)),
         metaworld_success, f"MetaWorld v3 {_name}-v3 (MT1, goal observable)", eval_noise=(0.0, 3e-4, 0.01),
         reusable=True, scatter=_columns(0, 1), scatter_labels=("hand x", "hand y"),
@@ -126,20 +126,22 @@ for _name, _what in (("drone-hover", "hover at (0, 0, 0.7)"), ("drone-circle", "
     register_task(TaskSpec(
         _name, 4802, 50,
         _make_drone(_name),
-        deferred("torchrl_ccil.experts.drone", "drone_expert"),
-        deferred("torchrl_ccil.envs.drone", "drone_success", _name), f"Crazyflie in MuJoCo, 240 Hz: {_what}",
+        deferred("torchrl_ccil.suite.experts.drone", "drone_expert"),
+        deferred("torchrl_ccil.suite.envs.drone", "drone_success", _name), f"Crazyflie in MuJoCo, 240 Hz: {_what}",
         # the executed action is the PID's + 0.1·N(0, 1) RPM, the recorded one is clean
         demo_collection="batched", demo_options={"act_noise": 0.1, "noise_mode": "gaussian"},
         eval_noise=(0.0, 3e-4, 0.003), scatter=_columns(0, 2), scatter_labels=("x (m)", "z (m)"),
-        ground_truth=(lambda _t=_name: deferred("torchrl_ccil.envs.drone", "DroneGroundTruth")(_t)),
+        ground_truth=(lambda _t=_name: deferred("torchrl_ccil.suite.envs.drone", "DroneGroundTruth")(_t)),
     ))
 
 # ---------------------------------------------------------------- racing (f1tenth_gym re-implemented)
 register_task(TaskSpec(
     "f1tenth", 800, 1,
     (lambda batch_size=(), device="cpu", seed=None, **options:
-     deferred("torchrl_ccil.envs.f1tenth", "F1TenthEnv")(batch_size=batch_size, device=device, seed=seed, **options)),
-    deferred("torchrl_ccil.experts.f1tenth", "f1tenth_expert"), deferred("torchrl_ccil.envs.f1tenth", "success"),
+     deferred("torchrl_ccil.suite.envs.f1tenth", "F1TenthEnv")(batch_size=batch_size, device=device, seed=seed,
+                                                               **options)),
+    deferred("torchrl_ccil.suite.experts.f1tenth", "f1tenth_expert"),
+    deferred("torchrl_ccil.suite.envs.f1tenth", "success"),
     "F1TENTH LiDAR racing on map0 (f1tenth_gym re-implemented, batched)",
     demo_collection="batched", demo_exclude=("state", ("next", "state")),  # the expert reads the true state
     reference=_f1tenth_reference, eval_noise=(0.0, 2e-4, 4e-4, 8e-4, 0.003),
@@ -149,14 +151,14 @@ register_task(TaskSpec(
 # ---------------------------------------------------------------- DeepMind Control Suite (TorchRL's DMControlEnv)
 # experts: SAC by recipes/train_expert.py; demos: 10 trajectories (few enough that BC suffers, as Table 4 does
 # for MuJoCo); evaluation noise fixed before any result: n = 0, 0.01, 0.03 (the locomotion family's levels)
-# the true step of every DMC task, from its observation (torchrl_ccil/envs/dmc.py; tests/test_dmc.py)
+# the true step of every DMC task, from its observation (torchrl_ccil/suite/envs/dmc.py; tests/test_dmc.py)
 _DMC_TRUTH = {"dmc-cartpole-swingup": "CartpoleGroundTruth", "dmc-reacher-easy": "ReacherGroundTruth",
               "dmc-finger-spin": "FingerGroundTruth", "dmc-walker-walk": "WalkerGroundTruth"}
 
 
 def _make_dmc(task: str):
     def make(batch_size=(), device="cpu", seed=None, reuse=False):
-        from ..envs.dmc import make_dmc
+        from .envs.dmc import make_dmc
 
         return make_dmc(task, batch_size, device, seed, reuse)
 
@@ -167,13 +169,13 @@ def _make_dmc(task: str):
 # Finger spin's event (spinner above 15 rad/s) is not held even by its 814-return expert: the finger flicks the
 # spinner, which slows below the line between flicks (75-88 % of the last 100 steps rewarded, 0 of 10 episodes on
 # all of them), so finger spin has no natural threshold and reports return only, like cartpole and walker.
-_DMC_SUCCESS = {"dmc-reacher-easy": deferred("torchrl_ccil.envs.dmc", "rewarded_tail")}
+_DMC_SUCCESS = {"dmc-reacher-easy": deferred("torchrl_ccil.suite.envs.dmc", "rewarded_tail")}
 
 for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"):
     register_task(TaskSpec(
         _name, 1000, 10, _make_dmc(_name), _neural_expert(_name), _DMC_SUCCESS.get(_name),
         f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
         demo_collection="batched", eval_noise=(0.0, 0.01, 0.03), reusable=True,
-        ground_truth=deferred("torchrl_ccil.envs.dmc", _DMC_TRUTH[_name]),
+        ground_truth=deferred("torchrl_ccil.suite.envs.dmc", _DMC_TRUTH[_name]),
         scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"),
     ))

@@ -30,7 +30,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = [
     "scatter_axes",
@@ -148,7 +148,7 @@ class PendulumEnv(EnvBase):
     """Batched TorchRL pendulum (``wall=True`` for the discontinuous variant).
 
     Any batch size; episodes never terminate on their own (wrap it in
-    ``StepCounter(500)``, as :func:`torchrl_ccil.envs.make_env` does). The true state is
+    ``StepCounter(500)``, as :func:`torchrl_ccil.suite.envs.make_env` does). The true state is
     carried under ``"state"`` and the sensor reading under ``"observation"`` (equal unless
     a disturbance transform perturbs the reading, which must not move the pendulum).
     Writes an ``"upright"`` flag each step for the success measure.

@@ -28,7 +28,7 @@ from torchrl.data import Categorical
 from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = ["LOCOMOTION", "METAWORLD", "make_gym_task", "metaworld_success"]
 

@@ -43,7 +43,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = [
     "drone_success",

@@ -99,7 +99,7 @@ def f1tenth_data_dir() -> Path:
     env = os.environ.get("TORCHRL_CCIL_F1TENTH_DATA")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "f1tenth"
+    return Path(__file__).resolve().parents[3].parent / "shared" / "data" / "f1tenth"
 
 
 @dataclass

@@ -7,9 +7,9 @@
 - ``halfcheetah``, ``ant``: SAC experts trained by ``recipes/train_expert.py``;
   ``hopper``, ``walker2d``: BC distilled from the paper's D4RL expert subsets by
   ``recipes/distill_expert.py`` (their demonstrations come from the subsets themselves).
-  The weights ship in ``torchrl_ccil/experts/weights/`` as ``state_dict`` files.
+  The weights ship in ``torchrl_ccil/suite/experts/weights/`` as ``state_dict`` files.
 
->>> from torchrl_ccil.experts import make_expert
+>>> from torchrl_ccil.suite.experts import make_expert
 >>> expert = make_expert("pendulum")
 >>> expert.out_keys
 ['action']
@@ -18,6 +18,8 @@
 from __future__ import annotations
 
 from pathlib import Path
+
+from tensordict.nn import TensorDictModule
 
 from .pendulum import pendulum_expert, pendulum_expert_action
 
@@ -34,10 +36,14 @@ def expert_weights_path(task: str) -> Path:
     return WEIGHTS_DIR / f"{task}.pt"
 
 
-def __getattr__(name: str):
-    # ``make_expert`` reads the task registry (torchrl_ccil.suite), which imports this package
-    if name == "make_expert":
-        from ..suite import make_expert
+def make_expert(task: str) -> TensorDictModule:
+    """The expert policy of a task (``observation`` → ``action``): the record's ``make_expert``.
 
-        return make_expert
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    Pendulum: the paper's LQR + energy shaping; MetaWorld: the scripted v3 policies; drone:
+    the DSL PID on the via points; racing: pure pursuit; HalfCheetah/Ant: SAC experts
+    (``recipes/train_expert.py``); Hopper/Walker2d: BC distilled from the paper's D4RL
+    subsets (``recipes/distill_expert.py``). Neural weights ship in ``WEIGHTS_DIR``.
+    """
+    from ..registry import task_spec  # the registry's records build these experts: read it when called
+
+    return task_spec(task).make_expert()

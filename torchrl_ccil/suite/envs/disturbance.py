@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded
 from torchrl.envs.transforms import Transform
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = ["DISTURBANCE_MODES", "Disturbance"]
 
@@ -36,7 +36,7 @@ class Disturbance(Transform):
 
     Example:
         >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl_ccil.envs.pendulum import PendulumEnv
+        >>> from torchrl_ccil.suite.envs.pendulum import PendulumEnv
         >>> env = TransformedEnv(PendulumEnv(batch_size=[8]), Disturbance(0.1, 0.1, mode="mix", seed=0))
         >>> env.rollout(5)["observation"].shape
         torch.Size([8, 5, 3])

@@ -11,7 +11,7 @@ does not determine its state, so callers audit only rows where ``unclipped(obs)`
 
 Example:
     >>> import torch
-    >>> from torchrl_ccil.envs import make_env
+    >>> from torchrl_ccil.suite import make_env
     >>> step = MujocoGroundTruth("halfcheetah")
     >>> td = make_env("halfcheetah", seed=0).rollout(3)
     >>> nxt = step(td["observation"], td["action"])
@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = ["MujocoGroundTruth"]
 

@@ -29,7 +29,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl._utils import seed_generator
 from torchrl.envs import CatTensors, DoubleToFloat, EnvBase, TransformedEnv
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = ["DMC_TASKS", "CartpoleGroundTruth", "DMCVectorEnv", "FingerGroundTruth", "ReacherGroundTruth",
            "WalkerGroundTruth", "make_dmc", "rewarded_tail"]

@@ -20,7 +20,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from ..validation import OptionError
+from ...validation import OptionError
 
 __all__ = ["ScriptedMetaWorldPolicy", "metaworld_expert", "metaworld_policy_name"]
 

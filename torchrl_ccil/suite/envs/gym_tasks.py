@@ -64,7 +64,8 @@ def _make_gymnasium(task: str, seed: int | None):
         import mujoco  # noqa: F401
     except ImportError as e:
         raise ImportError(
-            f"the {task!r} task needs MuJoCo (mujoco==3.3.0, pinned for MetaWorld): pip install 'torchrl_ccil[envs]'."
+            f"the {task!r} task needs MuJoCo: pip install 'torchrl_ccil[envs]' ('torchrl_ccil[metaworld]' for "
+            f"MetaWorld, which pins mujoco==3.3.0)."
         ) from e
     if task in LOCOMOTION:
         env_id, kwargs = LOCOMOTION[task]
@@ -75,7 +76,7 @@ def _make_gymnasium(task: str, seed: int | None):
         import metaworld  # noqa: F401  (registers Meta-World/MT1)
     except ImportError as e:
         raise ImportError(
-            "MetaWorld tasks need metaworld==3.1.1 with mujoco==3.3.0: pip install 'torchrl_ccil[envs]'."
+            "MetaWorld tasks need metaworld==3.1.1 with mujoco==3.3.0: pip install 'torchrl_ccil[metaworld]'."
         ) from e
     env = gym.make(
         "Meta-World/MT1", env_name=f"{task}-v3", seed=seed, terminate_on_success=False, disable_env_checker=True

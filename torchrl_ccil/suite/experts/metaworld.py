@@ -38,7 +38,7 @@ class ScriptedMetaWorldPolicy(nn.Module):
         try:
             import metaworld.policies as policies
         except ImportError as e:
-            raise ImportError("MetaWorld experts need metaworld==3.1.1: pip install 'torchrl_ccil[envs]'.") from e
+            raise ImportError("MetaWorld experts need metaworld==3.1.1: pip install 'torchrl_ccil[metaworld]'.") from e
         name = metaworld_policy_name(task)
         if not hasattr(policies, name):
             raise OptionError(f"metaworld has no scripted policy {name} for task {task!r}.")

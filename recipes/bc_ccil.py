@@ -40,7 +40,7 @@ made from them) gives the validation loss (``bc.early_stopping`` stops on it). T
 files in ``recipes/configs/`` hold the authors' settings (``../shared/docs/reference-facts.md``
 §4); presets apply on top; the command line last. The resolved config is saved beside the cells.
 
-Outputs: one JSON per (task, seed, method) in ``cells_dir`` (``--preset paper``:
+Outputs: one JSON per (task, seed, method) in ``cells_dir`` (default ``<run_dir>/cells``; the campaign passes
 ``results/table/<task>/cells``, what ``results/table/summarize.py`` reads), each with the
 settings it was measured under (``config``); logs, label caches, dynamics and policy resume
 files and selection runs in ``run_dir`` (ignored by git). ``--resume`` skips finished cells, a killed
@@ -229,7 +229,8 @@ class Config:
     threads: int = 0
     """torch threads (0: torch's default)"""
     cells_dir: str = ""
-    """default: results/table/<task>/cells for --preset paper, else under run_dir"""
+    """default: <run_dir>/cells (a run writes into the repository's results/table/<task>/cells only when asked,
+    as results/table/campaign.py does)"""
     run_dir: str = ""
     """default: runs/bc_ccil/<task>-<preset> (logs, label caches, selection cells)"""
     resume: bool = False
@@ -326,7 +327,48 @@ def parse_config(argv=None) -> Config:
         raise SystemExit(f"--eval.max-steps must be 0 (the task's own length) or positive, got {cfg.eval.max_steps}")
     if cfg.task != task or cfg.preset != preset:
         raise SystemExit("--task and --preset must be given once")
+    check_flags(cfg)
     return cfg
+
+
+MAX_SEED = 4_000_000  # evaluation resets use env seeds 10_000 + 1000·seed + episode, below 2**32 for every task
+
+
+def check_flags(cfg: Config) -> None:
+    """Refuse, before any work, the flag values the run would fail on late or silently misread (one line each,
+    naming the flag), and a task whose simulator is not installed (naming the extra)."""
+    missing = task_spec(cfg.task).missing_requirement()
+    if missing:
+        raise SystemExit(missing)
+    for flag, seeds in (("--seeds", cfg.seeds), ("--select-seeds", cfg.select_seeds)):
+        if not seeds:
+            raise SystemExit(f"{flag} needs at least one seed (e.g. {flag} 40)")
+        bad = [s for s in seeds if not 0 <= s <= MAX_SEED]
+        if bad:
+            raise SystemExit(f"{flag}: seeds are integers in 0..{MAX_SEED:,}, got {bad[0]}")
+        if len(set(seeds)) != len(seeds):
+            raise SystemExit(f"{flag} lists a seed twice ({sorted(s for s in set(seeds) if seeds.count(s) > 1)}): "
+                             f"each seed's cells would be measured twice")
+    if not cfg.methods:
+        raise SystemExit("--methods needs at least one method")
+    for flag, value in (("--eval.episodes", cfg.eval.episodes), ("--eval.select-episodes", cfg.eval.select_episodes),
+                        ("--bc.batch-size", cfg.bc.batch_size), ("--bc.max-steps", cfg.bc.max_steps),
+                        ("--bc.eval-every", cfg.bc.eval_every)):
+        if value < 1:
+            raise SystemExit(f"{flag} must be at least 1, got {value}")
+    if cfg.bc.epochs < 0:
+        raise SystemExit(f"--bc.epochs must be 0 (train --bc.max-steps steps) or positive, got {cfg.bc.epochs}")
+    bad = [n for n in cfg.eval.noise if not 0.0 <= n <= 1.0]
+    if bad:
+        raise SystemExit(f"--eval.noise: a disturbance size n mixes (1 − n)·x + n·u, so it lies in [0, 1]; got "
+                         f"{bad[0]}")
+    if cfg.dynamics.checkpoint is not None:
+        raise SystemExit("--dynamics.checkpoint is set by the recipe (one resume file per seed and model, under "
+                         "--run-dir); give --run-dir instead")
+    if "ccil-selected" in cfg.methods:
+        selected_options(cfg.task, cfg.selection_file)  # a missing selection file fails now, not after the first cell
+    elif cfg.selection_file and not Path(cfg.selection_file).is_file():
+        raise SystemExit(f"--selection-file {cfg.selection_file}: no such file")
 
 
 def _flag(argv: list[str], name: str, default: str) -> str:
@@ -916,8 +958,7 @@ def main(argv=None) -> list[dict]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
-    default_cells = f"results/table/{cfg.task}/cells" if cfg.preset == "paper" else run_dir / "cells"
-    cells_dir = Path(cfg.cells_dir or default_cells)
+    cells_dir = Path(cfg.cells_dir or run_dir / "cells")
     run_dir.mkdir(parents=True, exist_ok=True)
     cells_dir.mkdir(parents=True, exist_ok=True)
     print(f"[bc_ccil] task {cfg.task}, preset {cfg.preset}, seeds {list(cfg.seeds)}, methods {list(cfg.methods)}; "

@@ -380,3 +380,42 @@ def test_a_variant_config_and_the_authors_epoch_budget(tmp_path, monkeypatch):
     assert by["ccil"]["bc"]["steps_run"] > by["bc"]["bc"]["steps_run"]
     with pytest.raises(SystemExit, match="no such file"):
         bc_ccil.parse_config(["--task", "pendulum", "--config", str(tmp_path / "nope.json")])
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--seeds"], "--seeds needs at least one seed"),
+    (["--seeds", "-1"], "--seeds: seeds are integers in 0..4,000,000, got -1"),
+    (["--seeds", "40", "40"], r"--seeds lists a seed twice \(\[40\]\)"),
+    (["--eval.episodes", "-5"], "--eval.episodes must be at least 1, got -5"),
+    (["--eval.noise", "-0.5"], r"--eval.noise: .* lies in \[0, 1\]; got -0.5"),
+    (["--selection-file", "/nope/sel.json"], "--selection-file /nope/sel.json: no such file"),
+    (["--dynamics.checkpoint", "/tmp/x.pt"], "--dynamics.checkpoint is set by the recipe"),
+    (["--methods", "ccil-selected", "--selection-file", "/nope/sel.json"], "ccil-selected needs /nope/sel.json"),
+], ids=["seeds-empty", "seeds-negative", "seeds-twice", "episodes", "noise", "selection-file", "checkpoint",
+        "selected"])
+def test_bad_flags_fail_before_any_work_in_one_line_naming_the_flag(monkeypatch, flags, message):
+    """Each of these used to run (some to the end: --seeds -1 wrote pendulum_s-1_bc.json) or fail late with a
+    traceback naming no flag (issue 39)."""
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    with pytest.raises(SystemExit, match=message) as e:
+        bc_ccil.parse_config(["--task", "pendulum", "--preset", "tiny", *flags])
+    assert "\n" not in str(e.value)
+
+
+def test_a_task_whose_simulator_is_missing_names_the_extra_in_one_line(monkeypatch):
+    """After the quickstart's install (no `envs` extra) `--task hopper` ended in a 52-line traceback (issue 39)."""
+    import importlib.util
+
+    monkeypatch.syspath_prepend(str(RECIPES))
+    import bc_ccil
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mujoco" else real(name, *a))
+    with pytest.raises(SystemExit, match=r"^the 'hopper' task needs mujoco: pip install 'torchrl_ccil\[envs\]'$"):
+        bc_ccil.parse_config(["--task", "hopper"])
+    with pytest.raises(SystemExit, match=r"torchrl_ccil\[metaworld\]' \(it pins mujoco==3.3.0"):
+        bc_ccil.parse_config(["--task", "coffee-pull"])
+    monkeypatch.setattr(importlib.util, "find_spec", real)
+    assert bc_ccil.parse_config(["--task", "hopper"]).task == "hopper"

@@ -188,7 +188,7 @@ def prefit(args, env: dict, log: Path) -> None:
             task, seed = queue.pop(0)
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper",
                    "--seeds", str(seed), "--labels-only", "--resume", "--threads", str(args.threads),
-                   "--run-dir", f"runs/table/{task}", "--no-progress"]
+                   "--run-dir", f"runs/table/{task}", "--cells-dir", f"results/table/{task}/cells", "--no-progress"]
             methods = [m for m in protocol(task, args.protocol)[1] if not args.methods or m in args.methods]
             methods = _methods_of(task, methods) or methods  # the config's order; a control it does not list
             cmd += ["--methods", *methods]
@@ -266,9 +266,9 @@ def main() -> None:
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task_name, "--preset",
                    "paper", "--seeds", str(seed), "--methods", *methods,
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{row}", "--no-progress"]
+            cmd += ["--cells-dir", f"results/table/{row}/cells"]  # the table's cells (a user's run: runs/)
             if row in VARIANTS:
-                cmd += ["--config", str(args.root / "recipes" / "configs" / f"{row}.json"),
-                        "--cells-dir", f"results/table/{row}/cells"]
+                cmd += ["--config", str(args.root / "recipes" / "configs" / f"{row}.json")]
             print(" ".join(cmd), flush=True)
             if args.dry_run:
                 continue

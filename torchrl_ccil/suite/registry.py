@@ -50,6 +50,8 @@ class TaskSpec:
         no_ground_truth_reason: why not, shown in label audits.
         scatter: ``observation [N, d] -> (x [N], y [N])`` for label scatter plots.
         scatter_labels: the two axis names.
+        requires: modules the task's simulator imports (``"mujoco"``, ``"metaworld"``, ...).
+        extra: the ``torchrl_ccil`` extra that installs them (``"envs"``, ``"metaworld"``).
 
     Example:
         >>> from torchrl_ccil.suite import task_spec
@@ -76,6 +78,24 @@ class TaskSpec:
     no_ground_truth_reason: str = ""
     scatter: Callable | None = None
     scatter_labels: tuple[str, str] = ("observation[0]", "observation[1]")
+    requires: tuple[str, ...] = ()
+    extra: str = ""
+
+    def missing_requirement(self) -> str | None:
+        """A one-line instruction when a module this task needs is not installed, else ``None`` (imports nothing).
+
+        Example:
+            >>> from torchrl_ccil.suite import task_spec
+            >>> task_spec("pendulum").missing_requirement() is None
+            True
+        """
+        import importlib.util
+
+        missing = [m for m in self.requires if importlib.util.find_spec(m) is None]
+        if not missing:
+            return None
+        return (f"the {self.name!r} task needs {', '.join(missing)}: pip install 'torchrl_ccil[{self.extra}]'"
+                + (" (it pins mujoco==3.3.0 for MetaWorld)" if self.extra == "metaworld" else ""))
 
 
 TASKS: dict[str, TaskSpec] = {}

@@ -106,7 +106,7 @@ for _name, (_n, _paper_noise, _axes, _labels, _subset) in _LOCOMOTION.items():
         reference=_reference(_subset) if _subset else None, reference_by_default=_subset is not None,
         eval_noise=tuple(sorted({0.0, _paper_noise, 0.03})), reusable=True,
         ground_truth=(lambda _t=_name: deferred("torchrl_ccil.suite.envs.ground_truth", "MujocoGroundTruth")(_t)),
-        scatter=_columns(*_axes), scatter_labels=_labels,
+        scatter=_columns(*_axes), scatter_labels=_labels, requires=("gymnasium", "mujoco"), extra="envs",
     ))
 
 # ---------------------------------------------------------------- MetaWorld v3 (MT1, goal observable)
@@ -118,6 +118,7 @@ for _name in METAWORLD:
         reusable=True, scatter=_columns(0, 1), scatter_labels=("hand x", "hand y"),
         no_ground_truth_reason="the 39-dim observation holds object poses but not the arm's joint state or the "
         "objects' velocities, so the simulator cannot be set from it",
+        requires=("gymnasium", "mujoco", "metaworld"), extra="metaworld",
     ))
 
 # ---------------------------------------------------------------- drone (Crazyflie in MuJoCo, 240 Hz)
@@ -132,6 +133,7 @@ for _name, _what in (("drone-hover", "hover at (0, 0, 0.7)"), ("drone-circle", "
         demo_collection="batched", demo_options={"act_noise": 0.1, "noise_mode": "gaussian"},
         eval_noise=(0.0, 3e-4, 0.003), scatter=_columns(0, 2), scatter_labels=("x (m)", "z (m)"),
         ground_truth=(lambda _t=_name: deferred("torchrl_ccil.suite.envs.drone", "DroneGroundTruth")(_t)),
+        requires=("mujoco",), extra="envs",
     ))
 
 # ---------------------------------------------------------------- racing (f1tenth_gym re-implemented)
@@ -146,6 +148,7 @@ register_task(TaskSpec(
     demo_collection="batched", demo_exclude=("state", ("next", "state")),  # the expert reads the true state
     reference=_f1tenth_reference, eval_noise=(0.0, 2e-4, 4e-4, 8e-4, 0.003),
     no_ground_truth_reason="the policy sees a 1080-beam LiDAR scan: the car's state cannot be set from it",
+    requires=("scipy", "PIL"), extra="envs",
 ))
 
 # ---------------------------------------------------------------- DeepMind Control Suite (TorchRL's DMControlEnv)
@@ -177,5 +180,6 @@ for _name in ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dm
         f"DeepMind Control {_name[4:].replace('-', ' ')} (TorchRL DMControlEnv, observations concatenated)",
         demo_collection="batched", eval_noise=(0.0, 0.01, 0.03), reusable=True,
         ground_truth=deferred("torchrl_ccil.suite.envs.dmc", _DMC_TRUTH[_name]),
-        scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"),
+        scatter=_columns(0, 1), scatter_labels=("observation[0]", "observation[1]"), requires=("dm_control",),
+        extra="envs",
     ))

@@ -108,3 +108,16 @@ def test_torchrl_load_dataset_reaches_the_suite_and_external_sources(tmp_path, m
     td = load_external_dataset("d4rl:hopper-expert-v2", root=tmp_path, download=False)
     assert calls["dataset_id"] == "hopper-expert-v2" and calls["download"] is False and calls["direct_download"]
     assert td.batch_size == (3,) and td["observation"].dtype == torch.float32  # the zeroed done row dropped
+
+
+def test_every_warning_links_a_section_of_the_diagnostics_page():
+    """Warnings are one sentence with a link to docs/diagnostics.md#<name>, where the explanation lives."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sections = set(re.findall(r"^## (\S+)$", (root / "docs" / "diagnostics.md").read_text(), flags=re.M))
+    source = "\n".join(p.read_text() for p in (root / "torchrl_ccil").rglob("*.py"))
+    links = set(re.findall(r"diagnostics\.md#([\w-]+)", source)) | set(re.findall(r"\{DOCS\}#([\w-]+)", source))
+    assert links and links <= sections, links - sections
+    assert len(re.findall(r"warnings\.warn\(", source)) <= len(re.findall(r"diagnostics\.md#|\{DOCS\}#", source))

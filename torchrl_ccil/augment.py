@@ -97,6 +97,9 @@ class ExtrapolatedActionWarning(UserWarning):
     """Many disturbed-action labels carry actions outside the demonstrations' range (``label_summary.beyond_data``)."""
 
 
+# where each warning's explanation lives (one sentence in the warning, the reasons and measurements there)
+DOCS = "docs/diagnostics.md"
+
 # generate/write_labels warn when this share of the accepted labels has an action outside the demonstrations' range
 BEYOND_DATA_WARNING = 0.05
 
@@ -446,17 +449,12 @@ class CCILAugment(Transform):
             r = self.report
             by_dim = [(x, d) for d, x in enumerate(r.skill_by_dim) if x is not None]
             poor = sorted(d for x, d in by_dim if x < 1.0 - MODEL_SKILL_WARNING)
-            dims = (f" Per dim (aug.report.skill_by_dim), it predicts the motion of {len(by_dim) - len(poor)} of the "
-                    f"{len(by_dim)} moving dims; the others ({', '.join(map(str, poor[:12]))}"
-                    f"{', ...' if len(poor) > 12 else ''}) dominate the error in data units.") if by_dim else ""
+            dims = (f", and predicts the motion of {len(by_dim) - len(poor)} of the {len(by_dim)} moving dims"
+                    if by_dim else "")
             warnings.warn(
-                f"the dynamics model's validation error (mean {r.val_error['mean']:.4g}) is "
-                f"{1.0 - skill:.0%} of the error of predicting that nothing changes (mean ‖s' − s‖ "
-                f"{r.no_change_error['mean']:.4g}; the model beats it on {r.beats_no_change:.0%} of the rows): "
-                "it has learned little of the dynamics, so its labels are the demonstrations shifted by its own "
-                "error rather than corrective states. More or more varied demonstrations, a looser Lipschitz "
-                "constraint or a larger model may help; compare aug.report.val_error with aug.report."
-                f"no_change_error.{dims}",
+                f"the dynamics model's validation error (mean {r.val_error['mean']:.4g}) is {1.0 - skill:.0%} of "
+                f"predicting that nothing changes (mean ‖s' − s‖ {r.no_change_error['mean']:.4g}){dims}: its labels "
+                f"are the demonstrations shifted by its own error ({DOCS}#model-skill).",
                 ModelSkillWarning,
                 stacklevel=2,
             )
@@ -464,11 +462,9 @@ class CCILAugment(Transform):
         if dims:
             shown = ", ".join(map(str, dims[:20])) + (", ..." if len(dims) > 20 else "")
             warnings.warn(
-                f"{len(dims)} observation dims never change in these demonstrations ({shown}): no label varies "
-                "them, and a policy trained on them has never seen them move, so a disturbance there is outside "
-                "everything it learned (on MetaWorld, sensor noise on such dims alone takes BC from 100 % to 0 % "
-                "success). Drop them from the observation, or train with noise on them. aug.report."
-                "constant_observation_dims lists them.",
+                f"{len(dims)} observation dims never change in these demonstrations ({shown}): no label varies them, "
+                f"and a disturbance there is outside everything a policy learns from them "
+                f"({DOCS}#constant-observation-dims).",
                 ConstantObservationWarning,
                 stacklevel=2,
             )
@@ -488,10 +484,9 @@ class CCILAugment(Transform):
             # A slice's [B, 1] flags never fit: TorchRL raises its own error there.
             self._columns_blocked = what if ndim > 1 else None
             warnings.warn(
-                f"this buffer has {what}: TorchRL writes its sampling metadata into each batch after the "
-                f"transform, which the [B, 1 + label_ratio] layout cannot take (or takes wrongly), so sampling "
-                f"it through this transform fails. Use CCILAugment(..., layout='beside') to sample through it "
-                f"(generate/write_labels work with either layout).", stacklevel=3,
+                f"this buffer has {what}, whose sampling metadata TorchRL writes after the transform, so sampling it "
+                f"in the [B, 1 + label_ratio] layout fails: use CCILAugment(..., layout='beside') "
+                f"({DOCS}#columns-layout).", stacklevel=3,
             )
 
     def _check_buffer_transforms(self, rb) -> None:
@@ -524,10 +519,8 @@ class CCILAugment(Transform):
             names = ", ".join(type(t).__name__ for t in others)
             self._foreign_space = f"{names} (changing {', '.join(changed)})"
             warnings.warn(
-                f"this buffer's transforms {self._foreign_space} change what CCIL reads: fit, generate and "
-                f"write_labels read the raw storage, so rb.append_transform(aug) after them would label rows in "
-                f"another space than the model's (and will raise). Put the augmenter first, "
-                f"rb.insert_transform(0, aug), or store the rows as the policy sees them.", stacklevel=3,
+                f"this buffer's transforms {self._foreign_space} change what CCIL reads: put the augmenter first, "
+                f"rb.insert_transform(0, aug) ({DOCS}#buffer-transforms).", stacklevel=3,
             )
 
     def build_label_cache(self, rb) -> "CCILAugment":
@@ -792,17 +785,13 @@ class CCILAugment(Transform):
         share = summary.beyond_data_share
         if summary.labels and share >= BEYOND_DATA_WARNING:
             low, high = self.report.action_range
-            fix = ("action_bounds=env.action_spec clips them into the env's box (the actions the env would "
-                   "execute), which may itself reach beyond the data; a smaller delta keeps them inside"
-                   if self.action_bounds is None else
-                   "action_bounds keeps them inside the env's box, which reaches beyond the data; a smaller delta "
-                   "keeps them inside the demonstrations' range")
+            fix = ("action_bounds=env.action_spec clips them into the env's box" if self.action_bounds is None
+                   else "a smaller delta keeps them inside the data's range")
             warnings.warn(
                 f"{share:.0%} of the accepted labels ({summary.beyond_data} of {summary.labels}) have an action "
                 f"outside the demonstrations' range (per dim {[round(x, 4) for x in low][:6]} .. "
-                f"{[round(x, 4) for x in high][:6]}): the model has never seen such an action, so their next "
-                f"state is its extrapolation, and an env clips an action beyond its box, so such a label claims "
-                f"a motion the env never makes. {fix}. aug.label_summary.beyond_data counts them.",
+                f"{[round(x, 4) for x in high][:6]}), which the model extrapolates and an env clips; {fix} "
+                f"({DOCS}#extrapolated-actions).",
                 ExtrapolatedActionWarning,
                 stacklevel=stacklevel,
             )
@@ -812,11 +801,10 @@ class CCILAugment(Transform):
         share = self.label_summary.solver_share
         if self.label_config.solver == "one_step" and share >= SOLVER_SHARE_WARNING:
             warnings.warn(
-                f"the one-step solve missed its own target by {share:.0%} of the labels' mean offset "
-                f"(mean residual {self.label_summary.residual_mean:.3g} against mean ‖s_G − s_t‖ "
-                f"{self.label_summary.distance_mean:.3g}, over {self.label_summary.labels} accepted labels): most of "
-                "each label's displacement is the approximation's error, not the technique's. solver='fixed_point' "
-                "or 'newton' solves exactly; aug.label_summary holds the numbers.",
+                f"the one-step solve missed its own target by {share:.0%} of the labels' mean offset (mean residual "
+                f"{self.label_summary.residual_mean:.3g} against mean ‖s_G − s_t‖ "
+                f"{self.label_summary.distance_mean:.3g}, {self.label_summary.labels} labels): solver='fixed_point' "
+                f"solves exactly ({DOCS}#solver-error).",
                 SolverErrorWarning,
                 stacklevel=stacklevel,
             )

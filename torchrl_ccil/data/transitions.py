@@ -203,7 +203,8 @@ def validate_transitions(
             td.set(key, value.to(torch.float32))
     if cast:
         warnings.warn(
-            f"{where}: casting {', '.join(cast)} to float32 (dynamics models are float32).",
+            f"{where}: casting {', '.join(cast)} to float32 (dynamics models are float32; "
+            f"docs/diagnostics.md#float32-cast).",
             stacklevel=2,
         )
     obs, act = td.get(names.observation), td.get(names.action)

@@ -113,27 +113,22 @@ def _warn_if_large_steps(data: "TransitionTensors", chunk: int, keys: Transition
     largest = float(top_v[0])
     first = data.index[top_i[big].cpu()].sort().values[:5].tolist()
     if count:
-        flag = (f"exclude_key={keys.exclude!r} is set; these rows are not flagged by it" if keys.exclude is not None
-                else "if they are not dynamics, flag them with a bool key and pass exclude_key=... (CCILAugment) or "
-                     "TransitionKeys(exclude=...)")
+        flag = (f"exclude_key={keys.exclude!r} is set and flags none of them" if keys.exclude is not None
+                else "if they are not dynamics, flag them with a bool key and pass exclude_key=...")
         warnings.warn(
             f"{at_least}{count} of {n} transitions step more than {LARGE_STEP_FACTOR:g}× the 99th percentile of "
-            f"‖s' − s‖ ({ref:.3g}; the largest {largest:.3g}), first at storage rows {first}. Resets, teleports and "
-            f"logging glitches look like this, and a squared-error fit spends itself on them (on drone-hover, 10 "
-            f"reset rows of 48,020 made the error on all the others 2.5× larger at the median): {flag}; if they are "
-            f"real dynamics, val_metric='mean' at least keeps them from choosing the epoch.",
+            f"‖s' − s‖ ({ref:.3g}; the largest {largest:.3g}), first at storage rows {first}, and a squared-error fit "
+            f"spends itself on such rows: {flag} (docs/diagnostics.md#large-steps).",
             LargeStepWarning, stacklevel=3,
         )
 
 
 def _warn_if_first_epoch_best(best_epoch: int, epochs_run: int, metric: str, what: str = "the model") -> None:
     if best_epoch == 0 and epochs_run > 1:
-        hint = (" A few rows with huge steps can carry a squared error alone (measure with val_metric='mean', the "
-                "report's ε)." if metric == "mse" else "")
+        hint = ("; val_metric='mean' is robust to a few rows with huge steps" if metric == "mse" else "")
         warnings.warn(
             f"{what}'s validation {metric} was lowest after the first of {epochs_run} epochs, so the first epoch's "
-            f"weights are returned: training made it worse on the held-out rows, or the held-out error is not "
-            f"measuring what training improves.{hint} The report's history has the per-epoch numbers.",
+            f"weights are returned{hint} (docs/diagnostics.md#early-stopping).",
             EarlyStoppingWarning, stacklevel=3,
         )
 

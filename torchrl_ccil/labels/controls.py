@@ -85,11 +85,9 @@ def _warn_if_rounded(out, source, scale, varies, length) -> None:
     ulp = torch.finfo(source.dtype).eps * source.abs().amax(0).clamp_min(torch.finfo(source.dtype).tiny)
     coarse = ((scale / ulp < 100) & varies).nonzero().flatten().tolist()
     warnings.warn(
-        f"isotropic_states kept {kept:.1%} of the labels' standardized length: the {source.dtype} states cannot "
-        f"hold a fraction of a standard deviation on dims {coarse} (their spread in the demonstrations is under "
-        "100 float steps of their values), so displacements there round away. The control lies nearer the data "
-        "than the labels on those dims; to keep them fixed and the length on the others instead, pass std= with "
-        "them set to 0.",
+        f"isotropic_states kept {kept:.1%} of the labels' standardized length: the {source.dtype} states cannot hold "
+        f"a fraction of a standard deviation on dims {coarse}; pass std= with them set to 0 to keep them fixed "
+        f"(docs/diagnostics.md#control-precision).",
         ControlPrecisionWarning, stacklevel=3)
 
 
@@ -128,10 +126,8 @@ def _check_sources(labels: TensorDictBase, rows: TensorDictBase, source_obs: tor
     a shuffled copy) would pair labels with strangers' actions, so they are refused instead."""
     if keys.next_observation not in labels.keys(True):
         warnings.warn(
-            f"control_labels: the labels carry no {keys.next_observation!r}, so whether the rows at their "
-            "source_index are the transitions they came from cannot be checked (labels from CCILAugment carry "
-            "it). Rows in another order would pair labels with other transitions' actions; add the labels' "
-            "target states under that key to have it checked.", UserWarning, stacklevel=3)
+            f"control_labels: the labels carry no {keys.next_observation!r}, so their pairing with the rows at "
+            "source_index cannot be checked (docs/diagnostics.md#unpaired-control-labels).", UserWarning, stacklevel=3)
         return
     target = labels.get(keys.next_observation).reshape(source_obs.shape).to(source_obs.dtype)
 

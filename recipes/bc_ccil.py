@@ -227,7 +227,7 @@ class Config:
     audit_rows: int = 20_000
     """labels executed in the true simulator per seed (a random subset)"""
     threads: int = 0
-    """torch threads (0: torch's default)"""
+    """torch threads (0: the cores not busy with other work, from the load average; said in the first lines)"""
     cells_dir: str = ""
     """default: <run_dir>/cells (a run writes into the repository's results/table/<task>/cells only when asked,
     as results/table/campaign.py does)"""
@@ -953,10 +953,26 @@ def parse_width(name: str) -> tuple[int, ...]:
 # subnormal floats flushed to zero for the whole run, BC too (and the caller's mode restored after it): weights
 # that decay into that range made CPU training several times slower (torchrl_ccil/dynamics/denormals.py)
 @flush_denormals()
+def choose_threads(requested: int) -> tuple[int, str]:
+    """``(torch threads, why)``: ``requested`` if given, else the cores other work leaves free.
+
+    Measured: beside other CPU-bound processes, torch's default (one thread per core) spins its threads against
+    them, 4.7× the CPU time for the same work (the main job took 35 min instead of 3); small-MLP training gains
+    little from a second thread, so a busy core is worth more to the others than to us.
+    """
+    if requested:
+        return requested, "--threads"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0  # runnable processes, last minute
+    free = max(1, min(cores, round(cores - load)))
+    return free, f"{cores} cores, load {load:.1f} over the last minute: {free} free (--threads N to choose)"
+
+
 def main(argv=None) -> list[dict]:
     cfg = parse_config(argv)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    threads, why = choose_threads(cfg.threads)
+    torch.set_num_threads(threads)
+    print(f"[bc_ccil] {threads} torch thread{'s' * (threads > 1)} ({why})", flush=True)
     run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
     cells_dir = Path(cfg.cells_dir or run_dir / "cells")
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -64,6 +64,9 @@ from pathlib import Path
 from typing import Literal
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+# torch's OpenMP threads spin while they wait: beside other CPU-bound work that took 3.4× the CPU for the same
+# training (choose_threads); sleeping threads cost one idle run 13 % and keep a busy machine's run 3× faster
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 import tyro  # noqa: E402
@@ -227,7 +230,7 @@ class Config:
     audit_rows: int = 20_000
     """labels executed in the true simulator per seed (a random subset)"""
     threads: int = 0
-    """torch threads (0: the cores not busy with other work, from the load average; said in the first lines)"""
+    """torch threads (0: one per core, sleeping while they wait, so a busy machine is not fought over)"""
     cells_dir: str = ""
     """default: <run_dir>/cells (a run writes into the repository's results/table/<task>/cells only when asked,
     as results/table/campaign.py does)"""
@@ -954,18 +957,17 @@ def parse_width(name: str) -> tuple[int, ...]:
 # that decay into that range made CPU training several times slower (torchrl_ccil/dynamics/denormals.py)
 @flush_denormals()
 def choose_threads(requested: int) -> tuple[int, str]:
-    """``(torch threads, why)``: ``requested`` if given, else the cores other work leaves free.
+    """``(torch threads, why)``: ``requested`` if given, else one per core, whose OpenMP threads sleep while they
+    wait (``OMP_WAIT_POLICY=PASSIVE``, set before torch is imported) instead of spinning against other work.
 
-    Measured: beside other CPU-bound processes, torch's default (one thread per core) spins its threads against
-    them, 4.7× the CPU time for the same work (the main job took 35 min instead of 3); small-MLP training gains
-    little from a second thread, so a busy core is worth more to the others than to us.
+    Measured (benchmarks/RESULTS.md, "threads beside other work"): a 256×256 BC step with 2 threads takes 4.2 ms
+    idle and 20.1 ms beside two CPU-bound processes with torch's spinning threads (3.4× the CPU time for the same
+    work), 6.7 ms with them sleeping, 9.0 ms with one thread.
     """
     if requested:
         return requested, "--threads"
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0  # runnable processes, last minute
-    free = max(1, min(cores, round(cores - load)))
-    return free, f"{cores} cores, load {load:.1f} over the last minute: {free} free (--threads N to choose)"
+    return cores, f"one per core; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}: --threads N to choose"
 
 
 def main(argv=None) -> list[dict]:

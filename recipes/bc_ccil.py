@@ -1038,11 +1038,13 @@ def main(argv=None) -> list[dict]:
         if method == "ccil-states" and cfg.labels.technique == "backtrack" and twin.exists():
             # a backtrack label already carries its source row's expert action: the states-only
             # control trains on exactly ccil's rows (measured bit-identical on Hopper), so reuse it
-            cell = json.loads(twin.read_text()) | {"method": method, "identical_to": "ccil",
-                                                   "why": "backtrack labels carry the source row's expert action"}
+            twin_cell = json.loads(twin.read_text())
+            cell = twin_cell | {"method": method, "identical_to": "ccil", "seconds": 0.0,  # a copy costs nothing
+                                "why": "backtrack labels carry the source row's expert action"}
             atomic_write_json(path, cell)
             cells.append(cell)
-            print(cell_line(cell) + " (= ccil: backtrack labels carry the expert action)", flush=True)
+            print(cell_line(cell) + f" (= ccil's cell, measured in {twin_cell.get('seconds', 0):.0f}s: backtrack "
+                  "labels carry the expert action)", flush=True)
             continue
         if method not in widths:
             widths[method] = select_width(cfg, method, seeds, expert, run_dir, cells_dir.parent / "select")

@@ -66,6 +66,7 @@ def test_bc_ccil_recipe_smoke_mujoco_and_metaworld(tmp_path, monkeypatch, task):
     assert set(by) == set(methods)
     if task == "drawer-close":  # backtrack: the states-only control is ccil itself, reused and said so
         assert by["ccil-states"]["identical_to"] == "ccil" and by["ccil-states"]["eval"] == by["ccil"]["eval"]
+        assert by["ccil-states"]["seconds"] == 0.0 < by["ccil"]["seconds"]  # a copy: it cost nothing
         # ... so the direction control trains on its own rows: as many, as far, elsewhere, and has no audit
         iso = by["ccil-isotropic"]
         assert "identical_to" not in iso and "audit" not in iso

@@ -953,9 +953,6 @@ def parse_width(name: str) -> tuple[int, ...]:
     return tuple(int(h) for h in name.split("x"))
 
 
-# subnormal floats flushed to zero for the whole run, BC too (and the caller's mode restored after it): weights
-# that decay into that range made CPU training several times slower (torchrl_ccil/dynamics/denormals.py)
-@flush_denormals()
 def choose_threads(requested: int) -> tuple[int, str]:
     """``(torch threads, why)``: ``requested`` if given, else one per core, whose OpenMP threads sleep while they
     wait (``OMP_WAIT_POLICY=PASSIVE``, set before torch is imported) instead of spinning against other work.
@@ -970,6 +967,9 @@ def choose_threads(requested: int) -> tuple[int, str]:
     return cores, f"one per core; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}: --threads N to choose"
 
 
+# subnormal floats flushed to zero for the whole run, BC too (and the caller's mode restored after it): weights
+# that decay into that range made CPU training several times slower (torchrl_ccil/dynamics/denormals.py)
+@flush_denormals()
 def main(argv=None) -> list[dict]:
     cfg = parse_config(argv)
     threads, why = choose_threads(cfg.threads)

@@ -1,0 +1,691 @@
+"""Rebuild results/table.md and the per-family figures from the committed cells.
+
+    python recipes/table/summarize.py
+
+Reads ``results/table/<task>/cells/*.json`` (one per task, seed, method, written by
+``recipes/bc_ccil.py --preset paper``), ``expert.json`` and ``config.json`` beside them.
+Everything in the table is derived from those files; nothing is typed in by hand except
+the paper's published numbers (reference-facts §5), which are labelled as such.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_ccil.suite.experiment.cells import comparable_settings
+from torchrl_ccil.suite.table import REST, TABLE1, protocol
+
+ROOT = Path(__file__).resolve().parents[2]
+HERE = ROOT / "results" / "table"  # the cells, and the tables and figures made from them
+
+METHOD_ORDER = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg",
+                "ccil-online", "ccil-filtered", "ccil-selected")
+PROTOCOL_SEEDS = 10
+FIRST_SEED = 40  # the protocol's seeds are 40-49; lower ones are development seeds
+FAMILIES = {
+    "MuJoCo locomotion": ("hopper", "walker2d", "halfcheetah", "ant"),
+    "MetaWorld": ("coffee-pull", "button-press-topdown", "coffee-push", "drawer-close", "drawer-open",
+                  "window-close", "push", "soccer"),
+    "Drone": ("drone-hover", "drone-circle", "drone-gate"),
+    "Racing": ("f1tenth", "f1tenth-paper-budget"),
+    "Pendulum": ("pendulum", "pendulum-wall"),
+    "DeepMind Control": ("dmc-cartpole-swingup", "dmc-reacher-easy", "dmc-finger-spin", "dmc-walker-walk"),
+}
+# The paper's published numbers (Table 1, Table 2, its noise per task): data, in results/paper.json
+_PAPER = json.loads((ROOT / "results" / "paper.json").read_text())
+PAPER = {task: {k: v if not isinstance(v, dict) else (v["mean"], v["std"]) for k, v in row.items()}
+         for task, row in _PAPER["table1"].items()}
+PAPER_RACING_SUCCESS = _PAPER["racing_success"]
+PAPER_NOISE = _PAPER["noise"]
+ALL_TASKS = tuple(dict.fromkeys(t for fam in FAMILIES.values() for t in fam))
+
+
+def load(task: str):
+    d = HERE / task
+    cells = [json.loads(p.read_text()) for p in sorted((d / "cells").glob("*.json"))]
+    recorded = [c for c in cells if "config" in c]
+    # the recipe refuses to write such a row; a hand-copied cell could still make one. A cell depends only on some
+    # settings (a BC cell on no model or label setting: torchrl_ccil.suite.cells), so each cell is compared with
+    # the first cell of every method on the settings both depend on
+    firsts = list({c["method"]: c for c in reversed(recorded)}.values())
+    for c in recorded:
+        for first in firsts:
+            if first is c:
+                continue
+            a = comparable_settings(first["method"], first["config"], c["method"])
+            b = comparable_settings(first["method"], c["config"], c["method"])
+            odd = sorted(k for k in a.keys() & b.keys() if a[k] != b[k])
+            if odd:
+                raise SystemExit(f"{d / 'cells'}: seed {c['seed']} {c['method']} was measured under other settings "
+                                 f"({', '.join(odd)}) than seed {first['seed']} {first['method']}; a row is one "
+                                 f"configuration: move the odd cells out.")
+    expert = json.loads((d / "expert.json").read_text()) if (d / "expert.json").exists() else None
+    config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
+    return cells, expert, config
+
+
+def paired_bootstrap(a: dict[int, float], b: dict[int, float], reps: int = 10_000, seed: int = 0):
+    """Mean of a − b over the seeds both have, its 95 % bootstrap interval over seeds, and the paired Student-t
+    95 % interval: ``(mean, lo, hi, seeds, t_lo, t_hi)``.
+
+    The verdicts use the t interval. At a few seeds the percentile bootstrap is no 95 % interval: at two
+    seeds it is the range of the two differences, so two wins of any size "exclude zero". The t interval
+    widens with fewer seeds as it should, and the two agree as seeds accrue.
+    """
+    from scipy.stats import t as student_t
+
+    seeds = sorted(set(a) & set(b))
+    if len(seeds) < 2:
+        return None
+    diff = np.array([a[s] - b[s] for s in seeds])
+    rng = np.random.default_rng(seed)
+    boots = diff[rng.integers(0, len(diff), (reps, len(diff)))].mean(1)
+    half = float(student_t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / math.sqrt(len(diff)))
+    mean = float(diff.mean())
+    return (mean, float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5)), len(seeds),
+            mean - half, mean + half)
+
+
+def fmt(x, digits=1):
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def summarize_task(task):
+    cells, expert, config = load(task)
+    per = defaultdict(lambda: defaultdict(dict))  # method -> noise -> seed -> (return, success)
+    seconds = defaultdict(list)
+    seconds_by_seed = defaultdict(list)
+    audits = defaultdict(list)
+    geometry = defaultdict(list)
+    novelty = defaultdict(list)
+    models = defaultdict(list)
+    isotropic = []
+    for c in cells:
+        seconds[c["method"]].append(c.get("seconds", 0.0))
+        if "identical_to" not in c:  # a reused twin cost nothing
+            seconds_by_seed[c["seed"]].append(c.get("seconds", 0.0))
+        for n, ev in c["eval"].items():
+            per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
+        if c.get("identical_to"):  # the same labels as the cell it copies: counted once
+            continue
+        dyn = c.get("dynamics") or {}
+        if dyn.get("no_change_error"):  # recorded since 2026-12-16
+            models[c["method"]].append(dyn)
+        geo = c.get("geometry") or c.get("bc", {}).get("geometry")  # cells before 2026-12-15 kept it under "bc"
+        if geo:
+            geometry[c["method"]].append(geo)
+        if c.get("novelty") and c["method"] != "ccil-states":  # its rows carry the expert's action, not the labels'
+            novelty[c["method"]].append(c["novelty"])
+        if c.get("isotropic", {}).get("rows"):
+            isotropic.append(c["isotropic"])
+        if c.get("audit", {}).get("labels"):
+            audits[c["method"]].append(c["audit"] | {"accept": c["label_counts"]["accepted"] /
+                                                     max(c["label_counts"]["generated"], 1)})
+    # model fits run by `campaign.py --prefit` in their own process: their time is in no cell's seconds
+    records = [json.loads(q.read_text()) for q in sorted((HERE / task / "prefit").glob("*.json"))]
+    prefit = {r["seed"]: r["seconds"] for r in records}
+    prefit_estimated = sorted(r["seed"] for r in records if r.get("estimated"))  # a lost log's fit, estimated
+    return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
+            "seconds_by_seed": dict(seconds_by_seed), "prefit": prefit,
+            "prefit_estimated": prefit_estimated, "audits": audits,
+            "geometry": geometry, "novelty": novelty, "models": models, "isotropic": isotropic}
+
+
+def task_section(task, s) -> list[str]:
+    per, expert, config = s["per"], s["expert"], s["config"]
+    noises = list(config["eval"]["noise"]) if config else sorted({n for m in per.values() for n in m}, key=float)
+    noises = [str(float(n)) for n in noises]
+    has_success = any(v[1] is not None for m in per.values() for nn in m.values() for v in nn.values())
+    lines = [f"### {task}", "", "Each method's mean ± std over its own seeds (unpaired: methods may have different "
+             "seeds; the paired differences below and the verdicts above use shared seeds only).", ""]
+    head = "| method | seeds | " + " | ".join(f"n = {n}" for n in noises) + " |"
+    lines += [head, "|---|---|" + "---|" * len(noises)]
+    if expert:
+        row = []
+        for n in noises:
+            ev = expert["eval"].get(n)
+            row.append("–" if ev is None else fmt(ev["return_mean"]) + (
+                f" ({100 * ev['success_rate']:.0f} %)" if ev.get("success_rate") is not None else ""))
+        lines.append("| expert | – | " + " | ".join(row) + " |")
+    for m in [m for m in METHOD_ORDER if m in per]:
+        row, nseeds = [], 0
+        for n in noises:
+            vals = per[m].get(n, {})
+            if not vals:
+                row.append("–")
+                continue
+            r = np.array([v[0] for v in vals.values()])
+            nseeds = max(nseeds, len(r))
+            # sample std over seeds (ddof = 1); one seed has none to show
+            txt = f"{r.mean():.1f}" + (f" ± {r.std(ddof=1):.1f}" if len(r) > 1 else "")
+            if has_success:
+                sr = np.array([v[1] for v in vals.values()], dtype=float)
+                txt += (f" ({100 * sr.mean():.0f} ± {100 * sr.std(ddof=1):.0f} %)" if len(sr) > 1
+                        else f" ({100 * sr.mean():.0f} %)")
+            row.append(txt)
+        lines.append(f"| {m} | {nseeds} | " + " | ".join(row) + " |")
+    if task in PAPER:
+        p = PAPER[task]
+        lines.append(f"| *paper, Table 1 (its noise level)* | – | expert {p['expert']:.0f}; "
+                     f"BC {p['bc'][0]:.0f} ± {p['bc'][1]:.0f}; NoiseBC {p['noisebc'][0]:.0f} ± {p['noisebc'][1]:.0f}; "
+                     f"CCIL {p['ccil'][0]:.0f} ± {p['ccil'][1]:.0f} |"
+                     + " |" * (len(noises) - 1))
+    if task == "f1tenth":
+        lines.append("| *paper (Table 2)* | 10 | success: expert 100 %, BC 31.9 %, NoiseBC 39.2 %, CCIL 56.4 % |"
+                     + " |" * (len(noises) - 1))
+    # CCIL − baseline, paired over seeds
+    diffs = []
+    for base in ("bc", "noisebc", "noisebc-matched", "ccil-states", "ccil-isotropic"):
+        if "ccil" not in per or base not in per:
+            continue
+        for n in noises:
+            a = {k: v[0] for k, v in per["ccil"].get(n, {}).items()}
+            b = {k: v[0] for k, v in per[base].get(n, {}).items()}
+            r = paired_bootstrap(a, b)
+            if r:
+                verdict = "CCIL better" if r[4] > 0 else ("CCIL worse" if r[5] < 0 else "no difference resolved")
+                diffs.append(f"ccil − {base} at n = {n}: {r[0]:+.1f} [{r[1]:+.1f}, {r[2]:+.1f}], t [{r[4]:+.1f}, "
+                             f"{r[5]:+.1f}] over {r[3]} seeds ({verdict})")
+    if diffs:
+        lines += ["", "Paired differences of per-seed mean returns, 95 % bootstrap interval over seeds, then the "
+                  "paired t interval, which the verdict uses (at a few seeds the bootstrap is only the seeds' range):",
+                  ""]
+        lines += [f"- {d}" for d in diffs]
+    same = defaultdict(list)  # methods whose cells audited the same labels (ccil-states reuses ccil's): one line
+    for m, rows in s["audits"].items():
+        if rows:
+            same[json.dumps(rows, sort_keys=True)].append(m)
+    for names in same.values():
+        m, rows = ", ".join(names), s["audits"][names[0]]
+        def avg(k):
+            vals = [r[k] for r in rows if r.get(k) is not None]
+            return float(np.mean(vals)) if vals else None
+        lines += ["", f"Label audit ({m}, {len(rows)} seeds, true simulator): accepted {100 * avg('accept'):.1f} %, "
+                  f"gap mean {avg('gap_mean'):.3g} / p90 {avg('gap_p90'):.3g}, "
+                  f"within bound {100 * avg('within_bound'):.1f} %, "
+                  f"mean bound {avg('bound_mean'):.3g} (tightness bound/gap {fmt(avg('tightness'), 1)}×), expert floor "
+                  f"p50 {avg('floor_p50'):.3g}, label gap / floor at the median {fmt(avg('gap_over_floor_p50'), 1)}×, "
+                  f"mean ‖s_G − s_t‖ {avg('distance_mean'):.3g}"
+                  + (f"; gap / ‖s_G − s_t‖ {avg('gap_mean') / avg('distance_mean'):.2f} (near 1: a label misses its "
+                     "promise by as much as it lies off the data, so it carries no correction)"
+                     if avg("distance_mean") else "") + "."]
+    same_model = defaultdict(list)  # methods trained on one model's labels (ccil-states, ccil-isotropic): one line
+    for m, rows in s.get("models", {}).items():
+        same_model[json.dumps(rows, sort_keys=True)].append(m)
+    for names in same_model.values():
+        m, rows = ", ".join(names), s["models"][names[0]]
+        val = float(np.mean([r["val_error"]["mean"] for r in rows]))
+        base = float(np.mean([r["no_change_error"]["mean"] for r in rows]))
+        beats = float(np.mean([r["beats_no_change"] for r in rows]))
+        per_dim = [x for r in rows for x in r.get("skill_by_dim") or [] if x is not None]
+        lines += ["", f"Dynamics model ({m}, {len(rows)} seeds): validation error mean {val:.3g} against "
+                  f"{base:.3g} for predicting that nothing changes (skill 1 − ε/‖s' − s‖ = {1 - val / base:.2f}; "
+                  f"better than no change on {100 * beats:.0f} % of the validation rows"
+                  + (f"; per observation dim, median skill {float(np.median(per_dim)):.2f}, lowest "
+                     f"{min(per_dim):.2f}" if per_dim else "") + ")."]
+    if s.get("isotropic"):
+        rows = s["isotropic"]
+        lines += ["", f"Direction control (ccil-isotropic, {len(rows)} seeds): "
+                  f"{np.mean([r['rows'] for r in rows]):.0f} labels per seed moved to random directions at their own "
+                  f"standardized distance (mean "
+                  f"{np.mean([r['mean_length_std'] for r in rows]):.3g} against the labels' "
+                  f"{np.mean([r['label_mean_length_std'] for r in rows]):.3g}); median cosine with the label's own "
+                  f"displacement {np.mean([r['cosine_with_label_median'] for r in rows]):+.2f} (0: no direction kept)."]
+    same_geo = defaultdict(list)  # methods on the same labels (ccil-states reuses ccil's): one line
+    for m, rows in s["geometry"].items():
+        same_geo[json.dumps(rows, sort_keys=True)].append(m)
+    for names in same_geo.values():
+        m, rows = ", ".join(names), s["geometry"][names[0]]
+        g = {k: float(np.mean([r[k] for r in rows if k in r])) for k in rows[0]}
+        lines += ["", f"Label geometry ({m}, {len(rows)} seeds): mean ‖s_G − s_t‖ {g['distance_mean']:.3g} against the "
+                  f"expert's mean step {g['step_mean']:.3g}; median cosine of s_G − s_t with the backward step "
+                  f"−(s_t+1 − s_t) {g['cos_backward_p50']:.3f} (1: the trajectory shifted back, not beside it); "
+                  f"{100 * g['top3_share_p50']:.0f} % of the displacement in its three largest dimensions (median)"
+                  + (f"; the solve's own residual in the model {g['residual_mean']:.3g} on average, "
+                     f"{100 * g['residual_mean'] / g['distance_mean']:.0f} % of the offset (the solver's error, not "
+                     "the technique's)" if g.get("residual_mean") is not None and g["distance_mean"] > 0 else "")
+                  + "."]
+    for m, rows in s.get("novelty", {}).items():
+        v = {k: float(np.mean([r[k] for r in rows])) for k in ("nn_distance", "revisit_distance", "beyond_revisit_p90",
+                                                              "action_gap", "revisit_action_gap")}
+        lines += ["", f"Label novelty ({m}, {len(rows)} seeds; medians in the demonstrations' standardized units): the "
+                  f"labels lie {v['nn_distance']:.3g} from the nearest demonstration row against the rows' own "
+                  f"{v['revisit_distance']:.3g} from their nearest revisit ({100 * v['beyond_revisit_p90']:.0f} % of "
+                  f"the labels beyond its p90), and their action differs from that row's by {v['action_gap']:.3g} "
+                  f"action std against {v['revisit_action_gap']:.3g} between the rows' revisits (labels near the data "
+                  "with a gap no larger than the data's own add no answer the demonstrations lack)."]
+    if any(c.get("identical_to") == "ccil" for c in s["cells"] if c["method"] == "ccil-states"):
+        lines += ["", "`ccil-states` = `ccil` here by construction: backtrack labels already carry their source row's "
+                  "expert action (measured bit-identical on Hopper), so on this task `ccil-isotropic` (the same "
+                  "labels' displacements turned to random directions) and the matched noise are the controls that "
+                  "tell correction from smoothing."]
+    scatters = [f"![{task} {kind} labels](table/{task}/labels_{kind}.png)" for kind in ("reg", "unreg")
+                if (HERE / task / f"labels_{kind}.png").exists()]
+    if scatters:
+        lines += ["", "Label states against expert states (the paper's Fig. 3b, on the task registry's axes):", ""]
+        lines += scatters
+    lines += development_lines(task)
+    commits = defaultdict(int)  # which code measured the row's cells (recorded since 2026-12-15)
+    for c in s["cells"]:
+        code = c.get("code")
+        commits["not recorded" if not code else (code["commit"] or "outside git")[:10]
+                + (" (uncommitted changes)" if code.get("dirty") else "")] += 1
+    lines += ["", "Code of the cells: " + "; ".join(f"{k}: {v}" for k, v in sorted(commits.items())) + "."]
+    first = next((c["audit"] for c in s["cells"] if "audit" in c), None)
+    if first is not None and not first.get("available", True):
+        lines += ["", f"No label audit: {first['reason']}."]
+    lines.append("")
+    return lines
+
+
+def development_lines(task: str) -> list[str]:
+    """The development-seed studies beside a row (never its evaluation seeds), one line each."""
+    out, d = [], HERE / task
+    for path in sorted(d.glob("tuning*.json")):  # tuning.json: the full grid; tuning_<names>.json: a subset
+        t = json.loads(path.read_text())
+
+        def scored(r):
+            gap = r.get("audit_gap_mean")
+            return f"{r['candidate']} {r['score_mean']:.1f}" + ("" if gap is None else f" (label gap {gap:.3g})")
+        verb = "chosen" if path.name == "tuning.json" else "compared"
+        out.append(f"Labels {verb} on development seeds {t['seeds']} (`{t['command']}`; mean return over the noise "
+                   f"levels, and the labels' audited gap where the truth can be had): "
+                   f"{', '.join(scored(r) for r in t['table'])}; best **{t['best']}**.")
+    if (d / "constant_dims.json").exists():
+        c = json.loads((d / "constant_dims.json").read_text())
+
+        def shown(r):
+            succ = "" if r["success_rate"] is None else f" ({100 * r['success_rate']:.0f} %)"
+            return f"{r['condition']} {r['return_mean']:.1f}{succ}"
+        methods = c.get("methods") or {"bc": {"rows": c["rows"], "command": c["command"]}}  # or the first layout
+        for method, m in methods.items():
+            out.append(f"`{method}` under a disturbance on chosen dims (development seed {c['seed']}, "
+                       f"`{m['command']}`; {len(c['constant_dims'])} of {c['obs_dims']} observation dims constant in "
+                       "the demos): "
+                       + "; ".join(shown(r) for r in m["rows"]) + ".")
+    if (d / "bc_head.json").exists():
+        b = json.loads((d / "bc_head.json").read_text())
+        out.append(f"BC's action head chosen on development seed {b['seed']} (`recipes/analysis/bc_head_check.py`): "
+                   + "; ".join(f"{r['head']}: held-out MSE {r['heldout_mse']:.3g}, return {r['return_mean']:.1f}"
+                               for r in b["rows"]) + ".")
+    return [x for line in out for x in ("", line)]
+
+
+NO_MODEL = ("bc", "noisebc")  # methods whose cells need no dynamics model (the rest fit one, or use its labels)
+
+
+def estimate_lines() -> list[str]:
+    path = HERE / "estimate.json"
+    if not path.exists():
+        return []
+    est = json.loads(path.read_text())
+    lines = ["## What the campaign costs per task (measured, `recipes/table/estimate.py`)", "",
+             f"Command: `{est['command']}`; machine: {est['machine']}. Upper bounds (dynamics at the config's full "
+             "epoch count; it usually stops early).", "",
+             "| task | transitions | dynamics per seed (min) | BC s/cell | eval steps/s (batch 100) | eval s/cell | "
+             "one seed (min) | 10 seeds + width selection (h) | load when measured |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    total = 0.0
+    for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
+        r = est["rows"].get(task)
+        if r is None:
+            continue
+        total += r["campaign_s"]
+        lines.append(f"| {task} | {r['transitions']} | {r['dyn_s_per_seed_upper'] / 60:.1f} | "
+                     f"{r['bc_s_per_cell']:.0f} | "
+                     f"{r['eval_steps_per_s']:,.0f} | {r['eval_s_per_cell']:.0f} | {r['seed_s'] / 60:.1f} | "
+                     f"{r['campaign_s'] / 3600:.1f} | {r.get('load_1min', '≈ 3')} |")
+    lines += ["", f"All measured tasks: about {total / 3600:.0f} CPU-hours on one core; with both cores (two campaign "
+              f"workers) about {total / 7200:.0f} hours of wall time.", ""]
+    return lines
+
+
+def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[int, int, float, str, str]:
+    """``(cells done, cells wanted, worker-hours left, per-cell shown, source)`` of one row under a protocol.
+
+    Cells still missing are priced at the row's measured mean seconds per cell (seeds after the first where there
+    are some: the first seed's cells also paid its fits), else the estimate; a seed still without a model fit pays
+    one more at the recorded prefit fits' mean."""
+    seeds, methods = protocol(task, protocol_name, HERE.parents[1] / "recipes" / "configs")
+    have = {(c["seed"], c["method"]) for c in s["cells"]}
+    want = [(seed, m) for seed in seeds for m in methods]
+    done = sum(k in have for k in want)
+    missing = [k for k in want if k not in have]
+    first = [x for seed, xs in s["seconds_by_seed"].items() if seed == min(s["seconds_by_seed"]) for x in xs]
+    later = [x for seed, xs in s["seconds_by_seed"].items() if seed != min(s["seconds_by_seed"]) for x in xs]
+    if later:
+        per, source = float(np.mean(later)), "later seeds' mean"
+        shown = f"{np.mean(first):.0f} / {per:.0f}"
+    elif first:
+        per, source, shown = float(np.mean(first)), "first seed's mean (upper bound)", f"{np.mean(first):.0f} / –"
+        by_estimate = est[task]["campaign_s"] / (PROTOCOL_SEEDS * 5) if task in est else 0.0
+        if not any(c["method"] not in NO_MODEL for c in s["cells"]) and by_estimate > per:
+            per, source = by_estimate, "estimate (the cells so far fit no model)"  # their mean leaves out every fit
+    elif task in est:
+        per = est[task]["campaign_s"] / max(PROTOCOL_SEEDS * 5, 1)  # the estimate's 10 seeds × 5 methods
+        source, shown = "estimate", "– / –"
+    else:
+        return done, len(want), math.nan, "– / –", "not estimated yet"
+    hours = len(missing) * per / 3600
+    fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
+    if fits:
+        fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s["prefit"])
+        left = len({seed for seed, m in missing if m not in NO_MODEL and seed not in fitted})
+        hours += left * float(np.mean(fits)) / 3600
+        source += f" + {left} prefit fits at {np.mean(fits) / 60:.0f} min"
+    return done, len(want), hours, shown, source
+
+
+def cost_lines(summaries) -> list[str]:
+    """What is done and what is left of the table's protocol, in worker-hours, and the paper protocol's price.
+
+    A worker-hour is an hour of one campaign worker as it runs here (one thread, nice): cells record their wall
+    time, so the remaining time is in the campaign's own units. Cells timed before the table's protocol ran at
+    about two jobs per core; the protocol's own run keeps one process per core, so those means are upper bounds."""
+    est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
+    lines = ["## Campaign progress: the table's protocol (cells' own wall time)", "",
+             "Cells done and wanted under the table's protocol (`campaign.py --protocol table`), and the worker-hours "
+             "left at each row's measured mean seconds per cell (cells timed before this protocol ran beside other "
+             "jobs, about two per core: upper bounds; the protocol runs one single-thread process per core). A "
+             "cell's time holds its seed's model fit when the fit ran inside it; fits run by `campaign.py --prefit` "
+             "are added from their records (`<task>/prefit/`).", "",
+             "| task | cells done | of | mean s/cell (first seed / later seeds) | remaining worker-hours | from |",
+             "|---|---|---|---|---|---|"]
+    totals = {"table": 0.0, "paper": 0.0}
+    configs = HERE.parents[1] / "recipes" / "configs"
+    for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
+        if not (configs / f"{task}.json").exists():
+            continue
+        s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}, "prefit": {}}
+        done, want, hours, shown, source = remaining_hours(task, s, est, "table")
+        totals["table"] += 0.0 if math.isnan(hours) else hours
+        paper = remaining_hours(task, s, est, "paper")[2]
+        totals["paper"] += 0.0 if math.isnan(paper) else paper
+        lines.append(f"| {task} | {done} | {want} | {shown} | {fmt(hours)} | {source} |")
+    lines += ["", f"Remaining under the table's protocol: about {totals['table']:.0f} worker-hours, "
+              f"{totals['table'] / 2:.0f} hours of wall time on the two cores. The paper's protocol "
+              f"(`campaign.py --protocol paper`: seeds 40–49 of every method a row's config lists) would cost "
+              f"about {totals['paper']:.0f} worker-hours more from here ({totals['paper'] / 2:.0f} hours on two "
+              "cores), at the same per-cell means.", ""]
+    return lines
+
+
+def level_of(task: str, noises: list[str]) -> str | None:
+    """The noise level a task's headline compares at: the paper's where it ran the task, else the middle one."""
+    if task in PAPER_NOISE:
+        return str(float(PAPER_NOISE[task]))
+    return noises[len(noises) // 2] if noises else None
+
+
+LEVEL_BAND = 0.05  # "level": the whole paired t interval within ±5 % of the expert's |return| (5 points of success)
+MIN_IQM_SEEDS = 2  # tasks in the cross-task interval estimate need at least this many seeds of both methods
+
+
+def shared_seeds(per, methods, n) -> list[int]:
+    """The seeds at noise level ``n`` that every one of ``methods`` has a cell for."""
+    sets = [set(per.get(m, {}).get(n, {})) for m in methods]
+    return sorted(set.intersection(*sets)) if sets else []
+
+
+def headline(task: str, per, noises) -> tuple[str | None, int]:
+    """``(noise level, value index)`` a row's verdict is read at: return (index 0), success (1) on racing."""
+    return level_of(task, noises), 1 if task.startswith("f1tenth") else 0
+
+
+def verdict(task: str, s: dict) -> dict | None:
+    """The row's CCIL − BC verdict at its headline level, over the seeds both methods share.
+
+    *helps* / *hurts*: the paired Student-t 95 % interval lies above / below zero; *level*: it includes zero and
+    lies within ±``LEVEL_BAND`` of the expert's |score| at that level; otherwise *unresolved* (one seed is always
+    unresolved)."""
+    per = s["per"]
+    noises = sorted({n for m in per.values() for n in m}, key=float)
+    n, idx = headline(task, per, noises)
+    seeds = shared_seeds(per, ("bc", "ccil"), n) if n in noises else []
+    if not seeds:
+        return None
+    scale = 100.0 if idx else 1.0
+    a = {k: per["ccil"][n][k][idx] * scale for k in seeds}
+    b = {k: per["bc"][n][k][idx] * scale for k in seeds}
+    out = {"n": n, "seeds": len(seeds), "unit": "success points" if idx else "return",
+           "mean": float(np.mean([a[k] - b[k] for k in seeds]))}
+    r = paired_bootstrap(a, b)
+    if r is None:
+        return {**out, "word": "unresolved", "lo": None, "hi": None}
+    lo, hi = r[4], r[5]
+    expert = (s["expert"] or {}).get("eval", {}).get(n)
+    band = (LEVEL_BAND * 100.0 if idx else LEVEL_BAND * abs(expert["return_mean"])) if expert else None
+    if lo > 0:
+        word = "helps"
+    elif hi < 0:
+        word = "hurts"
+    elif band is not None and max(abs(lo), abs(hi)) <= band:
+        word = "level"
+    else:
+        word = "unresolved"
+    return {**out, "word": word, "lo": lo, "hi": hi}
+
+
+def reasons() -> dict:
+    """The measured reason, one sentence and a link, for each row where CCIL does not help (hand-written data)."""
+    path = HERE / "reasons.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def glance_lines(summaries) -> list[str]:
+    """One line per row: BC, NoiseBC, CCIL at the headline level over the seeds all three share, and the verdict.
+
+    Every mean compared here uses the seeds all compared methods share (the count is shown); each method's own
+    unpaired mean over all its seeds is only in the per-task tables."""
+    why = reasons()
+    lines = ["## Verdicts: does CCIL help BC? (paired over shared seeds)", "",
+             "At each row's headline noise level (the paper's where it ran the task, otherwise the middle of the "
+             "row's levels; racing: success rate, every other row: return). BC, NoiseBC and CCIL are means over the "
+             "seeds all three share (*seeds*); CCIL − BC is paired over the seeds BC and CCIL share (its count in "
+             "parentheses) with the paired Student-t 95 % interval (`scipy.stats.t`). Verdict: *helps* / *hurts* "
+             "where the interval excludes zero, *level* where it includes zero and lies within ±5 % of the "
+             "expert's |score| (±5 success points), else *unresolved*. For each row where CCIL does not help, the "
+             "measured reason (`results/table/reasons.json`, linking the measurement). Unpaired per-method "
+             "means over all their seeds are in the per-task tables below, labelled so.", "",
+             "| task | n | seeds | BC | NoiseBC | CCIL | CCIL − BC [t 95 %] (seeds) | verdict "
+             "| where CCIL does not help |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    words = defaultdict(list)
+    for task in ALL_TASKS:
+        s = summaries.get(task)
+        if not s or not s["cells"]:
+            continue
+        v = verdict(task, s)
+        if v is None:
+            continue
+        per, n = s["per"], v["n"]
+        idx = 1 if v["unit"] == "success points" else 0
+        three = shared_seeds(per, [m for m in ("bc", "noisebc", "ccil") if m in per], n)
+        cols = []
+        for m in ("bc", "noisebc", "ccil"):
+            vals = [per[m][n][k] for k in three] if m in per and three else []
+            if not vals:
+                cols.append("–")
+                continue
+            ret = float(np.mean([x[0] for x in vals]))
+            succ = [x[1] for x in vals if x[1] is not None]
+            cols.append(fmt(ret) + (f" ({100 * np.mean(succ):.0f} %)" if succ else ""))
+        diff = (f"{v['mean']:+.1f} [{v['lo']:+.1f}, {v['hi']:+.1f}] ({v['seeds']})" if v["lo"] is not None
+                else f"{v['mean']:+.1f} ({v['seeds']})")
+        if idx:
+            diff += " pts"
+        note = "" if v["word"] == "helps" else why.get(task, "not measured yet")
+        words[v["word"]].append(task)
+        lines.append(f"| {task} | {n} | {len(three)} | " + " | ".join(cols) + f" | {diff} | *{v['word']}* | {note} |")
+    lines += ["", "Rows by verdict: " + "; ".join(f"*{w}* {len(ts)} ({', '.join(ts)})"
+                                                  for w, ts in sorted(words.items())) + ".", ""]
+    return lines + iqm_lines(summaries)
+
+
+def iqm_lines(summaries) -> list[str]:
+    """The one claim across rows: rliable's IQM of expert-normalized returns, stratified bootstrap over rows.
+
+    A row enters where its expert's return at the headline level is positive (returns that are costs, the
+    pendulums' and the drones', have no such normalization) and BC and CCIL share at least ``MIN_IQM_SEEDS``
+    seeds there; every row contributes the same number of seeds (the smallest shared count), the first ones."""
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        return ["Across rows: rliable is not installed (`pip install 'torchrl_ccil[analysis]'`), so no interval "
+                "estimate is printed.", ""]
+    rows = {}
+    for task in ALL_TASKS:
+        s = summaries.get(task)
+        if not s or not s["cells"] or not s["expert"]:
+            continue
+        v = verdict(task, s)
+        if v is None or v["seeds"] < MIN_IQM_SEEDS:
+            continue
+        exp = s["expert"]["eval"].get(v["n"], {}).get("return_mean")
+        if exp is None or exp <= 0:
+            continue
+        seeds = shared_seeds(s["per"], ("bc", "ccil"), v["n"])
+        rows[task] = {m: [s["per"][m][v["n"]][k][0] / exp for k in seeds] for m in ("bc", "ccil")}
+    if len(rows) < 2:
+        return ["Across rows: fewer than two rows have the seeds for an interval estimate yet.", ""]
+    k = min(len(r["bc"]) for r in rows.values())
+    scores = {m: np.array([r[m][:k] for r in rows.values()]).T for m in ("bc", "ccil")}  # [seeds, rows]
+    # rliable's stratified bootstrap draws from NumPy's global stream (its random_state argument reaches arch, not
+    # the draws), so seed that stream here: the same cells give the same table every run
+    saved = np.random.get_state()
+    np.random.seed(0)
+    point, ci = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=5000)
+    pair = {"ccil,bc": (scores["ccil"], scores["bc"])}
+    p_point, p_ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=5000)
+    np.random.set_state(saved)
+    return [f"Across rows ({len(rows)} rows, {k} seeds each: {', '.join(rows)}): IQM of the expert-normalized "
+            f"return, BC {point['bc'][0]:.3f} [{ci['bc'][0][0]:.3f}, {ci['bc'][1][0]:.3f}], CCIL "
+            f"{point['ccil'][0]:.3f} [{ci['ccil'][0][0]:.3f}, {ci['ccil'][1][0]:.3f}]; probability that CCIL "
+            f"improves on BC {np.ravel(p_point['ccil,bc'])[0]:.2f} [{np.ravel(p_ci['ccil,bc'])[0]:.2f}, "
+            f"{np.ravel(p_ci['ccil,bc'])[1]:.2f}] (rliable, stratified bootstrap, 95 %; rows with returns that are "
+            "costs are left out).", ""]
+
+
+def figures(summaries) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    out = []
+    for fam, tasks in FAMILIES.items():
+        tasks = [t for t in tasks if t in summaries and summaries[t]["cells"]]
+        if not tasks:
+            continue
+        has_success = {t: any(c["eval"][n].get("success_rate") is not None for c in summaries[t]["cells"]
+                              for n in c["eval"]) for t in tasks}
+        rows = 2 if any(has_success.values()) else 1
+        fig, axes = plt.subplots(rows, len(tasks), figsize=(max(3.6 * len(tasks), 5.0), 3.2 * rows), squeeze=False)
+        for j, t in enumerate(tasks):
+            s = summaries[t]
+            noises = sorted({n for m in s["per"].values() for n in m}, key=float)
+            methods = [m for m in METHOD_ORDER if m in s["per"]]
+            for k, m in enumerate(methods):
+                for row, idx in ((0, 0), (1, 1)):
+                    if row == 1 and (rows == 1 or not has_success[t]):
+                        continue
+                    xs, ys, es = [], [], []
+                    for i, n in enumerate(noises):
+                        vals = [v[idx] for v in s["per"][m].get(n, {}).values() if v[idx] is not None]
+                        if vals:
+                            xs.append(i + (k - len(methods) / 2) * 0.08)
+                            ys.append(np.mean(vals) * (100 if idx else 1))
+                            es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * (100 if idx else 1))
+                    # one colour per method in every panel (the legend sits in the last one only)
+                    axes[row, j].errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=m, ms=4,
+                                          color=f"C{METHOD_ORDER.index(m) % 10}")
+            if s["expert"]:
+                ev = [s["expert"]["eval"].get(n) for n in noises]
+                axes[0, j].plot(range(len(noises)), [e["return_mean"] if e else np.nan for e in ev], "k--", lw=1,
+                                label="expert")
+            for row in range(rows):
+                axes[row, j].set_xticks(range(len(noises)))
+                axes[row, j].set_xticklabels([f"n={n}" for n in noises], fontsize=7)
+            axes[0, j].set_title(t, fontsize=9)
+            axes[0, 0].set_ylabel("return (mean ± std over seeds)")
+            if rows == 2:
+                axes[1, 0].set_ylabel("success % (mean ± std)")
+                if not has_success[t]:
+                    axes[1, j].axis("off")
+        legend = {}  # every method of the family, whichever panel has it
+        for ax in axes.flat:
+            for handle, label in zip(*ax.get_legend_handles_labels()):
+                legend.setdefault(label, handle)
+        fig.legend(list(legend.values()), list(legend), fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+        fig.suptitle(f"{fam} (mean ± std over seeds; dashed: expert)", fontsize=9)
+        fig.tight_layout()
+        name = "fig_" + fam.split()[0].lower() + ".png"
+        fig.savefig(HERE / name, dpi=110, bbox_inches="tight")  # the legend sits right of the panels
+        plt.close(fig)
+        out.append(f"![{fam}](table/{name})")
+    return out
+
+
+def main() -> None:
+    summaries = {t: summarize_task(t) for t in dict.fromkeys(TABLE1 + REST + ALL_TASKS)
+                 if (HERE / t / "cells").exists()}
+    lines = [
+        "# The results table: every task, BC vs NoiseBC vs CCIL, with controls",
+        "",
+        "Generated by `python recipes/table/summarize.py` from the cells in `results/table/<task>/cells/` "
+        "(written by `nice -n 10 python recipes/table/campaign.py`, i.e. `python recipes/bc_ccil.py --task T "
+        "--preset paper --seeds S --resume` per task and seed). Do not edit by hand.",
+        "",
+        "**Protocol** (fixed before any of its results, issue 36; `python recipes/table/campaign.py`, i.e. "
+        "`--protocol table`): on every row, seeds 40–44 of `bc`, `noisebc`, `ccil` and the row's control "
+        "(`ccil-states` where the labels are disturbed-action, `ccil-isotropic` where they are backtrack); racing "
+        "(`f1tenth`) seeds 40–59 of the same four, whose per-seed outcomes are bimodal (0 % or > 50 %). The other "
+        "methods stay at the seeds they have. Each seed is 100 episodes per noise level, disturbance "
+        "`(1 − n)·x + n·u` on sensors and actuators; per-task settings and every deviation from the authors' in "
+        "`recipes/configs/<task>.json` (and `config.json` beside the cells). BC width chosen per method among "
+        "64×64 and 256×256 on development seed 1; every BC policy has a tanh head into the action box and trains "
+        "30,000 steps on a cosine schedule (validation loss on a held-out 10 % of each method's own rows is "
+        "recorded). The paper's protocol (seeds 40–49 of every method) stays available as `campaign.py "
+        "--protocol paper`, priced below. Returns: mean ± sample std over seeds of each seed's mean episode "
+        "return; success rates (in parentheses) where the task defines one. The slack rows' cells made with 0.1's "
+        "`slack` are kept apart (`results/table/cells_slack_v0.md`).",
+        "",
+        "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
+        "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "
+        "`ccil-states` (CCIL's label states with the source transition's expert action); `ccil-isotropic` (each "
+        "label's displacement from its source state turned to a random direction, same standardized length, with the "
+        "source's expert action: where backtrack labels make `ccil-states` = `ccil`, it tells *where* the labels lie "
+        "from any state as near); `ccil-unreg` "
+        "(unregularized model); `ccil-online` (`rb.append_transform(CCILAugment(...))`, fresh labels per batch); "
+        "`ccil-filtered` (an ensemble of 5 of the same model; labels whose members disagree more than at the p95 of "
+        "the expert rows are dropped, counted `uncertain`; on the rows where plain CCIL did not beat BC at seed 40 "
+        "and on the wall pendulum); `ccil-selected` (the model the paper's bound picks among its grid on a "
+        "development seed, `results/trust/<task>_selection.json`, where it differs from the authors' config).",
+        "",
+    ]
+    lines += glance_lines(summaries) + estimate_lines() + cost_lines(summaries)
+    lines += figures(summaries) + [""]
+    for fam, tasks in FAMILIES.items():
+        lines += [f"## {fam}", ""]
+        for t in tasks:
+            if t in summaries and summaries[t]["cells"]:
+                lines += task_section(t, summaries[t])
+            else:
+                lines += [f"### {t}", "", "No cells yet."] + development_lines(t) + [""]
+    reading = HERE / "reading.md"  # the hand-written reading of the numbers above, kept apart from derived text
+    if reading.exists():
+        lines += [reading.read_text().rstrip(), ""]
+    (ROOT / "results" / "table.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote results/table.md ({sum(len(s['cells']) for s in summaries.values())} cells)")
+
+
+if __name__ == "__main__":
+    main()

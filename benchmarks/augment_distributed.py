@@ -27,7 +27,6 @@ import json
 import os
 import platform
 import shutil
-import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -36,10 +35,8 @@ from pathlib import Path
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hopper_data import synthetic_memmap_buffer  # noqa: E402
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer  # noqa: E402
 
 from torchrl_ccil import CCILAugment  # noqa: E402
 

@@ -20,7 +20,6 @@ import os
 import platform
 import resource
 import shutil
-import sys
 import tempfile
 import threading
 import time
@@ -29,10 +28,8 @@ from pathlib import Path
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hopper_data import synthetic_memmap_buffer  # noqa: E402
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer  # noqa: E402
 
 from torchrl_ccil import CCILAugment  # noqa: E402
 

@@ -20,15 +20,11 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).parent))
 from hopper_data import hopper_sized_data  # noqa: E402
 from reference_loop import ReferenceLoop  # noqa: E402
 

@@ -16,19 +16,17 @@ import json
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.record.loggers import CSVLogger  # noqa: E402
 
-import bc_ccil  # noqa: E402
+from torchrl_ccil import CCIL_MASK_KEY  # noqa: E402
+from torchrl_ccil.suite import experiment  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--obs_dim", type=int, default=39)
@@ -49,28 +47,28 @@ torch.set_num_threads(args.threads)
 n, od, ad = args.rows, args.obs_dim, args.act_dim
 gen = torch.Generator().manual_seed(0)
 rows = TensorDict({"observation": torch.randn(n, od, generator=gen), "action": torch.rand(n, ad, generator=gen) * 2 - 1,
-                   bc_ccil.CCIL_MASK_KEY: torch.ones(n, dtype=torch.bool)}, [n])
+                   CCIL_MASK_KEY: torch.ones(n, dtype=torch.bool)}, [n])
 split = int(0.9 * n)
 data = {"train": rows[:split], "val": rows[split:]}
 box = (-torch.ones(ad), torch.ones(ad))
 stats = (rows["observation"].mean(0), rows["observation"].std(0), box, box)
-cfg = bc_ccil.parse_config(["--task", "pendulum", "--preset", "paper", "--no-progress"])
+cfg = experiment.parse_config(["--task", "pendulum", "--preset", "paper", "--no-progress"])
 cfg.bc.max_steps, cfg.bc.batch_size, cfg.bc.eval_every = args.steps, args.batch_size, 10 * args.steps
 logdir = tempfile.mkdtemp()
-BLOCK = bc_ccil.SAMPLE_BLOCK
+BLOCK = experiment.bc.SAMPLE_BLOCK
 
 
 def train(hidden, blocks: bool):
-    bc_ccil.SAMPLE_BLOCK = BLOCK if blocks else 1  # 1: the recipe's sampling before, one sample() per step
+    experiment.bc.SAMPLE_BLOCK = BLOCK if blocks else 1  # 1: the recipe's sampling before, one sample() per step
     torch.manual_seed(0)
     t0 = time.perf_counter()
-    policy, _ = bc_ccil.train_bc(cfg, 0, hidden, data, stats, "bc", CSVLogger("bench", log_dir=logdir))
+    policy, _ = experiment.train_bc(cfg, 0, hidden, data, stats, "bc", CSVLogger("bench", log_dir=logdir))
     return (time.perf_counter() - t0) / args.steps, policy.state_dict()
 
 
 out = []
 for name in args.hidden:
-    hidden = bc_ccil.parse_width(name)
+    hidden = experiment.parse_width(name)
     times, identical = {False: [], True: []}, True
     for _ in range(args.repeats):  # alternated, so a change in the machine's load hits both ways alike
         (s_each, each), (s_blocks, blocked) = train(hidden, False), train(hidden, True)

@@ -25,8 +25,6 @@ from pathlib import Path
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hopper_data import hopper_sized_data  # noqa: E402
 
 from torchrl_ccil import CCILAugment, DynamicsConfig, fit_dynamics  # noqa: E402

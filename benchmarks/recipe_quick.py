@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from torchrl_ccil.data.cache import atomic_write_json  # noqa: E402
 from torchrl_ccil.suite import TASKS, make_expert  # noqa: E402

@@ -1,4 +1,6 @@
+import importlib.util
 import os
+import sys
 from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
@@ -103,3 +105,20 @@ def entry_point_calls(aug, model, arg) -> dict:
         "measure_dynamics": lambda: measure_dynamics(model, arg),
         "select_dynamics": lambda: select_dynamics(arg, [dict(epochs=1)], technique="backtrack", progress=False),
     }
+
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def load_recipe(name: str):
+    """``recipes/<name>.py`` as a module, loaded from its file: a recipe is a script, not on any import path."""
+    spec = importlib.util.spec_from_file_location(f"recipe_{name.replace('/', '_')}", RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and tyro resolve annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_recipe(argv: list[str]):
+    """``recipes/bc_ccil.py``'s ``main(argv)``, in this process."""
+    return load_recipe("bc_ccil").main(argv)

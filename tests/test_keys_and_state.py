@@ -198,3 +198,36 @@ def test_exclude_key_errors_name_the_problem():
         CCILAugment(**OPTS, exclude_key="is_init").fit(_buffer(bad))
     assert CCILAugment(**OPTS).set_keys(exclude="is_init").keys.exclude == "is_init"
     assert "exclude_key" not in CCILAugment(**OPTS).options()  # unset: the options stay as they were
+
+
+def test_options_are_held_once_in_the_configs_and_the_flat_form_builds_them():
+    """The flat keywords fill LabelConfig / AugmentConfig / DynamicsConfig; passing the configs gives the same
+    labels; the options read as attributes are views of the configs, so they cannot drift apart (issue 37)."""
+    from torchrl_ccil import AugmentConfig, DynamicsConfig, LabelConfig
+
+    td, _, _ = linear_transitions(n=512)
+    flat = CCILAugment("disturbed_action", epsilon=1.0, num_labels=3, delta=0.05, label_ratio=2, seeding="chunk",
+                       hidden_sizes=(16,), epochs=2, seed=3, progress=False)
+    assert flat.label_config.num_labels == 3 and flat.augment_config.label_ratio == 2
+    assert flat.dynamics_config.hidden_sizes == (16,) and flat.seed == flat.dynamics_config.seed == 3
+    configs = CCILAugment(label_config=LabelConfig("disturbed_action", epsilon=1.0, num_labels=3, delta=0.05),
+                          augment_config=AugmentConfig(label_ratio=2, seeding="chunk"),
+                          dynamics_config=DynamicsConfig(hidden_sizes=(16,), epochs=2, seed=3, progress=False))
+    labels = []
+    for aug in (flat, configs):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(512), batch_size=32)
+        rb.extend(td)
+        labels.append(aug.fit(rb).generate(rb))
+    assert torch.equal(labels[0]["observation"], labels[1]["observation"])
+    with pytest.raises(AttributeError):
+        flat.label_ratio = 5  # a view: set it in the config
+    with pytest.raises(TypeError, match="unknown option"):
+        CCILAugment(label_ratioo=2)
+
+
+def test_the_next_observation_key_follows_the_observation_key():
+    """TorchRL's convention: the next step's value of ``key`` is ``("next", key)``, nested keys included."""
+    assert CCILAugment(observation_key="state", progress=False).keys.next_observation == ("next", "state")
+    nested = CCILAugment(observation_key=("robot", "state"), progress=False).keys
+    assert nested.next_observation == ("next", "robot", "state")
+    assert CCILAugment(progress=False).keys.next_observation == ("next", "observation")

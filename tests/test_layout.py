@@ -3,6 +3,7 @@
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -121,3 +122,17 @@ def test_every_warning_links_a_section_of_the_diagnostics_page():
     links = set(re.findall(r"diagnostics\.md#([\w-]+)", source)) | set(re.findall(r"\{DOCS\}#([\w-]+)", source))
     assert links and links <= sections, links - sections
     assert len(re.findall(r"warnings\.warn\(", source)) <= len(re.findall(r"diagnostics\.md#|\{DOCS\}#", source))
+
+
+def test_no_script_edits_the_import_path_and_results_hold_only_data():
+    """Scripts import the installed package (recipes/table, recipes/analysis over torchrl_ccil.suite.experiment):
+    no ``sys.path`` edit anywhere, no code under results/ (issue 37)."""
+    root = Path(__file__).resolve().parents[1]
+    offenders = [str(p.relative_to(root)) for p in root.rglob("*.py")
+                 if ".git" not in p.parts and "runs" not in p.parts and p != Path(__file__).resolve()
+                 and ("sys.path.insert" in (text := p.read_text()) or "sys.path.append" in text
+                      or "syspath_prepend" in text)]
+    assert offenders == []
+    code = [str(p.relative_to(root)) for p in (root / "results").rglob("*")
+            if p.suffix in (".py", ".sh", ".ipynb")]
+    assert code == []

@@ -8,6 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_ccil import CCIL_MASK_KEY
+from torchrl_ccil.suite import experiment
+
+from conftest import load_recipe, run_recipe
+
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
@@ -22,11 +27,9 @@ def _tiny(tmp_path, task, *extra):
 def test_bc_ccil_recipe_smoke_pendulum(tmp_path, monkeypatch):
     """Every method end to end on the pendulum (tiny preset), width selection, audit, resume."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     args = _tiny(tmp_path, "pendulum", "--bc.hidden-candidates", "16x16", "32x32", "--eval.noise", "0", "0.01")
-    cells = bc_ccil.main(args)
+    cells = run_recipe(args)
     assert [c["method"] for c in cells] == METHODS
     out = tmp_path / "out"
     for c in cells:
@@ -47,7 +50,7 @@ def test_bc_ccil_recipe_smoke_pendulum(tmp_path, monkeypatch):
     assert list((tmp_path / "run" / "logs" / "ccil_s40" / "scalars").rglob("*.csv"))
     # resume: finished cells are read back, not recomputed
     before = {p.name: p.stat().st_mtime for p in (out / "cells").iterdir()}
-    bc_ccil.main(args + ["--resume"])
+    run_recipe(args + ["--resume"])
     assert {p.name: p.stat().st_mtime for p in (out / "cells").iterdir()} == before
 
 
@@ -57,11 +60,9 @@ def test_bc_ccil_recipe_smoke_mujoco_and_metaworld(tmp_path, monkeypatch, task):
     if task == "drawer-close":
         pytest.importorskip("metaworld")
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     methods = ["bc", "ccil", "ccil-states"] + (["ccil-isotropic"] if task == "drawer-close" else [])
-    cells = bc_ccil.main(_tiny(tmp_path, task, "--methods", *methods))
+    cells = run_recipe(_tiny(tmp_path, task, "--methods", *methods))
     by = {c["method"]: c for c in cells}
     assert set(by) == set(methods)
     if task == "drawer-close":  # backtrack: the states-only control is ccil itself, reused and said so
@@ -87,12 +88,10 @@ def test_bc_ccil_recipe_smoke_mujoco_and_metaworld(tmp_path, monkeypatch, task):
 
 def test_bc_ccil_recipe_rejects_bad_options(tmp_path, capsys, monkeypatch):
     """Parsed as the command line is (one process: each recipe start costs ~10 s of imports here)."""
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     def run(*a):
         with pytest.raises(SystemExit) as e:
-            bc_ccil.parse_config(list(a))
+            experiment.parse_config(list(a))
         code = e.value.code  # a message (Python prints it to stderr and exits 1) or a status
         return (1, code) if isinstance(code, str) else (code, capsys.readouterr().err)
 
@@ -126,7 +125,6 @@ def _documented_commands():
 @pytest.mark.parametrize("recipe,args", _documented_commands())
 def test_every_documented_recipe_command_parses(recipe, args, monkeypatch):
     """The commands in the recipes' docstrings and the README are valid as written (parsed, not run)."""
-    import importlib.util
     import subprocess
     import sys
 
@@ -135,11 +133,7 @@ def test_every_documented_recipe_command_parses(recipe, args, monkeypatch):
         out = subprocess.run([sys.executable, str(path), *args, "--help"], capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
         return
-    monkeypatch.syspath_prepend(str(RECIPES))
-    spec = importlib.util.spec_from_file_location(f"_doc_{path.stem}", path)
-    mod = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, mod)  # dataclasses resolve annotations through sys.modules
-    spec.loader.exec_module(mod)
+    mod = load_recipe(path.stem)
     parse = getattr(mod, "parse_config", None) or getattr(mod, "parse_args")
     if args == ["--help"]:
         with pytest.raises(SystemExit) as e:
@@ -153,26 +147,24 @@ def test_cells_of_two_configurations_never_share_a_row(tmp_path, monkeypatch):
     """A run whose settings differ from those of the row's finished cells stops and says which, instead of
     mixing them; run-only options (threads, seeds, methods) do not count, and neither do cells it re-measures."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     base = ["--task", "pendulum", "--preset", "tiny", "--methods", "bc", "--run-dir", str(tmp_path / "run"),
             "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--eval.noise", "0"]
-    (cell,) = bc_ccil.main(base)
+    (cell,) = run_recipe(base)
     assert cell["config"]["bc.max_steps"] == 200 and "threads" not in cell["config"]
-    bc_ccil.main(base + ["--resume", "--threads", "1"])  # where and how it runs: the same row
-    with pytest.raises(bc_ccil.ConfigChanged, match=r"bc\.max_steps: 200 then, 300 now"):
-        bc_ccil.main(base + ["--resume", "--bc.max-steps", "300"])
-    with pytest.raises(bc_ccil.ConfigChanged, match="max_steps"):  # another seed would join the old row
-        bc_ccil.main(base + ["--seeds", "41", "--bc.max-steps", "300"])
+    run_recipe(base + ["--resume", "--threads", "1"])  # where and how it runs: the same row
+    with pytest.raises(experiment.ConfigChanged, match=r"bc\.max_steps: 200 then, 300 now"):
+        run_recipe(base + ["--resume", "--bc.max-steps", "300"])
+    with pytest.raises(experiment.ConfigChanged, match="max_steps"):  # another seed would join the old row
+        run_recipe(base + ["--seeds", "41", "--bc.max-steps", "300"])
     # a cell written before cells recorded their settings: the config.json beside it speaks for it
     path = tmp_path / "out" / "cells" / "pendulum_s40_bc.json"
     legacy = json.loads(path.read_text())
     legacy.pop("config")
     path.write_text(json.dumps(legacy))
-    with pytest.raises(bc_ccil.ConfigChanged, match="max_steps"):
-        bc_ccil.main(base + ["--resume", "--bc.max-steps", "300"])
-    (again,) = bc_ccil.main(base + ["--bc.max-steps", "300"])  # re-measuring the row's only cell is allowed
+    with pytest.raises(experiment.ConfigChanged, match="max_steps"):
+        run_recipe(base + ["--resume", "--bc.max-steps", "300"])
+    (again,) = run_recipe(base + ["--bc.max-steps", "300"])  # re-measuring the row's only cell is allowed
     assert again["config"]["bc.max_steps"] == 300
 
 
@@ -180,19 +172,17 @@ def test_label_cache_of_other_demonstrations_is_rebuilt_not_served(tmp_path, mon
     import torch
 
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     args = ["--task", "pendulum", "--preset", "tiny", "--methods", "ccil", "--run-dir", str(tmp_path / "run"),
             "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--eval.noise", "0"]
-    bc_ccil.main(args)
+    run_recipe(args)
     (path,) = (tmp_path / "run" / "labels").glob("pendulum_s40_reg_*.pt")
     saved = torch.load(path, weights_only=True)
     assert len(saved["demos"]) == 40  # the demonstrations' sha1
-    bc_ccil.main(args)
+    run_recipe(args)
     assert "rebuilding" not in capsys.readouterr().out  # the same demonstrations: served from the cache
     torch.save(saved | {"demos": "0" * 40}, path)  # as if built from another expert's demonstrations
-    bc_ccil.main(args)
+    run_recipe(args)
     assert f"{path.name} was built from other demonstrations: rebuilding it" in capsys.readouterr().out
     assert torch.load(path, weights_only=True)["demos"] == saved["demos"]
 
@@ -203,45 +193,39 @@ def test_tanh_data_head_acts_inside_the_demonstrations_range(tmp_path, monkeypat
     from tensordict import TensorDict
     from torchrl.record.loggers import CSVLogger
 
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
-
-    cfg = bc_ccil.parse_config(["--task", "pendulum", "--preset", "tiny", "--bc.head", "tanh_data"])
+    cfg = experiment.parse_config(["--task", "pendulum", "--preset", "tiny", "--bc.head", "tanh_data"])
     g = torch.Generator().manual_seed(0)
     obs = torch.randn(256, 3, generator=g)
     act = 0.5 + 0.1 * torch.rand(256, 1, generator=g)  # the expert uses [0.5, 0.6] of the box [-3, 3]
     rows = TensorDict(observation=obs, action=act, batch_size=[256])
-    rows.set(bc_ccil.CCIL_MASK_KEY, torch.ones(256, dtype=torch.bool))
+    rows.set(CCIL_MASK_KEY, torch.ones(256, dtype=torch.bool))
     stats = (obs.mean(0), obs.std(0), (torch.tensor([-3.0]), torch.tensor([3.0])),
              (act.min(0).values, act.max(0).values))
-    policy, _ = bc_ccil.train_bc(cfg, 0, (16,), {"train": rows, "val": rows}, stats, "bc",
+    policy, _ = experiment.train_bc(cfg, 0, (16,), {"train": rows, "val": rows}, stats, "bc",
                                  CSVLogger("t", log_dir=str(tmp_path)))
     far = TensorDict(observation=1e4 * torch.randn(64, 3, generator=g), batch_size=[64])
     out = policy(far)["action"]
     assert (out >= act.min() - 1e-6).all() and (out <= act.max() + 1e-6).all()
 
 
-def test_obs_clip_bounds_the_policy_input_and_keeps_names_at_its_default(tmp_path, monkeypatch):
+def test_obs_clip_bounds_the_policy_input_and_is_recorded(tmp_path, monkeypatch):
     """bc.obs_clip clamps the standardized input: a row 60 std out acts like one at the clip; 0 (the default)
-    clamps nothing and leaves every settings name as it was."""
+    clamps nothing; either way the cell records it (fingerprints are schema-versioned, no setting is left out)."""
     import torch
 
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
-
-    std = bc_ccil.Standardize(torch.zeros(2), torch.ones(2) - 1e-3, clip=5.0)
+    std = experiment.Standardize(torch.zeros(2), torch.ones(2) - 1e-3, clip=5.0)
     x = torch.tensor([[-60.0, 1.0], [-5.0, 1.0], [80.0, -2.0]])
     assert torch.equal(std(x), torch.tensor([[-5.0, 1.0], [-5.0, 1.0], [5.0, -2.0]]))
-    assert torch.equal(bc_ccil.Standardize(torch.zeros(2), torch.ones(2) - 1e-3)(x), x)
-    policy = bc_ccil.make_policy(torch.zeros(2), torch.ones(2) - 1e-3, (-torch.ones(1), torch.ones(1)), (8,), "tanh",
-                                 obs_clip=5.0)
+    assert torch.equal(experiment.Standardize(torch.zeros(2), torch.ones(2) - 1e-3)(x), x)
+    policy = experiment.make_policy(torch.zeros(2), torch.ones(2) - 1e-3, (-torch.ones(1), torch.ones(1)), (8,),
+                                    "tanh", obs_clip=5.0)
     from tensordict import TensorDict
 
     out = policy(TensorDict(observation=x, batch_size=[3]))["action"]
     assert torch.equal(out[0], out[1])  # beyond the clip the policy sees the clip
     base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
-    assert "bc.obs_clip" not in bc_ccil.measured_config(dataclasses.asdict(bc_ccil.parse_config(base)))
-    clipped = bc_ccil.measured_config(dataclasses.asdict(bc_ccil.parse_config([*base, "--bc.obs-clip", "10"])))
+    assert experiment.measured_config(dataclasses.asdict(experiment.parse_config(base)))["bc.obs_clip"] == 0.0
+    clipped = experiment.measured_config(dataclasses.asdict(experiment.parse_config([*base, "--bc.obs-clip", "10"])))
     assert clipped["bc.obs_clip"] == 10.0
 
 
@@ -249,45 +233,41 @@ def test_exclude_key_and_bc_loss_options(tmp_path, monkeypatch):
     """The drones leave their reset rows out of the dynamics (is_init); another task's data without the key is
     refused by name; a set key, or BCLoss's l1, gives the policy's resume file another name, and l1 trains."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     for task in ("drone-hover", "drone-circle", "drone-gate"):
-        assert bc_ccil.parse_config(["--task", task, "--preset", "paper"]).exclude_key == "is_init"
+        assert experiment.parse_config(["--task", task, "--preset", "paper"]).exclude_key == "is_init"
     base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
-    cfg = bc_ccil.parse_config(base)
+    cfg = experiment.parse_config(base)
     assert cfg.exclude_key == ""
-    expert = bc_ccil.expert_transitions(cfg)
-    seed = bc_ccil.Seed(cfg, 40, expert, tmp_path / "run", tmp_path)
-    flagged = bc_ccil.Seed(bc_ccil.parse_config([*base, "--exclude-key", "step_count"]), 40, expert,
+    expert = experiment.expert_transitions(cfg)
+    seed = experiment.Seed(cfg, 40, expert, tmp_path / "run", tmp_path)
+    flagged = experiment.Seed(experiment.parse_config([*base, "--exclude-key", "step_count"]), 40, expert,
                            tmp_path / "run", tmp_path)
     assert seed.bc_resume("ccil", (32, 32)) != flagged.bc_resume("ccil", (32, 32))
-    l1 = bc_ccil.parse_config([*base, "--bc.loss", "l1"])  # BCLoss's l1: another policy, another resume file
-    assert bc_ccil.Seed(l1, 40, expert, tmp_path / "run", tmp_path).bc_resume("bc", (32, 32)) != \
+    l1 = experiment.parse_config([*base, "--bc.loss", "l1"])  # BCLoss's l1: another policy, another resume file
+    assert experiment.Seed(l1, 40, expert, tmp_path / "run", tmp_path).bc_resume("bc", (32, 32)) != \
         seed.bc_resume("bc", (32, 32))
-    assert "bc.loss" not in bc_ccil.measured_config(dataclasses.asdict(cfg))  # at l2: names as they were
+    assert experiment.measured_config(dataclasses.asdict(cfg))["bc.loss"] == "l2"  # recorded at its default too
     from torchrl.record.loggers import CSVLogger
 
-    policy, rec = bc_ccil.train_bc(l1, 40, (32, 32), seed.expert_rows(), seed.obs_stats, "bc",
+    policy, rec = experiment.train_bc(l1, 40, (32, 32), seed.expert_rows(), seed.obs_stats, "bc",
                                    CSVLogger("l1", log_dir=str(tmp_path / "logs")))
     assert math.isfinite(rec["final_val_loss"])
     with pytest.raises(SystemExit, match="exclude_key 'no_such_flag' is not in pendulum's demonstrations"):
-        bc_ccil.expert_transitions(bc_ccil.parse_config([*base, "--exclude-key", "no_such_flag"]))
+        experiment.expert_transitions(experiment.parse_config([*base, "--exclude-key", "no_such_flag"]))
 
 
 def test_clip_label_actions_names_its_files_and_bounds_labels_by_the_env_box(tmp_path, monkeypatch):
-    """Off (the default): every settings name as it was and no bounds; on: the env's action box reaches
+    """Off (the default): recorded as off, no bounds; on: the env's action box reaches
     CCILAugment(action_bounds=...) and the policies' resume files get other names."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
-    cfg, on = bc_ccil.parse_config(base), bc_ccil.parse_config([*base, "--clip-label-actions"])
-    assert "clip_label_actions" not in bc_ccil.measured_config(dataclasses.asdict(cfg))
-    assert bc_ccil.measured_config(dataclasses.asdict(on))["clip_label_actions"] is True
-    expert = bc_ccil.expert_transitions(cfg)
-    plain, clipped = (bc_ccil.Seed(c, 40, expert, tmp_path / "run", tmp_path) for c in (cfg, on))
+    cfg, on = experiment.parse_config(base), experiment.parse_config([*base, "--clip-label-actions"])
+    assert experiment.measured_config(dataclasses.asdict(cfg))["clip_label_actions"] is False
+    assert experiment.measured_config(dataclasses.asdict(on))["clip_label_actions"] is True
+    expert = experiment.expert_transitions(cfg)
+    plain, clipped = (experiment.Seed(c, 40, expert, tmp_path / "run", tmp_path) for c in (cfg, on))
     assert plain.label_action_bounds() is None
     low, high = clipped.label_action_bounds()
     assert low.tolist() == [-3.0] and high.tolist() == [3.0]  # the pendulum's torque box
@@ -297,18 +277,16 @@ def test_clip_label_actions_names_its_files_and_bounds_labels_by_the_env_box(tmp
 
 
 def test_bound_label_states_names_its_files_and_passes_the_envs_observation_box(tmp_path, monkeypatch):
-    """Off (the default): every settings name as it was and no bounds; on: the env's observation box reaches
+    """Off (the default): recorded as off, no bounds; on: the env's observation box reaches
     CCILAugment(state_bounds=...) and the policies' resume files get other names."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run")]
-    cfg, on = bc_ccil.parse_config(base), bc_ccil.parse_config([*base, "--bound-label-states"])
-    assert "bound_label_states" not in bc_ccil.measured_config(dataclasses.asdict(cfg))
-    assert bc_ccil.measured_config(dataclasses.asdict(on))["bound_label_states"] is True
-    expert = bc_ccil.expert_transitions(cfg)
-    plain, bounded = (bc_ccil.Seed(c, 40, expert, tmp_path / "run", tmp_path) for c in (cfg, on))
+    cfg, on = experiment.parse_config(base), experiment.parse_config([*base, "--bound-label-states"])
+    assert experiment.measured_config(dataclasses.asdict(cfg))["bound_label_states"] is False
+    assert experiment.measured_config(dataclasses.asdict(on))["bound_label_states"] is True
+    expert = experiment.expert_transitions(cfg)
+    plain, bounded = (experiment.Seed(c, 40, expert, tmp_path / "run", tmp_path) for c in (cfg, on))
     assert plain.label_state_bounds() is None
     assert plain.bc_resume("ccil", (32, 32)) != bounded.bc_resume("ccil", (32, 32))
     aug = bounded.augmenter("reg")
@@ -319,21 +297,18 @@ def test_bound_label_states_names_its_files_and_passes_the_envs_observation_box(
 def test_block_sampling_hands_out_the_batches_of_per_step_sampling(monkeypatch):
     """BC draws 64 batches per replay-buffer call for speed; the batches, the global stream it checkpoints
     (after any number of batches) and the stream it leaves behind equal one ``sample()`` per step."""
-    monkeypatch.syspath_prepend(str(RECIPES))
     from tensordict import TensorDict
-
-    import bc_ccil
 
     n = 1000
     td = TensorDict({"observation": torch.randn(n, 3), "action": torch.randn(n, 2)}, [n])
-    rb = bc_ccil.rows_buffer(bc_ccil.bc_rows(td), 32)
+    rb = experiment.rows_buffer(experiment.bc_rows(td), 32)
     torch.manual_seed(0)
     per_step, states = [], []
     for _ in range(150):
-        per_step.append(bc_ccil.bc_rows(rb.sample()))
+        per_step.append(experiment.bc_rows(rb.sample()))
         states.append(torch.get_rng_state())
     torch.manual_seed(0)
-    blocks = bc_ccil.BlockSampler(bc_ccil.bc_rows(td), 32, block=64)
+    blocks = experiment.BlockSampler(experiment.bc_rows(td), 32, block=64)
     for k in range(150):
         batch = blocks.next()
         assert (batch == per_step[k]).all()
@@ -348,16 +323,14 @@ def test_labels_only_caches_each_seeds_labels_and_the_cells_run_reads_them_back(
     """--labels-only (the campaign's --prefit, one process per seed): models fitted and labels cached for every
     method that needs them, no BC and no cell; the run that measures the cells then reads those labels back."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     base = ["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "run"),
             "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--bc.hidden-candidates", "16x16"]
-    assert bc_ccil.main(base + ["--methods", "bc", "ccil", "ccil-unreg", "--seeds", "40", "--labels-only"]) == []
+    assert run_recipe(base + ["--methods", "bc", "ccil", "ccil-unreg", "--seeds", "40", "--labels-only"]) == []
     cached = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run" / "labels").glob("*.pt")}
     assert sorted(n.split("_")[2] for n in cached) == ["reg", "unreg"]  # seed 40's two models; bc needs none
     assert not list((tmp_path / "out" / "cells").glob("*.json"))
-    cells = bc_ccil.main(base + ["--methods", "ccil", "ccil-unreg", "--seeds", "40", "--resume"])
+    cells = run_recipe(base + ["--methods", "ccil", "ccil-unreg", "--seeds", "40", "--resume"])
     assert [c["method"] for c in cells] == ["ccil", "ccil-unreg"] and all(c["label_counts"]["accepted"] for c in cells)
     after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run" / "labels").glob("*.pt")}
     assert {n: after[n] for n in cached} == cached  # read back, not rebuilt
@@ -367,20 +340,18 @@ def test_a_variant_config_and_the_authors_epoch_budget(tmp_path, monkeypatch):
     """``--config`` merges a variant over the task's file; ``bc.epochs`` trains each method for that many passes
     over its own rows, so CCIL (expert rows + labels) takes more steps than BC: the authors' racing budget."""
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     variant = tmp_path / "variant.json"
     variant.write_text(json.dumps({"_comment": "x", "bc": {"epochs": 2, "batch_size": 64, "schedule": "constant"}}))
     args = ["--task", "pendulum", "--preset", "tiny", "--methods", "bc", "ccil", "--run-dir", str(tmp_path / "run"),
             "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--config", str(variant)]
-    by = {c["method"]: c for c in bc_ccil.main(args)}
+    by = {c["method"]: c for c in run_recipe(args)}
     for c in by.values():
         assert c["config"]["bc.epochs"] == 2 and "config" not in c["config"]
         assert c["bc"]["steps_run"] == math.ceil(2 * c["bc"]["train_rows"] / 64)
     assert by["ccil"]["bc"]["steps_run"] > by["bc"]["bc"]["steps_run"]
     with pytest.raises(SystemExit, match="no such file"):
-        bc_ccil.parse_config(["--task", "pendulum", "--config", str(tmp_path / "nope.json")])
+        experiment.parse_config(["--task", "pendulum", "--config", str(tmp_path / "nope.json")])
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -397,11 +368,9 @@ def test_a_variant_config_and_the_authors_epoch_budget(tmp_path, monkeypatch):
 def test_bad_flags_fail_before_any_work_in_one_line_naming_the_flag(monkeypatch, flags, message):
     """Each of these used to run (some to the end: --seeds -1 wrote pendulum_s-1_bc.json) or fail late with a
     traceback naming no flag (issue 39)."""
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
 
     with pytest.raises(SystemExit, match=message) as e:
-        bc_ccil.parse_config(["--task", "pendulum", "--preset", "tiny", *flags])
+        experiment.parse_config(["--task", "pendulum", "--preset", "tiny", *flags])
     assert "\n" not in str(e.value)
 
 
@@ -409,14 +378,42 @@ def test_a_task_whose_simulator_is_missing_names_the_extra_in_one_line(monkeypat
     """After the quickstart's install (no `envs` extra) `--task hopper` ended in a 52-line traceback (issue 39)."""
     import importlib.util
 
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import bc_ccil
-
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mujoco" else real(name, *a))
     with pytest.raises(SystemExit, match=r"^the 'hopper' task needs mujoco: pip install 'torchrl_ccil\[envs\]'$"):
-        bc_ccil.parse_config(["--task", "hopper"])
+        experiment.parse_config(["--task", "hopper"])
     with pytest.raises(SystemExit, match=r"torchrl_ccil\[metaworld\]' \(it pins mujoco==3.3.0"):
-        bc_ccil.parse_config(["--task", "coffee-pull"])
+        experiment.parse_config(["--task", "coffee-pull"])
     monkeypatch.setattr(importlib.util, "find_spec", real)
-    assert bc_ccil.parse_config(["--task", "hopper"]).task == "hopper"
+    assert experiment.parse_config(["--task", "hopper"]).task == "hopper"
+
+
+def test_the_recipe_runs_with_subnormals_flushed(monkeypatch):
+    """BC trains inside main: the flush must wrap main (in ad91a84 it slipped onto choose_threads, so BC ran with
+    subnormals, several times slower where weights decay into them)."""
+    from torchrl_ccil.dynamics.denormals import flush_denormals_enabled
+
+    seen = []
+
+    def parse(argv, **kwargs):
+        seen.append(flush_denormals_enabled())
+        raise SystemExit(0)
+
+    monkeypatch.setattr(experiment, "parse_config", parse)  # the recipe imports it from here when loaded
+    supported = torch.set_flush_denormal(True)
+    torch.set_flush_denormal(False)
+    with pytest.raises(SystemExit):
+        run_recipe([])
+    assert seen == [supported] and not flush_denormals_enabled()  # flushed inside, the caller's mode after
+
+
+def test_every_cache_and_resume_name_changes_with_the_fingerprint_schema(tmp_path, monkeypatch):
+    """Fingerprints carry a schema version: bumping it renames every cache and resume file (none is kept valid by
+    leaving options out at their defaults)."""
+    from torchrl_ccil.suite.experiment import cells
+
+    cfg = experiment.parse_config(["--task", "pendulum", "--preset", "tiny"])
+    settings = experiment.measured_config(dataclasses.asdict(cfg))
+    before = cells.fingerprint(settings, "bc", 40)
+    monkeypatch.setattr(cells, "FINGERPRINT_SCHEMA", cells.FINGERPRINT_SCHEMA + 1)
+    assert cells.fingerprint(settings, "bc", 40) != before

@@ -6,6 +6,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_ccil.suite import experiment
+
+from conftest import load_recipe
+
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
@@ -13,10 +17,7 @@ def test_train_expert_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     """SAC expert training writes a checkpoint, the expert file and the curve, and resumes from them."""
     pytest.importorskip("gymnasium")
     pytest.importorskip("mujoco")
-    import torch
-
-    monkeypatch.syspath_prepend(str(RECIPES))
-    import train_expert
+    train_expert = load_recipe("train_expert")
 
     common = ["--task", "halfcheetah", "--init-random-frames", "200", "--refill-frames", "100",
               "--frames-per-batch", "100", "--eval-every", "300", "--eval-episodes", "1", "--checkpoint-every", "300",
@@ -130,17 +131,14 @@ def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
 
 def test_evaluation_keeps_each_finished_noise_level(tmp_path, monkeypatch):
     """A run killed mid-evaluation evaluates only the levels it had not finished: they are kept beside the policy."""
-    monkeypatch.syspath_prepend(str(RECIPES))
     from torchrl_ccil.suite import make_expert
 
-    import bc_ccil
-
-    cfg = bc_ccil.parse_config(["--task", "pendulum", "--preset", "tiny", "--eval.noise", "0", "0.01",
+    cfg = experiment.parse_config(["--task", "pendulum", "--preset", "tiny", "--eval.noise", "0", "0.01",
                                  "--eval.max-steps", "0"])  # whole episodes: the expert's success is 1
     partial = tmp_path / "policy.eval2.json"
     kept = {"return_mean": -1.0, "return_std": 0.0, "success_rate": 0.0, "episodes": 2, "returns": [-1.0, -1.0]}
     partial.write_text(json.dumps({"0.0": kept}))
-    out = bc_ccil.run_eval(cfg, make_expert("pendulum"), 40, 2, partial)
+    out = experiment.run_eval(cfg, make_expert("pendulum"), 40, 2, partial)
     assert list(out) == ["0.0", "0.01"] and out["0.0"] == kept  # the finished level is not run again
     assert out["0.01"]["episodes"] == 2 and out["0.01"]["success_rate"] == 1.0  # the expert, really evaluated
     assert json.loads(partial.read_text()) == out

@@ -236,7 +236,7 @@ def test_an_augmenter_copies_and_pickles_with_its_own_lock(data):
     td, model = data
     aug = CCILAugment("backtrack", dynamics=model, progress=False).fit(buffer(td))
     twin = copy.deepcopy(aug)
-    assert twin._count_lock is not aug._count_lock
+    assert twin._tally._lock is not aug._tally._lock
     again = pickle.loads(pickle.dumps(aug))
     assert torch.equal(again.generate(buffer(td))["observation"], aug.generate(buffer(td))["observation"])
 

@@ -1,28 +1,23 @@
-"""results/table/summarize.py: the table is derived from the cells, and a row of mixed settings is refused."""
+"""recipes/table/summarize.py: the table is derived from the cells, and a row of mixed settings is refused."""
 
-import importlib
 import json
 import os
-import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
 
-TABLE = Path(__file__).resolve().parents[1] / "results" / "table"
+from conftest import load_recipe
 
 
 @pytest.fixture
 def summarize(tmp_path, monkeypatch):
-    monkeypatch.syspath_prepend(str(TABLE))
-    mod = importlib.import_module("summarize")
+    mod = load_recipe("table/summarize")
     here = tmp_path / "results" / "table"
     here.mkdir(parents=True)
     monkeypatch.setattr(mod, "HERE", here)
     monkeypatch.setattr(mod, "ROOT", tmp_path)
-    yield mod
-    sys.modules.pop("summarize", None)
+    return mod
 
 
 def write_cell(here, task, seed, method, returns, config=None, code=None):
@@ -180,8 +175,7 @@ def test_label_scatter_draws_labels_whose_distances_agree_to_float32_precision(t
 def test_campaign_status_reads_a_fits_pace_from_its_resume_file(tmp_path, monkeypatch, capsys):
     """`campaign.py --status`: a fit in progress shows its last epochs' pace and the minutes left, from all its
     epochs down to early stopping's patience running out; a stage no worker is on shows none."""
-    monkeypatch.syspath_prepend(str(TABLE))
-    campaign = importlib.import_module("campaign")
+    campaign = load_recipe("table/campaign")
     monkeypatch.setattr(campaign, "ROOT", tmp_path)
     run = tmp_path / "runs" / "table" / "hopper"
     (run / "dynamics").mkdir(parents=True)
@@ -197,13 +191,12 @@ def test_campaign_status_reads_a_fits_pace_from_its_resume_file(tmp_path, monkey
     campaign.status(["hopper"])
     out = capsys.readouterr().out
     assert "[not advancing]" in out and "min left" not in out
-    sys.modules.pop("campaign", None)
 
 
 def test_a_prefit_fits_time_is_recorded_and_costed_for_every_seed_still_without_one(summarize, monkeypatch):
     """A `--prefit` fit runs in its own process, so no cell's seconds hold it: `campaign.py` records its time
     beside the cells (a resumed fit adds up its runs) and the cost table charges one fit per seed left."""
-    campaign = importlib.import_module("campaign")
+    campaign = load_recipe("table/campaign")
     monkeypatch.setattr(campaign, "ROOT", summarize.ROOT)
     here = summarize.HERE
     configs = here.parents[1] / "recipes" / "configs"
@@ -222,4 +215,18 @@ def test_a_prefit_fits_time_is_recorded_and_costed_for_every_seed_still_without_
     # 41-44's four fits at seed 40's hour
     assert float(row[5]) == pytest.approx((18 * 10 + 4 * 3600) / 3600, abs=0.05)
     assert "+ 4 prefit fits at 60 min" in row[6] and "estimated" not in row[6]
-    sys.modules.pop("campaign", None)
+
+
+def test_the_cross_row_interval_estimate_is_the_same_every_run(summarize):
+    """rliable's bootstrap draws from NumPy's global stream: unseeded, the same cells gave another table each run."""
+    pytest.importorskip("rliable")
+    here = summarize.HERE
+    for task, base, n in (("hopper", 1000.0, "0.01"), ("walker2d", 2000.0, "0.03"), ("halfcheetah", 3000.0, "0.005")):
+        (here / task).mkdir(parents=True, exist_ok=True)  # each at the paper's noise level, the row's headline
+        (here / task / "expert.json").write_text(json.dumps({"eval": {n: {"return_mean": base * 2}}}))
+        for seed, (bc, ccil) in {40: (0.5, 0.7), 41: (0.6, 0.5), 42: (0.4, 0.9)}.items():
+            write_cell(here, task, seed, "bc", {n: base * bc})
+            write_cell(here, task, seed, "ccil", {n: base * ccil})
+    lines = [summarize.iqm_lines({t: summarize.summarize_task(t) for t in ("hopper", "walker2d", "halfcheetah")})[0]
+             for _ in range(2)]
+    assert lines[0].startswith("Across rows (3 rows, 3 seeds each") and lines[0] == lines[1]

@@ -4,14 +4,7 @@
 >>> aug = CCILAugment("backtrack", solver="one_step", epsilon=0.5)
 """
 
-from .augment import (
-    CCIL_LABELS_KEY,
-    CCILAugment,
-    ConstantObservationWarning,
-    ExtrapolatedActionWarning,
-    ModelSkillWarning,
-    SolverErrorWarning,
-)
+from .augment import CCIL_LABELS_KEY, CCILAugment
 from .data import TransitionKeys
 from .dynamics import (
     DynamicsConfig,
@@ -23,11 +16,22 @@ from .dynamics import (
     fit_dynamics,
     measure_dynamics,
 )
-from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, LabelConfig, LabelCounts, LabelSummary
+from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, AugmentConfig, LabelConfig, LabelCounts, LabelSummary
+from .labels.diagnostics import (
+    ColumnsLayoutWarning,
+    ConstantObservationWarning,
+    ExtrapolatedActionWarning,
+    ForeignTransformWarning,
+    ModelSkillWarning,
+    SolverErrorWarning,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ColumnsLayoutWarning",
+    "ForeignTransformWarning",
+    "AugmentConfig",
     "CCIL_LABELS_KEY",
     "CCIL_MASK_KEY",
     "CORRECTIVE_KEY",

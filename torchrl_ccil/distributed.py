@@ -41,10 +41,11 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
 from tqdm.auto import tqdm
 
-from .augment import CCILAugment, SolverErrorWarning
+from .augment import CCILAugment
 from .data.cache import atomic_write_json
 from .data.transitions import storage_of
 from .dynamics.model import DynamicsModel
+from .labels.diagnostics import SolverErrorWarning, warn_solver_error
 from .labels.generate import LabelCounts, LabelSummary
 from .validation import OptionError, OptionTypeError, check_bool, check_float, check_int, check_seed
 
@@ -426,7 +427,7 @@ def write_labels_distributed(
     aug.label_summary = LabelSummary()
     for meta in metas:  # parts written before label summaries existed add nothing
         aug.label_summary += LabelSummary(**meta.get("label_summary", {}))
-    aug._warn_if_solver_dominates(stacklevel=2)
+    warn_solver_error(aug.label_summary, aug.label_config.solver, stacklevel=2)
     return LabelShards(root)
 
 

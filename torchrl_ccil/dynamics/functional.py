@@ -19,7 +19,7 @@ from ..validation import OptionError, OptionTypeError
 from .ensemble import EnsembleResidualMLP
 from .model import DynamicsModel, ResidualMLP
 
-__all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian", "check_dynamics_module"]
+__all__ = ["ResidualFunction", "as_residual_function", "batched_jacobian", "check_dynamics_module", "resolve_dynamics"]
 
 
 def batched_jacobian(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
@@ -208,3 +208,22 @@ def check_dynamics_module(dynamics, rows: TensorDictBase, keys, device) -> None:
         raise OptionError(f"the dynamics model returned {pred.dtype}; return float32 (e.g. `.float()`).")
     if not bool(torch.isfinite(pred).all()):
         raise OptionError("the dynamics model returned NaN/inf on the expert data: fix the model before CCIL.")
+
+
+def resolve_dynamics(dynamics, candidates, keys) -> tuple[nn.Module | None, list | None]:
+    """``(model, candidates)`` from an augmenter's ``dynamics=`` and ``candidates=``: a module (a bare residual
+    net wrapped to read and write ``keys``), ``None`` (train one), or ``"select"`` with candidates to choose from."""
+    if dynamics == "select":
+        if not candidates:
+            raise OptionError("dynamics='select' needs candidates=[...] (dicts of model options, e.g. "
+                              "torchrl_ccil.dynamics.paper_grid()).")
+        return None, list(candidates)
+    if candidates is not None:
+        raise OptionError("candidates=... is for dynamics='select'.")
+    if dynamics is not None and not isinstance(dynamics, nn.Module):
+        raise OptionTypeError(
+            f"dynamics must be a TensorDictModule (observation, action -> ('next', 'observation')), None "
+            f"to train one in fit(), or 'select' (with candidates=...), got {type(dynamics).__name__}.")
+    if isinstance(dynamics, (ResidualMLP, EnsembleResidualMLP)):  # as_residual_function takes a bare net; the
+        dynamics = DynamicsModel(dynamics, keys=keys)  # module form reads and writes the augmenter's keys
+    return dynamics, None

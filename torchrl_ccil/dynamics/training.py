@@ -45,7 +45,6 @@ from .denormals import flush_denormals, zero_subnormals
 from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function
 from .lipschitz import (
-    SLACK_FORMULATIONS,
     LipschitzConfig,
     LipschitzParams,
     SlackWeights,
@@ -579,8 +578,9 @@ def split_train_val(data: TransitionTensors, cfg: DynamicsConfig):
     return data.subset(perm[:n_val]), data.subset(perm[n_val:]), g
 
 
-# options added after resume files existed: left out of the fingerprint at their default, so those files resume
-_ADDED_LATER = {"val_metric": "mse"}
+# bump when what the fingerprint covers changes (or an option's meaning does): resume files of another schema are
+# refused, as a file of another fit is, instead of keeping old files valid by leaving new options out at defaults
+FIT_FINGERPRINT_SCHEMA = 2
 # what a resume file must agree on: everything that changes the fit's result (not where or how fast it runs)
 _NOT_FINGERPRINTED = frozenset({"progress", "device", "chunk_size", "max_in_memory_bytes", "checkpoint",
                                 "checkpoint_seconds"})
@@ -589,11 +589,8 @@ _NOT_FINGERPRINTED = frozenset({"progress", "device", "chunk_size", "max_in_memo
 def _fit_fingerprint(cfg: DynamicsConfig, data: TransitionTensors) -> str:
     """A hash of the fit's options and of every usable transition (bytes, dtype, storage row)."""
     h = hashlib.sha1()
-    opts = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _NOT_FINGERPRINTED
-            and not (f.name in _ADDED_LATER and getattr(cfg, f.name) == _ADDED_LATER[f.name])}
-    formulation = SLACK_FORMULATIONS.get(resolve_lipschitz_name(cfg.lipschitz))
-    if formulation is not None and formulation != "v0":  # "slack" changed meaning in 0.2: never resume an old fit
-        opts["slack_formulation"] = formulation
+    opts = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _NOT_FINGERPRINTED}
+    opts["schema"] = FIT_FINGERPRINT_SCHEMA  # schema 2: "slack" is the authors' formulation (0.2)
     h.update(json.dumps(opts, sort_keys=True, default=str).encode())
     first = data.get(torch.zeros(1, dtype=torch.long, device=data.device))
     h.update(f"{len(data)} {[(t.dtype, tuple(t.shape[1:])) for t in first]}".encode())

@@ -15,9 +15,14 @@ from .generate import (
 )
 from .layout import CCIL_KEY, CCIL_MASK_KEY, CORRECTIVE_KEY, FATES, LABEL_FIELDS, NUM_FATES, LabelField
 from .novelty import LabelNovelty, label_novelty
+from .offline import chunk_seed, row_ranges
+from .options import AugmentConfig
 from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newton, solve_one_step
 
 __all__ = [
+    "AugmentConfig",
+    "chunk_seed",
+    "row_ranges",
     "CCIL_KEY",
     "CONTROLS",
     "CCIL_MASK_KEY",

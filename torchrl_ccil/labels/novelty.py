@@ -85,7 +85,7 @@ def label_novelty(
     without it only the row itself is left out, so consecutive steps count as revisits. ``progress``: a bar
     over both searches (under a minute of one CPU core on the wall pendulum's 250,000 rows).
 
-    Measured on the results table's seed-40 labels (``results/table/label_conflict.py``): the pendulum's,
+    Measured on the results table's seed-40 labels (``recipes/analysis/label_conflict.py``): the pendulum's,
     where CCIL wins, stay inside the data (0.4 % beyond the revisit p90) and answer 0.45 action std
     differently from the nearest row, whose own revisits agree to 0.0002; Hopper's land as far from the data
     as the data from itself with a smaller action gap than the data's own (0.80 against 0.87).

@@ -136,3 +136,13 @@ def test_no_script_edits_the_import_path_and_results_hold_only_data():
     code = [str(p.relative_to(root)) for p in (root / "results").rglob("*")
             if p.suffix in (".py", ".sh", ".ipynb")]
     assert code == []
+
+
+def test_the_house_stays_readable():
+    """Issue 37's budgets: the augmenter, the main recipe and the README stay small enough to read at once (the
+    rest lives in modules of one responsibility each)."""
+    root = Path(__file__).resolve().parents[1]
+    lines = {name: len((root / name).read_text().splitlines())
+             for name in ("torchrl_ccil/augment.py", "recipes/bc_ccil.py", "README.md")}
+    assert lines["torchrl_ccil/augment.py"] <= 400 and lines["recipes/bc_ccil.py"] <= 300, lines
+    assert lines["README.md"] <= 200, lines

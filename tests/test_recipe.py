@@ -106,12 +106,12 @@ def test_bc_ccil_recipe_rejects_bad_options(tmp_path, capsys, monkeypatch):
 
 
 def _documented_commands():
-    """Every ``python recipes/<name>.py ...`` line of the recipes' docstrings and of the README."""
+    """Every ``python recipes/<name>.py ...`` line of the recipes' docstrings, the README and the docs pages."""
     import re
     import shlex
 
     root = RECIPES.parent
-    sources = [*sorted(RECIPES.glob("*.py")), root / "README.md"]
+    sources = [*sorted(RECIPES.glob("*.py")), root / "README.md", *sorted((root / "docs").glob("*.md"))]
     found = []
     for src in sources:
         for line in src.read_text().splitlines():

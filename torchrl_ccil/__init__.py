@@ -26,7 +26,7 @@ from .labels.diagnostics import (
     SolverErrorWarning,
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "ColumnsLayoutWarning",

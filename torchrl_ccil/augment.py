@@ -74,7 +74,7 @@ class CCILAugment(OfflineLabelling, Transform):
             :class:`~torchrl_ccil.dynamics.DynamicsConfig` (``hidden_sizes``, ``lipschitz``, ``epochs``, ...);
             or whole configs as ``label_config=``, ``augment_config=``, ``dynamics_config=``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage
@@ -143,7 +143,7 @@ class CCILAugment(OfflineLabelling, Transform):
         ``load_state_dict(aug.state_dict())`` rebuilds the fitted augmenter in another process with no pickle (what
         ``torchrl_ccil.distributed`` ships to its workers). A user-given dynamics module is not among them.
 
-        Example:
+        Examples:
             >>> aug = CCILAugment("disturbed_action", epsilon=0.5, seeding="chunk", progress=False)
             >>> twin = CCILAugment(**aug.options())
             >>> twin.options() == aug.options()

@@ -73,7 +73,7 @@ class AugmenterSpec:
     What crosses process boundaries instead of a pickle of the object; :meth:`build` gives an
     augmenter whose labels equal the original's bit for bit.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage

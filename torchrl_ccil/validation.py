@@ -6,7 +6,7 @@ message naming the argument, the value and what to pass, instead of deep inside 
 Errors are :class:`OptionError` (a ``ValueError``) or :class:`OptionTypeError` (a
 ``TypeError``), both :class:`CCILError`, so callers can catch the project's errors at once.
 
-Example:
+Examples:
     >>> check_int("num_labels", 20, minimum=1)
     20
     >>> try:

@@ -50,8 +50,8 @@ def load(task: str):
     cells = [json.loads(p.read_text()) for p in sorted((d / "cells").glob("*.json"))]
     recorded = [c for c in cells if "config" in c]
     # the recipe refuses to write such a row; a hand-copied cell could still make one. A cell depends only on some
-    # settings (a BC cell on no model or label setting: torchrl_ccil.suite.cells), so each cell is compared with
-    # the first cell of every method on the settings both depend on
+    # settings (a BC cell on no model or label setting: torchrl_ccil.suite.experiment.cells), so each cell is
+    # compared with the first cell of every method on the settings both depend on
     firsts = list({c["method"]: c for c in reversed(recorded)}.values())
     for c in recorded:
         for first in firsts:
@@ -634,6 +634,20 @@ def figures(summaries) -> list[str]:
     return out
 
 
+# scripts that lived in results/ until 0.2: the commands recorded in older measurements, shown where they are now
+MOVED = {f"results/table/{n}.py": f"recipes/{d}/{n}.py" for d, names in (
+    ("table", ("campaign", "summarize", "estimate", "tune_labels")),
+    ("analysis", ("bc_head_check", "constant_dims", "drone_rollout", "label_conflict", "label_feasibility",
+                  "label_geometry", "large_steps", "model_skill"))) for n in names}
+MOVED |= {f"results/trust/{n}.py": f"recipes/trust/{n}.py" for n in ("select_models", "audit_filter", "summarize")}
+
+
+def moved(text: str) -> str:
+    for old, new in MOVED.items():
+        text = text.replace(old, new)
+    return text
+
+
 def main() -> None:
     summaries = {t: summarize_task(t) for t in dict.fromkeys(TABLE1 + REST + ALL_TASKS)
                  if (HERE / t / "cells").exists()}
@@ -683,7 +697,7 @@ def main() -> None:
     reading = HERE / "reading.md"  # the hand-written reading of the numbers above, kept apart from derived text
     if reading.exists():
         lines += [reading.read_text().rstrip(), ""]
-    (ROOT / "results" / "table.md").write_text("\n".join(lines) + "\n")
+    (ROOT / "results" / "table.md").write_text(moved("\n".join(lines)) + "\n")
     print(f"wrote results/table.md ({sum(len(s['cells']) for s in summaries.values())} cells)")
 
 

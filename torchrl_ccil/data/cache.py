@@ -62,7 +62,7 @@ def memmap_cached(path: str | os.PathLike, build: Callable[[], TensorDict], *, r
     same cache at once (two campaign workers, parallel test workers) each finish their own copy:
     the first rename wins, the others discard theirs and read the winner's.
 
-    Example:
+    Examples:
         >>> import tempfile, torch
         >>> from tensordict import TensorDict
         >>> root = tempfile.mkdtemp()

@@ -70,7 +70,7 @@ def trajectories_to_tensordict(
     ``done``, ``terminated``, ``truncated``, ``step_count``. The last transition of each
     episode is ``done``: ``terminated`` if the trajectory says so, else ``truncated``.
 
-    Example:
+    Examples:
         >>> import numpy as np
         >>> trajs = [{"observations": np.zeros((5, 3)), "actions": np.zeros((5, 1))},
         ...          {"observations": np.ones((4, 3)), "actions": np.ones((4, 1))}]
@@ -177,7 +177,7 @@ def transitions_from_flat(
     Row ``i`` and row ``i + 1`` form a transition only when ``episode_ids`` agree, so no
     transition crosses an episode end; the last row of each episode starts none.
 
-    Example:
+    Examples:
         >>> import numpy as np
         >>> td = transitions_from_flat(np.arange(10.).reshape(5, 2), np.zeros((5, 1)),
         ...                            np.array([0, 0, 0, 1, 1]))
@@ -233,7 +233,7 @@ def load_pickle_trajectories(path: str | os.PathLike, *, allow_pickle: bool = Fa
     ``allow_pickle=True`` is passed explicitly. Consecutive rows of each trajectory are
     consecutive steps; ``T`` observations give ``T - 1`` transitions.
 
-    Example:
+    Examples:
         >>> import pickle, tempfile, numpy as np
         >>> f = tempfile.NamedTemporaryFile(suffix=".pkl", delete=False)
         >>> pickle.dump([{"observations": np.zeros((3, 2), np.float32),
@@ -282,7 +282,7 @@ def make_replay_buffer(
         max_size: capacity (default: ``len(data)``).
         scratch_dir: folder for the memmap files.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> rb = make_replay_buffer(TensorDict(observation=torch.zeros(8, 2), batch_size=[8]), batch_size=4)

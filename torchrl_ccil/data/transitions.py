@@ -94,7 +94,7 @@ class TransitionKeys:
     starts from a state the dynamics cannot produce (a reset's zeroed last-action inputs).
     Such rows stay in the data for BC; see :func:`usable_rows`.
 
-    Example:
+    Examples:
         >>> keys = TransitionKeys(observation="state", next_observation=("next", "state"))
         >>> keys.observation, keys.action, keys.next_observation
         ('state', 'action', ('next', 'state'))
@@ -154,7 +154,7 @@ def validate_transitions(
         where: a name for the data used in error messages.
         keys: where observation, action and next observation live (:class:`TransitionKeys`).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> td = TensorDict(observation=torch.zeros(4, 3), action=torch.zeros(4, 1),
@@ -268,7 +268,7 @@ def check_done_rows(td: TensorDictBase, where: str = "data", keys: TransitionKey
     dynamics model fitted on it learns to teleport. A continuing task recorded with periodic truncation
     flags (the next row is the same run, a normal step away) passes: its step is an ordinary one.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> obs = torch.tensor([[0.], [1.], [2.], [9.], [10.]])  # two episodes: 0 1 2 | 9 10
@@ -329,7 +329,7 @@ def has_next_state(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> t
     D4RL-style data zeroes ``("next", "observation")`` on ``("next", "done")`` rows; such a
     row has no real next state.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> td = TensorDict(observation=torch.ones(2, 2), action=torch.zeros(2, 1),
@@ -353,7 +353,7 @@ def excluded_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> to
     Raises :class:`TransitionError` when the key is set but missing, not bool, or not one
     flag per row.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> td = TensorDict(observation=torch.ones(3, 2), is_init=torch.tensor([[True], [False], [False]]),
@@ -387,7 +387,7 @@ def usable_rows(td: TensorDictBase, keys: TransitionKeys = DEFAULT_KEYS) -> torc
     marked by ``keys.exclude`` (:func:`excluded_rows`). Unusable rows are still data: the
     expert rows written beside labels keep the excluded ones.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> td = TensorDict(observation=torch.ones(3, 2), is_init=torch.tensor([[True], [False], [False]]),
@@ -405,7 +405,7 @@ def storage_of(rb) -> object:
     reads transitions (``CCILAugment.fit``/``generate``/``write_labels``, ``fit_dynamics``, ``measure_dynamics``,
     ``select_dynamics``, ``write_labels_distributed``) runs first.
 
-    Example:
+    Examples:
         >>> try:
         ...     storage_of("demos.pkl")
         ... except Exception as e:

@@ -31,7 +31,7 @@ def flush_denormals() -> Iterator[bool]:
     Yields whether the CPU supports it (x86 with SSE3; elsewhere nothing changes). CUDA kernels
     are unaffected by it: GPUs handle subnormals at full speed.
 
-    Example:
+    Examples:
         >>> with flush_denormals() as supported:
         ...     tiny = torch.full((1,), 1e-39) * 1.0
         >>> bool(tiny.item() == 0.0) == supported  # flushed inside, where the CPU supports it
@@ -72,7 +72,7 @@ def zero_subnormals(module: torch.nn.Module | Iterable[torch.Tensor]) -> int:
     trained without flushing keeps them, and every later forward (labels, audits) pays for them; zeroing
     changes each by less than 1.2e-38.
 
-    Example:
+    Examples:
         >>> lin = torch.nn.Linear(2, 2)
         >>> with torch.no_grad():
         ...     lin.weight.view(torch.int32)[0, 0] = 1  # the smallest subnormal float32, written as bits

@@ -29,7 +29,7 @@ _ROW_CHUNK = 2048
 class EnsembleResidualMLP(nn.Module):
     """``K`` residual MLPs with stacked parameters; :meth:`residual` is their mean.
 
-    Example:
+    Examples:
         >>> import torch
         >>> f = EnsembleResidualMLP(3, 1, size=4, hidden_sizes=(16,))
         >>> s, a = torch.zeros(5, 3), torch.zeros(5, 1)

@@ -47,7 +47,7 @@ def batched_jacobian(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
 class ResidualFunction:
     """``f(s, a) = s' - s`` of a dynamics module, with state and action Jacobians.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl_ccil.dynamics import DynamicsModel, ResidualMLP
         >>> f = as_residual_function(DynamicsModel(ResidualMLP(3, 1, hidden_sizes=(8,))))
@@ -168,7 +168,7 @@ def check_dynamics_module(dynamics, rows: TensorDictBase, keys, device) -> None:
     """Run a user's dynamics module once on a few validated rows: right key, shape, dtype and finite
     values, or a clear error naming what is wrong.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule

@@ -114,7 +114,7 @@ class LipschitzConfig(LipschitzParams):
     ``slack_lipschitz`` (the authors' names ``spectral_normalization``, ``soft_sampling``, ``soft_jac``,
     ``soft_sampling_slack`` also work).
 
-    Example:
+    Examples:
         >>> LipschitzConfig(kind="soft_sampling", L=3.0).kind
         'sampled'
     """
@@ -161,7 +161,7 @@ class SpectralClamp(nn.Module):
     are in the state dict), 15 warm-up iterations at construction, ``n_power_iterations``
     per forward in training mode, σ read as ``uᵀWv``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torch.nn.utils import parametrize
         >>> layer = torch.nn.Linear(8, 8)
@@ -291,7 +291,7 @@ class SlackWeights(LearnedSlack):
     discontinuous rows (a bounce off a wall) stop pulling the fit, and the model stays smooth everywhere
     else. No Lipschitz penalty term (the authors' choice). ``L``, ``lam``, ``sigma`` are unused.
 
-    Example:
+    Examples:
         >>> import torch
         >>> reg = make_regularizer(LipschitzConfig(kind="slack", slack_weight=0.1, slack_hidden=(8,)), in_features=3)
         >>> loss, logs = reg(torch.nn.Linear(3, 2), torch.randn(16, 3), torch.randn(16, 2))
@@ -377,7 +377,7 @@ class SlackPenalty(LearnedSlack):
 def make_regularizer(config: LipschitzConfig, in_features: int) -> LipschitzRegularizer:
     """Build the regularizer for ``config.kind``.
 
-    Example:
+    Examples:
         >>> reg = make_regularizer(LipschitzConfig(kind="soft_sampling", L=2.0), in_features=4)
         >>> type(reg).__name__
         'SampledPenalty'

@@ -43,7 +43,7 @@ class ResidualMLP(nn.Module):
     absolute deviation of the data. Output dims with a near-constant residual are masked.
     All statistics are buffers, so ``state_dict`` round-trips the whole model.
 
-    Example:
+    Examples:
         >>> import torch
         >>> f = ResidualMLP(3, 1, hidden_sizes=(16, 16))
         >>> f(torch.zeros(5, 3), torch.zeros(5, 1)).shape
@@ -165,7 +165,7 @@ class DynamicsModel(TensorDictModule):
     Pass a selected copy (``td.select("observation", "action")``) when the TensorDict
     already holds the expert target: like every TensorDictModule it writes in place.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> model = DynamicsModel(ResidualMLP(3, 1, hidden_sizes=(16,)))

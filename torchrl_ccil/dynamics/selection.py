@@ -72,7 +72,7 @@ _SWEPT = ("lipschitz", "L", "lam", "sigma")
 def bound_objective(technique: str, epsilon: float, lipschitz: float, step: float) -> float:
     """The App. E.9 score of a model (smaller is better); see the module doc.
 
-    Example:
+    Examples:
         >>> round(bound_objective("backtrack", epsilon=0.1, lipschitz=2.0, step=0.5), 6)
         2.1
         >>> round(bound_objective("disturbed_action", epsilon=0.1, lipschitz=2.0, step=0.5), 6)
@@ -88,7 +88,7 @@ def paper_grid(**base) -> list[dict]:
     """The paper's sweep (sampled penalty, L̄ ∈ {2, 3, 5, 10}, λ ∈ {0.3, 0.5}, σ ∈ {1e-4, 3e-4, 5e-4})
     plus the unregularized reference: 25 candidates, each ``base`` plus its own options.
 
-    Example:
+    Examples:
         >>> len(paper_grid(hidden_sizes=(64, 64))), paper_grid()[0]
         (25, {'lipschitz': 'none'})
     """
@@ -180,7 +180,7 @@ def fit_candidates(
     ends, so a killed pass resumes bit for bit and a finished one is read back without training; a
     file of other candidates or other data is an error, never used.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> s, a = torch.randn(512, 3), torch.randn(512, 1)
@@ -373,7 +373,7 @@ def select_dynamics(
         batched: train the candidates in one batched pass (:func:`fit_candidates`); ``None``
             (default): whenever :func:`batchable` says they can be.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> s, a = torch.randn(512, 3), torch.randn(512, 1)

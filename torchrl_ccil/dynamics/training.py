@@ -139,7 +139,7 @@ class DynamicsConfig(LipschitzParams):
     ``lipschitz`` names the option; its numbers (``L``, ``lam``, ``sigma``, ...) are the
     fields of :class:`~torchrl_ccil.dynamics.LipschitzParams`.
 
-    Example:
+    Examples:
         >>> cfg = DynamicsConfig(hidden_sizes=(64, 64), lipschitz="sampled", L=2.0, epochs=5)
         >>> cfg.lipschitz_config().kind
         'sampled'
@@ -455,7 +455,7 @@ def measure_dynamics(
     ``keys``: where the data's observation, action and next observation live (a user
     TensorDictModule is called with its observation and action under those keys).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl_ccil.dynamics import DynamicsModel, ResidualMLP
@@ -642,7 +642,7 @@ def fit_dynamics(
     data (:class:`~torchrl_ccil.data.TransitionKeys`); the returned module reads and writes
     the same keys.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> s = torch.randn(256, 3); a = torch.randn(256, 1)

@@ -33,7 +33,7 @@ def backtrack_bound(
 ) -> torch.Tensor:
     """Thm C.1: ``ε + (K1 + K2)·‖s_G − s_t‖`` with ``K1 = K2 = K_s``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> backtrack_bound(0.01, 0.5, torch.tensor([0.1]))
         tensor([0.1100])
@@ -53,7 +53,7 @@ def disturbed_action_bound(
     ``ε_rej`` is taken per label as its own distance ``‖s_G − s_t‖`` (at most the rejection
     threshold) and ``‖ε_opt‖`` is the solver residual.
 
-    Example:
+    Examples:
         >>> import torch
         >>> disturbed_action_bound(2.0, 0.5, torch.tensor([0.01]), torch.tensor([0.1]), torch.tensor([0.0]))
         tensor([0.1700])

@@ -52,7 +52,7 @@ def isotropic_states(source: torch.Tensor, label: torch.Tensor, std: torch.Tenso
     Dims whose ``std`` is 0 (the demonstrations never change them) stay at the source's value: a displacement
     there would be novelty no label brings. Deterministic in ``seed``; one draw for every label.
 
-    Example:
+    Examples:
         >>> src, lab = torch.zeros(3, 2), torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 4.0]])
         >>> out = isotropic_states(src, lab, torch.ones(2), seed=0)
         >>> torch.allclose(out.norm(dim=-1), lab.norm(dim=-1))
@@ -97,7 +97,7 @@ def observation_scale(expert, *, keys: TransitionKeys = DEFAULT_KEYS, chunk_size
     ``expert``: a TensorDict of transitions, or a replay buffer / storage, read in chunks of ``chunk_size``
     transitions (bounded memory on storages larger than RAM).
 
-    Example:
+    Examples:
         >>> from tensordict import TensorDict
         >>> td = TensorDict(observation=torch.tensor([[0.0, 1.0], [2.0, 1.0]]), batch_size=[2])
         >>> observation_scale(td).tolist()
@@ -165,7 +165,7 @@ def control_labels(
     ``"isotropic"`` (default: :func:`observation_scale` of ``expert``). Nothing is written anywhere: train BC
     on ``torch.cat([expert_rows, control_rows])`` beside CCIL's ``torch.cat([expert_rows, labels])``.
 
-    Example:
+    Examples:
         >>> from tensordict import TensorDict
         >>> expert = TensorDict(observation=torch.randn(8, 3), action=torch.randn(8, 1), batch_size=[8])
         >>> src = torch.tensor([0, 3, 5])

@@ -91,7 +91,7 @@ def as_action_bounds(bounds) -> tuple[tuple[float, ...], tuple[float, ...]] | No
     A TorchRL ``Bounded`` spec (e.g. ``env.action_spec``) gives its ``space.low`` / ``space.high``.
     A number bounds every action dim alike (``(-1.0, 1.0)``); a sequence gives one bound per dim.
 
-    Example:
+    Examples:
         >>> as_action_bounds((-1.0, 1.0))
         ((-1.0,), (1.0,))
         >>> as_action_bounds(([-2.0, -1.0], [2.0, 1.0]))
@@ -106,7 +106,7 @@ def as_state_bounds(bounds) -> tuple[tuple[float, ...], tuple[float, ...]] | Non
     A TorchRL spec with a box (``env.observation_spec["observation"]``, where ``Bounded``) gives its
     ``space.low`` / ``space.high``: MetaWorld's, for example, bounds the hand position and the gripper.
 
-    Example:
+    Examples:
         >>> as_state_bounds(([-1.0, float("-inf")], [1.0, float("inf")]))
         ((-1.0, -inf), (1.0, inf))
     """
@@ -200,7 +200,7 @@ class LabelSummary:
     results table's seed-40 labels: 0.19–0.31 on Hopper, Walker2d and the pendulum, 0.66–0.88 on
     coffee-pull, coffee-push, HalfCheetah and Ant (``results/table/reading.md``).
 
-    Example:
+    Examples:
         >>> summary = LabelSummary(labels=2, distance_sum=4.0, residual_sum=1.0)
         >>> summary.distance_mean, summary.residual_mean, summary.solver_share
         (2.0, 0.5, 0.25)
@@ -423,7 +423,7 @@ def label_tensordict(t: dict[str, torch.Tensor], *, keys=None, accepted: bool = 
     ``keys``: a :class:`~torchrl_ccil.data.TransitionKeys` naming where observation, action
     and next observation go (default: TorchRL's). ``accepted``: keep ``("ccil", "accepted")``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl_ccil.data import TransitionKeys
         >>> t = {"observation": torch.zeros(2, 3), "action": torch.zeros(2, 1), "next_observation": torch.ones(2, 3),

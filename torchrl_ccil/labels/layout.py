@@ -10,7 +10,7 @@ A labelled row carries, beside ``observation``, ``action`` and ``("next", "obser
 - ``is_corrective`` (bool): ``False`` for an expert row, ``True`` for a label;
 - under ``"ccil"``: the :data:`LABEL_FIELDS` and ``valid`` (bool, the mask ``BCLoss`` reads).
 
-Example:
+Examples:
     >>> fields = expert_fields(2, epsilon=0.5, device="cpu")
     >>> sorted(fields), fields["bound"].tolist()
     (['bound', 'converged', 'distance', 'iterations', 'residual', 'source_index', 'valid'], [0.5, 0.5])

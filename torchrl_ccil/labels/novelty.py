@@ -90,7 +90,7 @@ def label_novelty(
     differently from the nearest row, whose own revisits agree to 0.0002; Hopper's land as far from the data
     as the data from itself with a smaller action gap than the data's own (0.80 against 0.87).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> s = torch.linspace(0, 1, 200)[:, None].repeat(1, 2); a = s[:, :1].clone()

@@ -128,7 +128,7 @@ class OfflineLabelling:
         for :meth:`generate`/:meth:`write_labels`, together every row once, in order (with ``seeding="chunk"`` or
         backtrack labels, their labels concatenated are those of the whole-storage call).
 
-        Example:
+        Examples:
             >>> import torch
             >>> from tensordict import TensorDict
             >>> from torchrl.data import TensorDictReplayBuffer, LazyTensorStorage

@@ -49,7 +49,7 @@ def solve_one_step(
     One model call per label. With ``compute_residual`` a second call measures how far
     the label is from the exact root (``NaN`` otherwise).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
         >>> f = as_residual_function(ResidualMLP(3, 1, hidden_sizes=(8,)))
@@ -98,7 +98,7 @@ def solve_newton(
 
     ``iterations`` counts steps (full and chord), not the warm start.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
         >>> f = as_residual_function(ResidualMLP(3, 1, hidden_sizes=(8,)))
@@ -195,7 +195,7 @@ def solve_fixed_point(
     satisfies ``‖g(x)‖ ≤ tol`` exactly like the ``newton`` solver. ``iterations`` counts
     both stages.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl_ccil.dynamics import ResidualMLP, as_residual_function
         >>> f = as_residual_function(ResidualMLP(3, 1, hidden_sizes=(8,)))

@@ -33,7 +33,7 @@ def expert_fingerprint(task: str) -> str:
     training whose weights ``recipes/train_expert.py`` writes in place): the new expert collects
     anew. Scripted experts (pendulum, MetaWorld, drone, racing) are code, covered by ``CACHE_VERSION``.
 
-    Example:
+    Examples:
         >>> expert_fingerprint("pendulum")
         'scripted'
     """
@@ -46,7 +46,7 @@ def expert_fingerprint(task: str) -> str:
 def reference_tasks(*, by_default: bool = False) -> tuple[str, ...]:
     """Tasks with a published demonstration file (``by_default``: read unless ``source="expert"``).
 
-    Example:
+    Examples:
         >>> reference_tasks(by_default=True)
         ('hopper', 'walker2d')
     """
@@ -162,7 +162,7 @@ def load_demos(
         download: for d4rl/minari: allow TorchRL to download (else its local copy only).
         progress: unused (kept for compatibility: a collection is one ``Collector`` batch).
 
-    Example:
+    Examples:
         >>> import tempfile
         >>> rb = load_demos("pendulum", num_trajectories=2, cache_dir=tempfile.mkdtemp())
         >>> len(rb), int(rb.storage[:]["episode"].unique().numel())

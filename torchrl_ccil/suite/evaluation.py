@@ -69,7 +69,7 @@ def evaluate(
     Gymnasium tasks reuse their simulators across calls (``make_env(..., reuse=True)``):
     the result depends only on the arguments, not on what ran before.
 
-    Example:
+    Examples:
         >>> from torchrl_ccil.suite import make_expert
         >>> res = evaluate(make_expert("pendulum"), "pendulum", episodes=4, seed=0)
         >>> res.success_rate
@@ -103,7 +103,7 @@ def rollout_first_episodes(env: EnvBase, policy, max_steps: int) -> TensorDictBa
     TorchRL's ``break_when_all_done`` stops stepping finished envs through partial steps (``"_step"``),
     which batched simulators do not implement, and its non-stop loop cannot be cut short.
 
-    Example:
+    Examples:
         >>> from torchrl_ccil.suite import make_env
         >>> env = make_env("pendulum", batch_size=[3], seed=0)
         >>> rollout_first_episodes(env, env.rand_action, 20).shape  # the pendulum never ends early
@@ -143,7 +143,7 @@ def expert_evaluation(task: str, episodes: int = 100, seed: int = 0) -> EvalResu
     itself can share one run (an f1tenth evaluation takes about a minute here). Each call returns its own
     copy: changing it never changes the cache.
 
-    Example:
+    Examples:
         >>> res = expert_evaluation("pendulum", episodes=2, seed=1)
         >>> res.returns.shape, expert_evaluation("pendulum", episodes=2, seed=1).mean == res.mean
         (torch.Size([2]), True)
@@ -163,7 +163,7 @@ def normalized_score(result: EvalResult, task: str, *, expert_episodes: int = 10
     The expert is recorded over ``expert_episodes`` random starts (``expert_seed``), so the
     expert's own score is 1.00 by construction.
 
-    Example:
+    Examples:
         >>> from torchrl_ccil.suite import make_expert
         >>> res = evaluate(make_expert("pendulum"), "pendulum", episodes=4, seed=1)
         >>> 0.9 < normalized_score(res, "pendulum", expert_episodes=4, expert_seed=1) < 1.1

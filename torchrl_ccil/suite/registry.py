@@ -53,7 +53,7 @@ class TaskSpec:
         requires: modules the task's simulator imports (``"mujoco"``, ``"metaworld"``, ...).
         extra: the ``torchrl_ccil`` extra that installs them (``"envs"``, ``"metaworld"``).
 
-    Example:
+    Examples:
         >>> from torchrl_ccil.suite import task_spec
         >>> spec = task_spec("pendulum")
         >>> spec.max_steps, spec.num_trajectories, spec.demo_collection
@@ -84,7 +84,7 @@ class TaskSpec:
     def missing_requirement(self) -> str | None:
         """A one-line instruction when a module this task needs is not installed, else ``None`` (imports nothing).
 
-        Example:
+        Examples:
             >>> from torchrl_ccil.suite import task_spec
             >>> task_spec("pendulum").missing_requirement() is None
             True
@@ -104,7 +104,7 @@ TASKS: dict[str, TaskSpec] = {}
 def register_task(spec: TaskSpec, *, overwrite: bool = False) -> TaskSpec:
     """Add a task to the suite (``overwrite=True`` replaces one of the same name).
 
-    Example:
+    Examples:
         >>> from torchrl_ccil.suite import TASKS, register_task, task_spec
         >>> from dataclasses import replace
         >>> _ = register_task(replace(task_spec("pendulum"), name="my-pendulum", max_steps=200))

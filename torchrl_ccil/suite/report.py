@@ -5,7 +5,7 @@ observation (the task registry's ``ground_truth``): each accepted label's action
 from the label's state in the true simulator, and the landing point is compared with the
 state the label promised.
 
-Example:
+Examples:
     >>> import torch
     >>> from tensordict import TensorDict
     >>> from torchrl_ccil.suite.envs import pendulum
@@ -55,7 +55,7 @@ def label_gaps(step, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     ``step`` is a task's ground truth (``TaskSpec.ground_truth()``); rows whose state the
     observation does not determine (``step.unclipped`` False) are left out: the mask says which.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl_ccil.suite.envs import pendulum
@@ -131,7 +131,7 @@ def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
     audit's gap and the model's validation error, they tell a solver's error (the one-step
     solve evaluates ``f`` at the wrong state) from the model's.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> s = torch.zeros(4, 5); nxt = s + torch.tensor([1.0, 0, 0, 0, 0])
@@ -167,7 +167,7 @@ def code_version(root: str | Path) -> dict:
     checkout. A row whose cells come from several commits is then visible (a change that moves numbers
     also comes with a config option, which the recipe checks; this records the rest).
 
-    Example:
+    Examples:
         >>> sorted(code_version("."))
         ['commit', 'dirty', 'tensordict', 'torch', 'torchrl', 'torchrl_ccil']
     """

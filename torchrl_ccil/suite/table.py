@@ -3,11 +3,12 @@
 Read by ``recipes/table/campaign.py`` (what to run), ``recipes/table/summarize.py`` (what the table wants) and
 ``recipes/table/estimate.py`` (what it costs).
 
->>> seeds, methods = protocol("pendulum")
->>> seeds, methods
-((40, 41, 42, 43, 44), ('bc', 'noisebc', 'ccil', 'ccil-states'))
->>> len(protocol("f1tenth")[0]), protocol("hopper", "paper")[0][-1]
-(20, 49)
+Examples:
+    >>> seeds, methods = protocol("pendulum")
+    >>> seeds, methods
+    ((40, 41, 42, 43, 44), ('bc', 'noisebc', 'ccil', 'ccil-states'))
+    >>> len(protocol("f1tenth")[0]), protocol("hopper", "paper")[0][-1]
+    (20, 49)
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ class Disturbance(Transform):
     ask which sensors a policy is fragile to (e.g. dims that never move in the demonstrations,
     ``aug.report.constant_observation_dims``).
 
-    Example:
+    Examples:
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl_ccil.suite.envs.pendulum import PendulumEnv
         >>> env = TransformedEnv(PendulumEnv(batch_size=[8]), Disturbance(0.1, 0.1, mode="mix", seed=0))

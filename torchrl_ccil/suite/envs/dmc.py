@@ -88,7 +88,7 @@ class DMCVectorEnv(EnvBase):
     loops over the n suite environments in Python, as ``gymnasium.vector.SyncVectorEnv`` does:
     dm_control has no vectorized step, and what this removes is TorchRL's per-env overhead.
 
-    Example:
+    Examples:
         >>> env = DMCVectorEnv("dmc-cartpole-swingup", 4)
         >>> _ = env.set_seed(0)
         >>> env.rollout(3)["next", "observation"].shape
@@ -230,7 +230,7 @@ class _RolloutGroundTruth:
 class CartpoleGroundTruth(_RolloutGroundTruth):
     """Cartpole: ``[x, cos θ, sin θ, ẋ, θ̇]`` gives qpos ``(x, θ)`` and qvel exactly.
 
-    Example:
+    Examples:
         >>> step = CartpoleGroundTruth()
         >>> step(torch.zeros(4, 5) + torch.tensor([0., 1., 0., 0., 0.]), torch.zeros(4, 1)).shape
         torch.Size([4, 5])

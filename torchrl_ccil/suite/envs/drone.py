@@ -119,7 +119,7 @@ class DroneEnv(EnvBase):
     :attr:`qpos` / :attr:`qvel` views), and each step is one ``rollout`` call over the whole
     batch with the rotor forces as ``xfrc_applied`` controls: no Python loop per drone.
 
-    Example:
+    Examples:
         >>> env = DroneEnv("drone-hover", batch_size=[2], seed=0)
         >>> env.rollout(3)["observation"].shape
         torch.Size([2, 3, 20])

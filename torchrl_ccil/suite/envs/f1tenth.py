@@ -315,7 +315,7 @@ class F1TenthEnv(EnvBase):
     ``done``/``terminated`` (collision)/``truncated`` (800 steps, via ``make_env``), plus
     ``state`` [7] (x, y, δ, v, ψ, ψ̇, β) and ``collision``.
 
-    Example:
+    Examples:
         >>> env = F1TenthEnv(batch_size=[2], seed=0)                     # doctest: +SKIP
         >>> env.rollout(3)["observation"].shape                          # doctest: +SKIP
         torch.Size([2, 3, 62])

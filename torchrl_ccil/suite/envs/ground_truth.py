@@ -9,7 +9,7 @@ steps in one ``mujoco.rollout`` call (C threads, no Python loop over labels), in
 Hopper-v4 and Walker2d-v4 clip observed velocities at ±10: a row with a clipped entry
 does not determine its state, so callers audit only rows where ``unclipped(obs)`` holds.
 
-Example:
+Examples:
     >>> import torch
     >>> from torchrl_ccil.suite import make_env
     >>> step = MujocoGroundTruth("halfcheetah")

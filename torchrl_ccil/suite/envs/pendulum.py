@@ -89,7 +89,7 @@ def transition(observation: torch.Tensor, action: torch.Tensor, wall: bool = Fal
         action: ``[..., 1]`` torques (clamped to ``[−3, 3]``).
         wall: the discontinuous variant (elastic wall at ``θ = π/3``).
 
-    Example:
+    Examples:
         >>> import torch
         >>> s = torch.tensor([[0.0, 1.0, 0.0]])           # hanging still
         >>> transition(s, torch.zeros(1, 1))
@@ -153,7 +153,7 @@ class PendulumEnv(EnvBase):
     a disturbance transform perturbs the reading, which must not move the pendulum).
     Writes an ``"upright"`` flag each step for the success measure.
 
-    Example:
+    Examples:
         >>> from torchrl.envs.utils import check_env_specs
         >>> env = PendulumEnv(batch_size=[4], wall=True)
         >>> check_env_specs(env)

@@ -43,7 +43,7 @@ def selected_options(task: str, selection_file: str = "") -> dict:
     """The dynamics options the bound picked for ``task`` on a development seed (``ccil-selected``)."""
     path = Path(selection_file) if selection_file else SELECTION_DIR / f"{task}_selection.json"
     if not path.exists():
-        raise SystemExit(f"ccil-selected needs {path}: run `nice -n 15 python results/trust/select_models.py "
+        raise SystemExit(f"ccil-selected needs {path}: run `nice -n 15 python recipes/trust/select_models.py "
                          f"--task {task}` first (the paper's grid on a development seed).")
     best = json.loads(path.read_text())["best_options"]
     return {k: best[k] for k in SWEPT if k in best}
@@ -157,7 +157,7 @@ class Config:
     """where the trainings' losses go (TorchRL's get_logger, under <run_dir>/logs)"""
     cells_dir: str = ""
     """default: <run_dir>/cells (a run writes into the repository's results/table/<task>/cells only when asked,
-    as results/table/campaign.py does)"""
+    as recipes/table/campaign.py does)"""
     run_dir: str = ""
     """default: runs/bc_ccil/<task>-<preset> (logs, label caches, selection cells)"""
     resume: bool = False

@@ -19,7 +19,7 @@ def pendulum_expert_action(observation: torch.Tensor) -> torch.Tensor:
 
     Clamped to the torque box ``[−3, 3]``, so recorded actions are the ones applied.
 
-    Example:
+    Examples:
         >>> import torch
         >>> pendulum_expert_action(torch.tensor([[0.0, -1.0, 0.0]])).abs()  # upright, still
         tensor([[0.]])

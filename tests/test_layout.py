@@ -146,3 +146,26 @@ def test_the_house_stays_readable():
              for name in ("torchrl_ccil/augment.py", "recipes/bc_ccil.py", "README.md")}
     assert lines["torchrl_ccil/augment.py"] <= 400 and lines["recipes/bc_ccil.py"] <= 300, lines
     assert lines["README.md"] <= 200, lines
+
+
+def test_the_names_checks_outside_the_tests_use_stay_where_they_are():
+    """Issue 37's list of names used by checks outside this repository's tests."""
+    import importlib
+
+    names = {
+        "torchrl_ccil": ["CCILAugment", "CCIL_MASK_KEY", "DynamicsConfig", "fit_dynamics", "measure_dynamics",
+                         "select_dynamics"],
+        "torchrl_ccil.dynamics": ["DynamicsModel", "ResidualMLP", "DynamicsConfig", "fit_dynamics", "select_dynamics"],
+        "torchrl_ccil.data": ["load_pickle_trajectories", "make_replay_buffer"],
+        "torchrl_ccil.suite": ["make_env", "make_expert", "load_demos", "evaluate", "TASKS"],
+        "torchrl_ccil.suite.envs.pendulum": ["transition"],
+        "torchrl_ccil.distributed": ["write_labels_distributed"],
+    }
+    missing = [f"{m}.{n}" for m, ns in names.items() for n in ns if not hasattr(importlib.import_module(m), n)]
+    assert missing == []
+    from torchrl_ccil import CCILAugment
+
+    aug = CCILAugment(progress=False)
+    for name in ("fit", "generate", "write_labels", "forward", "set_keys", "row_ranges", "dynamics", "counts",
+                 "report"):
+        assert hasattr(aug, name), name

@@ -15,6 +15,7 @@ from .dynamics import (
     ResidualMLP,
     fit_dynamics,
     measure_dynamics,
+    select_dynamics,
 )
 from .labels import CCIL_MASK_KEY, CORRECTIVE_KEY, AugmentConfig, LabelConfig, LabelCounts, LabelSummary
 from .labels.diagnostics import (
@@ -52,4 +53,5 @@ __all__ = [
     "TransitionKeys",
     "fit_dynamics",
     "measure_dynamics",
+    "select_dynamics",
 ]

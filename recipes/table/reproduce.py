@@ -1,0 +1,96 @@
+"""Measure committed cells again with this checkout's code and say whether they come out bit for bit the same.
+
+    python recipes/table/reproduce.py results/table/hopper/cells/hopper_s41_bc.json
+    nice -n 10 python recipes/table/reproduce.py results/table/*/cells/*_s40_bc.json --out results/table/reproduced.json
+
+Each cell is run as the campaign ran it (``recipes/bc_ccil.py --preset paper --resume --threads 1``, the row's
+``--config`` for a variant row) in a scratch directory holding only the row's width-selection cells and its
+``expert.json`` (so the width is the one the cell used and nothing else is reused: the dynamics model, the labels
+and the policy are made afresh). Every number under ``eval`` (each episode's return included) is compared with the
+committed cell's; the verdict and the first difference are printed, and with ``--out`` kept in a JSON record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from torchrl_ccil.suite.table import VARIANTS
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def first_difference(old: dict, new: dict) -> str | None:
+    """Where two cells' ``eval`` differ (``None``: nowhere)."""
+    for level in sorted(set(old) | set(new)):
+        a, b = old.get(level), new.get(level)
+        if a is None or b is None:
+            return f"noise level {level} only in the {'new' if a is None else 'committed'} cell"
+        for key in ("return_mean", "return_std", "success_rate", "episodes", "returns"):
+            if a.get(key) != b.get(key):
+                return f"n = {level}, {key}: {str(a.get(key))[:60]} committed, {str(b.get(key))[:60]} now"
+    return None
+
+
+def reproduce(cell_path: Path, scratch: Path) -> dict:
+    cell = json.loads(cell_path.read_text())
+    row_dir = cell_path.parent.parent
+    row, task, seed, method = row_dir.name, cell["task"], cell["seed"], cell["method"]
+    out = scratch / row
+    (out / "cells").mkdir(parents=True)
+    if (row_dir / "select").exists():
+        shutil.copytree(row_dir / "select", out / "select")
+    if (row_dir / "expert.json").exists():
+        shutil.copy(row_dir / "expert.json", out / "expert.json")
+    cmd = [sys.executable, str(ROOT / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper", "--seeds",
+           str(seed), "--methods", method, "--resume", "--threads", "1", "--no-progress",
+           "--run-dir", str(scratch / "run" / row), "--cells-dir", str(out / "cells")]
+    if row in VARIANTS:
+        cmd += ["--config", str(ROOT / "recipes" / "configs" / f"{row}.json")]
+    t0 = time.perf_counter()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # as the campaign's workers ran
+    run = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    seconds = time.perf_counter() - t0
+    record = {"cell": str(cell_path.relative_to(ROOT)), "code_then": cell.get("code", {}).get("commit"),
+              "seconds": round(seconds, 1)}
+    new_path = out / "cells" / cell_path.name
+    if run.returncode != 0 or not new_path.exists():
+        return record | {"identical": False, "error": run.stderr.strip().splitlines()[-1:] or ["no cell written"]}
+    diff = first_difference(cell["eval"], json.loads(new_path.read_text())["eval"])
+    return record | {"identical": diff is None, "difference": diff}
+
+
+def code_now() -> dict:
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("cells", nargs="+", type=Path, help="committed cell files (results/table/<row>/cells/*.json)")
+    p.add_argument("--out", type=Path, default=None, help="keep the records in this JSON file (added to it)")
+    args = p.parse_args()
+    kept = json.loads(args.out.read_text()) if args.out and args.out.exists() else {"records": []}
+    for path in args.cells:
+        with tempfile.TemporaryDirectory(prefix="reproduce_") as scratch:
+            rec = reproduce(path.resolve(), Path(scratch))
+        rec |= {"code_now": code_now(), "machine": f"{platform.machine()}, torch threads 1"}
+        verdict = "identical" if rec["identical"] else f"DIFFERS ({rec.get('difference') or rec.get('error')})"
+        print(f"{rec['cell']}: {verdict} [{rec['seconds']:.0f}s; made by {rec['code_then'] or 'unrecorded code'}]",
+              flush=True)
+        kept["records"] = [r for r in kept["records"] if r["cell"] != rec["cell"]] + [rec]
+        if args.out:
+            args.out.write_text(json.dumps(kept, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -4,7 +4,7 @@
     python recipes/bc_ccil.py --task hopper --preset quick      # any task end to end in minutes
     python recipes/bc_ccil.py --task hopper --preset paper --resume   # the table's protocol, seeds 40-49
     python recipes/bc_ccil.py --task drawer-close --preset paper --seeds 40 --methods bc ccil
-    python recipes/bc_ccil.py --help                            # every option, its default and its choices
+    python recipes/bc_ccil.py --help                            # the flags, their defaults and choices (--help-all)
 
 Per (task, seed): expert demonstrations (TorchRL ``Collector``, cached) → dynamics model (``CCILAugment.fit``) →
 corrective labels (``CCILAugment.write_labels``), audited in the true simulator where the task has one → BC with
@@ -60,12 +60,12 @@ from torchrl_ccil.suite.experiment import (  # noqa: E402
     expert_transitions,
     make_logger,
     measured_config,
-    parse_config,
+    parse_cli,
     quick_dynamics_epochs,
     run_eval,
     select_width,
 )
-from torchrl_ccil.suite.report import atomic_write_json, cell_line, code_version  # noqa: E402
+from torchrl_ccil.suite.report import atomic_write_json, cell_line, code_version, summary_lines  # noqa: E402
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 warnings.filterwarnings("ignore", message="The name target_actor_network_params")  # BCLoss on an Actor: harmless
@@ -102,8 +102,9 @@ def twin_cell(cfg, seed: int, method: str, cells_dir: Path) -> dict | None:
 @flush_denormals()
 def main(argv=None) -> list[dict]:
     # ---------------------------------------------------------------- config
+    started = time.perf_counter()
     argv = list(sys.argv[1:] if argv is None else argv)
-    cfg = parse_config(argv, config_dir=CONFIG_DIR, description=__doc__.split("\n")[0])
+    cfg = parse_cli(argv, config_dir=CONFIG_DIR, description=__doc__.split("\n")[0])  # --help: one line a flag
     threads, why = choose_threads(cfg.threads)
     torch.set_num_threads(threads)
     print(f"[bc_ccil] {threads} torch thread{'s' * (threads > 1)} ({why})", flush=True)
@@ -173,6 +174,13 @@ def main(argv=None) -> list[dict]:
         print(cell_line(cell), flush=True)
         for s in [s for s in seeds if s != seed and s not in cfg.select_seeds]:
             del seeds[s]  # one seed's labels and models in memory at a time
+
+    # ---------------------------------------------------------------- what happened, and where it is
+    expert_eval = json.loads(expert_path.read_text()) if expert_path.exists() else None
+    print("\n".join(["", *summary_lines(cells, expert_eval, cfg.eval.noise_mode), "",
+                      f"[bc_ccil] done in {(time.perf_counter() - started) / 60:.1f} min: cells (JSON, one per seed "
+                      f"and method) in {cells_dir}, training logs (CSV) in {run_dir / 'logs'}, label plots in "
+                      f"{cells_dir.parent}"]), flush=True)
     return cells
 
 

@@ -134,7 +134,7 @@ def test_every_documented_recipe_command_parses(recipe, args, monkeypatch):
         assert out.returncode == 0, out.stderr
         return
     mod = load_recipe(path.stem)
-    parse = getattr(mod, "parse_config", None) or getattr(mod, "parse_args")
+    parse = getattr(mod, "parse_cli", None) or getattr(mod, "parse_config", None) or getattr(mod, "parse_args")
     if args == ["--help"]:
         with pytest.raises(SystemExit) as e:
             parse(args)
@@ -417,3 +417,22 @@ def test_every_cache_and_resume_name_changes_with_the_fingerprint_schema(tmp_pat
     before = cells.fingerprint(settings, "bc", 40)
     monkeypatch.setattr(cells, "FINGERPRINT_SCHEMA", cells.FINGERPRINT_SCHEMA + 1)
     assert cells.fingerprint(settings, "bc", 40) != before
+
+
+def test_help_is_short_grouped_and_shows_the_choices(capsys):
+    """`--help` was 309 lines of tyro's full text with `STR` for the task, methods, technique and Lipschitz
+    option (issue 39): now one line a flag, grouped, with choices; `--help-all` keeps the whole text."""
+    from torchrl_ccil.suite import TASKS
+
+    with pytest.raises(SystemExit) as e:
+        run_recipe(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert len(lines) <= 100 and max(map(len, lines)) <= 120
+    assert "{backtrack,disturbed_action}" in out and "{quick,paper,tiny}" in out and "sampled_slack" in out
+    flat = " ".join(out.split())
+    assert all(task in flat for task in TASKS) and "ccil-isotropic" in flat
+    with pytest.raises(SystemExit) as e:
+        run_recipe(["--help-all"])
+    assert e.value.code == 0 and len(capsys.readouterr().out.splitlines()) > 200

@@ -39,7 +39,6 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
-from tqdm.auto import tqdm
 
 from .augment import CCILAugment
 from .data.cache import atomic_write_json
@@ -47,6 +46,7 @@ from .data.transitions import storage_of
 from .dynamics.model import DynamicsModel
 from .labels.diagnostics import SolverErrorWarning, warn_solver_error
 from .labels.generate import LabelCounts, LabelSummary
+from .progress import progress as progress_bar
 from .validation import OptionError, OptionTypeError, check_bool, check_float, check_int, check_seed
 
 
@@ -400,7 +400,7 @@ def write_labels_distributed(
                                 max_task_retries=max_retries)(_LabelWorker)
         actors = [worker_cls.remote(spec, src, threads_per_worker) for _ in range(min(num_workers, len(todo)))]
         pool = ActorPool(actors)
-        bar = tqdm(total=len(todo), desc="ccil labels (ray)", unit="range", disable=not progress, leave=False)
+        bar = progress_bar(total=len(todo), desc="ccil labels (ray)", unit="range", enabled=progress)
         try:
             for meta in pool.map_unordered(lambda actor, unit: actor.label.remote(unit), todo):
                 done[meta["part"]] = meta

@@ -34,9 +34,9 @@ from dataclasses import dataclass, field
 
 import torch
 from torch.func import functional_call, vmap
-from tqdm.auto import tqdm
 
 from ..data.transitions import DEFAULT_KEYS, TransitionKeys
+from ..progress import progress as progress_bar
 from ..validation import OptionError, OptionTypeError, check_choice
 from .denormals import flush_denormals, zero_subnormals
 from .ensemble import EnsembleResidualMLP
@@ -279,8 +279,8 @@ def fit_candidates(
 
         start = cfg.epochs if finished else epoch + 1
         last_save = time.monotonic()
-        for epoch in tqdm(range(start, cfg.epochs), desc="candidates", disable=not progress, leave=False,
-                          initial=start, total=cfg.epochs):
+        for epoch in progress_bar(range(start, cfg.epochs), desc="candidates", enabled=progress, unit="epoch",
+                                  initial=start, total=cfg.epochs):
             t0 = time.perf_counter()
             net.train()
             order = torch.randperm(len(train), device=train.device)
@@ -410,7 +410,8 @@ def select_dynamics(
     elif together:
         fits = fit_candidates(source, cfgs, keys=keys, progress=progress)
     else:
-        fits = [fit_dynamics(source, c, keys=keys) for c in tqdm(cfgs, desc="model selection", disable=not progress)]
+        fits = [fit_dynamics(source, c, keys=keys) for c in progress_bar(cfgs, desc="model selection",
+                                                                           unit="model", enabled=progress)]
     table, fitted = [], []
     for i, ((_, label), (model, report)) in enumerate(zip(configs, fits)):
         eps, k = report.val_error["mean"], report.lipschitz_state["p95"]

@@ -17,7 +17,6 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from torch.func import functional_call, vmap
 from torch.nn.utils import parametrize
-from tqdm.auto import tqdm
 
 from ..data.transitions import (
     DEFAULT_KEYS,
@@ -31,6 +30,7 @@ from ..data.transitions import (
     usable_rows,
     validate_transitions,
 )
+from ..progress import progress
 from ..validation import (
     OptionError,
     OptionTypeError,
@@ -757,8 +757,8 @@ def fit_dynamics(
             _save_checkpoint(cfg.checkpoint, state)
 
         start = cfg.epochs if finished else epoch + 1
-        bar = tqdm(range(start, cfg.epochs), desc="dynamics", disable=not cfg.progress or rank != 0, leave=False,
-                   initial=start, total=cfg.epochs)
+        bar = progress(range(start, cfg.epochs), desc="dynamics", enabled=cfg.progress and rank == 0, unit="epoch",
+                       initial=start, total=cfg.epochs)
         f = ResidualFunction(net.residual, net)
         last_save = time.monotonic()
         for epoch in bar:

@@ -14,9 +14,9 @@ from dataclasses import asdict, dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tqdm.auto import tqdm
 
 from ..data.transitions import DEFAULT_KEYS, TransitionError, TransitionKeys
+from ..progress import progress as progress_bar
 
 __all__ = ["LabelNovelty", "label_novelty"]
 
@@ -122,7 +122,7 @@ def label_novelty(
     picked = lab_obs[pick.to(lab_obs.device)].float().to(dev)
     moves = (picked[:, ~varies] != obs[0, ~varies]).any(-1).float().mean() if (~varies).any() else torch.zeros(())
     zl = ((picked - mean) / std)[:, varies]
-    bar = tqdm(total=zl.shape[0] + min(max_labels, n), desc="label novelty", unit="row", disable=not progress)
+    bar = progress_bar(total=zl.shape[0] + min(max_labels, n), desc="label novelty", unit="row", enabled=progress)
     nn, d_nn = _nearest(zl, z, chunk, bar=bar)
     gap = ((lab_act[pick.to(lab_act.device)].float().to(dev) - act[nn]) / a_std).norm(dim=-1)
     rows = torch.randperm(n, generator=g)[:max_labels].to(dev)

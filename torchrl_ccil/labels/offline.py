@@ -11,9 +11,9 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
-from tqdm.auto import tqdm
 
 from ..data.transitions import check_done_rows, iter_storage_chunks, num_transitions, storage_of
+from ..progress import progress as progress_bar
 from ..validation import OptionError, OptionTypeError, check_bool, check_int, check_seed
 from . import diagnostics
 from .assemble import expert_rows
@@ -159,8 +159,8 @@ class OfflineLabelling:
         gen = torch.Generator(device=self.device).manual_seed(seed)
         start, stop = self._row_range(rows, num_transitions(storage))
         show = self.progress if progress is None else progress
-        bar = tqdm(total=stop - start, desc="ccil labels", unit="row", leave=False,
-                   disable=not show or stop - start <= self.rows_per_chunk)
+        bar = progress_bar(total=stop - start, desc="ccil labels", unit="row",
+                           enabled=show and stop - start > self.rows_per_chunk)
         self.counts, self.label_summary = LabelCounts(), LabelSummary()
         try:
             for offset, chunk in iter_storage_chunks(storage, self.rows_per_chunk, start=start, stop=stop):

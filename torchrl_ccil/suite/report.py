@@ -33,7 +33,7 @@ from ..data.cache import atomic_write_json
 from .registry import task_spec
 
 __all__ = ["atomic_write_json", "audit_labels", "cell_line", "code_version", "label_gaps", "label_geometry",
-           "label_scatter"]
+           "label_scatter", "summary_lines"]
 
 
 @lru_cache(maxsize=4)
@@ -200,6 +200,46 @@ def cell_line(cell: dict) -> str:
     width = "x".join(map(str, bc.get("hidden", [])))
     return (f"  {cell['task']} s{cell['seed']} {cell['method']:>15}: " + ", ".join(parts)
             + f" [bc {width}, {bc.get('best_step', '?')} steps] ({cell.get('seconds', 0):.0f}s)")
+
+
+def summary_lines(cells: list[dict], expert: dict | None, noise_mode: str = "mix") -> list[str]:
+    """The run's result at a glance: every method at every noise level (mean over this run's seeds of each seed's
+    mean return, success rate in parentheses where the task has one), the expert's score beside it, and what the
+    noise level means.
+
+    Examples:
+        >>> cell = {"method": "bc", "seed": 40, "eval": {"0.0": {"return_mean": -200.0, "success_rate": 1.0}}}
+        >>> expert = {"eval": {"0.0": {"return_mean": -150.0, "success_rate": 1.0}}}
+        >>> for line in summary_lines([cell], expert)[1:5]:
+        ...     print(line)
+        | method | n = 0.0 |
+        |---|---|
+        | expert | -150.0 (100 %) |
+        | bc | -200.0 (100 %) |
+    """
+    if not cells:
+        return []
+    levels = list(cells[0]["eval"])
+    seeds = sorted({c["seed"] for c in cells})
+
+    def score(evals: list[dict]) -> str:
+        ret = sum(e["return_mean"] for e in evals) / len(evals)
+        rates = [e["success_rate"] for e in evals if e.get("success_rate") is not None]
+        return f"{ret:.1f}" + (f" ({100 * sum(rates) / len(rates):.0f} %)" if rates else "")
+
+    rows = []
+    if expert:
+        rows.append("| expert | " + " | ".join(score([expert["eval"][n]]) if n in expert.get("eval", {}) else "–"
+                                              for n in levels) + " |")
+    for method in dict.fromkeys(c["method"] for c in cells):
+        mine = [c for c in cells if c["method"] == method]
+        rows.append(f"| {method} | " + " | ".join(score([c["eval"][n] for c in mine if n in c["eval"]])
+                                                 for n in levels) + " |")
+    how = ("each observation and action is replaced by (1 − n)·x + n·u, u uniform in its range" if noise_mode == "mix"
+           else "Gaussian noise of std n on each observation and action")
+    return ([f"Mean return per episode (success rate) over seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}, "
+             f"at each disturbance n ({how}):", f"| method | {' | '.join(f'n = {n}' for n in levels)} |",
+             f"|{'---|' * (len(levels) + 1)}"] + rows)
 
 
 def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, path: str | os.PathLike,

@@ -37,6 +37,7 @@ from .config import (
     quick_dynamics_epochs,
     selected_options,
 )
+from .help import compact_help, parse_cli
 from .policy import SquashToBox, Standardize, action_box, make_policy
 from .runtime import choose_threads, make_logger
 from .seed import Seed, demos_digest, expert_transitions, select_width
@@ -62,6 +63,7 @@ __all__ = [
     "check_row",
     "check_same_config",
     "choose_threads",
+    "compact_help",
     "comparable_settings",
     "demos_digest",
     "expert_transitions",
@@ -69,6 +71,7 @@ __all__ = [
     "make_logger",
     "make_policy",
     "measured_config",
+    "parse_cli",
     "parse_config",
     "parse_width",
     "quick_dynamics_epochs",

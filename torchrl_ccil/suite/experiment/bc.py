@@ -18,9 +18,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.objectives import BCLoss
-from tqdm.auto import tqdm
 
 from ...labels.layout import CCIL_MASK_KEY
+from ...progress import progress
 from ..evaluation import evaluate
 from ..report import atomic_write_json
 from .config import Config
@@ -167,8 +167,8 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
             transform.load_state_dict(saved["online"])
     last_save = time.monotonic()
     step = start - 1
-    bar = tqdm(range(start, total), desc=f"bc {method} s{seed}", disable=not cfg.progress, leave=False,
-               initial=start, total=total)
+    bar = progress(range(start, total), desc=f"bc {method} s{seed}", enabled=cfg.progress, unit="step",
+                   initial=start, total=total)
     for step in bar:
         if online is not None:
             batch = bc_rows(online.sample().reshape(-1))  # [B, 1 + k] → rows; rejected labels masked
@@ -217,8 +217,11 @@ def run_eval(cfg: Config, policy, seed: int, episodes: int, partial: Path | None
         if str(n) in out:
             continue
         # evaluation seeds never overlap: seed s runs reset seeds 10_000 + 1000·s + [0, episodes)
+        t0 = time.perf_counter()
         res = evaluate(policy, cfg.task, episodes=episodes, seed=10_000 + 1000 * seed, obs_noise=n, act_noise=n,
                        noise_mode=cfg.eval.noise_mode, max_steps=cfg.eval.max_steps or None)
+        if cfg.progress and time.perf_counter() - t0 > 10:  # long evaluations say where they are
+            print(f"[bc_ccil] evaluated {episodes} episodes at n = {n} ({time.perf_counter() - t0:.0f} s)", flush=True)
         out[str(n)] = res.to_dict() | {"returns": [round(r, 3) for r in res.returns.tolist()]}
         if partial is not None:
             atomic_write_json(partial, out)

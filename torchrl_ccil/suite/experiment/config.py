@@ -26,7 +26,8 @@ from ...labels import LabelConfig
 from ..registry import TASKS, task_spec
 
 __all__ = ["CONFIG_DIR", "LABEL_KIND", "MAX_SEED", "METHODS", "PRESETS", "BCConfig", "Config", "EvalConfig",
-           "check_flags", "merge", "parse_config", "parse_width", "quick_dynamics_epochs", "selected_options"]
+           "check_flags", "merge", "parse_config", "parse_width", "quick_dynamics_epochs", "resolved_defaults",
+           "selected_options"]
 
 METHODS = ("bc", "noisebc", "noisebc-matched", "ccil", "ccil-states", "ccil-isotropic", "ccil-unreg", "ccil-online",
            "ccil-filtered", "ccil-selected")
@@ -165,8 +166,9 @@ class Config:
     """fit each seed's models and cache its labels (and audits) in run_dir for every method that needs them, then
     stop: no BC, no cell. One process per seed (the development seed's too, passed in --seeds) fits a row's
     models side by side on separate cores; the run that measures the cells then reads them back"""
-    progress: bool = sys.stderr.isatty()
-    """progress bars (default: on a terminal); else one line per finished stage"""
+    progress: bool = True
+    """progress: bars on a terminal, a line a minute per long stage elsewhere (--no-progress: only a line per
+    finished stage)"""
 
 
 PRESETS: dict[str, dict] = {
@@ -217,23 +219,19 @@ def merge(cfg, values: dict):
     return dataclasses.replace(cfg, **updates)
 
 
-def parse_config(argv=None, *, config_dir: Path | str | None = None, description: str = "") -> Config:
-    """The run's ``Config`` from ``argv`` (default ``sys.argv[1:]``); ``config_dir`` holds the task files
-    (default: this checkout's ``recipes/configs``)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+def resolved_defaults(argv: list[str], config_dir: Path | str | None = None) -> Config:
+    """The run's settings before its command-line flags: dataclass defaults → the task's registry record → the
+    task's file → ``--config`` → the preset (``--task``, ``--preset`` and ``--config`` read from ``argv``)."""
     config_dir = Path(config_dir) if config_dir is not None else CONFIG_DIR
     task = _flag(argv, "--task", Config.task)
     preset = _flag(argv, "--preset", Config.preset)
-    epilog = "tasks: " + ", ".join(TASKS)
     if task not in TASKS:
-        raise SystemExit(f"unknown task {task!r}; {epilog}")
+        raise SystemExit(f"unknown task {task!r}; tasks: {', '.join(TASKS)}")
     if preset not in PRESETS:
         raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
     task_file = config_dir / f"{task}.json"
     if not task_file.exists():
         raise SystemExit(f"no config for task {task!r} in {config_dir}")
-    # defaults → the task's registry record → the task's file → the preset → the command line, resolved here
-    # and saved beside the cells
     base = merge(Config(task=task, preset=preset), {"eval": {"noise": task_spec(task).eval_noise}})
     base = merge(base, json.loads(task_file.read_text()))
     variant = _flag(argv, "--config", "")
@@ -245,7 +243,16 @@ def parse_config(argv=None, *, config_dir: Path | str | None = None, description
         except json.JSONDecodeError as e:
             raise SystemExit(f"--config {variant}: not JSON ({e})") from None
         base = merge(base, {k: v for k, v in extra.items() if k not in ("task", "_comment")})
-    base = merge(base, PRESETS[preset])
+    return merge(base, PRESETS[preset])
+
+
+def parse_config(argv=None, *, config_dir: Path | str | None = None, description: str = "") -> Config:
+    """The run's ``Config`` from ``argv`` (default ``sys.argv[1:]``): :func:`resolved_defaults`, then the command
+    line; ``config_dir`` holds the task files (default: this checkout's ``recipes/configs``)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    base = resolved_defaults(argv, config_dir)
+    task, preset = base.task, base.preset
+    epilog = "tasks: " + ", ".join(TASKS)
     cfg = tyro.cli(Config, args=argv, default=base, description=(description + "\n\n" if description else "") + epilog)
     bad = set(cfg.methods) - set(METHODS)
     if bad:

@@ -399,7 +399,7 @@ def test_the_recipe_runs_with_subnormals_flushed(monkeypatch):
         seen.append(flush_denormals_enabled())
         raise SystemExit(0)
 
-    monkeypatch.setattr(experiment, "parse_config", parse)  # the recipe imports it from here when loaded
+    monkeypatch.setattr(experiment, "parse_cli", parse)  # the recipe imports it from here when loaded
     supported = torch.set_flush_denormal(True)
     torch.set_flush_denormal(False)
     with pytest.raises(SystemExit):

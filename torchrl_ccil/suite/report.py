@@ -244,10 +244,12 @@ def summary_lines(cells: list[dict], expert: dict | None, noise_mode: str = "mix
 
 def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, path: str | os.PathLike,
                   *, max_points: int = 5000, title: str = "") -> bool:
-    """Expert states and generated label states on the task's two plot axes (the paper's Fig. 3b).
+    """Where the labels are, in three panels: expert and label states on the task's two plot axes (the paper's
+    Fig. 3b), a zoom around one expert state with arrows from each label's source state to the label (offsets
+    are often a hundredth of the plot's width, invisible at full scale), and the labels' distances.
 
-    The axes come from the task registry (``TaskSpec.scatter``); returns ``False`` (and
-    writes nothing) without matplotlib or for a task without plot axes.
+    The axes come from the task registry (``TaskSpec.scatter``); ``labels["ccil", "source_index"]`` indexes
+    ``expert``'s rows. Returns ``False`` (and writes nothing) without matplotlib or for a task without plot axes.
     """
     spec = task_spec(task)
     if spec.scatter is None:
@@ -257,6 +259,7 @@ def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, pat
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.patches import Rectangle
     except ImportError:
         return False
     g = torch.Generator().manual_seed(0)
@@ -265,24 +268,48 @@ def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, pat
         n = td.shape[0]
         return td[torch.randperm(n, generator=g)[:max_points]] if n > max_points else td
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    ex = pick(expert)
-    x, y = spec.scatter(ex["observation"])
-    axes[0].scatter(x, y, s=1, c="tab:blue", label="expert states")
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    ex_x, ex_y = (torch.as_tensor(v) for v in spec.scatter(pick(expert)["observation"]))
+    axes[0].scatter(ex_x, ex_y, s=1, c="tab:blue", label="expert states")
+    x_label, y_label = spec.scatter_labels
     if labels.shape[0]:
         lab = pick(labels)
-        x, y = spec.scatter(lab["observation"])
-        axes[0].scatter(x, y, s=1, c="tab:red", alpha=0.5, label="label states")
+        lx, ly = (torch.as_tensor(v) for v in spec.scatter(lab["observation"]))
+        axes[0].scatter(lx, ly, s=1, c="tab:red", alpha=0.5, label="label states")
+        # the zoom, over every label (not the plotted sample): around the source of a label with a typical offset
+        # (the 75th percentile on the plot's axes), a few offsets wide, so that the arrows show
+        zx, zy = (torch.as_tensor(v) for v in spec.scatter(labels["observation"]))
+        src = labels["ccil", "source_index"].reshape(-1).long().clamp(0, expert.shape[0] - 1)
+        sx, sy = (torch.as_tensor(v) for v in spec.scatter(expert["observation"][src]))
+        dx, dy = zx - sx, zy - sy
+        length = (dx ** 2 + dy ** 2).sqrt()
+        i = int(torch.argsort(length)[int(0.75 * (length.numel() - 1))])
+        half = max(3 * float(length[i]), 1e-9)
+        near = ((sx - sx[i]).abs() < half) & ((sy - sy[i]).abs() < half)
+        near = near.nonzero().flatten()[:300]
+        box = dict(x=float(sx[i]) - half, y=float(sy[i]) - half, w=2 * half)
+        axes[0].add_patch(Rectangle((box["x"], box["y"]), box["w"], box["w"], fill=False, ec="black", lw=1))
+        axes[0].scatter([float(sx[i])], [float(sy[i])], s=60, marker="x", c="black")
+        axes[1].scatter(sx[near], sy[near], s=12, c="tab:blue", label="source (expert) state")
+        axes[1].quiver(sx[near], sy[near], dx[near], dy[near], angles="xy", scale_units="xy", scale=1, width=0.004,
+                       color="tab:red", label="to its label state")
+        axes[1].set_xlim(box["x"], box["x"] + box["w"])
+        axes[1].set_ylim(box["y"], box["y"] + box["w"])
+        axes[1].legend(loc="upper right", fontsize=8)
         # float64: 60 float32 bin edges cannot be told apart when every distance agrees to ~1e-6 (numpy raises
         # "Too many bins for data range"), which a tiny model's labels do
-        axes[1].hist(lab["ccil", "distance"].reshape(-1).double().numpy(), bins=60)
-        axes[1].set_yscale("log")
-    axes[0].set_xlabel(spec.scatter_labels[0])
-    axes[0].set_ylabel(spec.scatter_labels[1])
-    axes[0].legend(markerscale=8)
-    axes[0].set_title(title or f"{task}: labels (cf. the paper's Fig. 3b)")
-    axes[1].set_xlabel("‖s_G − s_t‖")
-    axes[1].set_title("label distances")
+        axes[2].hist(lab["ccil", "distance"].reshape(-1).double().numpy(), bins=60, color="tab:red")
+        axes[2].set_yscale("log")
+    for ax in axes[:2]:
+        ax.set_xlabel(x_label)
+        ax.set_ylabel(y_label)
+    axes[0].legend(markerscale=8, loc="upper right", fontsize=8)
+    axes[0].set_title("labels beside the expert's states (×: the zoom)")
+    axes[1].set_title("zoom: each label's offset from its source state")
+    axes[2].set_xlabel("label offset ‖s_G − s_t‖ (observation units)")
+    axes[2].set_ylabel("labels (log scale)")
+    axes[2].set_title("how far the labels are from their states")
+    fig.suptitle(title or f"{task}: corrective labels")
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)

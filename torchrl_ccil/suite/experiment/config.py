@@ -175,7 +175,9 @@ PRESETS: dict[str, dict] = {
     "paper": {},
     # minutes on 2 cores: BC vs CCIL and the control that tells pairing from smoothing; 20k BC
     # steps (at 10k the pendulum BC was undertrained: 6 % success at n = 0, 94 % at 30k)
-    "quick": {"seeds": (40,), "methods": ("bc", "ccil", "ccil-states"),
+    # clip_label_actions: a disturbed label pairs its state with an action the env executes (the pendulum's δ = 1
+    # draws 12 % of them beyond its ±3 box, which the model extrapolates); the table's configs predate the option
+    "quick": {"seeds": (40,), "methods": ("bc", "ccil", "ccil-states"), "clip_label_actions": True,
               "bc": {"hidden_candidates": ("256x256",), "max_steps": 20_000},
               "dynamics": {"epochs": 20}, "eval": {"episodes": 50}},
     "tiny": {"seeds": (40,), "bc": {"hidden_candidates": ("32x32",), "max_steps": 200, "eval_every": 100},

@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -20,6 +21,7 @@ from tensordict import TensorDict
 
 from ...augment import CCILAugment
 from ...labels import control_labels, label_novelty, observation_scale
+from ...labels.diagnostics import ExtrapolatedActionWarning, ModelSkillWarning
 from ..demos import load_demos
 from ..environments import make_env
 from ..report import atomic_write_json, audit_labels, label_geometry, label_scatter
@@ -110,7 +112,10 @@ class Seed:
                               action_bounds=self.label_action_bounds(), state_bounds=self.label_state_bounds(),
                               **dyn)
             t0 = time.perf_counter()
-            self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
+            with warnings.catch_warnings():
+                if cfg.preset == "tiny":  # a smoke test's one-epoch model is not meant to predict
+                    warnings.simplefilter("ignore", ModelSkillWarning)
+                self._augs[kind] = aug.fit(rows_buffer(self.expert, 512))
             print(f"[bc_ccil] s{self.seed} dynamics ({kind}): {time.perf_counter() - t0:.0f}s, "
                   f"val ε p50 {aug.report.val_error['p50']:.3g}", flush=True)
         return self._augs[kind]
@@ -143,7 +148,14 @@ class Seed:
         else:
             aug = self.augmenter(kind)
             t0 = time.perf_counter()
-            written = aug.write_labels(rows_buffer(self.expert, 512), progress=self.cfg.progress).storage
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                written = aug.write_labels(rows_buffer(self.expert, 512), progress=self.cfg.progress).storage
+            for w in caught:  # advice in the recipe names the recipe's flag
+                text = str(w.message)
+                if issubclass(w.category, ExtrapolatedActionWarning):
+                    text = text.replace("action_bounds=env.action_spec clips them", "--clip-label-actions clips them")
+                warnings.warn_explicit(text, w.category, w.filename, w.lineno)
             labels = written[: len(written)] if len(written) else TensorDict({}, batch_size=[0])
             info = {"dynamics": {k: v for k, v in aug.report.to_dict().items() if k != "history"},
                     "label_counts": aug.counts.to_dict(), "label_summary": aug.label_summary.to_dict(),
@@ -151,8 +163,10 @@ class Seed:
             info["audit"] = audit_labels(self.cfg.task, labels, self.expert, self.cfg.audit_rows, seed=self.seed)
             figure = self.figure_dir / f"labels_{kind}.png"
             if not figure.exists():  # one picture per task and model (the first seed to get there), beside the cells
+                model = {"reg": "the task's regularized", "unreg": "an unregularized", "ens": "an ensemble's filtered",
+                         "sel": "the bound-selected"}.get(kind, kind)
                 label_scatter(self.cfg.task, self.expert, labels, figure,
-                              title=f"{self.cfg.task} seed {self.seed}: {kind} model's labels (cf. Fig. 3b)")
+                              title=f"{self.cfg.task}, seed {self.seed}: corrective labels of {model} dynamics model")
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")
             torch.save({"labels": labels.to_dict(), "rows": labels.shape[0], "info": json.dumps(info),

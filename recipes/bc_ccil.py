@@ -48,15 +48,16 @@ import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_ccil.dynamics import flush_denormals  # noqa: E402
+from torchrl_ccil.progress import progress  # noqa: E402
 from torchrl_ccil.suite import make_expert  # noqa: E402
 from torchrl_ccil.suite.experiment import (  # noqa: E402
     LABEL_KIND,
     Seed,
     check_row,
     choose_threads,
+    estimate_minutes,
     expert_transitions,
     make_logger,
     measured_config,
@@ -129,6 +130,10 @@ def main(argv=None) -> list[dict]:
     print(f"[bc_ccil] {expert.shape[0]} expert transitions", flush=True)
     if cfg.preset == "quick" and not any(a.startswith("--dynamics.epochs") for a in argv):  # a given count wins
         cfg = quick_dynamics_epochs(cfg, expert.shape[0])
+    minutes = estimate_minutes(cfg, expert.shape[0], len({LABEL_KIND[m] for m in cfg.methods if m in LABEL_KIND}))
+    if minutes is not None:
+        print(f"[bc_ccil] expect about {max(minutes, 1):.0f} min from here (the task's costs measured on a 2-core CPU, "
+              f"results/table/estimate.json)", flush=True)
 
     # ---------------------------------------------------------------- one row, one configuration
     current = measured_config(dataclasses.asdict(cfg))
@@ -144,8 +149,8 @@ def main(argv=None) -> list[dict]:
     # ---------------------------------------------------------------- cells: models, labels, policies, evaluation
     seeds: dict[int, Seed] = {}
     widths, cells = {}, []
-    for seed, method in tqdm([(s, m) for s in cfg.seeds for m in cfg.methods], desc="cells",
-                             disable=not cfg.progress):
+    for seed, method in progress([(s, m) for s in cfg.seeds for m in cfg.methods], desc="[bc_ccil] cells",
+                                 unit="cell", enabled=cfg.progress):
         path = cells_dir / f"{cfg.task}_s{seed}_{method}.json"
         if cfg.resume and path.exists():
             cells.append(json.loads(path.read_text()))

@@ -221,7 +221,7 @@ def test_a_killed_batched_candidate_pass_resumes_to_the_uninterrupted_models(tmp
                dataclasses.replace(base, lipschitz="sampled", L=0.5, lam=1.0, sigma=0.1)]
     whole = fit_candidates(td, configs, progress=False)
     ckpt = tmp_path / "pass.pt"
-    real_tqdm = selection.tqdm
+    real_tqdm = selection.progress_bar
 
     def killed_at(epoch):
         def fake(iterable, **kw):
@@ -231,18 +231,18 @@ def test_a_killed_batched_candidate_pass_resumes_to_the_uninterrupted_models(tmp
                 yield e
         return fake
 
-    monkeypatch.setattr(selection, "tqdm", killed_at(5))
+    monkeypatch.setattr(selection, "progress_bar", killed_at(5))
     with pytest.raises(KeyboardInterrupt):
         fit_candidates(td, configs, progress=False, checkpoint=ckpt, checkpoint_seconds=0)
     assert torch.load(ckpt, weights_only=True)["epoch"] == 4
-    monkeypatch.setattr(selection, "tqdm", real_tqdm)
+    monkeypatch.setattr(selection, "progress_bar", real_tqdm)
     resumed = fit_candidates(td, configs, progress=False, checkpoint=ckpt)
     for (m1, r1), (m2, r2) in zip(whole, resumed):
         for (k, v1), v2 in zip(m1.state_dict().items(), m2.state_dict().values()):
             assert torch.equal(v1, v2), k
         assert [h["val_mse"] for h in r1.history] == [h["val_mse"] for h in r2.history]
         assert r1.val_error == r2.val_error and r2.epochs_run == 8
-    monkeypatch.setattr(selection, "tqdm", killed_at(0))  # finished: read back, nothing trained
+    monkeypatch.setattr(selection, "progress_bar", killed_at(0))  # finished: read back, nothing trained
     again = fit_candidates(td, configs, progress=False, checkpoint=ckpt)
     assert again[1][1].val_error == whole[1][1].val_error
     with pytest.raises(OptionError, match="other options or other data"):

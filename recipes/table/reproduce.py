@@ -64,8 +64,12 @@ def reproduce(cell_path: Path, scratch: Path) -> dict:
     new_path = out / "cells" / cell_path.name
     if run.returncode != 0 or not new_path.exists():
         return record | {"identical": False, "error": run.stderr.strip().splitlines()[-1:] or ["no cell written"]}
-    diff = first_difference(cell["eval"], json.loads(new_path.read_text())["eval"])
-    return record | {"identical": diff is None, "difference": diff}
+    new = json.loads(new_path.read_text())
+    diff = first_difference(cell["eval"], new["eval"])
+    kept = ("hidden", "steps_run", "best_val_loss", "final_val_loss")
+    return record | {"identical": diff is None, "difference": diff,
+                     "bc_then": {k: cell.get("bc", {}).get(k) for k in kept},
+                     "bc_now": {k: new.get("bc", {}).get(k) for k in kept}, "new_cell": new}
 
 
 def code_now() -> dict:
@@ -78,12 +82,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("cells", nargs="+", type=Path, help="committed cell files (results/table/<row>/cells/*.json)")
     p.add_argument("--out", type=Path, default=None, help="keep the records in this JSON file (added to it)")
+    p.add_argument("--keep", type=Path, default=None, help="write each cell as measured now into this folder")
     args = p.parse_args()
     kept = json.loads(args.out.read_text()) if args.out and args.out.exists() else {"records": []}
     for path in args.cells:
         with tempfile.TemporaryDirectory(prefix="reproduce_") as scratch:
             rec = reproduce(path.resolve(), Path(scratch))
         rec |= {"code_now": code_now(), "machine": f"{platform.machine()}, torch threads 1"}
+        new_cell = rec.pop("new_cell", None)
+        if args.keep and new_cell is not None:  # the cell as measured now, to compare with another checkout's
+            args.keep.mkdir(parents=True, exist_ok=True)
+            (args.keep / path.name).write_text(json.dumps(new_cell, indent=1) + "\n")
         verdict = "identical" if rec["identical"] else f"DIFFERS ({rec.get('difference') or rec.get('error')})"
         print(f"{rec['cell']}: {verdict} [{rec['seconds']:.0f}s; made by {rec['code_then'] or 'unrecorded code'}]",
               flush=True)

@@ -276,6 +276,7 @@ def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, pat
         lab = pick(labels)
         lx, ly = (torch.as_tensor(v) for v in spec.scatter(lab["observation"]))
         axes[0].scatter(lx, ly, s=1, c="tab:red", alpha=0.5, label="label states")
+    if labels.shape[0] and ("ccil", "source_index") in labels.keys(True):
         # the zoom, over every label (not the plotted sample): around the source of a label with a typical offset
         # (the 75th percentile on the plot's axes), a few offsets wide, so that the arrows show
         zx, zy = (torch.as_tensor(v) for v in spec.scatter(labels["observation"]))
@@ -296,6 +297,7 @@ def label_scatter(task: str, expert: TensorDictBase, labels: TensorDictBase, pat
         axes[1].set_xlim(box["x"], box["x"] + box["w"])
         axes[1].set_ylim(box["y"], box["y"] + box["w"])
         axes[1].legend(loc="upper right", fontsize=8)
+    if labels.shape[0]:
         # float64: 60 float32 bin edges cannot be told apart when every distance agrees to ~1e-6 (numpy raises
         # "Too many bins for data range"), which a tiny model's labels do
         axes[2].hist(lab["ccil", "distance"].reshape(-1).double().numpy(), bins=60, color="tab:red")

@@ -39,7 +39,7 @@ from .config import (
 )
 from .help import compact_help, parse_cli
 from .policy import SquashToBox, Standardize, action_box, make_policy
-from .runtime import choose_threads, make_logger
+from .runtime import choose_threads, estimate_minutes, make_logger
 from .seed import Seed, demos_digest, expert_transitions, select_width
 
 __all__ = [
@@ -66,6 +66,7 @@ __all__ = [
     "compact_help",
     "comparable_settings",
     "demos_digest",
+    "estimate_minutes",
     "expert_transitions",
     "fingerprint",
     "make_logger",

@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 from pathlib import Path
 
@@ -12,9 +14,11 @@ from torchrl.record.loggers import Logger, get_logger
 
 from ...dynamics import flush_denormals
 
-__all__ = ["LOGGERS", "choose_threads", "make_logger"]
+__all__ = ["ESTIMATES", "LOGGERS", "choose_threads", "estimate_minutes", "make_logger"]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+# per-task costs measured by recipes/table/estimate.py (one thread, beside the campaign: upper bounds)
+ESTIMATES = Path(__file__).resolve().parents[3] / "results" / "table" / "estimate.json"
 
 
 
@@ -40,3 +44,22 @@ def make_logger(kind: str, name: str, run_dir: Path | str) -> Logger:
     if kind not in LOGGERS:
         raise SystemExit(f"--logger {kind!r}: choose from {', '.join(LOGGERS)}")
     return get_logger(kind, logger_name=str(Path(run_dir) / "logs"), experiment_name=name)
+
+
+def estimate_minutes(cfg, rows: int, kinds: int) -> float | None:
+    """Minutes a run of ``cfg`` should take, from the task's measured costs (``None`` where unmeasured): ``kinds``
+    dynamics fits of ``rows`` transitions, each method's BC steps (times the width candidates, on the development
+    seeds) and its evaluation, scaled from the measured per-minibatch, per-step and per-cell times."""
+    if not ESTIMATES.exists():
+        return None
+    row = json.loads(ESTIMATES.read_text())["rows"].get(cfg.task)
+    if row is None:
+        return None
+    batches = math.ceil(rows * (1 - cfg.dynamics.val_fraction) / cfg.dynamics.batch_size)
+    fits = kinds * len(cfg.seeds) * cfg.dynamics.epochs * batches * row["dyn_s_per_minibatch"]
+    widths = cfg.bc.hidden_candidates
+    per_step = sum(row["bc_ms_per_step"].get(w, max(row["bc_ms_per_step"].values())) for w in widths) / len(widths)
+    policies = len(cfg.methods) * (len(cfg.seeds) + (len(cfg.select_seeds) * len(widths) if len(widths) > 1 else 0))
+    bc = policies * cfg.bc.max_steps * per_step / 1000
+    evals = len(cfg.methods) * (len(cfg.seeds) + 1) * row["eval_s_per_cell"] * cfg.eval.episodes / 100
+    return (fits + bc + evals) / 60

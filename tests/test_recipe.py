@@ -436,3 +436,18 @@ def test_help_is_short_grouped_and_shows_the_choices(capsys):
     with pytest.raises(SystemExit) as e:
         run_recipe(["--help-all"])
     assert e.value.code == 0 and len(capsys.readouterr().out.splitlines()) > 200
+
+
+def test_the_recipes_extrapolation_warning_names_its_own_flag(tmp_path, monkeypatch):
+    """The recipe rewrites the library's advice (``action_bounds=...``) to its flag: guard the wording it rewrites."""
+    import warnings
+
+    from torchrl_ccil.labels.diagnostics import ExtrapolatedActionWarning
+
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run_recipe(["--task", "pendulum", "--preset", "tiny", "--methods", "ccil", "--run-dir", str(tmp_path / "run"),
+                    "--no-progress"])  # δ = 1 on ±3 torques: some label actions leave the data's range
+    texts = [str(w.message) for w in caught if issubclass(w.category, ExtrapolatedActionWarning)]
+    assert texts and all("--clip-label-actions" in t and "action_bounds=" not in t for t in texts)

@@ -6,7 +6,6 @@ from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction, as_residual_function, batched_jacobian
 from .lipschitz import (
     LIPSCHITZ_OPTIONS,
-    SLACK_FORMULATIONS,
     JacobianPenalty,
     LearnedSlack,
     LipschitzConfig,
@@ -38,7 +37,6 @@ from .training import (
 
 __all__ = [
     "LIPSCHITZ_OPTIONS",
-    "SLACK_FORMULATIONS",
     "DynamicsConfig",
     "DynamicsModel",
     "DynamicsReport",

@@ -29,7 +29,6 @@ __all__ = [
     "LearnedSlack",
     "SampledPenalty",
     "SampledSlackPenalty",
-    "SLACK_FORMULATIONS",
     "SlackPenalty",
     "SlackWeights",
     "SpectralClamp",
@@ -54,10 +53,6 @@ ALIASES = {
 }
 LIPSCHITZ_OPTIONS = ("none", "spectral", "sampled", "jacobian", "slack", "sampled_slack", "slack_lipschitz")
 
-# The options with a learned per-row slack, and which formulation of it the name means. Fingerprints of fits and
-# caches carry it, so a model trained under an option's earlier meaning is never resumed or served under the new one
-# (until 0.1.x "slack" named what is now "slack_lipschitz").
-SLACK_FORMULATIONS = {"slack": "authors-weighted-mse", "sampled_slack": "authors-sampled", "slack_lipschitz": "v0"}
 
 
 @dataclass

@@ -85,6 +85,8 @@ def main() -> None:
     p.add_argument("--keep", type=Path, default=None, help="write each cell as measured now into this folder")
     args = p.parse_args()
     kept = json.loads(args.out.read_text()) if args.out and args.out.exists() else {"records": []}
+    kept.setdefault("commands", []).append(" ".join(["python recipes/table/reproduce.py", *map(str, args.cells),
+                                                      *(["--out", str(args.out)] if args.out else [])]))
     for path in args.cells:
         with tempfile.TemporaryDirectory(prefix="reproduce_") as scratch:
             rec = reproduce(path.resolve(), Path(scratch))

@@ -141,3 +141,40 @@ def test_r5_score_pipeline():
                      "f1tenth", episodes=2, seed=0)
     assert crash.success_rate == 0.0
     assert normalized_score(crash, "f1tenth", expert_episodes=100, expert_seed=0) < 0.5
+
+
+def test_a_scan_stopped_at_a_limit_is_the_full_scan_below_it():
+    """``Lidar.scan(limit=...)``: every range under its limit is the full march's, bit for bit; every range the
+    limit stopped lies above the limit and at most the true range (what the iTTC check needs)."""
+    env = F1TenthEnv(batch_size=[64], seed=2)
+    env.reset()
+    pose = env._state[:, [0, 1, 4]]
+    full = env.lidar.scan(pose)
+    limit = torch.rand(64, 1080, generator=torch.Generator().manual_seed(0)) * 3.0
+    cut = env.lidar.scan(pose, limit=limit)
+    below = full <= limit
+    assert below.any() and (~below).any()
+    assert torch.equal(cut[below], full[below])
+    assert (cut[~below] > limit[~below]).all() and (cut[~below] <= full[~below]).all()
+
+
+def test_collisions_with_the_stopped_scan_are_the_full_scans():
+    """Cars weaving into walls, forwards and in reverse, over 60 control steps: the states, collisions and
+    observations of the fast iTTC path (near cars only, rays stopped past the hit bound) are ``full_scan``'s."""
+    gen = torch.Generator().manual_seed(7)
+    actions = torch.stack([torch.rand(60, 24, generator=gen) * 0.84 - 0.42,
+                           torch.rand(60, 24, generator=gen) * 14.0 - 3.0], -1)
+    runs = []
+    for full_scan in (False, True):
+        env = F1TenthEnv(batch_size=[24], seed=11, full_scan=full_scan)
+        td = env.reset()
+        seen = []
+        for a in actions:
+            td["action"] = a
+            td = env.step(td)["next"].clone()
+            seen.append(td.select("observation", "state", "collision"))
+            if td["done"].any():
+                td = env.reset(td.set("_reset", td["done"].clone()))
+        runs.append(torch.stack(seen))
+    assert runs[0]["collision"].sum() > 5  # the check is exercised
+    assert (runs[0] == runs[1]).all()

@@ -221,21 +221,31 @@ class Lidar:
         self.device = device
 
     def _lookup(self, x, y):
-        xt, yt = x - self.ox, y - self.oy
-        xr, yr = xt * self.oc + yt * self.os, -xt * self.os + yt * self.oc
+        # the ray marcher's inner step (most of the racing task's time): as few tensor ops as give the same bits
+        xr, yr = x - self.ox, y - self.oy
+        if self.os != 0.0 or self.oc != 1.0:  # a rotated map (map0's is not: x·1 + y·0 is x, bit for bit)
+            xr, yr = xr * self.oc + yr * self.os, -xr * self.os + yr * self.oc
         inside = (xr >= 0) & (xr < self.w * self.res) & (yr >= 0) & (yr < self.h * self.res)
-        c = (xr / self.res).long().clamp(0, self.w - 1)
-        r = (yr / self.res).long().clamp(0, self.h - 1)
-        # outside the map the original indexes dt[-1, -1] (NumPy's negative index)
-        idx = torch.where(inside, r * self.w + c, torch.full_like(r, self.h * self.w - 1))
-        return self.dt[idx]
+        # inside the map the cell index is in range; outside it is replaced before indexing, so no clamp.
+        # Outside the map the original indexes dt[-1, -1] (NumPy's negative index).
+        idx = (yr / self.res).long() * self.w + (xr / self.res).long()
+        return self.dt[torch.where(inside, idx, self.h * self.w - 1)]
 
     def nearest(self, xy: torch.Tensor) -> torch.Tensor:
         """Distance to the nearest obstacle at ``xy`` ``[B, 2]`` (the first step of every ray)."""
         return self._lookup(xy[:, 0], xy[:, 1])
 
-    def scan(self, pose: torch.Tensor, beams: torch.Tensor | None = None, max_iter: int = 4000) -> torch.Tensor:
-        """Noise-free ranges ``[B, len(beams)]`` (default all 1080) from poses ``[B, 3]`` (x, y, ψ)."""
+    def scan(
+        self, pose: torch.Tensor, beams: torch.Tensor | None = None, max_iter: int = 4000,
+        limit: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Noise-free ranges ``[B, len(beams)]`` (default all 1080) from poses ``[B, 3]`` (x, y, ψ).
+
+        ``limit`` (``[B, len(beams)]``) stops each ray once its range passes it: the ray's value is then its range
+        so far, which is above ``limit`` and below its true range (a sum of non-negative steps only grows), every
+        other ray's value is the full march's, bit for bit. A test that only asks whether a range is below a
+        bound needs no more (the iTTC collision check).
+        """
         b = pose.shape[0]
         beams = torch.arange(NUM_BEAMS, device=pose.device) if beams is None else beams.to(pose.device)
         k = beams.numel()
@@ -248,8 +258,10 @@ class Lidar:
         y = pose[:, 1:2].expand(b, k).reshape(-1).clone()
         d = self._lookup(x, y)
         total = d.clone()
-        active = ((d > RAY_EPS) & (total <= MAX_RANGE)).nonzero().squeeze(-1)
+        stop = MAX_RANGE if limit is None else limit.reshape(-1).clamp_max(MAX_RANGE)  # a tensor only if given
+        active = ((d > RAY_EPS) & (total <= stop)).nonzero().squeeze(-1)
         xa, ya, da, ta, ca, sa = x[active], y[active], d[active], total[active], c[active], s[active]
+        stop = stop[active] if limit is not None else stop
         live = torch.ones_like(da, dtype=torch.bool)
         for it in range(max_iter):
             if active.numel() == 0:
@@ -257,11 +269,13 @@ class Lidar:
             xa, ya = xa + da * ca, ya + da * sa  # finished rays have da = 0: they stay put
             dn = self._lookup(xa, ya)
             ta = ta + torch.where(live, dn, torch.zeros_like(dn))
-            live = live & (dn > RAY_EPS) & (ta <= MAX_RANGE)
+            live = live & (dn > RAY_EPS) & (ta <= stop)
             da = torch.where(live, dn, torch.zeros_like(dn))
             if it % 4 == 3:  # compact every few steps: fewer scatters than every step
                 total[active] = ta
-                active, xa, ya, da, ta, ca, sa, live = (v[live] for v in (active, xa, ya, da, ta, ca, sa, live))
+                kept = [v[live] for v in (active, xa, ya, da, ta, ca, sa, live)]
+                stop = stop[live] if limit is not None else stop
+                active, xa, ya, da, ta, ca, sa, live = kept
         if active.numel():
             total[active] = ta
         return total.clamp_max(MAX_RANGE).reshape(b, k)
@@ -428,10 +442,16 @@ class F1TenthEnv(EnvBase):
         hit = torch.zeros_like(near)
         idx = check.nonzero().squeeze(-1)
         if idx.numel():
-            scan = self.lidar.scan(x[idx][:, [0, 1, 4]])
+            vi = v[idx]
+            # A beam hits only if its noisy range < side + 0.005·|v·cos θ| (both signs of v·cos θ, worked out
+            # from the test below), so its ray can stop past side + 0.005·|v| + max|noise| (+1e-3 for
+            # rounding): the hits are the full scan's exactly, and a car beside a wall no longer marches
+            # 1080 rays 30 m out on every physics step (measured: most of a poor policy's evaluation time).
+            limit = None if self.full_scan else (
+                self.side + (TTC_THRESH * vi.abs() + self.noise_max + 1e-3)[:, None])
+            scan = self.lidar.scan(x[idx][:, [0, 1, 4]], limit=limit)
             if self.lidar_noise:
                 scan = scan + self.noise[self._scan_idx[rows[idx]].clamp_max(self.noise.shape[0] - 1)]
-            vi = v[idx]
             proj = vi[:, None] * self.beam_cos
             ttc = (scan - self.side) / torch.where(proj == 0, torch.ones_like(proj), proj)
             hit[idx] = ((ttc < TTC_THRESH) & (ttc >= 0) & (proj != 0)).any(-1) & (vi != 0)

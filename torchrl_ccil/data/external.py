@@ -71,9 +71,11 @@ def convert_offline_dataset(td: TensorDictBase, source: str) -> TensorDict:
     done = _flag(td, ("next", "done"), n) | _flag(td, ("next", "terminated"), n) | _flag(td, ("next", "truncated"), n)
     terminated = _flag(td, ("next", "terminated"), n)
     if source == "minari" and "episode" in td.keys():
-        episode = td.get("episode").reshape(n).to(torch.int64)
-        # an episode change also ends the previous episode
-        done = done | torch.cat([episode[1:] != episode[:-1], torch.ones(1, dtype=torch.bool)])
+        key = td.get("episode").reshape(n).to(torch.int64)
+        # an episode change also ends the previous episode, and a done row starts a new one even where the key
+        # does not change (TorchRL's Minari reader of a local dataset numbers every row episode 0)
+        done = done | torch.cat([key[1:] != key[:-1], torch.ones(1, dtype=torch.bool)])
+        episode = torch.cat([torch.zeros(1, dtype=torch.int64), done[:-1].to(torch.int64).cumsum(0)])
         keep = torch.ones(n, dtype=torch.bool)
     else:
         # episode ids from the done flags; a new episode starts after each done row

@@ -11,7 +11,8 @@ from tensordict import TensorDict
 from torchrl.data import ImmutableDatasetWriter, RandomSampler, TensorDictReplayBuffer, TensorStorage
 
 from ..data.cache import default_cache_dir, memmap_cached
-from ..data.external import EXTERNAL_SOURCES, load_external_dataset
+from ..data.datasets import open_dataset
+from ..data.external import EXTERNAL_SOURCES
 from ..data.trajectories import load_pickle_trajectories
 from ..data.transitions import check_episode_boundaries
 from ..validation import OptionError, check_bool, check_choice, check_int
@@ -178,7 +179,7 @@ def load_demos(
         root = None if cache_dir is None else Path(cache_dir) / "torchrl"
 
         def build() -> TensorDict:
-            data = load_external_dataset(task, root=root, download=download)
+            data = open_dataset(task, root=root, download=download)[0]  # Minari by Minari's reader
             if n is not None:
                 data = data[torch.isin(data.get("episode"), data.get("episode").unique(sorted=True)[:n])]
             return data

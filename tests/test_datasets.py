@@ -1,0 +1,174 @@
+"""A user's own data (issue 38): D4RL-format HDF5, a dumped TorchRL buffer, a local Minari dataset, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_ccil.data import TransitionError
+from torchrl_ccil.data.datasets import load_dumped_buffer, open_dataset
+
+
+def _episodes(lengths, obs_dim=3, seed=0):
+    """Random-walk episodes: observations [T + 1] per episode, actions [T]."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for t in lengths:
+        obs = torch.randn(1, obs_dim, generator=g) + torch.cumsum(0.1 * torch.randn(t + 1, obs_dim, generator=g), 0)
+        out.append((obs, torch.randn(t, 1, generator=g)))
+    return out
+
+
+def _write_hdf5(path, episodes, *, next_obs: bool, last_timeout: bool = True, drop=()):
+    h5py = pytest.importorskip("h5py")
+    obs = torch.cat([o[:-1] for o, _ in episodes])
+    cols = {
+        "observations": obs.numpy(),
+        "actions": torch.cat([a for _, a in episodes]).numpy(),
+        "rewards": np.arange(len(obs), dtype=np.float32),
+        "terminals": np.concatenate([np.r_[np.zeros(len(a) - 1), 1.0] if k % 2 == 0 else np.zeros(len(a))
+                                     for k, (_, a) in enumerate(episodes)]).astype(bool),
+        "timeouts": np.concatenate([np.zeros(len(a) - 1).tolist() + [float(k % 2 == 1 and last_timeout)]
+                                    for k, (_, a) in enumerate(episodes)]).astype(bool),
+    }
+    if next_obs:
+        cols["next_observations"] = torch.cat([o[1:] for o, _ in episodes]).numpy()
+    with h5py.File(path, "w") as f:
+        for k, v in cols.items():
+            if k not in drop:
+                f.create_dataset(k, data=v)
+    return cols
+
+
+def test_hdf5_without_next_observations_drops_each_episodes_last_row(tmp_path):
+    eps = _episodes([5, 4, 6])
+    cols = _write_hdf5(tmp_path / "d.hdf5", eps, next_obs=False)
+    td, info = open_dataset(tmp_path / "d.hdf5")
+    assert info.source == "hdf5" and info.dropped == 3 and td.batch_size[0] == 15 - 3
+    assert td["episode"].tolist() == [0] * 4 + [1] * 3 + [2] * 5
+    # every next observation is the following row of the same episode, never invented
+    obs = torch.as_tensor(cols["observations"])
+    starts = [0, 5, 9]
+    kept = [i for s, n in zip(starts, (5, 4, 6)) for i in range(s, s + n - 1)]
+    assert torch.equal(td["observation"], obs[kept]) and torch.equal(td["next", "observation"], obs[[i + 1 for i in kept]])
+    assert td["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == [3, 6, 11]
+    assert not td["next", "terminated"].any()  # the terminal rows had no next state: dropped
+    assert td["observation"].dtype == torch.float32
+
+
+def test_hdf5_with_next_observations_keeps_every_row(tmp_path):
+    eps = _episodes([5, 4])
+    _write_hdf5(tmp_path / "d.h5", eps, next_obs=True)
+    td, info = open_dataset(str(tmp_path / "d.h5"))
+    assert td.batch_size[0] == 9 and info.dropped == 0
+    assert torch.equal(td["next", "observation"][:5], eps[0][0][1:])
+    assert td["next", "terminated"].squeeze(-1).tolist() == [False] * 4 + [True] + [False] * 4
+    assert td["next", "truncated"].squeeze(-1).tolist()[-1]  # the timeout
+
+
+def test_hdf5_bad_input_is_named(tmp_path):
+    _write_hdf5(tmp_path / "noact.hdf5", _episodes([3]), next_obs=False, drop=("actions",))
+    with pytest.raises(TransitionError, match="no 'actions' dataset.*holds"):
+        open_dataset(tmp_path / "noact.hdf5")
+    with pytest.raises(FileNotFoundError, match="no HDF5 file at"):
+        open_dataset(tmp_path / "missing.hdf5")
+    eps = _episodes([4])
+    eps[0][0][2, 1] = float("nan")
+    _write_hdf5(tmp_path / "nan.hdf5", eps, next_obs=False)
+    with pytest.raises(TransitionError, match="NaN/inf"):
+        open_dataset(tmp_path / "nan.hdf5")
+
+
+def _buffer(storage, episodes, *, flag_ends=True):
+    rows = []
+    for k, (obs, act) in enumerate(episodes):
+        t = act.shape[0]
+        done = torch.zeros(t, 1, dtype=torch.bool)
+        done[-1] = flag_ends
+        rows.append(TensorDict(observation=obs[:-1], action=act, next=TensorDict(
+            observation=obs[1:], done=done, reward=torch.ones(t, 1), batch_size=[t]), batch_size=[t]))
+    rb = TensorDictReplayBuffer(storage=storage, batch_size=4)
+    rb.extend(torch.cat(rows))
+    return rb, torch.cat(rows)
+
+
+@pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
+def test_a_dumped_buffer_reads_back_bit_for_bit(tmp_path, storage):
+    rb, rows = _buffer(storage(100), _episodes([5, 3, 4]))
+    rb.dumps(tmp_path / "rb")
+    td, info = open_dataset(tmp_path / "rb")
+    assert info.source == "buffer" and td.batch_size[0] == 12
+    assert torch.equal(td["observation"], rows["observation"])
+    assert torch.equal(td["next", "observation"], rows["next", "observation"])
+    assert td["episode"].tolist() == [0] * 5 + [1] * 3 + [2] * 4
+
+
+def test_a_wrapped_ring_buffer_is_read_oldest_first(tmp_path):
+    _, rows = _buffer(LazyTensorStorage(100), _episodes([4, 4, 4]))
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=4)
+    rb.extend(rows)  # 12 rows into 8: the first 4 are overwritten, the cursor sits at 4
+    rb.dumps(tmp_path / "rb")
+    td = load_dumped_buffer(tmp_path / "rb")
+    assert torch.equal(td["observation"], rows["observation"][4:])
+
+
+def test_a_transition_crossing_an_episode_end_is_refused(tmp_path):
+    eps = _episodes([4, 4])
+    eps[1] = (torch.cat([eps[0][0][-1:], eps[1][0][1:]]), eps[1][1])  # episode 2 starts where episode 1 ended
+    _, rows = _buffer(LazyTensorStorage(100), eps, flag_ends=False)
+    rows.set("episode", torch.tensor([0] * 4 + [1] * 4))
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(rows)
+    rb.dumps(tmp_path / "rb")
+    with pytest.raises(TransitionError, match="cross an episode end.*row 3"):
+        open_dataset(tmp_path / "rb")
+
+
+def test_not_a_dataset(tmp_path):
+    (tmp_path / "x.csv").write_text("1,2\n")
+    with pytest.raises(Exception, match="not a dataset this reads"):
+        open_dataset(tmp_path / "x.csv")
+    with pytest.raises(FileNotFoundError, match="not a dumped TorchRL replay buffer"):
+        open_dataset(tmp_path)
+
+
+def write_minari_dataset(root, dataset_id="local/pendulum/random-v0", episodes=3, steps=50):
+    """A Minari dataset written by Minari itself (``create_dataset_from_buffers``; its ``DataCollector`` needs
+    the ``create`` extra's jax, ~90 MB of wheels, which CI does not install) from a Gymnasium env."""
+    minari = pytest.importorskip("minari")
+    gym = pytest.importorskip("gymnasium")
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make("Pendulum-v1", max_episode_steps=steps)
+    buffers = []
+    for ep in range(episodes):
+        o, _ = env.reset(seed=ep)
+        obs, acts, rews, terms, truncs = [o], [], [], [], []
+        rng = np.random.default_rng(ep)
+        while True:
+            a = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
+            o, r, te, tr, _ = env.step(a)
+            obs.append(o), acts.append(a), rews.append(r), terms.append(te), truncs.append(tr)
+            if te or tr:
+                break
+        buffers.append(EpisodeBuffer(id=ep, observations=np.stack(obs), actions=np.stack(acts),
+                                     rewards=np.array(rews), terminations=np.array(terms),
+                                     truncations=np.array(truncs), infos={}))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari asks for an author, a description, a code link
+        minari.create_dataset_from_buffers(dataset_id, buffers, env=env, algorithm_name="random")
+    return episodes * steps
+
+
+def test_a_local_minari_dataset_reads_without_the_hub(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    rows = write_minari_dataset(tmp_path / "minari")
+    td, info = open_dataset("minari:local/pendulum/random-v0", root=tmp_path / "torchrl", download=False)
+    assert info.source == "minari" and info.env_id == "Pendulum-v1"
+    assert td.batch_size[0] == rows and td["episode"].unique().numel() == 3
+    assert td["next", "done"].sum() == 3

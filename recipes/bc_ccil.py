@@ -4,6 +4,7 @@
     python recipes/bc_ccil.py --task hopper --preset quick      # any task end to end in minutes
     python recipes/bc_ccil.py --task hopper --preset paper --resume   # the table's protocol, seeds 40-49
     python recipes/bc_ccil.py --task drawer-close --preset paper --seeds 40 --methods bc ccil
+    python recipes/bc_ccil.py --dataset minari:mujoco/hopper/expert-v0  # your own data (+ --env <Gymnasium id>)
     python recipes/bc_ccil.py --help                            # the flags, their defaults and choices (--help-all)
 
 Per (task, seed): expert demonstrations (TorchRL ``Collector``, cached) → dynamics model (``CCILAugment.fit``) →
@@ -51,7 +52,6 @@ import torch  # noqa: E402
 
 from torchrl_ccil.dynamics import flush_denormals  # noqa: E402
 from torchrl_ccil.progress import progress  # noqa: E402
-from torchrl_ccil.suite import make_expert  # noqa: E402
 from torchrl_ccil.suite.experiment import (  # noqa: E402
     LABEL_KIND,
     Seed,
@@ -63,6 +63,7 @@ from torchrl_ccil.suite.experiment import (  # noqa: E402
     measured_config,
     parse_cli,
     quick_dynamics_epochs,
+    reference_eval,
     run_eval,
     select_width,
 )
@@ -124,9 +125,10 @@ def main(argv=None) -> list[dict]:
     # ---------------------------------------------------------------- demonstrations, and the expert's own score
     expert = expert_transitions(cfg, progress=cfg.progress)
     expert_path = cells_dir.parent / "expert.json"
-    if not expert_path.exists() or not cfg.resume:
-        ev = run_eval(cfg, make_expert(cfg.task), 0, cfg.eval.episodes)
-        atomic_write_json(expert_path, {"task": cfg.task, "eval": ev, "demo_transitions": expert.shape[0]})
+    if not expert_path.exists() or not cfg.resume:  # the expert at each level, or a dataset's own returns
+        ev, label = reference_eval(cfg)
+        atomic_write_json(expert_path, {"task": cfg.task, "eval": ev, "label": label,
+                                        "demo_transitions": expert.shape[0]})
     print(f"[bc_ccil] {expert.shape[0]} expert transitions", flush=True)
     if cfg.preset == "quick" and not any(a.startswith("--dynamics.epochs") for a in argv):  # a given count wins
         cfg = quick_dynamics_epochs(cfg, expert.shape[0])

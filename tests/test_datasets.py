@@ -172,3 +172,112 @@ def test_a_local_minari_dataset_reads_without_the_hub(tmp_path, monkeypatch):
     assert info.source == "minari" and info.env_id == "Pendulum-v1"
     assert td.batch_size[0] == rows and td["episode"].unique().numel() == 3
     assert td["next", "done"].sum() == 3
+
+
+# ------------------------------------------------------------------------------ through the recipe
+@pytest.fixture
+def own_tasks():
+    """Dataset tasks register for the process: drop them after the test (the suite's doctests count TASKS)."""
+    from torchrl_ccil.suite import TASKS
+
+    before = set(TASKS)
+    yield
+    for name in set(TASKS) - before:
+        TASKS.pop(name)
+
+
+def _pendulum_rows(episodes=4, steps=50):
+    """Real Gymnasium Pendulum-v1 episodes under a PD controller, as TorchRL rows."""
+    gym = pytest.importorskip("gymnasium")
+    env = gym.make("Pendulum-v1", max_episode_steps=steps)
+    parts = []
+    for ep in range(episodes):
+        o, _ = env.reset(seed=ep)
+        obs, acts, rews = [o], [], []
+        while True:
+            a = np.clip([-10 * np.arctan2(o[1], o[0]) - o[2]], -2, 2).astype(np.float32)
+            o, r, te, tr, _ = env.step(a)
+            obs.append(o), acts.append(a), rews.append(r)
+            if te or tr:
+                break
+        t = len(acts)
+        obs = torch.as_tensor(np.stack(obs), dtype=torch.float32)
+        done = torch.zeros(t, 1, dtype=torch.bool)
+        done[-1] = True
+        parts.append(TensorDict(observation=obs[:-1], action=torch.as_tensor(np.stack(acts)), next=TensorDict(
+            observation=obs[1:], reward=torch.tensor(rews, dtype=torch.float32)[:, None], done=done,
+            truncated=done.clone(), terminated=torch.zeros_like(done), batch_size=[t]), batch_size=[t]))
+    return torch.cat(parts)
+
+
+def _to_hdf5(rows, path, drop=()):
+    h5py = pytest.importorskip("h5py")
+    cols = {"observations": rows["observation"], "actions": rows["action"], "rewards": rows["next", "reward"][:, 0],
+            "terminals": rows["next", "terminated"][:, 0], "timeouts": rows["next", "truncated"][:, 0],
+            "next_observations": rows["next", "observation"]}
+    with h5py.File(path, "w") as f:
+        for k, v in cols.items():
+            if k not in drop:
+                f.create_dataset(k, data=v.numpy())
+    return str(path)
+
+
+def _to_buffer(rows, path):
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(rows.batch_size[0]))
+    rb.extend(rows)
+    rb.dumps(path)
+    return str(path)
+
+
+@pytest.mark.parametrize("kind", ["hdf5", "buffer", "minari"])
+def test_your_own_data_through_the_recipe(kind, tmp_path, monkeypatch, own_tasks):
+    """``--dataset`` end to end with the tiny preset: the same methods and cells as a task, the data's own
+    returns as the reference (Minari: the env recovered from the dataset's metadata)."""
+    from conftest import run_recipe
+
+    argv = ["--env", "Pendulum-v1"]
+    if kind == "hdf5":
+        dataset = _to_hdf5(_pendulum_rows(), tmp_path / "demos.hdf5")
+    elif kind == "buffer":
+        dataset = _to_buffer(_pendulum_rows(), tmp_path / "rb")
+    else:
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+        write_minari_dataset(tmp_path / "minari", "local/pendulum/pd-v0", episodes=4, steps=50)
+        dataset, argv = "minari:local/pendulum/pd-v0", []
+    cells = run_recipe(["--dataset", dataset, *argv, "--preset", "tiny", "--run-dir", str(tmp_path / "run"),
+                        "--no-progress"])
+    assert [c["method"] for c in cells] == ["bc", "noisebc", "ccil", "ccil-isotropic"]
+    assert all(np.isfinite(c["eval"]["0.0"]["return_mean"]) for c in cells)
+    assert cells[2]["label_counts"]["accepted"] > 0
+    import json
+
+    reference = json.loads((tmp_path / "run" / "expert.json").read_text())
+    assert reference["label"] == "data" and reference["eval"]["0.0"]["episodes"] == 2  # the tiny preset's 2
+
+
+def _crossing_buffer(path):
+    rows = _pendulum_rows(episodes=2, steps=20)
+    rows["next", "done"][19] = False  # episode 1 ends unflagged ...
+    rows["next", "truncated"][19] = False
+    rows["next", "observation"][19] = rows["observation"][20]  # ... into episode 2's first state
+    rows.set("episode", torch.tensor([0] * 20 + [1] * 20))
+    return _to_buffer(rows, path)
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "no HDF5 file at"),
+    ("no-actions", "no 'actions' dataset"),
+    ("unknown-env", "not a registered Gymnasium env"),
+    ("crossing", "cross an episode end"),
+])
+def test_bad_data_is_refused_before_any_work(case, message, tmp_path, own_tasks):
+    from conftest import run_recipe
+
+    env = "NoSuchEnv-v0" if case == "unknown-env" else "Pendulum-v1"
+    dataset = {"missing": lambda: str(tmp_path / "missing.hdf5"),
+               "no-actions": lambda: _to_hdf5(_pendulum_rows(2, 10), tmp_path / "d.hdf5", drop=("actions",)),
+               "unknown-env": lambda: _to_hdf5(_pendulum_rows(2, 10), tmp_path / "d.hdf5"),
+               "crossing": lambda: _crossing_buffer(tmp_path / "rb")}[case]()
+    with pytest.raises(SystemExit, match=f"^--dataset .*{message}"):
+        run_recipe(["--dataset", dataset, "--env", env, "--preset", "tiny", "--run-dir", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()  # nothing ran

@@ -18,6 +18,7 @@ The suite's demonstrations are also a TorchRL dataset prefix:
 """
 
 from . import tasks as _tasks  # noqa: F401  (registers the suite's tasks)
+from .dataset_tasks import data_defaults, dataset_task
 from .demos import load_demos, reference_data_dir, reference_tasks
 from .environments import make_env
 from .evaluation import EvalResult, evaluate, expert_evaluation, expert_mean_return, normalized_score
@@ -38,6 +39,8 @@ __all__ = [
     "TASKS",
     "EvalResult",
     "TaskSpec",
+    "data_defaults",
+    "dataset_task",
     "deferred",
     "evaluate",
     "expert_evaluation",

@@ -193,6 +193,9 @@ def load_demos(
         use_reference = source == "reference" or (source == "auto" and spec.reference_by_default)
 
         def build() -> TensorDict:
+            if spec.demos is not None:  # a user's dataset: its episodes, the first n
+                data = spec.demos()
+                return data[torch.isin(data.get("episode"), data.get("episode").unique(sorted=True)[:n])]
             if use_reference:
                 data = _load_reference(spec, n, allow_pickle)
             elif spec.demo_collection == "batched":
@@ -201,7 +204,8 @@ def load_demos(
                 data = _collect_sequential(spec, n, seed, device)
             return data.exclude(*spec.demo_exclude) if spec.demo_exclude else data
 
-        origin = "reference" if use_reference else f"expert-{expert_fingerprint(task)}"
+        origin = ("reference" if use_reference else f"dataset-{spec.demos_fingerprint}" if spec.demos is not None
+                  else f"expert-{expert_fingerprint(task)}")
         cache_name = f"{task}-n{n}-seed{seed}-{origin}-{CACHE_VERSION}"
 
     def checked_build() -> TensorDict:

@@ -52,6 +52,10 @@ class TaskSpec:
         scatter_labels: the two axis names.
         requires: modules the task's simulator imports (``"mujoco"``, ``"metaworld"``, ...).
         extra: the ``torchrl_ccil`` extra that installs them (``"envs"``, ``"metaworld"``).
+        demos: ``() -> TensorDict`` of the demonstrations themselves (a user's dataset,
+            :func:`~torchrl_ccil.suite.dataset_task`) instead of collecting them with the expert; such a
+            task has no expert (``make_expert`` raises) and its reference score is the data's own returns.
+        demos_fingerprint: changes when ``demos``' data does (part of its cache's name).
 
     Examples:
         >>> from torchrl_ccil.suite import task_spec
@@ -80,6 +84,8 @@ class TaskSpec:
     scatter_labels: tuple[str, str] = ("observation[0]", "observation[1]")
     requires: tuple[str, ...] = ()
     extra: str = ""
+    demos: Callable | None = None
+    demos_fingerprint: str = ""
 
     def missing_requirement(self) -> str | None:
         """A one-line instruction when a module this task needs is not installed, else ``None`` (imports nothing).

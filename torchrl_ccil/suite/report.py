@@ -229,7 +229,8 @@ def summary_lines(cells: list[dict], expert: dict | None, noise_mode: str = "mix
 
     rows = []
     if expert:
-        rows.append("| expert | " + " | ".join(score([expert["eval"][n]]) if n in expert.get("eval", {}) else "–"
+        name = expert.get("label", "expert")  # "data": a dataset's own returns
+        rows.append(f"| {name} | " + " | ".join(score([expert["eval"][n]]) if n in expert.get("eval", {}) else "–"
                                               for n in levels) + " |")
     for method in dict.fromkeys(c["method"] for c in cells):
         mine = [c for c in cells if c["method"] == method]

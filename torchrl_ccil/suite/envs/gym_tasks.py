@@ -30,7 +30,8 @@ from torchrl.envs.libs.gym import default_info_dict_reader
 
 from ...validation import OptionError
 
-__all__ = ["LOCOMOTION", "METAWORLD", "make_gym_task", "metaworld_success"]
+__all__ = ["LOCOMOTION", "METAWORLD", "info_success", "make_gym_task", "make_gymnasium_env", "metaworld_success",
+           "success_key"]
 
 # task -> (gymnasium id, gym.make kwargs)
 LOCOMOTION: dict[str, tuple[str, dict]] = {
@@ -170,6 +171,61 @@ def make_gym_task(
         env.set_info_dict_reader(
             default_info_dict_reader(["success"], spec={"success": Categorical(2, (n,), dtype=torch.bool)})
         )
+    if seed is not None:
+        env.set_seed(int(seed))
+    return TransformedEnv(env, DoubleToFloat())
+
+
+# ------------------------------------------------------------------------------ any Gymnasium env (a user's)
+def success_key(env_id: str) -> str | None:
+    """The info key through which ``env_id`` reports success (``"success"`` or ``"is_success"``), else ``None``.
+
+    Read from one step of a throwaway env (Gymnasium envs announce their info keys only when they step).
+    """
+    env = _import_gym().make(env_id)
+    try:
+        env.reset(seed=0)
+        _, _, _, _, info = env.step(env.action_space.sample())
+    finally:
+        env.close()
+    return next((k for k in ("success", "is_success") if k in info), None)
+
+
+def info_success(key: str):
+    """``rollout [E, T] -> bool [E]``: the env's ``info[key]`` at any step of the episode."""
+
+    def success(rollout) -> torch.Tensor:
+        return rollout.get(("next", key)).reshape(*rollout.shape, -1).bool().any(-1).any(-1)
+
+    return success
+
+
+def make_gymnasium_env(
+    env_id: str, batch_size=(), device: str | torch.device = "cpu", seed: int | None = None, reuse: bool = False,
+    success: str | None = None,
+) -> EnvBase:
+    """Any registered Gymnasium env as a TorchRL env, batched as :func:`make_gym_task` (one ``SyncVectorEnv``
+    behind ``GymWrapper``), float32; ``success`` names an info key read into ``("next", success)``."""
+    gym = _import_gym()
+    batch_size = tuple(torch.Size(batch_size))
+    if len(batch_size) > 1:
+        raise OptionError(f"Gymnasium envs support a 1-dim batch at most, got batch_size={batch_size}.")
+    n = batch_size[0] if batch_size else None
+    if n is None:
+        env = GymWrapper(gym.make(env_id), device=device)
+    else:
+        key = (f"gym:{env_id}", n)
+        venv = _VECTOR_ENVS.get(key) if reuse else None
+        if venv is None:
+            venv = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(n)],
+                                            autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+            if reuse:
+                _VECTOR_ENVS[key] = venv
+        env = GymWrapper(venv, device=device)
+    if success is not None:
+        shape = () if n is None else (n,)
+        env.set_info_dict_reader(default_info_dict_reader([success], spec={success: Categorical(2, shape,
+                                                                                                 dtype=torch.bool)}))
     if seed is not None:
         env.set_seed(int(seed))
     return TransformedEnv(env, DoubleToFloat())

@@ -12,7 +12,7 @@ what it calls lives here, importable by the scripts that make and read the resul
 - :mod:`.runtime`: threads and denormals.
 """
 
-from .bc import BlockSampler, bc_rows, rows_buffer, run_eval, train_bc
+from .bc import BlockSampler, bc_rows, reference_eval, rows_buffer, run_eval, train_bc
 from .cells import (
     FINGERPRINT_SCHEMA,
     RUN_ONLY,
@@ -59,6 +59,7 @@ __all__ = [
     "Standardize",
     "action_box",
     "bc_rows",
+    "reference_eval",
     "check_flags",
     "check_row",
     "check_same_config",

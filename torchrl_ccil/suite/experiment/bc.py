@@ -226,3 +226,19 @@ def run_eval(cfg: Config, policy, seed: int, episodes: int, partial: Path | None
         if partial is not None:
             atomic_write_json(partial, out)
     return {str(n): out[str(n)] for n in cfg.eval.noise}
+
+
+def reference_eval(cfg: Config) -> tuple[dict, str]:
+    """The score every method is read against, and its name: the task's expert at each noise level, or, for a
+    dataset (``--dataset``, no expert to run), the data's own mean episode return, at n = 0 only."""
+    from ..dataset_tasks import episode_returns
+    from ..demos import load_demos
+    from ..experts import make_expert
+    from ..registry import task_spec
+
+    if task_spec(cfg.task).demos is None:
+        return run_eval(cfg, make_expert(cfg.task), 0, cfg.eval.episodes), "expert"
+    rb = load_demos(cfg.task, cfg.num_trajectories or None, seed=cfg.demo_seed)  # the cached rows, rewards too
+    returns = episode_returns(rb.storage[: len(rb.storage)])
+    return {"0.0": {"return_mean": float(returns.mean()), "return_std": float(returns.std()) if returns.numel() > 1
+                    else 0.0, "success_rate": None, "episodes": int(returns.numel())}}, "data"

@@ -114,6 +114,11 @@ class EvalConfig:
 class Config:
     task: str = "pendulum"
     """one of the suite's tasks (see the list in --help's epilog)"""
+    dataset: str = ""
+    """your own demonstrations instead of a task's: minari:<id>, d4rl:<id> (or another TorchRL load_dataset
+    prefix), a D4RL-format .hdf5 file, or a folder written by rb.dumps; evaluated on --env"""
+    env: str = ""
+    """with --dataset: the Gymnasium env id to evaluate on (Minari: default the env that recorded the data)"""
     preset: Literal["quick", "paper", "tiny"] = "quick"
     """quick: one seed, shorter training (minutes); paper: the table's protocol; tiny: a smoke test"""
     config: str = ""
@@ -227,15 +232,24 @@ def resolved_defaults(argv: list[str], config_dir: Path | str | None = None) -> 
     config_dir = Path(config_dir) if config_dir is not None else CONFIG_DIR
     task = _flag(argv, "--task", Config.task)
     preset = _flag(argv, "--preset", Config.preset)
-    if task not in TASKS:
-        raise SystemExit(f"unknown task {task!r}; tasks: {', '.join(TASKS)}")
+    dataset, env = _flag(argv, "--dataset", ""), _flag(argv, "--env", "")
     if preset not in PRESETS:
         raise SystemExit(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-    task_file = config_dir / f"{task}.json"
-    if not task_file.exists():
-        raise SystemExit(f"no config for task {task!r} in {config_dir}")
-    base = merge(Config(task=task, preset=preset), {"eval": {"noise": task_spec(task).eval_noise}})
-    base = merge(base, json.loads(task_file.read_text()))
+    if env and not dataset:
+        raise SystemExit("--env names the env a --dataset is evaluated on; a --task brings its own env")
+    if dataset:
+        if _flag(argv, "--task", ""):
+            raise SystemExit("--task and --dataset: give one (a dataset is its own task, evaluated on --env)")
+        base, why = _dataset_defaults(dataset, env, preset)
+        print("\n".join(f"[bc_ccil] --dataset: {line}" for line in why), flush=True)
+    else:
+        if task not in TASKS:
+            raise SystemExit(f"unknown task {task!r}; tasks: {', '.join(TASKS)}")
+        task_file = config_dir / f"{task}.json"
+        if not task_file.exists():
+            raise SystemExit(f"no config for task {task!r} in {config_dir}")
+        base = merge(Config(task=task, preset=preset), {"eval": {"noise": task_spec(task).eval_noise}})
+        base = merge(base, json.loads(task_file.read_text()))
     variant = _flag(argv, "--config", "")
     if variant:
         if not Path(variant).is_file():
@@ -246,6 +260,23 @@ def resolved_defaults(argv: list[str], config_dir: Path | str | None = None) -> 
             raise SystemExit(f"--config {variant}: not JSON ({e})") from None
         base = merge(base, {k: v for k, v in extra.items() if k not in ("task", "_comment")})
     return merge(base, PRESETS[preset])
+
+
+def _dataset_defaults(dataset: str, env: str, preset: str) -> tuple[Config, list[str]]:
+    """``--dataset``: register it as a task (checked against ``--env`` before any work) and choose its settings
+    from the data (:func:`~torchrl_ccil.suite.dataset_tasks.data_defaults`), with one line of why each."""
+    from ...validation import CCILError
+    from ..dataset_tasks import data_defaults, dataset_task
+
+    try:
+        spec = dataset_task(dataset, env or None)
+    except (CCILError, FileNotFoundError, ImportError) as e:  # one line naming the flag, no traceback
+        raise SystemExit(f"--dataset {dataset}: {e}") from None
+    settings, why = data_defaults(spec.demos())
+    base = Config(task=spec.name, preset=preset, dataset=dataset, env=env)
+    base = merge(base, {"eval": {"noise": spec.eval_noise}} | settings)
+    return base, [f"task {spec.name}: {spec.description}", *why,
+                  "the reference score is the data's own mean episode return (no expert to run)"]
 
 
 def parse_config(argv=None, *, config_dir: Path | str | None = None, description: str = "") -> Config:
@@ -264,8 +295,8 @@ def parse_config(argv=None, *, config_dir: Path | str | None = None, description
             raise SystemExit(f"--bc.hidden-candidates: {name!r} is not a width like 64x64 or 256x256x256")
     if cfg.eval.max_steps < 0:
         raise SystemExit(f"--eval.max-steps must be 0 (the task's own length) or positive, got {cfg.eval.max_steps}")
-    if cfg.task != task or cfg.preset != preset:
-        raise SystemExit("--task and --preset must be given once")
+    if cfg.task != task or cfg.preset != preset or cfg.dataset != base.dataset or cfg.env != base.env:
+        raise SystemExit("--task, --dataset, --env and --preset must be given once")
     check_flags(cfg)
     return cfg
 

@@ -24,7 +24,7 @@ __all__ = ["compact_help", "parse_cli"]
 GROUPS = {
     "run": ["task", "preset", "seeds", "methods", "resume", "config", "run_dir", "cells_dir", "threads", "logger",
             "progress", "labels_only"],
-    "data": ["num_trajectories", "demo_seed", "select_seeds", "exclude_key", "audit_rows"],
+    "data": ["dataset", "env", "num_trajectories", "demo_seed", "select_seeds", "exclude_key", "audit_rows"],
     "labels": ["labels.technique", "labels.solver", "labels.epsilon", "labels.num_labels", "labels.delta",
                "clip_label_actions", "bound_label_states"],
     "dynamics model": ["dynamics.hidden_sizes", "dynamics.lipschitz", "dynamics.L", "dynamics.lam", "dynamics.sigma",

@@ -53,7 +53,8 @@ def test_hdf5_without_next_observations_drops_each_episodes_last_row(tmp_path):
     obs = torch.as_tensor(cols["observations"])
     starts = [0, 5, 9]
     kept = [i for s, n in zip(starts, (5, 4, 6)) for i in range(s, s + n - 1)]
-    assert torch.equal(td["observation"], obs[kept]) and torch.equal(td["next", "observation"], obs[[i + 1 for i in kept]])
+    assert torch.equal(td["observation"], obs[kept])
+    assert torch.equal(td["next", "observation"], obs[[i + 1 for i in kept]])
     assert td["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == [3, 6, 11]
     assert not td["next", "terminated"].any()  # the terminal rows had no next state: dropped
     assert td["observation"].dtype == torch.float32

@@ -46,6 +46,7 @@ nav:
   - How it fits TorchRL: torchrl.md
   - Will the labels help?: checks.md
   - Beyond one machine: scale.md
+  - Your own data: your-data.md
   - Tasks: tasks.md
   - Design: design.md
   - Diagnostics: diagnostics.md

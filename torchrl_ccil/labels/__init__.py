@@ -2,6 +2,7 @@
 
 from .bounds import BoundConstants, backtrack_bound, disturbed_action_bound
 from .controls import CONTROLS, ControlPrecisionWarning, control_labels, isotropic_states, observation_scale
+from .diagnosis import Diagnosis, Signal, diagnose, label_geometry
 from .generate import (
     TECHNIQUES,
     LabelConfig,
@@ -20,6 +21,10 @@ from .options import AugmentConfig
 from .solvers import SOLVERS, SolverResult, solve, solve_fixed_point, solve_newton, solve_one_step
 
 __all__ = [
+    "Diagnosis",
+    "Signal",
+    "diagnose",
+    "label_geometry",
     "AugmentConfig",
     "chunk_seed",
     "row_ranges",

@@ -213,6 +213,15 @@ class OfflineLabelling:
         self._warn_after_pass()
         return torch.cat(parts, 0)
 
+    def diagnose(self, rb, *, ground_truth=None, max_source_rows: int = 200_000, max_labels: int = 20_000,
+                 seed: int = 0):
+        """Will CCIL help here? The signals the results table measured to matter, each judged by its threshold
+        (:func:`torchrl_ccil.labels.diagnosis.diagnose`): ``print(aug.diagnose(rb))``, ``.plot(path)``."""
+        from .diagnosis import diagnose
+
+        return diagnose(self, rb, ground_truth=ground_truth, max_source_rows=max_source_rows,
+                        max_labels=max_labels, seed=seed)
+
     def write_labels(self, rb, out=None, *, include_expert: bool = False, seed: int | None = None,
                      progress: bool | None = None, rows: slice | None = None, index_offset: int = 0):
         """Offline augmentation: write accepted labels (and optionally the expert rows) into a buffer; returns it.

@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ..data.cache import atomic_write_json
+from ..labels.diagnosis import label_geometry  # noqa: F401  (here for its old callers)
 from .registry import task_spec
 
 __all__ = ["atomic_write_json", "audit_labels", "cell_line", "code_version", "label_gaps", "label_geometry",
@@ -114,50 +115,6 @@ def audit_labels(task: str, labels: TensorDictBase, expert: TensorDictBase, max_
     # an exact simulator (no floor): no ratio
     out["gap_over_floor_p50"] = out["gap_p50"] / out["floor_p50"] if out["floor_p50"] > 0 else None
     out["distance_mean"] = float(lab["ccil", "distance"].reshape(-1)[kept].double().mean())
-    return out
-
-
-@torch.no_grad()
-def label_geometry(labels: TensorDictBase, expert: TensorDictBase) -> dict:
-    """Where accepted labels lie relative to the expert's own motion (no simulator needed).
-
-    For each label, the displacement ``s_G − s_t`` from its source row's state against that
-    row's step ``s_{t+1} − s_t``: ``distance_mean`` and ``step_mean`` (their mean norms),
-    ``cos_backward_p50`` (median cosine with ``−(s_{t+1} − s_t)``: 1 means the label is the
-    trajectory shifted back, not a state beside it) and ``top3_share_p50`` (median share of
-    the displacement's squared norm in its three largest dimensions). Where the labels carry
-    ``("ccil", "residual")`` (``‖s_G + f(s_G, a) − s_target‖``, how far the solve itself missed its
-    target in the model), also ``residual_mean`` and ``residual_p50``: set beside a ground-truth
-    audit's gap and the model's validation error, they tell a solver's error (the one-step
-    solve evaluates ``f`` at the wrong state) from the model's.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> s = torch.zeros(4, 5); nxt = s + torch.tensor([1.0, 0, 0, 0, 0])
-        >>> expert = TensorDict(observation=s, next=TensorDict(observation=nxt, batch_size=[4]), batch_size=[4])
-        >>> labels = TensorDict(observation=s - torch.tensor([1.0, 0, 0, 0, 0]), batch_size=[4])
-        >>> labels["ccil", "source_index"] = torch.arange(4)
-        >>> labels["ccil", "residual"] = torch.tensor([0.0, 1.0, 2.0, 3.0])
-        >>> g = label_geometry(labels, expert)
-        >>> g["cos_backward_p50"], g["top3_share_p50"], g["residual_mean"], g["residual_p50"]
-        (1.0, 1.0, 1.5, 1.0)
-    """
-    if labels.shape[0] == 0:
-        return {}
-    src = labels.get(("ccil", "source_index"))
-    s = expert.get("observation")[src].float()
-    disp = labels.get("observation").float() - s
-    step = expert.get(("next", "observation"))[src].float() - s
-    cos = torch.nn.functional.cosine_similarity(disp, -step, dim=-1)
-    sq = disp.pow(2)
-    k = min(3, sq.shape[-1])
-    share = sq.topk(k, dim=-1).values.sum(-1) / sq.sum(-1).clamp_min(1e-12)
-    out = {"distance_mean": disp.norm(dim=-1).mean().item(), "step_mean": step.norm(dim=-1).mean().item(),
-           "cos_backward_p50": cos.median().item(), "top3_share_p50": share.median().item()}
-    if ("ccil", "residual") in labels.keys(True):
-        res = labels.get(("ccil", "residual")).float()
-        out |= {"residual_mean": res.mean().item(), "residual_p50": res.median().item()}
     return out
 
 

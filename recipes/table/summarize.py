@@ -698,6 +698,16 @@ def main() -> None:
     if reading.exists():
         lines += [reading.read_text().rstrip(), ""]
     (ROOT / "results" / "table.md").write_text(moved("\n".join(lines)) + "\n")
+    # each row's verdict as data (recipes/table/diagnose_rows.py sets the reports beside it); "relative": the
+    # paired CCIL − BC mean ÷ the expert's |score| at that level (success points ÷ 100 on racing)
+    out = {}
+    for t, s in summaries.items():
+        v = verdict(t, s) if s["cells"] else None
+        if v:
+            expert = (s["expert"] or {}).get("eval", {}).get(v["n"])
+            scale = 100.0 if v["unit"] == "success points" else abs(expert["return_mean"]) if expert else None
+            out[t] = v | {"relative": v["mean"] / scale if scale else None}
+    (HERE / "verdicts.json").write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote results/table.md ({sum(len(s['cells']) for s in summaries.values())} cells)")
 
 

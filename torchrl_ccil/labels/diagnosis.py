@@ -104,6 +104,7 @@ class Diagnosis:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
 
         d = self.details
         fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
@@ -118,6 +119,7 @@ class Diagnosis:
             ax[0].hist(d["offset"].clamp_min(lo).numpy(), bins=bins, alpha=0.6, weights=share(d["offset"]),
                        label=f"label offset ‖s_G − s_t‖ ({d['offset'].numel()} labels)")
             ax[0].set_xscale("log")
+            ax[0].xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # a narrow range: no overlap
             ax[0].legend(fontsize=8)
         ax[0].set(title="How far the labels are from the data", xlabel="distance (observation units)",
                   ylabel="share per bin")

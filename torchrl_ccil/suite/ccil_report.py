@@ -23,9 +23,13 @@ __all__ = ["main", "report"]
 
 def report(argv: list[str] | None = None):
     """Run the report on the recipe's flags ``argv``; returns the :class:`~torchrl_ccil.labels.Diagnosis`."""
-    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch: see recipes/bc_ccil.py
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when OpenMP starts: see recipes/bc_ccil.py
+    import logging
+
     import torch
+
+    if "RL_LOGGING_LEVEL" not in os.environ:  # torchrl is imported with this package: its INFO lines, quiet
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
 
     from .experiment import Seed, choose_threads, expert_transitions, parse_cli, quick_dynamics_epochs, rows_buffer
     from .registry import task_spec

@@ -241,7 +241,7 @@ def resolved_defaults(argv: list[str], config_dir: Path | str | None = None) -> 
         if _flag(argv, "--task", ""):
             raise SystemExit("--task and --dataset: give one (a dataset is its own task, evaluated on --env)")
         base, why = _dataset_defaults(dataset, env, preset)
-        print("\n".join(f"[bc_ccil] --dataset: {line}" for line in why), flush=True)
+        print("\n".join(f"[--dataset] {line}" for line in why), flush=True)
     else:
         if task not in TASKS:
             raise SystemExit(f"unknown task {task!r}; tasks: {', '.join(TASKS)}")

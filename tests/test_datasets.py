@@ -177,10 +177,12 @@ def test_a_local_minari_dataset_reads_without_the_hub(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------ through the recipe
 @pytest.fixture
-def own_tasks():
-    """Dataset tasks register for the process: drop them after the test (the suite's doctests count TASKS)."""
+def own_tasks(tmp_path, monkeypatch):
+    """Dataset tasks register for the process: drop them after the test (the suite's doctests count TASKS); their
+    demonstration caches go to the test's folder, not the user's."""
     from torchrl_ccil.suite import TASKS
 
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
     before = set(TASKS)
     yield
     for name in set(TASKS) - before:
@@ -282,3 +284,40 @@ def test_bad_data_is_refused_before_any_work(case, message, tmp_path, own_tasks)
     with pytest.raises(SystemExit, match=f"^--dataset .*{message}"):
         run_recipe(["--dataset", dataset, "--env", env, "--preset", "tiny", "--run-dir", str(tmp_path / "run")])
     assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_success_where_the_env_reports_it(own_tasks, tmp_path):
+    """An env that reports ``info["is_success"]``: the dataset task's evaluation reads it (any step of the
+    episode), batched, with the disturbance."""
+    gym = pytest.importorskip("gymnasium")
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_ccil.suite import dataset_task, evaluate
+
+    class Reach(gym.Env):
+        observation_space = gym.spaces.Box(-5, 5, (2,), np.float32)
+        action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.x = float(self.np_random.uniform(-1, 0))
+            return np.array([self.x, 1.0], np.float32), {}
+
+        def step(self, action):
+            self.x += 0.1 * float(np.clip(action[0], -1, 1))
+            done = abs(self.x - 1.0) < 0.05
+            return np.array([self.x, 1.0], np.float32), -abs(self.x - 1.0), done, False, {"is_success": done}
+
+    if "TorchrlCcilReach-v0" not in gym.registry:
+        gym.register("TorchrlCcilReach-v0", entry_point=lambda: Reach(), max_episode_steps=40)
+    x = torch.linspace(-1, 0.9, 20)
+    rows = TensorDict(observation=torch.stack([x, torch.ones(20)], -1), action=torch.ones(20, 1), next=TensorDict(
+        observation=torch.stack([x + 0.1, torch.ones(20)], -1), reward=torch.zeros(20, 1),
+        done=(torch.arange(20) == 19)[:, None], batch_size=[20]), batch_size=[20])
+    spec = dataset_task(_to_buffer(rows, tmp_path / "rb"), "TorchrlCcilReach-v0")
+    assert spec.success is not None and spec.max_steps == 40
+    forward = TensorDictModule(lambda o: torch.ones(*o.shape[:-1], 1), in_keys=["observation"], out_keys=["action"])
+    res = evaluate(forward, spec.name, episodes=4, seed=0, obs_noise=0.01, act_noise=0.01)
+    assert res.success_rate == 1.0  # full throttle towards the goal reaches it from every start
+    backward = TensorDictModule(lambda o: -torch.ones(*o.shape[:-1], 1), in_keys=["observation"], out_keys=["action"])
+    assert evaluate(backward, spec.name, episodes=4, seed=0).success_rate == 0.0

@@ -72,7 +72,7 @@ def test_ccil_report_on_a_dataset_and_on_a_task(tmp_path, monkeypatch):
     assert (tmp_path / "p" / "report.png").exists()
 
     rb = _buffer(_linear, n=400)
-    rb.dumps(tmp_path / "rb")
+    rb.dumps(tmp_path / "rb")  # (the demonstration cache is the test's: TORCHRL_CCIL_CACHE above)
     before = set(TASKS)
     try:
         assert main(["--dataset", str(tmp_path / "rb"), "--env", "Pendulum-v1", "--preset", "tiny", "--run-dir",

@@ -4,24 +4,19 @@
 judges each signal by a threshold taken from the results table's measurements (``docs/checks.md``,
 ``results/table/reading.md``):
 
-============================  =========================================================  ===================
-signal                        judged by                                                  measured
-============================  =========================================================  ===================
-model skill                   validation ε ÷ the data's step ``‖s' − s‖`` (< 0.5 ok,      racing 1.0 (CCIL
-                              ≥ 1: no better than "nothing changes")                     22 % vs BC 39 %)
-solver's share of the offset  residual ÷ offset (≤ 0.5 ok)                               0.66–0.88 where CCIL
-                                                                                         did not beat BC
-label geometry                median cos(label − source, −step) (≥ 0.95: the trajectory   backtrack rows
-                              shifted one step back, not a state beside it)
-novelty                       label's action gap to its nearest demonstration row ÷ the  pendulum 0.45 vs
-                              data's own gap at its revisits (> 1: answers differently)   0.0002 (CCIL wins)
-constant observation dims     dims the demonstrations never move (0 ok)                  coffee-pull: noise
-                                                                                         on them alone, 100 %
-                                                                                         → 0 % success
-actions beyond the data       share of labels acting outside the data's range (< 5 %)    pendulum δ = 1: 12 %
-audit gap                     ‖step(s_G, a) − s_target‖ ÷ offset in the true simulator   82–97 % where CCIL
-                              (≤ 0.5 ok; only with ``ground_truth``)                     lost, 33 % pendulum
-============================  =========================================================  ===================
+- **model skill**: validation ε ÷ the data's step ``‖s' − s‖`` (< 0.5 ok; ≥ 1 bad: no better than "nothing
+  changes"). Racing: 1.0, where CCIL lost to BC.
+- **solver's share of the offset**: residual ÷ offset (≤ 0.5 ok). 0.66–0.88 on the rows where CCIL did not beat BC.
+- **label geometry**: median cos(label − source, −step) (≥ 0.95: the trajectory shifted one step back, not a
+  state beside it). Informational: the backtrack rows.
+- **novelty**: a label's action gap to its nearest demonstration row ÷ the data's own at its revisits (> 1: the
+  labels answer differently). The pendulum: 0.45 against 0.0002, where CCIL wins.
+- **constant observation dims**: dims the demonstrations never move (0 ok). Coffee-pull: noise on them alone
+  takes BC from 100 % to 0 % success.
+- **actions beyond the data**: the share of labels acting outside the data's range (< 5 % ok). The pendulum's
+  δ = 1: 12 %.
+- **audit gap** (only with ``ground_truth``): ``‖step(s_G, a) − s_target‖`` ÷ offset in the true simulator
+  (≤ 0.5 ok, > 0.8 bad). 82–97 % where CCIL lost, 33 % on the pendulum.
 
 How well these predict the measured CCIL − BC verdicts, row by row, is measured in ``results/diagnose.md`` (where
 it exists); a signal here is evidence, not a promise.

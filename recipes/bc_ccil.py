@@ -173,7 +173,8 @@ def main(argv=None) -> list[dict]:
             cell["bc"] = rec | {"selection": selection}
             cell["seconds"] = time.perf_counter() - t0
             cell["config"] = current  # what these numbers were measured under, checked when a run resumes
-            cell["code"] = code
+            cell["code"] = code  # and with: the commit, the packages, the simulators' versions
+            cell["demos"] = state.demo_digest  # the demonstrations' content (sha1): same settings, other inputs
             atomic_write_json(cells_dir.parent / "config.json",
                               dataclasses.asdict(cfg) | {"run_dir": "", "progress": None})
         atomic_write_json(path, cell)

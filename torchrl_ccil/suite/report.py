@@ -34,7 +34,7 @@ from ..labels.diagnosis import label_geometry  # noqa: F401  (here for its old c
 from .registry import task_spec
 
 __all__ = ["atomic_write_json", "audit_labels", "cell_line", "code_version", "label_gaps", "label_geometry",
-           "label_scatter", "summary_lines"]
+           "label_scatter", "simulator_versions", "summary_lines"]
 
 
 @lru_cache(maxsize=4)
@@ -126,7 +126,7 @@ def code_version(root: str | Path) -> dict:
 
     Examples:
         >>> sorted(code_version("."))
-        ['commit', 'dirty', 'tensordict', 'torch', 'torchrl', 'torchrl_ccil']
+        ['commit', 'dirty', 'simulators', 'tensordict', 'torch', 'torchrl', 'torchrl_ccil']
     """
     import tensordict
     import torchrl
@@ -144,7 +144,30 @@ def code_version(root: str | Path) -> dict:
     status = git("status", "--porcelain", "--untracked-files=no") if commit else None
     return {"commit": commit, "dirty": None if status is None else bool(status),
             "torchrl_ccil": torchrl_ccil.__version__, "torch": torch.__version__, "torchrl": torchrl.__version__,
-            "tensordict": tensordict.__version__}
+            "tensordict": tensordict.__version__, "simulators": simulator_versions()}
+
+
+SIMULATORS = ("mujoco", "gymnasium", "metaworld", "dm-control", "numpy", "scipy")
+
+
+def simulator_versions() -> dict[str, str | None]:
+    """The installed versions of the packages the simulators' numbers depend on (``None``: not installed), read
+    from the package metadata without importing them. Two cells of one row that differ here may differ for it
+    (measured: four of the table's old cells did not reproduce from today's inputs, ``results/table/reproduced.json``).
+
+    Examples:
+        >>> sorted(simulator_versions())
+        ['dm-control', 'gymnasium', 'metaworld', 'mujoco', 'numpy', 'scipy']
+    """
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in SIMULATORS:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def cell_line(cell: dict) -> str:

@@ -162,7 +162,7 @@ def main(argv=None) -> list[dict]:
             if method not in widths:  # the width, chosen on the development seeds
                 widths[method] = select_width(cfg, method, seeds, expert, run_dir, cells_dir.parent / "select")
             hidden, selection = widths[method]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             state = seeds.setdefault(seed, Seed(cfg, seed, expert, run_dir, cells_dir.parent))
             policy, rec = state.run(method, hidden, make_logger(cfg.logger, f"{method}_s{seed}", run_dir))
             partial = state.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.episodes}.json")
@@ -172,6 +172,7 @@ def main(argv=None) -> list[dict]:
                                              "novelty", "label_seconds", "isotropic") if k in rec}
             cell["bc"] = rec | {"selection": selection}
             cell["seconds"] = time.perf_counter() - t0
+            cell["cpu_seconds"] = time.process_time() - c0  # the work itself (wall time counts pauses too)
             cell["config"] = current  # what these numbers were measured under, checked when a run resumes
             cell["code"] = code  # and with: the commit, the packages, the simulators' versions
             cell["demos"] = state.demo_digest  # the demonstrations' content (sha1): same settings, other inputs

@@ -108,7 +108,8 @@ def summarize_task(task):
     for c in cells:
         seconds[c["method"]].append(c.get("seconds", 0.0))
         if "identical_to" not in c:  # a reused twin cost nothing
-            seconds_by_seed[c["seed"]].append(c.get("seconds", 0.0))
+            # CPU seconds where the cell has them (one thread: the work, whatever else ran or paused it), else wall
+            seconds_by_seed[c["seed"]].append(c.get("cpu_seconds", c.get("seconds", 0.0)))
         for n, ev in c["eval"].items():
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
         if c.get("identical_to"):  # the same labels as the cell it copies: counted once
@@ -384,14 +385,14 @@ def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[
 def cost_lines(summaries) -> list[str]:
     """What is done and what is left of the table's protocol, in worker-hours, and the paper protocol's price.
 
-    A worker-hour is an hour of one campaign worker as it runs here (one thread, nice): cells record their wall
-    time, so the remaining time is in the campaign's own units. Cells timed before the table's protocol ran at
+    A worker-hour is an hour of one campaign worker as it runs here (one thread, nice): cells record their CPU
+    seconds (since 2026-12-24; their wall time before), so the remaining time is in the campaign's own units. Cells timed before the table's protocol ran at
     about two jobs per core; the protocol's own run keeps one process per core, so those means are upper bounds."""
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
     lines = ["## Campaign progress: the table's protocol (cells' own wall time)", "",
              "Cells done and wanted under the table's protocol (`campaign.py --protocol table`), and the worker-hours "
-             "left at each row's measured mean seconds per cell (cells timed before this protocol ran beside other "
-             "jobs, about two per core: upper bounds; the protocol runs one single-thread process per core). A "
+             "left at each row's measured mean seconds per cell (CPU seconds where a cell records them, one thread; "
+             "wall seconds before, timed beside other jobs at about two per core: upper bounds). A "
              "cell's time holds its seed's model fit when the fit ran inside it; fits run by `campaign.py --prefit` "
              "are added from their records (`<task>/prefit/`).", "",
              "| task | cells done | of | mean s/cell (first seed / later seeds) | remaining worker-hours | from |",

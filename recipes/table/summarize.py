@@ -386,10 +386,10 @@ def cost_lines(summaries) -> list[str]:
     """What is done and what is left of the table's protocol, in worker-hours, and the paper protocol's price.
 
     A worker-hour is an hour of one campaign worker as it runs here (one thread, nice): cells record their CPU
-    seconds (since 2026-12-24; their wall time before), so the remaining time is in the campaign's own units. Cells timed before the table's protocol ran at
-    about two jobs per core; the protocol's own run keeps one process per core, so those means are upper bounds."""
+    seconds (since 2026-12-24; their wall time before), so the remaining time is in the campaign's own units.
+    Cells timed by wall before the table's protocol ran at about two jobs per core: their means are upper bounds."""
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
-    lines = ["## Campaign progress: the table's protocol (cells' own wall time)", "",
+    lines = ["## Campaign progress: the table's protocol (cells' own time)", "",
              "Cells done and wanted under the table's protocol (`campaign.py --protocol table`), and the worker-hours "
              "left at each row's measured mean seconds per cell (CPU seconds where a cell records them, one thread; "
              "wall seconds before, timed beside other jobs at about two per core: upper bounds). A "

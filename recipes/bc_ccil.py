@@ -65,6 +65,7 @@ from torchrl_ccil.suite.experiment import (  # noqa: E402
     quick_dynamics_epochs,
     reference_eval,
     run_eval,
+    run_parallel,
     select_width,
 )
 from torchrl_ccil.suite.report import atomic_write_json, cell_line, code_version, summary_lines  # noqa: E402
@@ -149,12 +150,19 @@ def main(argv=None) -> list[dict]:
         return []
 
     # ---------------------------------------------------------------- cells: models, labels, policies, evaluation
+    todo = [(s, m) for s in cfg.seeds for m in cfg.methods
+            if not (cfg.resume and (cells_dir / f"{cfg.task}_s{s}_{m}.json").exists())]
+    jobs = min(cfg.jobs or os.cpu_count() or 1, len(todo))
+    if jobs > 1:  # one single-thread process per cell, fits first: the same cells (experiment.parallel)
+        for s, m in todo:
+            (cells_dir / f"{cfg.task}_s{s}_{m}.json").unlink(missing_ok=True)  # re-measured, as below
+        run_parallel(Path(__file__), argv, cfg, todo, jobs)
     seeds: dict[int, Seed] = {}
     widths, cells = {}, []
     for seed, method in progress([(s, m) for s in cfg.seeds for m in cfg.methods], desc="[bc_ccil] cells",
-                                 unit="cell", enabled=cfg.progress):
+                                 unit="cell", enabled=cfg.progress and jobs <= 1):
         path = cells_dir / f"{cfg.task}_s{seed}_{method}.json"
-        if cfg.resume and path.exists():
+        if (cfg.resume or jobs > 1) and path.exists():
             cells.append(json.loads(path.read_text()))
             continue
         cell = twin_cell(cfg, seed, method, cells_dir)

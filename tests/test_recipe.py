@@ -455,3 +455,18 @@ def test_the_recipes_extrapolation_warning_names_its_own_flag(tmp_path, monkeypa
                     "--no-progress"])  # δ = 1 on ±3 torques: some label actions leave the data's range
     texts = [str(w.message) for w in caught if issubclass(w.category, ExtrapolatedActionWarning)]
     assert texts and all("--clip-label-actions" in t and "action_bounds=" not in t for t in texts)
+
+
+def test_cells_on_two_processes_are_the_sequential_runs(tmp_path, monkeypatch):
+    """``--jobs 2``: each cell in its own single-thread process, the model fit first; every cell's evaluation is
+    the one-process run's, bit for bit, and the summary still comes back."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    base = ["--task", "pendulum", "--preset", "tiny", "--methods", "bc", "ccil", "ccil-states", "--no-progress",
+            "--threads", "1"]
+    one = run_recipe(base + ["--jobs", "1", "--run-dir", str(tmp_path / "one")])
+    two = run_recipe(base + ["--jobs", "2", "--run-dir", str(tmp_path / "two")])
+    assert [c["method"] for c in two] == ["bc", "ccil", "ccil-states"]
+    for a, b in zip(one, two):
+        assert a["eval"] == b["eval"], a["method"]
+        assert a.get("label_counts") == b.get("label_counts")
+    assert experiment.without_flags(["--jobs", "2", "--seeds", "40", "--task", "x"]) == ["--task", "x"]

@@ -185,6 +185,9 @@ def main() -> None:
         status(args.tasks)
         return
     env = {**os.environ, "PYTHONPATH": str(args.root.resolve())}
+    # a worker is one process on one core: a recipe that could spread its cells over processes is told not to
+    config = args.root / "torchrl_ccil" / "suite" / "experiment" / "config.py"
+    one_process = ["--jobs", "1"] if config.exists() and "jobs: int" in config.read_text() else []
 
     log = ROOT / "runs" / "table" / "campaign.log"
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -207,7 +210,7 @@ def main() -> None:
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task_name, "--preset",
                    "paper", "--seeds", str(seed), "--methods", *methods,
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{row}", "--no-progress"]
-            cmd += ["--cells-dir", f"results/table/{row}/cells"]  # the table's cells (a user's run: runs/)
+            cmd += ["--cells-dir", f"results/table/{row}/cells", *one_process]  # the table's (a user's run: runs/)
             if row in VARIANTS:
                 cmd += ["--config", str(args.root / "recipes" / "configs" / f"{row}.json")]
             print(" ".join(cmd), flush=True)

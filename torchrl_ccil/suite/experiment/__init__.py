@@ -38,6 +38,7 @@ from .config import (
     selected_options,
 )
 from .help import compact_help, parse_cli
+from .parallel import run_parallel, without_flags
 from .policy import SquashToBox, Standardize, action_box, make_policy
 from .runtime import choose_threads, estimate_minutes, make_logger
 from .seed import Seed, demos_digest, expert_transitions, select_width
@@ -60,6 +61,8 @@ __all__ = [
     "action_box",
     "bc_rows",
     "reference_eval",
+    "run_parallel",
+    "without_flags",
     "check_flags",
     "check_row",
     "check_same_config",

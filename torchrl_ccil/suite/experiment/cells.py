@@ -48,8 +48,8 @@ def fingerprint(*parts) -> str:
 
 
 # where and how a run goes, not what it measures: a cell stays valid when only these change
-RUN_ONLY = frozenset({"seeds", "methods", "threads", "cells_dir", "run_dir", "resume", "labels_only", "progress",
-                      "config", "logger",
+RUN_ONLY = frozenset({"seeds", "methods", "threads", "jobs", "cells_dir", "run_dir", "resume", "labels_only",
+                      "progress", "config", "logger",
                       "dynamics.progress", "dynamics.device", "dynamics.chunk_size", "dynamics.max_in_memory_bytes",
                       "dynamics.checkpoint", "dynamics.checkpoint_seconds", "bc.checkpoint_seconds"})
 

@@ -159,6 +159,9 @@ class Config:
     """labels executed in the true simulator per seed (a random subset)"""
     threads: int = 0
     """torch threads (0: one per core, sleeping while they wait, so a busy machine is not fought over)"""
+    jobs: int = 0
+    """cells measured at once, each in its own single-thread process, a seed's model fit first (0: one per core;
+    1: one after another in this process, as the campaign's workers run)"""
     logger: Literal["csv", "tensorboard", "wandb", "mlflow"] = "csv"
     """where the trainings' losses go (TorchRL's get_logger, under <run_dir>/logs)"""
     cells_dir: str = ""
@@ -321,6 +324,8 @@ def check_flags(cfg: Config) -> None:
                              f"each seed's cells would be measured twice")
     if not cfg.methods:
         raise SystemExit("--methods needs at least one method")
+    if cfg.jobs < 0:
+        raise SystemExit(f"--jobs must be 0 (one process per core) or positive, got {cfg.jobs}")
     for flag, value in (("--eval.episodes", cfg.eval.episodes), ("--eval.select-episodes", cfg.eval.select_episodes),
                         ("--bc.batch-size", cfg.bc.batch_size), ("--bc.max-steps", cfg.bc.max_steps),
                         ("--bc.eval-every", cfg.bc.eval_every)):

@@ -22,8 +22,8 @@ __all__ = ["compact_help", "parse_cli"]
 
 # the flags a run is usually changed by, in groups; every other one is in --help-all
 GROUPS = {
-    "run": ["task", "preset", "seeds", "methods", "resume", "config", "run_dir", "cells_dir", "threads", "logger",
-            "progress", "labels_only"],
+    "run": ["task", "preset", "seeds", "methods", "resume", "config", "run_dir", "cells_dir", "threads", "jobs",
+            "logger", "progress", "labels_only"],
     "data": ["dataset", "env", "num_trajectories", "demo_seed", "select_seeds", "exclude_key", "audit_rows"],
     "labels": ["labels.technique", "labels.solver", "labels.epsilon", "labels.num_labels", "labels.delta",
                "clip_label_actions", "bound_label_states"],

@@ -12,7 +12,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl_ccil import CCILAugment
 from torchrl_ccil.labels import Diagnosis
 
-NAMES = ["model skill", "solver's share of the offset", "label geometry", "novelty", "constant observation dims",
+NAMES = ["model skill", "labels accepted", "solver's share of the offset", "label geometry", "novelty", "constant observation dims",
          "actions beyond the data", "audit gap"]
 
 
@@ -81,3 +81,13 @@ def test_ccil_report_on_a_dataset_and_on_a_task(tmp_path, monkeypatch):
         for name in set(TASKS) - before:
             TASKS.pop(name)
     assert json.loads((tmp_path / "d" / "report.json").read_text())["dataset"] == str(tmp_path / "rb")
+
+
+def test_a_large_storage_is_reported_on_its_first_rows_for_either_technique():
+    """``max_source_rows`` bounds the work: disturbed-action labels of a row range with the default noise stream
+    (which refuses ``rows=``) are solved on those rows as a buffer of their own."""
+    rb = _buffer(_linear)
+    aug = CCILAugment("disturbed_action", epsilon=1.0, delta=0.05, num_labels=2, chunk_size=256, hidden_sizes=(16,),
+                      epochs=2, progress=False).fit(rb)
+    d = aug.diagnose(rb, max_source_rows=1000)
+    assert d.source_rows == 1024 and 0 < d.labels <= 2048

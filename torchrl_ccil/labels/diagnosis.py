@@ -4,8 +4,10 @@
 judges each signal by a threshold taken from the results table's measurements (``docs/checks.md``,
 ``results/table/reading.md``):
 
-- **model skill**: validation ε ÷ the data's step ``‖s' − s‖`` (< 0.5 ok; ≥ 1 bad: no better than "nothing
-  changes"). Racing: 1.0, where CCIL lost to BC.
+- **model skill**: validation ε ÷ the data's step ``‖s' − s‖`` (< 0.5 ok; ≥ 0.9 bad: hardly better than
+  "nothing changes"). Racing: 1.0–1.3, where CCIL lost to BC; every other row ≤ 0.34.
+- **labels accepted**: the share of solved labels that pass their checks (ε, convergence, slack, bounds; < 1 %
+  bad: almost no label to train on), with the fate that refuses the most.
 - **solver's share of the offset**: residual ÷ offset (≤ 0.5 ok). 0.66–0.88 on the rows where CCIL did not beat BC.
 - **label geometry**: median cos(label − source, −step) (≥ 0.95: the trajectory shifted one step back, not a
   state beside it). Informational: the backtrack rows.
@@ -31,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from ..data.transitions import num_transitions, read_transitions, storage_of
 from .novelty import label_novelty
@@ -210,8 +213,11 @@ def diagnose(aug, rb, *, ground_truth: Callable | None = None, max_source_rows: 
     total = num_transitions(storage_of(rb))
     step = aug.rows_per_chunk
     end = total if total <= max_source_rows else min(total, math.ceil(max_source_rows / step) * step)
-    labels = aug.generate(rb, seed=seed, rows=None if end == total else slice(0, end), progress=False)
     expert = read_transitions(storage_of(rb), torch.arange(end))
+    if end < total:  # the first rows as a buffer of their own: any technique and seeding labels it whole
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(end))
+        rb.extend(expert)
+    labels = aug.generate(rb, seed=seed, progress=False)
     k = aug.keys
     if not k.is_default:  # the measures read TorchRL's default keys (the labels carry the data's own)
         expert = TensorDict({"observation": expert.get(k.observation), "action": expert.get(k.action),
@@ -226,13 +232,21 @@ def diagnose(aug, rb, *, ground_truth: Callable | None = None, max_source_rows: 
     val = report.val_error.get("mean") if report.val_error else None
     no_change = report.no_change_error.get("mean") if report.no_change_error else None
     ratio = val / no_change if val is not None and no_change else None
-    signals.append(Signal("model skill", ratio, "validation ε ÷ data step: < 0.5 ok, ≥ 1 bad",
-                          _judge(ratio, lambda r: r < 0.5, lambda r: r >= 1.0),
+    signals.append(Signal("model skill", ratio, "validation ε ÷ data step: < 0.5 ok, ≥ 0.9 bad",
+                          _judge(ratio, lambda r: r < 0.5, lambda r: r >= 0.9),
                           "the model predicts the motion" if ratio is not None and ratio < 0.5 else
-                          "no better than 'nothing changes': labels are the data shifted by the model's error"
-                          if ratio is not None and ratio >= 1 else "the model predicts part of the motion"))
+                          "hardly better than 'nothing changes': labels are the data shifted by the model's error"
+                          if ratio is not None and ratio >= 0.9 else "the model predicts part of the motion"))
     details["skill_by_dim"] = list(report.skill_by_dim or [])
 
+    counts = aug.counts.to_dict()
+    kept = counts["accepted"] / counts["generated"] if counts.get("generated") else None
+    fates = {k: v for k, v in counts.items() if k not in ("generated", "accepted") and v}
+    worst = max(fates, key=fates.get) if fates else None
+    signals.append(Signal("labels accepted", kept, "share of the solved labels kept: ≥ 10 % ok, < 1 % bad",
+                          _judge(kept, lambda r: r >= 0.1, lambda r: r < 0.01),
+                          f"most labels are refused as {worst} ({fates[worst]} of {counts['generated']})"
+                          if kept is not None and kept < 0.1 and worst else "labels pass their checks"))
     share = summary.solver_share
     signals.append(Signal("solver's share of the offset", share, "residual ÷ offset: ≤ 0.5 ok, > 0.5 bad",
                           _judge(share, lambda r: r <= 0.5, lambda r: r > 0.5),

@@ -72,8 +72,8 @@ class Diagnosis:
     def summary(self) -> str:
         bad, warn = self.concerns, [s for s in self.signals if s.verdict == "warn"]
         if bad:
-            return (f"unlikely to help: {', '.join(s.name for s in bad)} "
-                    f"({'each' if len(bad) > 1 else 'a'} measured reason CCIL did not beat BC on the table's rows)")
+            names = ", ".join(s.name for s in bad)
+            return f"unlikely to help: {names} past {'their' if len(bad) > 1 else 'its'} threshold"
         if warn:
             return f"no measured reason against it; watch {', '.join(s.name for s in warn)}"
         return "no measured reason against it (the table's signals are all within their thresholds)"

@@ -1,6 +1,7 @@
 """``ccil-report`` on every row of the results table, beside the row's measured CCIL − BC verdict.
 
     nice -n 15 python recipes/table/diagnose_rows.py                    # every row (resumable), then the page
+    (one sweep per core may share the list: a row another sweep is on is skipped)
     python recipes/table/diagnose_rows.py --tasks pendulum hopper       # some rows
     python recipes/table/diagnose_rows.py --write-only                  # the page from the reports there are
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -41,11 +43,19 @@ def run_reports(tasks: list[str]) -> None:
         cmd = ["ccil-report", "--task", task, "--preset", "quick", "--seeds", "40", "--threads", "1", "--no-progress",
                "--run-dir", str(run_dir)]
         t0 = time.time()
-        print(f"[diagnose] {task}: {' '.join(cmd)}", flush=True)
         run_dir.mkdir(parents=True, exist_ok=True)
-        with open(run_dir / "report.log", "w") as log:
-            rc = subprocess.call([shutil.which("ccil-report") or "ccil-report", *cmd[1:]], stdout=log,
-                                 stderr=subprocess.STDOUT, cwd=ROOT)
+        try:  # one sweep per row at a time: several sweeps (one per core) share the row list
+            os.close(os.open(run_dir / ".lock", os.O_CREAT | os.O_EXCL))
+        except FileExistsError:
+            print(f"[diagnose] {task}: another sweep has it ({run_dir / '.lock'})", flush=True)
+            continue
+        try:
+            print(f"[diagnose] {task}: {' '.join(cmd)}", flush=True)
+            with open(run_dir / "report.log", "w") as log:
+                rc = subprocess.call([shutil.which("ccil-report") or "ccil-report", *cmd[1:]], stdout=log,
+                                     stderr=subprocess.STDOUT, cwd=ROOT)
+        finally:
+            (run_dir / ".lock").unlink(missing_ok=True)
         if rc != 0 or not (run_dir / "report.json").exists():
             print(f"[diagnose] {task}: failed (rc {rc}), see {run_dir / 'report.log'}", flush=True)
             continue

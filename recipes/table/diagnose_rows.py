@@ -67,6 +67,18 @@ def run_reports(tasks: list[str]) -> None:
         print(f"[diagnose] {task}: {report['summary']} ({time.time() - t0:.0f} s)", flush=True)
 
 
+BAND = 0.05  # the table's "level" band: 5 % of the expert's |score|
+
+
+def _table_accepted(task: str) -> str:
+    """Accepted ÷ generated labels of the table's seed-40 ``ccil`` cell (its longer fit), where there is one."""
+    path = ROOT / "results" / "table" / task / "cells" / f"{task}_s40_ccil.json"
+    counts = json.loads(path.read_text()).get("label_counts") if path.exists() else None
+    if not counts or not counts.get("generated"):
+        return "–"
+    return f"{counts['accepted'] / counts['generated']:.3g}"
+
+
 def _value(x) -> str:
     return "–" if x is None else f"{x:.3g}"
 
@@ -83,42 +95,69 @@ def write_page(tasks: list[str]) -> None:
              "table's models). Measured verdict: `results/table.md` at the row's headline level (CCIL − BC paired "
              "over shared seeds; *unresolved* includes every one-seed row). Relative CCIL − BC: the paired mean "
              "÷ the expert's |score| (success points ÷ 100 on racing).", "",
-             "| row | report | concerns | " + " | ".join(names) + " | measured | CCIL − BC (relative) | seeds |",
-             "|---|---|---|" + "---|" * len(names) + "---|---|---|"]
+             "| row | report | concerns | " + " | ".join(names)
+             + " | the table's labels accepted (seed 40) | measured | CCIL − BC (relative) | seeds |",
+             "|---|---|---|" + "---|" * len(names) + "---|---|---|---|"]
     rel = {}
     for t in tasks:
         r, v = reports.get(t), verdicts.get(t)
         if r is None:
-            lines.append(f"| {t} | no report yet |" + " |" * (len(names) + 4))
+            lines.append(f"| {t} | no report yet |" + " |" * (len(names) + 5))
             continue
         sig = {s["name"]: s for s in r["signals"]}
         bad = [s["name"] for s in r["signals"] if s["verdict"] == "bad"]
         cells = " | ".join(f"{sig[n]['verdict']} ({_value(sig[n]['value'])})" for n in names)
         if v:
             rel[t] = v.get("relative")
+        table_kept = _table_accepted(t)
         measured = f"*{v['word']}*" if v else "no cells"
         diff = _value(v.get("relative")) if v else "–"
         short = "unlikely" if bad else "no reason against"
-        lines.append(f"| {t} | {short} | {', '.join(bad) or '–'} | {cells} | {measured} | {diff} | "
+        lines.append(f"| {t} | {short} | {', '.join(bad) or '–'} | {cells} | {table_kept} | {measured} | {diff} | "
                      f"{v['seeds'] if v else 0} |")
     lines += ["", "## Which signals go with the outcome", "",
               "For each signal: the rows it judges *bad* (or *warn*) against the rows it judges *ok*, and the mean "
               "relative CCIL − BC of each group (rows with a measured verdict only). With one to four seeds a row, "
-              "most verdicts are *unresolved*: this compares the groups' mean differences, not resolved outcomes.", "",
+              "most verdicts are *unresolved*: this compares the groups' mean differences, not resolved outcomes, and "
+              "each reading is repeated without the row of the largest difference (racing, whose −43 success "
+              "points dominate any group it is in). A reading that holds both ways goes with the outcome on these "
+              "rows; one that flips does not show it.", "",
               "| signal | flagged rows (mean relative CCIL − BC) | passed rows (mean) | reads as |",
               "|---|---|---|---|"]
+    goes, not_shown = [], []
     for n in names:
-        flagged = [t for t in reports if t in rel and rel[t] is not None and
-                   {s["name"]: s for s in reports[t]["signals"]}[n]["verdict"] in ("bad", "warn")]
-        passed = [t for t in reports if t in rel and rel[t] is not None and
-                  {s["name"]: s for s in reports[t]["signals"]}[n]["verdict"] == "ok"]
-        mf = sum(rel[t] for t in flagged) / len(flagged) if flagged else None
-        mp = sum(rel[t] for t in passed) / len(passed) if passed else None
-        reads = ("no row flagged" if not flagged else "no row passed" if not passed else
-                 "flagged rows do worse" if mf < mp else "flagged rows do no worse")
+        def flag(t):  # bad or warn; the informational geometry: labels along the trajectory (cos ≥ 0.95)
+            s = {s["name"]: s for s in reports[t]["signals"]}[n]
+            if s["verdict"] == "info":
+                return s["value"] is not None and s["value"] >= 0.95
+            return s["verdict"] in ("bad", "warn") if s["verdict"] != "n/a" else None
+
+        def reading(rows):
+            flagged = [t for t in rows if flag(t) is True]
+            passed = [t for t in rows if flag(t) is False]
+            mf = sum(rel[t] for t in flagged) / len(flagged) if flagged else None
+            mp = sum(rel[t] for t in passed) / len(passed) if passed else None
+            if len(flagged) < 2 or len(passed) < 2:
+                return flagged, passed, mf, mp, "too few rows on one side to say"
+            if mp - mf > BAND:
+                return flagged, passed, mf, mp, f"flagged rows do worse by {mp - mf:.2f}"
+            if mf - mp > BAND:
+                return flagged, passed, mf, mp, f"flagged rows do better by {mf - mp:.2f}"
+            return flagged, passed, mf, mp, f"within ±{BAND} of each other"
+
+        measured = [t for t in reports if rel.get(t) is not None]
+        flagged, passed, mf, mp, reads = reading(measured)
+        extreme = max(measured, key=lambda t: abs(rel[t])) if measured else None  # f1tenth's −43 points
+        reads += f"; without {extreme}: {reading([t for t in measured if t != extreme])[4]}" if extreme else ""
         lines.append(f"| {n} | {len(flagged)}: {_value(mf)} ({', '.join(flagged) or '–'}) | {len(passed)}: "
                      f"{_value(mp)} | {reads} |")
-    lines += ["", "Figures: `results/report/<row>.png`; the reports themselves: `results/report/<row>.json`."]
+        both = reads.count("flagged rows do worse") == 2
+        (goes if both else not_shown).append(n)
+    lines += ["", f"**Reading.** Go with the outcome on these rows (flagged rows do worse, with and without racing): "
+              f"{', '.join(goes) or 'none'}. Do not show it (within the band, too few rows, or reversed): "
+              f"{', '.join(not_shown) or 'none'}. Twenty rows at one to four seeds each are evidence for a threshold, "
+              "not a validation of it; the drone rows have no cells yet.",
+              "", "Figures: `results/report/<row>.png`; the reports themselves: `results/report/<row>.json`."]
     (ROOT / "results" / "diagnose.md").write_text("\n".join(lines) + "\n")
     print(f"wrote results/diagnose.md ({len(reports)} reports)")
 

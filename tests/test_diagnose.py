@@ -12,8 +12,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl_ccil import CCILAugment
 from torchrl_ccil.labels import Diagnosis
 
-NAMES = ["model skill", "labels accepted", "solver's share of the offset", "label geometry", "novelty", "constant observation dims",
-         "actions beyond the data", "audit gap"]
+NAMES = ["model skill", "labels accepted", "solver's share of the offset", "label geometry", "novelty",
+         "constant observation dims", "actions beyond the data", "audit gap"]
 
 
 def _buffer(next_state, n=4096, seed=0):

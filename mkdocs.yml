@@ -52,6 +52,7 @@ nav:
   - Diagnostics: diagnostics.md
   - Results:
       - The results table: results/table.md
+      - Will CCIL help? Row by row: results/diagnose.md
   - API reference:
       - CCILAugment: api/augment.md
       - Labels: api/labels.md

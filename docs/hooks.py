@@ -1,5 +1,5 @@
-"""MkDocs hook: the results table and what it links to (figures, measurement JSON, the reading) come from
-``results/``, where the campaign writes them, instead of a copy in ``docs/``."""
+"""MkDocs hook: the results table, the reports beside it and what they link to (figures, measurement JSON, the
+reading) come from ``results/``, where the campaign writes them, instead of a copy in ``docs/``."""
 
 from __future__ import annotations
 
@@ -14,7 +14,9 @@ KINDS = {".md", ".png", ".json", ".csv"}
 def on_files(files, config):
     for path in sorted((ROOT / "results").rglob("*")):
         rel = path.relative_to(ROOT).as_posix()
-        if path.is_file() and path.suffix in KINDS and (rel == "results/table.md" or rel.startswith("results/table/")):
+        wanted = (rel in ("results/table.md", "results/diagnose.md")
+                  or rel.startswith(("results/table/", "results/report/")))
+        if path.is_file() and path.suffix in KINDS and wanted:
             files.append(File(rel, src_dir=str(ROOT), dest_dir=config["site_dir"],
                               use_directory_urls=config["use_directory_urls"]))
     return files

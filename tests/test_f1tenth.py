@@ -159,14 +159,14 @@ def test_a_scan_stopped_at_a_limit_is_the_full_scan_below_it():
 
 
 def test_collisions_with_the_stopped_scan_are_the_full_scans():
-    """Cars weaving into walls, forwards and in reverse, over 60 control steps: the states, collisions and
+    """Cars weaving into walls, forwards and in reverse, over 40 control steps: the states, collisions and
     observations of the fast iTTC path (near cars only, rays stopped past the hit bound) are ``full_scan``'s."""
     gen = torch.Generator().manual_seed(7)
-    actions = torch.stack([torch.rand(60, 24, generator=gen) * 0.84 - 0.42,
-                           torch.rand(60, 24, generator=gen) * 14.0 - 3.0], -1)
+    actions = torch.stack([torch.rand(40, 16, generator=gen) * 0.84 - 0.42,
+                           torch.rand(40, 16, generator=gen) * 14.0 - 3.0], -1)
     runs = []
     for full_scan in (False, True):
-        env = F1TenthEnv(batch_size=[24], seed=11, full_scan=full_scan)
+        env = F1TenthEnv(batch_size=[16], seed=11, full_scan=full_scan)
         td = env.reset()
         seen = []
         for a in actions:

@@ -84,7 +84,8 @@ def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
     def cmd(name, *extra):
         return [sys.executable, str(RECIPES / "bc_ccil.py"), "--preset", "tiny", "--methods", "noisebc", "ccil",
                 "ccil-online", "--dynamics.epochs", "40", "--dynamics.checkpoint-seconds", "0",
-                "--bc.max-steps", "1200", "--bc.checkpoint-seconds", "0.05", "--threads", "1", "--no-progress",
+                "--bc.max-steps", "1200", "--bc.checkpoint-seconds", "0.05", "--threads", "1", "--jobs", "1",
+                "--no-progress",
                 "--run-dir", str(tmp_path / name / "run"), "--cells-dir", str(tmp_path / name / "cells"), *extra]
 
     def content(name):
@@ -92,6 +93,7 @@ def test_bc_ccil_survives_sigkills_and_resumes_bit_for_bit(tmp_path):
         for p in sorted((tmp_path / name / "cells").glob("*.json")):
             cell = json.loads(p.read_text())
             cell.pop("seconds")
+            cell.pop("cpu_seconds", None)
             cell.pop("label_seconds", None)
             out[p.name] = cell
         return out

@@ -3,8 +3,8 @@
 :func:`open_dataset` reads
 
 - ``"minari:<id>"``: Minari's own reader, the local Minari folder first (``$MINARI_DATASETS_PATH``, default
-  ``~/.minari/datasets``), the hub only with ``download=True``; the Gymnasium env that recorded it comes from
-  its metadata;
+  ``~/.minari/datasets``), then a copy TorchRL's ``MinariExperienceReplay`` processed earlier under ``root``, the
+  hub only with ``download=True``; the Gymnasium env that recorded it comes from its metadata;
 - ``"d4rl:<id>"`` and every other prefix of ``torchrl.data.datasets.load_dataset`` (``openx``, ``lerobot``,
   ``roboset``, ``vd4rl``, ...): TorchRL's loader (internet on first use), converted where the data holds
   ``observation``, ``action`` and ``("next", "observation")``;
@@ -224,6 +224,21 @@ def _flat(x) -> torch.Tensor:
     return t.reshape(t.shape[0], -1)
 
 
+def _minari_local(dataset_id: str) -> bool:
+    """Whether Minari's own folder holds ``dataset_id`` (``$MINARI_DATASETS_PATH``, default ``~/.minari/datasets``)."""
+    root = Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets"))
+    return (root / dataset_id / "data").is_dir()
+
+
+def _torchrl_copy(root, source: str, dataset_id: str) -> bool:
+    """Whether TorchRL has processed ``dataset_id`` under ``root`` (default: its own dataset folder)."""
+    if root is None:
+        from torchrl.data.datasets.utils import _get_root_dir  # TorchRL's default, wherever it keeps it
+
+        root = _get_root_dir(source)
+    return (Path(root) / dataset_id / "meta.json").exists()
+
+
 def _minari_dataset(name: str, download: bool) -> tuple[TensorDict, DatasetInfo]:
     """Minari's own reader (``minari.load_dataset``: the local folder, the hub only with ``download``).
 
@@ -301,8 +316,12 @@ def open_dataset(
     text = str(dataset)
     path = Path(text).expanduser()
     prefix, sep, rest = text.partition(":")
+    if sep and not rest and prefix.isidentifier() and len(prefix) > 1 and not path.exists():
+        raise OptionError(f"expected '{prefix}:<dataset id>' (e.g. 'minari:mujoco/hopper/expert-v0'), got {text!r}.")
     if sep and rest and not path.exists() and "/" not in prefix and len(prefix) > 1:
-        if prefix == "minari":
+        if prefix == "minari" and not _minari_local(rest) and _torchrl_copy(root, "minari", rest):
+            data, info = _torchrl_dataset(text, root, False)  # TorchRL's processed copy, read offline
+        elif prefix == "minari":
             data, info = _minari_dataset(text, download)
         else:
             data, info = _torchrl_dataset(text, root, download)

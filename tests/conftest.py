@@ -120,5 +120,6 @@ def load_recipe(name: str):
 
 
 def run_recipe(argv: list[str]):
-    """``recipes/bc_ccil.py``'s ``main(argv)``, in this process."""
-    return load_recipe("bc_ccil").main(argv)
+    """``recipes/bc_ccil.py``'s ``main(argv)``, in this process, its cells one after another (``--jobs 1``: the
+    tests already fill the cores, and a child process per cell costs its start), unless the test asks."""
+    return load_recipe("bc_ccil").main(argv if any(a.startswith("--jobs") for a in argv) else [*argv, "--jobs", "1"])

@@ -172,6 +172,28 @@ def test_cells_of_two_configurations_never_share_a_row(tmp_path, monkeypatch):
     assert again["config"]["bc.max_steps"] == 300
 
 
+@pytest.mark.filterwarnings("ignore::torchrl_ccil.SlackCollapseWarning")  # the point of the setup
+def test_the_slack_label_filter_is_a_row_setting_of_the_slack_methods(tmp_path, monkeypatch):
+    """--slack-threshold reaches CCILAugment (None: every row labels, as the authors' script), is recorded in the
+    cells, and a slack row's cells of two thresholds never mix; BC and the own-model methods do not depend on it."""
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    base = ["--task", "pendulum", "--preset", "tiny", "--methods", "ccil", "--run-dir", str(tmp_path / "run"),
+            "--cells-dir", str(tmp_path / "out" / "cells"), "--no-progress", "--eval.noise", "0",
+            "--labels.technique", "backtrack", "--labels.epsilon", "10",
+            "--dynamics.lipschitz", "slack", "--dynamics.slack-weight", "1e-6"]  # a slack that gives up every row
+    (cell,) = run_recipe(base)
+    assert cell["config"]["slack_threshold"] == 0.5 and cell["label_counts"]["discontinuous"] > 0
+    with pytest.raises(experiment.ConfigChanged, match="slack_threshold: 0.5 then, None now"):
+        run_recipe(base + ["--resume", "--slack-threshold", "None"])
+    (cell,) = run_recipe(base + ["--slack-threshold", "None"])
+    assert cell["config"]["slack_threshold"] is None and cell["label_counts"]["discontinuous"] == 0
+    assert cell["label_counts"]["accepted"] > 0
+    flat = experiment.measured_config(dataclasses.asdict(experiment.parse_config(["--task", "pendulum"])))
+    assert "slack_threshold" in experiment.comparable_settings("ccil", flat)
+    assert not {"slack_threshold"} & (experiment.comparable_settings("bc", flat).keys()
+                                      | experiment.comparable_settings("ccil-selected", flat).keys())
+
+
 def test_label_cache_of_other_demonstrations_is_rebuilt_not_served(tmp_path, monkeypatch, capsys):
     import torch
 

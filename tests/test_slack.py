@@ -9,7 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_ccil import CCILAugment
+from torchrl_ccil import CCILAugment, SlackCollapseWarning
 from torchrl_ccil.data import make_replay_buffer
 from torchrl_ccil.dynamics import DynamicsConfig, LipschitzConfig, fit_dynamics, make_regularizer
 
@@ -53,6 +53,7 @@ def test_the_authors_slack_weighs_the_bounce_rows_down_and_fits_the_rest_as_if_t
     with torch.no_grad():
         w = report.regularizer.weight(z)
     assert w[bounce].mean() < 0.2 < 0.8 < w[~bounce].mean()  # measured: 0.003 against 0.93
+    assert report.slack_weight["p50"] > 0.8 and report.slack_weight["below_half"] < 0.2  # no collapse (0.075: the wall)
     assert smooth_error(model, td, ~bounce) < 2.0 * clean_err  # measured: 1.04×
 
 
@@ -109,3 +110,21 @@ def test_sampled_slack_is_the_authors_soft_sampling_slack():
     expected = ((out - y) ** 2).mean() + 0.5 * ((s * lip).mean() + 1 - torch.exp(-0.1 * s.abs().mean()))
     torch.testing.assert_close(loss, expected)
     assert reg.trust(z) is None  # an unbounded slack says nothing about a row: no label is filtered by it
+
+
+def test_a_slack_whose_weight_is_below_most_rows_error_gives_every_row_up_and_the_fit_says_so():
+    """Ant and the drones with the authors' slack_weight 1.0 (results/table/ant/slack_collapse.json): a row whose
+    squared-error norm exceeds slack_weight is cheaper to give up than to fit; where most rows start above it, every
+    weight falls to ~0 and the model stops learning. Here: the wall's rows at a slack_weight far below their error."""
+    td, _ = wall_transitions(n=4000, seed=1)
+    rb = make_replay_buffer(td)
+    with pytest.warns(SlackCollapseWarning, match="weighs most rows below 1/2"):
+        aug = CCILAugment("backtrack", lipschitz="slack", slack_weight=1e-6,
+                          **(COMMON | {"epochs": 3})).fit(rb)
+    assert aug.report.slack_weight["p50"] < 0.5 and aug.report.slack_weight["below_half"] > 0.5
+    aug.generate(rb)
+    assert aug.counts.discontinuous > 0.5 * aug.counts.generated  # slack_threshold refuses the rows given up
+    relaxed = CCILAugment("backtrack", slack_threshold=None, dynamics=aug.dynamics, progress=False).fit(rb)
+    relaxed.report.regularizer = aug.report.regularizer
+    relaxed.generate(rb)
+    assert relaxed.counts.discontinuous == 0  # None: every row makes labels, as the authors' label script

@@ -24,6 +24,7 @@ from .labels.diagnostics import (
     ExtrapolatedActionWarning,
     ForeignTransformWarning,
     ModelSkillWarning,
+    SlackCollapseWarning,
     SolverErrorWarning,
 )
 
@@ -49,6 +50,7 @@ __all__ = [
     "LabelCounts",
     "LabelSummary",
     "ResidualMLP",
+    "SlackCollapseWarning",
     "SolverErrorWarning",
     "TransitionKeys",
     "fit_dynamics",

@@ -249,6 +249,11 @@ class DynamicsReport:
     action_range: list[list[float]] = field(default_factory=list)
     """``[low, high]``: the smallest and largest action per dim in the data. Beyond it the model has never seen
     an action, so a disturbed-action label there is the model's extrapolation (``LabelSummary.beyond_data``)."""
+    slack_weight: dict[str, float] = field(default_factory=dict)
+    """``slack`` only (empty otherwise): the learned weight ``sigmoid(λ(s, a))`` over the training rows, ``mean``,
+    ``p5``, ``p50``, ``p95`` and ``below_half`` (the share of rows the fit weighs below 1/2, what
+    ``CCILAugment(slack_threshold=0.5)`` refuses). A median below 1/2 means the fit gave up on most rows
+    (``CCILAugment.fit`` warns, :class:`~torchrl_ccil.SlackCollapseWarning`)."""
     regularizer: Any = field(default=None, repr=False, compare=False)
     """The trained regularizer (e.g. the slack network of ``slack``); not serialized."""
 
@@ -406,6 +411,18 @@ def _slack_weights(reg, net, data: TransitionTensors, chunk: int) -> torch.Tenso
         return None
     parts = [reg.weight(net.normalize_input(obs, act)) for obs, act, _ in data.chunks(chunk)]
     return torch.cat(parts) if parts else torch.zeros(0)
+
+
+def _weight_summary(w: torch.Tensor | None) -> dict[str, float]:
+    """The report's ``slack_weight`` (empty without a slack or rows)."""
+    if w is None or w.numel() == 0:
+        return {}
+    w = w.detach().float().flatten().cpu()
+    q = torch.quantile(w, torch.tensor([0.05, 0.5, 0.95])) if w.numel() <= 16_000_000 else None
+    qs = q.tolist() if q is not None else [w.kthvalue(max(1, math.ceil(p * w.numel()))).values.item()
+                                            for p in (0.05, 0.5, 0.95)]
+    return {"mean": w.mean().item(), "p5": qs[0], "p50": qs[1], "p95": qs[2],
+            "below_half": (w < 0.5).float().mean().item()}
 
 
 @torch.no_grad()
@@ -824,6 +841,7 @@ def fit_dynamics(
         with torch.no_grad():
             train_err = _prediction_errors(f, train, cfg.chunk_size)
             val_err_all = _prediction_errors(f, val, cfg.chunk_size) if len(val) else train_err
+            weights = _slack_weights(reg, net, train, cfg.chunk_size)
         ks, ka = _local_lipschitz(f, data, cfg.lipschitz_rows, cfg.seed)
     if K > 1:
         net.bake()  # the spectral clamp's exact norms, as for one model
@@ -847,6 +865,7 @@ def fit_dynamics(
         history=history,
         disagreement=spread,
         **data_ranges(data, cfg.chunk_size),
+        slack_weight=_weight_summary(weights),
         regularizer=reg,
         **_versus_no_change(f, val_err_all, val if len(val) else train, cfg.chunk_size),
     )

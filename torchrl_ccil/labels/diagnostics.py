@@ -20,6 +20,7 @@ __all__ = [
     "ExtrapolatedActionWarning",
     "ForeignTransformWarning",
     "ModelSkillWarning",
+    "SlackCollapseWarning",
     "SolverErrorWarning",
     "warn_beyond_data",
     "warn_columns_layout",
@@ -41,6 +42,10 @@ BEYOND_DATA_WARNING = 0.05
 
 class ModelSkillWarning(UserWarning):
     """The dynamics model predicts the next state hardly better than "nothing changes" (``aug.report.skill``)."""
+
+
+class SlackCollapseWarning(UserWarning):
+    """A ``slack`` fit weighed most rows near 0 (``aug.report.slack_weight``): it learned from almost none."""
 
 
 class ConstantObservationWarning(UserWarning):
@@ -94,6 +99,18 @@ def warn_model(report, stacklevel: int = 3) -> None:
             f"predicting that nothing changes (mean ‖s' − s‖ {report.no_change_error['mean']:.4g}){dims}: its labels "
             f"are the demonstrations shifted by its own error ({DOCS}#model-skill).",
             ModelSkillWarning, stacklevel=stacklevel,
+        )
+    weight = getattr(report, "slack_weight", None) or {}
+    if weight and weight["p50"] < 0.5:
+        sw = getattr(getattr(report.regularizer, "config", None), "slack_weight", None)
+        warnings.warn(
+            f"the slack fit weighs most rows below 1/2: median learned weight {weight['p50']:.2g} (p95 "
+            f"{weight['p95']:.2g}; {weight['below_half']:.0%} of the rows below 1/2). Down-weighting a row costs "
+            f"slack_weight{f' = {sw:g}' if sw is not None else ''} per unit and fitting it ‖(f − y)²‖ (normalized "
+            f"units), so where most rows' error is above slack_weight the fit gives them up, and a row weighed near 0 "
+            f"teaches the model nothing. Raise slack_weight above the rows' error norm, or choose another lipschitz "
+            f"option; with slack_threshold set, no label of those rows passes ({DOCS}#slack-collapse).",
+            SlackCollapseWarning, stacklevel=stacklevel,
         )
     dims = report.constant_observation_dims if report is not None else []
     if dims:

@@ -90,15 +90,16 @@ def check_same_config(path: Path, saved: dict | None, current: dict) -> None:
 MODEL_FREE_METHODS = ("bc", "noisebc")  # trained on the demonstrations alone: no model, no labels
 # settings only the model and its labels read (prefixes end with a dot)
 MODEL_SETTINGS = ("dynamics.", "labels.", "online_label_ratio", "filter_ensemble", "filter_threshold",
-                  "selection_file", "audit_rows", "clip_label_actions", "bound_label_states", "exclude_key")
+                  "selection_file", "audit_rows", "clip_label_actions", "bound_label_states", "exclude_key",
+                  "slack_threshold")
 
 
 NOISEBC_SETTINGS = ("bc.noisebc_scale", "bc.noisebc_mode")  # read by noisebc alone
-# the row's Lipschitz option and its numbers: ccil-unreg trains without one, ccil-selected with the bound's choice
-# (recorded by its selection_file)
+# the row's Lipschitz option and its numbers (and the slack's label filter): ccil-unreg trains without one,
+# ccil-selected with the bound's choice (recorded by its selection_file)
 LIPSCHITZ_SETTINGS = ("dynamics.lipschitz", "dynamics.L", "dynamics.lam", "dynamics.sigma", "dynamics.n_samples",
                       "dynamics.beta", "dynamics.slack_baseline", "dynamics.slack_weight", "dynamics.slack_hidden",
-                      "dynamics.jacobian_rows")
+                      "dynamics.jacobian_rows", "slack_threshold")
 OWN_MODEL_METHODS = ("ccil-unreg", "ccil-selected")
 
 

@@ -146,6 +146,9 @@ class Config:
     """never write a label whose state lies outside the env's observation box (CCILAugment's state_bounds; on
     MetaWorld 0.6-2.4 % of the configs' labels hold a gripper opening beyond it; off by default: the table's
     configs predate it)"""
+    slack_threshold: float | None = 0.5
+    """with a slack model (--dynamics.lipschitz slack): no label from a row whose learned weight fell below this
+    (CCILAugment's slack_threshold); None: every row makes labels, as the authors' label script"""
     online_label_ratio: int = 1
     """labels per expert row in each sampled batch for ccil-online"""
     filter_ensemble: int = 5

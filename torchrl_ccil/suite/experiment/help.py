@@ -26,7 +26,7 @@ GROUPS = {
             "logger", "progress", "labels_only"],
     "data": ["dataset", "env", "num_trajectories", "demo_seed", "select_seeds", "exclude_key", "audit_rows"],
     "labels": ["labels.technique", "labels.solver", "labels.epsilon", "labels.num_labels", "labels.delta",
-               "clip_label_actions", "bound_label_states"],
+               "clip_label_actions", "bound_label_states", "slack_threshold"],
     "dynamics model": ["dynamics.hidden_sizes", "dynamics.lipschitz", "dynamics.L", "dynamics.lam", "dynamics.sigma",
                        "dynamics.epochs", "dynamics.batch_size", "dynamics.lr"],
     "methods' own settings": ["online_label_ratio", "filter_ensemble", "filter_threshold", "selection_file"],

@@ -110,7 +110,7 @@ class Seed:
             aug = CCILAugment(**labels, seed=self.seed, progress=cfg.progress, logger=logger,
                               device=cfg.dynamics.device, exclude_key=cfg.exclude_key or None,
                               action_bounds=self.label_action_bounds(), state_bounds=self.label_state_bounds(),
-                              **dyn)
+                              slack_threshold=cfg.slack_threshold, **dyn)
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 if cfg.preset == "tiny":  # a smoke test's one-epoch model is not meant to predict
@@ -130,6 +130,8 @@ class Seed:
         cfg = self.cfg
         parts = [dyn, dataclasses.asdict(cfg.labels), cfg.num_trajectories, cfg.demo_seed, cfg.audit_rows,
                  cfg.exclude_key, cfg.clip_label_actions, cfg.bound_label_states]
+        if cfg.slack_threshold != 0.5:  # the default's caches keep their names (written before the option)
+            parts.append(["slack_threshold", cfg.slack_threshold])
         if kind == "ens":
             parts.append([cfg.filter_ensemble, cfg.filter_threshold])
         if kind == "sel":

@@ -13,8 +13,19 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-if os.environ.get("PYTEST_XDIST_WORKER"):
+XDIST = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+if XDIST:
     torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread_per_worker():
+    """Back to one thread after each test: the recipe and ``ccil-report`` run in-process and set one thread per
+    core, and every later test of that worker then ran two threads beside the other worker's (measured: the
+    dynamics tests' fixture took 64 s instead of 3 s after the diagnose file's report ran on the same worker)."""
+    yield
+    if XDIST and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
 
 # Test files by decreasing measured cost (`pytest --durations=0`, 2026-12-20). `--dist loadfile` hands each worker
 # whole files in collection order (`--no-loadscope-reorder` in pyproject.toml; by default xdist orders files by
@@ -122,4 +133,7 @@ def load_recipe(name: str):
 def run_recipe(argv: list[str]):
     """``recipes/bc_ccil.py``'s ``main(argv)``, in this process, its cells one after another (``--jobs 1``: the
     tests already fill the cores, and a child process per cell costs its start), unless the test asks."""
-    return load_recipe("bc_ccil").main(argv if any(a.startswith("--jobs") for a in argv) else [*argv, "--jobs", "1"])
+    argv = argv if any(a.startswith("--jobs") for a in argv) else [*argv, "--jobs", "1"]
+    if XDIST and not any(a.startswith("--threads") for a in argv):  # one core per worker
+        argv = [*argv, "--threads", "1"]
+    return load_recipe("bc_ccil").main(argv)

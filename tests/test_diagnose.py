@@ -65,7 +65,8 @@ def test_ccil_report_on_a_dataset_and_on_a_task(tmp_path, monkeypatch):
     from torchrl_ccil.suite.ccil_report import main, report
 
     monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
-    d = report(["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "p"), "--no-progress"])
+    d = report(["--task", "pendulum", "--preset", "tiny", "--run-dir", str(tmp_path / "p"), "--no-progress",
+                "--threads", "1"])
     assert {s.name: s for s in d.signals}["audit gap"].value is not None
     saved = json.loads((tmp_path / "p" / "report.json").read_text())
     assert saved["task"] == "pendulum" and [s["name"] for s in saved["signals"]] == NAMES
@@ -76,7 +77,7 @@ def test_ccil_report_on_a_dataset_and_on_a_task(tmp_path, monkeypatch):
     before = set(TASKS)
     try:
         assert main(["--dataset", str(tmp_path / "rb"), "--env", "Pendulum-v1", "--preset", "tiny", "--run-dir",
-                     str(tmp_path / "d"), "--no-progress"]) == 0
+                     str(tmp_path / "d"), "--no-progress", "--threads", "1"]) == 0
     finally:
         for name in set(TASKS) - before:
             TASKS.pop(name)

@@ -28,7 +28,6 @@ give differs in two ways that matter to CCIL, fixed by :func:`convert_offline_da
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -121,18 +120,15 @@ def convert_offline_dataset(td: TensorDictBase, source: str) -> TensorDict:
 def load_external_dataset(
     name: str, *, root: str | os.PathLike | None = None, download: bool = True
 ) -> TensorDict:
-    """``"d4rl:<id>"`` / ``"minari:<id>"`` through ``torchrl.data.datasets.load_dataset``, converted.
+    """``"d4rl:<id>"`` / ``"minari:<id>"`` as checked transitions: :func:`~torchrl_ccil.data.open_dataset`'s data.
 
-    ``root`` is TorchRL's dataset root (default ``~/.cache/torchrl/{d4rl,minari}``); a
-    dataset already processed there loads offline (``download=False``).
+    Kept for callers of 0.1; ``open_dataset`` also says where the data came from (``DatasetInfo``) and reads
+    HDF5 files and dumped buffers. ``root`` is TorchRL's dataset root (default ``~/.cache/torchrl/{d4rl,minari}``);
+    a dataset already processed there loads offline (``download=False``).
     """
     source, _, dataset_id = name.partition(":")
     if source not in EXTERNAL_SOURCES or not dataset_id:
         raise OptionError(f"expected 'd4rl:<dataset id>' or 'minari:<dataset id>', got {name!r}.")
-    kwargs = {} if root is None else {"root": str(Path(root))}
-    if source == "d4rl":
-        kwargs["direct_download"] = True  # D4RL's own files, without the d4rl package
-    from torchrl.data.datasets import load_dataset  # TorchRL's registry of dataset prefixes
+    from .datasets import open_dataset  # the one reader (it imports this module's converter)
 
-    rb = load_dataset(name, batch_size=1, download=download, **kwargs)
-    return convert_offline_dataset(rb.storage[:], source)
+    return open_dataset(name, root=root, download=download)[0]

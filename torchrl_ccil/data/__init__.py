@@ -5,8 +5,8 @@ Part of the core: it knows no task (demonstrations by task name are :func:`torch
 
 from . import transitions as _transitions
 from .cache import default_cache_dir, memmap_cached
-from .datasets import DatasetInfo, load_dumped_buffer, load_hdf5_dataset, open_dataset
-from .external import convert_offline_dataset, load_external_dataset
+from .datasets import DatasetInfo, load_dumped_buffer, load_external_dataset, load_hdf5_dataset, open_dataset
+from .external import convert_offline_dataset
 from .trajectories import (
     load_pickle_trajectories,
     make_replay_buffer,

@@ -45,10 +45,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..validation import OptionError
-from .external import convert_offline_dataset
+from .external import EXTERNAL_SOURCES, convert_offline_dataset
 from .transitions import NEXT_STEP_COUNT_KEY, STEP_COUNT_KEY, TransitionError, check_episode_boundaries
 
-__all__ = ["DatasetInfo", "load_dumped_buffer", "load_hdf5_dataset", "open_dataset"]
+__all__ = ["DatasetInfo", "load_dumped_buffer", "load_external_dataset", "load_hdf5_dataset", "open_dataset"]
 
 HDF5_SUFFIXES = (".hdf5", ".h5")
 
@@ -346,3 +346,18 @@ def _hdf5_rows(path: Path) -> int:
 
     with h5py.File(path, "r") as f:
         return int(f["observations"].shape[0])
+
+
+def load_external_dataset(
+    name: str, *, root: str | os.PathLike | None = None, download: bool = True
+) -> TensorDict:
+    """``"d4rl:<id>"`` / ``"minari:<id>"`` as checked transitions: :func:`~torchrl_ccil.data.open_dataset`'s data.
+
+    Kept for callers of 0.1; ``open_dataset`` also says where the data came from (``DatasetInfo``) and reads
+    HDF5 files and dumped buffers. ``root`` is TorchRL's dataset root (default ``~/.cache/torchrl/{d4rl,minari}``);
+    a dataset already processed there loads offline (``download=False``).
+    """
+    source, _, dataset_id = name.partition(":")
+    if source not in EXTERNAL_SOURCES or not dataset_id:
+        raise OptionError(f"expected 'd4rl:<dataset id>' or 'minari:<dataset id>', got {name!r}.")
+    return open_dataset(name, root=root, download=download)[0]

@@ -27,15 +27,13 @@ give differs in two ways that matter to CCIL, fixed by :func:`convert_offline_da
 
 from __future__ import annotations
 
-import os
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..validation import OptionError
 from .transitions import TransitionError, check_episode_boundaries
 
-__all__ = ["EXTERNAL_SOURCES", "convert_offline_dataset", "load_external_dataset"]
+__all__ = ["EXTERNAL_SOURCES", "convert_offline_dataset"]
 
 EXTERNAL_SOURCES = ("d4rl", "minari")
 _FLAGS = ("done", "terminated", "truncated")
@@ -115,20 +113,3 @@ def convert_offline_dataset(td: TensorDictBase, source: str) -> TensorDict:
     )
     check_episode_boundaries(out, f"{source} dataset")
     return out
-
-
-def load_external_dataset(
-    name: str, *, root: str | os.PathLike | None = None, download: bool = True
-) -> TensorDict:
-    """``"d4rl:<id>"`` / ``"minari:<id>"`` as checked transitions: :func:`~torchrl_ccil.data.open_dataset`'s data.
-
-    Kept for callers of 0.1; ``open_dataset`` also says where the data came from (``DatasetInfo``) and reads
-    HDF5 files and dumped buffers. ``root`` is TorchRL's dataset root (default ``~/.cache/torchrl/{d4rl,minari}``);
-    a dataset already processed there loads offline (``download=False``).
-    """
-    source, _, dataset_id = name.partition(":")
-    if source not in EXTERNAL_SOURCES or not dataset_id:
-        raise OptionError(f"expected 'd4rl:<dataset id>' or 'minari:<dataset id>', got {name!r}.")
-    from .datasets import open_dataset  # the one reader (it imports this module's converter)
-
-    return open_dataset(name, root=root, download=download)[0]

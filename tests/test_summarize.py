@@ -49,6 +49,19 @@ def test_glance_row_pairs_seeds_and_gives_the_verdict(summarize):
     assert "Code of the cells: abcdef1234: 9." in table
 
 
+def test_the_readme_verdict_list_is_rewritten_between_its_markers_only(summarize):
+    for seed, (bc, ccil) in {40: (100.0, 130.0), 41: (110.0, 150.0), 42: (90.0, 100.0)}.items():
+        for method, r in (("bc", bc), ("noisebc", bc), ("ccil", ccil)):
+            write_cell(summarize.HERE, "hopper", seed, method, {"0.0": r, "0.01": r, "0.03": r})
+    readme = summarize.ROOT / "README.md"
+    readme.write_text(f"# x\nbefore\n{summarize.README_START}\n- stale\n{summarize.README_END}\nafter\n")
+    summarize.main()
+    text = readme.read_text()
+    assert text.startswith("# x\nbefore\n") and text.endswith(f"{summarize.README_END}\nafter\n")
+    assert "- stale" not in text and "- *unresolved* (seeds so far): hopper (3)." in text
+    assert "- *helps*: no row yet." in text
+
+
 def test_glance_means_are_over_the_seeds_all_compared_methods_share(summarize):
     """Walker2d's BC once included a seed CCIL lacked; every mean compared at a glance is over shared seeds."""
     here = summarize.HERE

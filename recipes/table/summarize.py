@@ -649,6 +649,35 @@ def moved(text: str) -> str:
     return text
 
 
+README_START, README_END = "<!-- verdicts: written by recipes/table/summarize.py -->", "<!-- /verdicts -->"
+
+
+def readme_verdict_lines(verdicts: dict) -> list[str]:
+    """The README's results list: one line per verdict, the rows and their paired CCIL − BC at the headline level."""
+    def one(t: str, v: dict) -> str:
+        unit = " pts" if v["unit"] == "success points" else ""
+        return f"{t} ({v['mean']:+.0f}{unit} [{v['lo']:+.0f}, {v['hi']:+.0f}], {v['seeds']} seeds)"
+    lines = []
+    for word in ("helps", "hurts", "level"):
+        rows = [one(t, v) for t, v in verdicts.items() if v["word"] == word]
+        lines.append(f"- *{word}*: " + ("; ".join(rows) if rows else "no row yet") + ".")
+    rows = [f"{t} ({v['seeds']})" for t, v in verdicts.items() if v["word"] == "unresolved"]
+    if rows:
+        lines.append(f"- *unresolved* (seeds so far): {', '.join(rows)}.")
+    return lines
+
+
+def readme_verdicts(verdicts: dict) -> None:
+    """Rewrite the README's list between its markers (left alone where the README has none)."""
+    path = ROOT / "README.md"
+    text = path.read_text() if path.exists() else ""
+    if README_START not in text or README_END not in text:
+        return
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    path.write_text(head + README_START + "\n" + "\n".join(readme_verdict_lines(verdicts)) + "\n" + README_END + tail)
+
+
 def main() -> None:
     summaries = {t: summarize_task(t) for t in dict.fromkeys(TABLE1 + REST + ALL_TASKS)
                  if (HERE / t / "cells").exists()}
@@ -671,7 +700,8 @@ def main() -> None:
         "recorded). The paper's protocol (seeds 40–49 of every method) stays available as `campaign.py "
         "--protocol paper`, priced below. Returns: mean ± sample std over seeds of each seed's mean episode "
         "return; success rates (in parentheses) where the task defines one. The slack rows' cells made with 0.1's "
-        "`slack` are kept apart (`results/table/cells_slack_v0.md`).",
+        "`slack` are kept apart (`results/table/cells_slack_v0.md`), and so are Ant's first CCIL cells, which held no "
+        "label (`results/table/cells_no_labels.md`).",
         "",
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
         "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "
@@ -709,6 +739,7 @@ def main() -> None:
             scale = 100.0 if v["unit"] == "success points" else abs(expert["return_mean"]) if expert else None
             out[t] = v | {"relative": v["mean"] / scale if scale else None}
     (HERE / "verdicts.json").write_text(json.dumps(out, indent=1) + "\n")
+    readme_verdicts(out)
     print(f"wrote results/table.md ({sum(len(s['cells']) for s in summaries.values())} cells)")
 
 

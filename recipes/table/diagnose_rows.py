@@ -115,13 +115,17 @@ def write_page(tasks: list[str]) -> None:
         short = "unlikely" if bad else "no reason against"
         lines.append(f"| {t} | {short} | {', '.join(bad) or '–'} | {cells} | {table_kept} | {measured} | {diff} | "
                      f"{v['seeds'] if v else 0} |")
+    measured = [t for t in reports if rel.get(t) is not None]
+    extreme = max(measured, key=lambda t: abs(rel[t])) if measured else None  # dominates any group it is in
+    seeds = sorted(verdicts[t]["seeds"] for t in measured)
     lines += ["", "## Which signals go with the outcome", "",
               "For each signal: the rows it judges *bad* (or *warn*) against the rows it judges *ok*, and the mean "
-              "relative CCIL − BC of each group (rows with a measured verdict only). With one to four seeds a row, "
+              "relative CCIL − BC of each group (rows with a measured verdict only). With "
+              f"{f'{seeds[0]}–{seeds[-1]}' if seeds else 'no'} seeds a row, "
               "most verdicts are *unresolved*: this compares the groups' mean differences, not resolved outcomes, and "
-              "each reading is repeated without the row of the largest difference (racing, whose −43 success "
-              "points dominate any group it is in). A reading that holds both ways goes with the outcome on these "
-              "rows; one that flips does not show it.", "",
+              f"each reading is repeated without the row of the largest difference ({extreme}, relative "
+              f"{_value(rel[extreme]) if extreme else '–'}, which dominates any group it is in). A reading that holds "
+              "both ways goes with the outcome on these rows; one that flips does not show it.", "",
               "| signal | flagged rows (mean relative CCIL − BC) | passed rows (mean) | reads as |",
               "|---|---|---|---|"]
     goes, not_shown = [], []
@@ -145,18 +149,18 @@ def write_page(tasks: list[str]) -> None:
                 return flagged, passed, mf, mp, f"flagged rows do better by {mf - mp:.2f}"
             return flagged, passed, mf, mp, f"within ±{BAND} of each other"
 
-        measured = [t for t in reports if rel.get(t) is not None]
         flagged, passed, mf, mp, reads = reading(measured)
-        extreme = max(measured, key=lambda t: abs(rel[t])) if measured else None  # f1tenth's −43 points
         reads += f"; without {extreme}: {reading([t for t in measured if t != extreme])[4]}" if extreme else ""
         lines.append(f"| {n} | {len(flagged)}: {_value(mf)} ({', '.join(flagged) or '–'}) | {len(passed)}: "
                      f"{_value(mp)} | {reads} |")
         both = reads.count("flagged rows do worse") == 2
         (goes if both else not_shown).append(n)
-    lines += ["", f"**Reading.** Go with the outcome on these rows (flagged rows do worse, with and without racing): "
-              f"{', '.join(goes) or 'none'}. Do not show it (within the band, too few rows, or reversed): "
-              f"{', '.join(not_shown) or 'none'}. Twenty rows at one to four seeds each are evidence for a threshold, "
-              "not a validation of it; the drone rows have no cells yet.",
+    without = [t for t in tasks if t in reports and t not in measured]
+    lines += ["", f"**Reading.** Go with the outcome on these rows (flagged rows do worse, with and without "
+              f"{extreme}): {', '.join(goes) or 'none'}. Do not show it (within the band, too few rows, or reversed): "
+              f"{', '.join(not_shown) or 'none'}. {len(measured)} rows at "
+              f"{f'{seeds[0]}–{seeds[-1]}' if seeds else 'no'} seeds each are evidence for a threshold, not a "
+              f"validation of it" + (f"; no measured verdict yet: {', '.join(without)}." if without else "."),
               "", "Figures: `results/report/<row>.png`; the reports themselves: `results/report/<row>.json`."]
     (ROOT / "results" / "diagnose.md").write_text("\n".join(lines) + "\n")
     print(f"wrote results/diagnose.md ({len(reports)} reports)")

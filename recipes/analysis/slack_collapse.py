@@ -12,7 +12,9 @@ This script fits the authors' loss twice on the task's demonstrations and prints
 
 - ``authors``: written here from the equations, as their code trains (inputs and targets scaled by mean absolute
   deviation, the weight network on raw inputs, one Adam over both networks at lr 1e-3, no early stopping);
-- ``authors-normalized-lambda``: the same with the weight network on normalized inputs, as this library's.
+- ``authors-normalized-lambda``: the same with the weight network on normalized inputs, as this library's;
+- ``library``: this library's own fit (``fit_dynamics`` with the row's config, ``--epochs`` at most, its early
+  stopping), its ``report.slack_weight`` and skill.
 
 Writes ``results/table/<task>/slack_collapse.json``. The library's own fit reports the same numbers as
 ``aug.report.slack_weight`` and warns (``SlackCollapseWarning``).
@@ -31,6 +33,8 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
 
+from torchrl_ccil.data import TransitionKeys  # noqa: E402
+from torchrl_ccil.dynamics import fit_dynamics  # noqa: E402
 from torchrl_ccil.suite.experiment import expert_transitions, parse_cli  # noqa: E402
 
 # ---------------------------------------------------------------- config
@@ -50,6 +54,8 @@ REPORT_AT = sorted({0, 1, 2, 5, 10, 20, 50, 100, 150, args.epochs - 1} & set(ran
 expert = expert_transitions(cfg, progress=False)
 if args.max_rows:
     expert = expert[: args.max_rows]
+if cfg.exclude_key and cfg.exclude_key in expert.keys():  # rows the row's config keeps out of the fit (drone resets)
+    expert = expert[~expert[cfg.exclude_key].reshape(-1).bool()]
 s, a = expert["observation"].float(), expert["action"].float()
 step = expert["next", "observation"].float() - s
 n = s.shape[0]
@@ -111,12 +117,33 @@ def fit(variant: str) -> list[dict]:
     return rows
 
 
+def library_fit() -> list[dict]:
+    """This library's fit of the row's dynamics config, at most ``--epochs`` epochs."""
+    import dataclasses
+    import warnings
+
+    config = dataclasses.replace(dyn, epochs=args.epochs, progress=False, checkpoint=None)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the numbers below say what the warnings would
+        _, report = fit_dynamics(expert, config, keys=TransitionKeys(exclude=cfg.exclude_key or None))
+    w = report.slack_weight
+    row = {"epoch": report.epochs_run - 1, "best_epoch": report.best_epoch, "skill": report.skill,
+           "weight_p5": w.get("p5"), "weight_p50": w.get("p50"), "weight_p95": w.get("p95"),
+           "below_half": w.get("below_half"), "seconds": time.perf_counter() - t0}
+    print(f"[slack_collapse] {args.task} {'library':26s} {report.epochs_run} epochs (best {report.best_epoch}): "
+          f"skill {report.skill:+.3f}, weight p5/p50/p95 {w.get('p5', float('nan')):.2g} / "
+          f"{w.get('p50', float('nan')):.2g} / {w.get('p95', float('nan')):.2g} "
+          f"({w.get('below_half', float('nan')):.0%} below 1/2)", flush=True)
+    return [row]
+
+
 result = {"task": args.task, "seed": args.seed, "rows": n, "slack_weight": dyn.slack_weight,
           "hidden_sizes": list(dyn.hidden_sizes), "batch_size": dyn.batch_size, "epochs": args.epochs,
           "command": "python recipes/analysis/slack_collapse.py " + " ".join(
               f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out"),
           "machine": f"{platform.machine()}, 1 thread, torch {torch.__version__}",
-          "fits": {v: fit(v) for v in ("authors", "authors-normalized-lambda")}}
+          "fits": {**{v: fit(v) for v in ("authors", "authors-normalized-lambda")}, "library": library_fit()}}
 out = Path(args.out or Path(__file__).resolve().parents[2] / "results" / "table" / args.task / "slack_collapse.json")
 out.parent.mkdir(parents=True, exist_ok=True)
 out.write_text(json.dumps(result, indent=1) + "\n")

@@ -122,6 +122,8 @@ def test_a_slack_whose_weight_is_below_most_rows_error_gives_every_row_up_and_th
         aug = CCILAugment("backtrack", lipschitz="slack", slack_weight=1e-6,
                           **(COMMON | {"epochs": 3})).fit(rb)
     assert aug.report.slack_weight["p50"] < 0.5 and aug.report.slack_weight["below_half"] > 0.5
+    skill = {s.name: s for s in aug.diagnose(rb).signals}["model skill"]
+    assert "the slack fit gave most rows up" in skill.reading  # the report says why such a model learned little
     aug.generate(rb)
     assert aug.counts.discontinuous > 0.5 * aug.counts.generated  # slack_threshold refuses the rows given up
     relaxed = CCILAugment("backtrack", slack_threshold=None, dynamics=aug.dynamics, progress=False).fit(rb)

@@ -232,12 +232,17 @@ def diagnose(aug, rb, *, ground_truth: Callable | None = None, max_source_rows: 
     val = report.val_error.get("mean") if report.val_error else None
     no_change = report.no_change_error.get("mean") if report.no_change_error else None
     ratio = val / no_change if val is not None and no_change else None
+    reading = ("the model predicts the motion" if ratio is not None and ratio < 0.5 else
+               "hardly better than 'nothing changes': labels are the data shifted by the model's error"
+               if ratio is not None and ratio >= 0.9 else "the model predicts part of the motion")
+    weight = getattr(report, "slack_weight", None) or {}
+    if weight and weight["p50"] < 0.5:  # why such a model learned little (SlackCollapseWarning)
+        reading += f"; the slack fit gave most rows up (median weight {weight['p50']:.2g})"
     signals.append(Signal("model skill", ratio, "validation ε ÷ data step: < 0.5 ok, ≥ 0.9 bad",
-                          _judge(ratio, lambda r: r < 0.5, lambda r: r >= 0.9),
-                          "the model predicts the motion" if ratio is not None and ratio < 0.5 else
-                          "hardly better than 'nothing changes': labels are the data shifted by the model's error"
-                          if ratio is not None and ratio >= 0.9 else "the model predicts part of the motion"))
+                          _judge(ratio, lambda r: r < 0.5, lambda r: r >= 0.9), reading))
     details["skill_by_dim"] = list(report.skill_by_dim or [])
+    if weight:
+        details["slack_weight"] = dict(weight)
 
     counts = aug.counts.to_dict()
     kept = counts["accepted"] / counts["generated"] if counts.get("generated") else None

@@ -62,6 +62,20 @@ def test_the_readme_verdict_list_is_rewritten_between_its_markers_only(summarize
     assert "- *helps*: no row yet." in text
 
 
+def test_a_reason_read_at_fewer_seeds_than_the_row_has_says_so(summarize):
+    for seed, (bc, ccil) in {40: (100.0, 130.0), 41: (110.0, 150.0), 42: (90.0, 100.0)}.items():
+        for method, r in (("bc", bc), ("noisebc", bc), ("ccil", ccil)):
+            write_cell(summarize.HERE, "hopper", seed, method, {"0.0": r, "0.01": r, "0.03": r})
+    (summarize.HERE / "reasons.json").write_text(json.dumps({"hopper": {"text": "why", "seeds": 2}}))
+    summarize.main()
+    row = next(line for line in (summarize.ROOT / "results" / "table.md").read_text().splitlines()
+               if line.startswith("| hopper | 0.01 |"))
+    assert row.endswith("| why *(read at 2 seeds; the row has 3 now)* |")
+    (summarize.HERE / "reasons.json").write_text(json.dumps({"hopper": {"text": "why", "seeds": 3}}))
+    summarize.main()
+    assert "| why |" in (summarize.ROOT / "results" / "table.md").read_text()
+
+
 def test_glance_means_are_over_the_seeds_all_compared_methods_share(summarize):
     """Walker2d's BC once included a seed CCIL lacked; every mean compared at a glance is over shared seeds."""
     here = summarize.HERE

@@ -473,9 +473,20 @@ def verdict(task: str, s: dict) -> dict | None:
 
 
 def reasons() -> dict:
-    """The measured reason, one sentence and a link, for each row where CCIL does not help (hand-written data)."""
+    """The measured reason, one sentence and a link, for each row where CCIL does not help (hand-written data):
+    a string, or ``{"text": ..., "seeds": N}`` for a reason whose numbers were read at N paired seeds."""
     path = HERE / "reasons.json"
     return json.loads(path.read_text()) if path.exists() else {}
+
+
+def reason_note(reason, seeds: int) -> str:
+    """The reason as the table shows it: one read at fewer seeds than the row has now says so."""
+    if reason is None:
+        return "not measured yet"
+    if isinstance(reason, str):
+        return reason
+    text, at = reason["text"], reason.get("seeds")
+    return text if at is None or at == seeds else f"{text} *(read at {at} seeds; the row has {seeds} now)*"
 
 
 def glance_lines(summaries) -> list[str]:
@@ -520,7 +531,7 @@ def glance_lines(summaries) -> list[str]:
                 else f"{v['mean']:+.1f} ({v['seeds']})")
         if idx:
             diff += " pts"
-        note = "" if v["word"] == "helps" else why.get(task, "not measured yet")
+        note = "" if v["word"] == "helps" else reason_note(why.get(task), v["seeds"])
         words[v["word"]].append(task)
         lines.append(f"| {task} | {n} | {len(three)} | " + " | ".join(cols) + f" | {diff} | *{v['word']}* | {note} |")
     lines += ["", "Rows by verdict: " + "; ".join(f"*{w}* {len(ts)} ({', '.join(ts)})"

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_ccil.suite.experiment.cells import comparable_settings
-from torchrl_ccil.suite.table import REST, TABLE1, protocol
+from torchrl_ccil.suite.table import REST, ROWS, TABLE1, protocol
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = ROOT / "results" / "table"  # the cells, and the tables and figures made from them
@@ -401,6 +401,9 @@ def cost_lines(summaries) -> list[str]:
     configs = HERE.parents[1] / "recipes" / "configs"
     for task in dict.fromkeys(t for fam in FAMILIES.values() for t in fam):
         if not (configs / f"{task}.json").exists():
+            continue
+        if task not in ROWS:  # a task the protocol does not run (dmc-walker-walk: no trained expert yet)
+            lines.append(f"| {task} | – | – | – | – | not in the protocol (`torchrl_ccil/suite/table.py`) |")
             continue
         s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}, "prefit": {}}
         done, want, hours, shown, source = remaining_hours(task, s, est, "table")

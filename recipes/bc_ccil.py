@@ -110,11 +110,8 @@ def main(argv=None) -> list[dict]:
     cfg = parse_cli(argv, config_dir=CONFIG_DIR, description=__doc__.split("\n")[0])  # --help: one line a flag
     threads, why = choose_threads(cfg.threads)
     torch.set_num_threads(threads)
-    if (cfg.jobs or os.cpu_count() or 1) > 1:  # the cells run in child processes, one thread each
-        print(f"[bc_ccil] {threads} torch thread{'s' * (threads > 1)} here for the demonstrations and the expert's "
-              f"score; the cells run one thread each in their own processes (--jobs 1: all here)", flush=True)
-    else:
-        print(f"[bc_ccil] {threads} torch thread{'s' * (threads > 1)} ({why})", flush=True)
+    # this process's threads; cells run side by side say so where they start ("N cells on J processes, one thread each")
+    print(f"[bc_ccil] {threads} torch thread{'s' * (threads > 1)} in this process ({why})", flush=True)
     run_dir = Path(cfg.run_dir or f"runs/bc_ccil/{cfg.task}-{cfg.preset}")
     cells_dir = Path(cfg.cells_dir or run_dir / "cells")
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -23,17 +23,18 @@ Writes ``results/table/<task>/slack_collapse.json``. The library's own fit repor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
 import time
+import warnings
 from pathlib import Path
 
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 
 import torch  # noqa: E402
 
-from torchrl_ccil.data import TransitionKeys  # noqa: E402
 from torchrl_ccil.dynamics import fit_dynamics  # noqa: E402
 from torchrl_ccil.suite.experiment import expert_transitions, parse_cli  # noqa: E402
 
@@ -118,15 +119,12 @@ def fit(variant: str) -> list[dict]:
 
 
 def library_fit() -> list[dict]:
-    """This library's fit of the row's dynamics config, at most ``--epochs`` epochs."""
-    import dataclasses
-    import warnings
-
+    """This library's fit of the row's dynamics config, at most ``--epochs`` epochs (on the same rows)."""
     config = dataclasses.replace(dyn, epochs=args.epochs, progress=False, checkpoint=None)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the numbers below say what the warnings would
-        _, report = fit_dynamics(expert, config, keys=TransitionKeys(exclude=cfg.exclude_key or None))
+        _, report = fit_dynamics(expert, config)
     w = report.slack_weight
     row = {"epoch": report.epochs_run - 1, "best_epoch": report.best_epoch, "skill": report.skill,
            "weight_p5": w.get("p5"), "weight_p50": w.get("p50"), "weight_p95": w.get("p95"),

@@ -387,11 +387,11 @@ def load_transitions(
     return TransitionTensors(obs, act, nxt, index)
 
 
-def _percentiles(x: torch.Tensor) -> dict[str, float]:
+def _percentiles(x: torch.Tensor, percentiles: tuple[int, ...] = PERCENTILES) -> dict[str, float]:
     x = x.detach().float().flatten().cpu()
     out = {"mean": x.mean().item()}
-    qs = torch.quantile(x, torch.tensor([p / 100 for p in PERCENTILES])) if x.numel() <= 16_000_000 else None
-    for i, p in enumerate(PERCENTILES):
+    qs = torch.quantile(x, torch.tensor([p / 100 for p in percentiles])) if x.numel() <= 16_000_000 else None
+    for i, p in enumerate(percentiles):
         if qs is not None:
             out[f"p{p}"] = qs[i].item()
         else:
@@ -417,12 +417,7 @@ def _weight_summary(w: torch.Tensor | None) -> dict[str, float]:
     """The report's ``slack_weight`` (empty without a slack or rows)."""
     if w is None or w.numel() == 0:
         return {}
-    w = w.detach().float().flatten().cpu()
-    q = torch.quantile(w, torch.tensor([0.05, 0.5, 0.95])) if w.numel() <= 16_000_000 else None
-    qs = q.tolist() if q is not None else [w.kthvalue(max(1, math.ceil(p * w.numel()))).values.item()
-                                            for p in (0.05, 0.5, 0.95)]
-    return {"mean": w.mean().item(), "p5": qs[0], "p50": qs[1], "p95": qs[2],
-            "below_half": (w < 0.5).float().mean().item()}
+    return _percentiles(w, (5, 50, 95)) | {"below_half": (w < 0.5).float().mean().item()}
 
 
 @torch.no_grad()

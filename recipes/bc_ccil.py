@@ -57,6 +57,7 @@ from torchrl_ccil.suite.experiment import (  # noqa: E402
     Seed,
     check_row,
     choose_threads,
+    demos_digest,
     estimate_minutes,
     expert_transitions,
     make_logger,
@@ -143,7 +144,8 @@ def main(argv=None) -> list[dict]:
     current = measured_config(dataclasses.asdict(cfg))
     rewritten = set() if cfg.resume else {cells_dir / f"{cfg.task}_s{s}_{m}.json"
                                           for s in cfg.seeds for m in cfg.methods}
-    check_row(cells_dir, current, rewritten)  # every cell the row keeps, whichever seeds this run covers
+    # every cell the row keeps, whichever seeds this run covers: one configuration, one set of demonstrations
+    check_row(cells_dir, current, rewritten, demos=demos_digest(expert))
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
     code = code_version(Path(__file__).resolve().parent)  # the checkout this recipe runs from (a frozen worktree)
     if cfg.labels_only:

@@ -170,6 +170,12 @@ def test_cells_of_two_configurations_never_share_a_row(tmp_path, monkeypatch):
         run_recipe(base + ["--resume", "--bc.max-steps", "300"])
     (again,) = run_recipe(base + ["--bc.max-steps", "300"])  # re-measuring the row's only cell is allowed
     assert again["config"]["bc.max_steps"] == 300
+    # the same settings on other demonstrations (a re-collected cache, another dataset file): refused as well
+    assert again["demos"] == experiment.demos_digest(experiment.expert_transitions(
+        experiment.parse_config(base + ["--bc.max-steps", "300"]), progress=False))
+    path.write_text(json.dumps(again | {"demos": "0" * 40}))
+    with pytest.raises(experiment.ConfigChanged, match="other demonstrations \\(sha1 0000000000 then"):
+        run_recipe(base + ["--resume", "--bc.max-steps", "300"])
 
 
 @pytest.mark.filterwarnings("ignore::torchrl_ccil.SlackCollapseWarning")  # the point of the setup

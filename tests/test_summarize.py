@@ -20,7 +20,7 @@ def summarize(tmp_path, monkeypatch):
     return mod
 
 
-def write_cell(here, task, seed, method, returns, config=None, code=None):
+def write_cell(here, task, seed, method, returns, config=None, code=None, demos=None):
     cells = here / task / "cells"
     cells.mkdir(parents=True, exist_ok=True)
     ev = {n: {"return_mean": r, "return_std": 0.0, "success_rate": None, "episodes": 1, "returns": [r]}
@@ -29,6 +29,8 @@ def write_cell(here, task, seed, method, returns, config=None, code=None):
             "config": config or {"labels.delta": 0.1}}
     if code:
         cell["code"] = code
+    if demos:
+        cell["demos"] = demos
     (cells / f"{task}_s{seed}_{method}.json").write_text(json.dumps(cell))
 
 
@@ -123,6 +125,20 @@ def test_a_row_of_two_configurations_is_refused(summarize):
     write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0}, config={"labels.delta": 0.1})
     write_cell(here, "hopper", 41, "ccil", {"0.0": 1.0}, config={"labels.delta": 0.3})
     with pytest.raises(SystemExit, match="labels.delta"):
+        summarize.main()
+
+
+def test_a_row_measured_on_two_sets_of_demonstrations_is_refused(summarize):
+    """Same settings, other inputs (a re-collected demo cache): the cells say so by their digest, and the row is
+    refused; cells from before the digest was recorded say nothing and pass."""
+    here = summarize.HERE
+    write_cell(here, "hopper", 40, "bc", {"0.0": 1.0}, demos="a" * 40)
+    write_cell(here, "hopper", 41, "bc", {"0.0": 1.0})
+    summarize.main()
+    assert "Inputs of the cells: demonstrations aaaaaaaaaa: 1; not recorded: 1;" in (
+        summarize.ROOT / "results" / "table.md").read_text()
+    write_cell(here, "hopper", 42, "ccil", {"0.0": 1.0}, demos="b" * 40)
+    with pytest.raises(SystemExit, match=r"2 sets of demonstrations \(sha1 aaaaaaaaaa: s40 bc; sha1 bbbbbbbbbb: s42"):
         summarize.main()
 
 

@@ -64,6 +64,14 @@ def load(task: str):
                 raise SystemExit(f"{d / 'cells'}: seed {c['seed']} {c['method']} was measured under other settings "
                                  f"({', '.join(odd)}) than seed {first['seed']} {first['method']}; a row is one "
                                  f"configuration: move the odd cells out.")
+    digests = defaultdict(list)  # and one set of demonstrations (recorded since 2026-12-24; older cells say nothing)
+    for c in cells:
+        if c.get("demos"):
+            digests[c["demos"]].append(f"s{c['seed']} {c['method']}")
+    if len(digests) > 1:
+        raise SystemExit(f"{d / 'cells'}: the cells were measured on {len(digests)} sets of demonstrations ("
+                         + "; ".join(f"sha1 {k[:10]}: {', '.join(v)}" for k, v in digests.items())
+                         + "); a row is one set of inputs: move the odd cells out.")
     expert = json.loads((d / "expert.json").read_text()) if (d / "expert.json").exists() else None
     config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
     return cells, expert, config
@@ -277,11 +285,24 @@ def task_section(task, s) -> list[str]:
         commits["not recorded" if not code else (code["commit"] or "outside git")[:10]
                 + (" (uncommitted changes)" if code.get("dirty") else "")] += 1
     lines += ["", "Code of the cells: " + "; ".join(f"{k}: {v}" for k, v in sorted(commits.items())) + "."]
+    lines += ["", "Inputs of the cells: " + inputs_line(s["cells"]) + "."]
     first = next((c["audit"] for c in s["cells"] if "audit" in c), None)
     if first is not None and not first.get("available", True):
         lines += ["", f"No label audit: {first['reason']}."]
     lines.append("")
     return lines
+
+
+def inputs_line(cells: list[dict]) -> str:
+    """Which demonstrations (their sha1) and simulator versions the row's cells were measured on, with counts."""
+    demos, sims = defaultdict(int), defaultdict(int)
+    for c in cells:
+        demos[c["demos"][:10] if c.get("demos") else "not recorded"] += 1
+        versions = (c.get("code") or {}).get("simulators")
+        sims["not recorded" if not versions else
+             ", ".join(f"{k} {v}" for k, v in sorted(versions.items()) if v is not None)] += 1
+    return ("demonstrations " + "; ".join(f"{k}: {v}" for k, v in sorted(demos.items()))
+            + "; simulators " + "; ".join(f"{k}: {v}" for k, v in sorted(sims.items())))
 
 
 def development_lines(task: str) -> list[str]:

@@ -33,8 +33,8 @@ import json
 from pathlib import Path
 
 __all__ = ["FINGERPRINT_SCHEMA", "LIPSCHITZ_SETTINGS", "MODEL_FREE_METHODS", "MODEL_SETTINGS", "NOISEBC_SETTINGS",
-           "OWN_MODEL_METHODS", "RUN_ONLY", "ConfigChanged", "check_row", "check_same_config", "comparable_settings",
-           "fingerprint", "measured_config"]
+           "OWN_MODEL_METHODS", "RUN_ONLY", "ConfigChanged", "check_row", "check_same_config", "check_same_demos",
+           "comparable_settings", "fingerprint", "measured_config"]
 
 # bump when what a fingerprint covers changes: every cache and resume file of the old schema is rebuilt, instead of
 # keeping names stable by leaving options added later out of them at their defaults (schema 1 did that)
@@ -115,11 +115,13 @@ def comparable_settings(method: str | None, config: dict, *others: str | None) -
     return {k: v for k, v in config.items() if not any(k.startswith(p) if p.endswith(".") else k == p for p in unused)}
 
 
-def check_row(cells_dir: Path, current: dict, rewritten: set[Path] = frozenset()) -> None:
+def check_row(cells_dir: Path, current: dict, rewritten: set[Path] = frozenset(), demos: str | None = None) -> None:
     """Refuse a run whose settings differ from those of any cell the row keeps (``cells_dir`` and the width
     selection's cells beside it), on the settings each cell's method depends on; ``rewritten``: the cells this run
     measures afresh, which may differ. Cells written before cells recorded their settings were measured under the
-    ``config.json`` beside them."""
+    ``config.json`` beside them. ``demos``: the run's demonstrations' digest; a kept cell that records another was
+    measured on other inputs under the same settings (a re-collected dataset, a retrained expert), and is refused
+    too (cells from before the digest was recorded are not checked)."""
     beside = cells_dir.parent / "config.json"
     legacy = measured_config(json.loads(beside.read_text())) if beside.exists() else None
     for path in sorted([*cells_dir.glob("*.json"), *(cells_dir.parent / "select").glob("*.json")]):
@@ -128,3 +130,15 @@ def check_row(cells_dir: Path, current: dict, rewritten: set[Path] = frozenset()
             saved, method = cell.get("config", legacy), cell.get("method")
             check_same_config(path, None if saved is None else comparable_settings(method, saved),
                               comparable_settings(method, current))
+            check_same_demos(path, cell.get("demos"), demos)
+
+
+def check_same_demos(path: Path, saved: str | None, current: str | None) -> None:
+    """Refuse to reuse a cell measured on other demonstrations (``saved``/``current``: their sha1 digests)."""
+    if saved is not None and current is not None and saved != current:
+        raise ConfigChanged(
+            f"{path} was measured on other demonstrations (sha1 {saved[:10]} then, {current[:10]} now) under the "
+            f"same settings. Cells of two demonstration sets never share a row: move the old cells out of "
+            f"{path.parent} (or give these demonstrations their own --cells-dir), or restore the old "
+            f"demonstrations (the demo cache under TORCHRL_CCIL_CACHE, or the dataset file) to resume."
+        )

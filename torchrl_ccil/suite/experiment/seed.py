@@ -288,7 +288,8 @@ def select_width(cfg: Config, method: str, seeds: dict, expert, run_dir: Path, s
                 partial = seed.bc_resume(method, hidden).with_suffix(f".eval{cfg.eval.select_episodes}.json")
                 cell = {"task": cfg.task, "seed": s, "method": method,
                         "eval": run_eval(cfg, policy, s, cfg.eval.select_episodes, partial),
-                        "bc": {k: v for k, v in rec.items() if k in kept}, "config": current}
+                        "bc": {k: v for k, v in rec.items() if k in kept}, "config": current,
+                        "demos": seed.demo_digest}
                 atomic_write_json(path, cell)
             vals.append(sum(v["return_mean"] for v in cell["eval"].values()) / len(cell["eval"]))
         scores[name] = sum(vals) / len(vals)

@@ -169,3 +169,23 @@ def test_the_names_checks_outside_the_tests_use_stay_where_they_are():
     for name in ("fit", "generate", "write_labels", "forward", "set_keys", "row_ranges", "dynamics", "counts",
                  "report"):
         assert hasattr(aug, name), name
+
+
+def test_the_design_page_names_every_module():
+    """docs/design.md's map of where each responsibility lives names every module of the package (and every
+    script folder of recipes/), so a newcomer's map does not silently fall behind the tree."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "design.md").read_text()
+    block = text[text.index("```\ntorchrl_ccil/\n"):]
+    block = block[:block.index("```", 4)]
+    words = set(re.findall(r"[A-Za-z_]+", block))
+    pkg = root / "torchrl_ccil"
+    # the suite's simulators and experts are named by their folders (one file per task family)
+    modules = [p for p in pkg.rglob("*.py") if p.name != "__init__.py"
+               and not {"envs", "experts"} & set(p.relative_to(pkg).parts[:-1])]
+    missing = sorted(str(p.relative_to(pkg)) for p in modules if p.stem not in words)
+    missing += sorted(f"recipes/{d.name}/" for d in (root / "recipes").iterdir()
+                      if d.is_dir() and d.name != "__pycache__" and d.name not in words)
+    assert missing == [], f"docs/design.md does not name {missing}"

@@ -608,6 +608,9 @@ def iqm_lines(summaries) -> list[str]:
             "costs are left out).", ""]
 
 
+FIGURE_COLUMNS = 4
+
+
 def figures(summaries) -> list[str]:
     try:
         import matplotlib
@@ -624,7 +627,13 @@ def figures(summaries) -> list[str]:
         has_success = {t: any(c["eval"][n].get("success_rate") is not None for c in summaries[t]["cells"]
                               for n in c["eval"]) for t in tasks}
         rows = 2 if any(has_success.values()) else 1
-        fig, axes = plt.subplots(rows, len(tasks), figsize=(max(3.6 * len(tasks), 5.0), 3.2 * rows), squeeze=False)
+        cols = min(len(tasks), FIGURE_COLUMNS)  # a long family wraps: eight panels in a row are unreadable
+        blocks = -(-len(tasks) // cols)
+        fig, axes = plt.subplots(rows * blocks, cols, figsize=(max(3.6 * cols, 5.0), 3.2 * rows * blocks),
+                                 squeeze=False)
+
+        def ax(row: int, j: int):  # task j's return (row 0) or success (row 1) panel
+            return axes[(j // cols) * rows + row, j % cols]
         for j, t in enumerate(tasks):
             s = summaries[t]
             noises = sorted({n for m in s["per"].values() for n in m}, key=float)
@@ -633,35 +642,49 @@ def figures(summaries) -> list[str]:
                 for row, idx in ((0, 0), (1, 1)):
                     if row == 1 and (rows == 1 or not has_success[t]):
                         continue
-                    xs, ys, es = [], [], []
+                    xs, ys, es, dots_x, dots_y = [], [], [], [], []
+                    scale = 100 if idx else 1
                     for i, n in enumerate(noises):
                         vals = [v[idx] for v in s["per"][m].get(n, {}).values() if v[idx] is not None]
                         if vals:
-                            xs.append(i + (k - len(methods) / 2) * 0.08)
-                            ys.append(np.mean(vals) * (100 if idx else 1))
-                            es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * (100 if idx else 1))
+                            x = i + (k - (len(methods) - 1) / 2) * min(0.12, 0.8 / len(methods))
+                            xs.append(x)
+                            ys.append(np.mean(vals) * scale)
+                            es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * scale)
+                            # every seed as a dot: racing's and the pendulum's outcomes are bimodal, which a
+                            # mean ± std bar hides (it reaches below 0 % success)
+                            dots_x += list(x + np.linspace(-0.035, 0.035, len(vals)))
+                            dots_y += [v * scale for v in vals]
                     # one colour per method in every panel (the legend sits in the last one only)
-                    axes[row, j].errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=m, ms=4,
-                                          color=f"C{METHOD_ORDER.index(m) % 10}")
+                    color = f"C{METHOD_ORDER.index(m) % 10}"
+                    ax(row, j).plot(dots_x, dots_y, ".", ms=3, alpha=0.35, color=color)
+                    ax(row, j).errorbar(xs, ys, yerr=es, fmt="o", capsize=2, label=m, ms=4, lw=0.8,
+                                          color=color, markeredgecolor="k", markeredgewidth=0.5)
             if s["expert"]:
                 ev = [s["expert"]["eval"].get(n) for n in noises]
-                axes[0, j].plot(range(len(noises)), [e["return_mean"] if e else np.nan for e in ev], "k--", lw=1,
+                ax(0, j).plot(range(len(noises)), [e["return_mean"] if e else np.nan for e in ev], "k--", lw=1,
                                 label="expert")
             for row in range(rows):
-                axes[row, j].set_xticks(range(len(noises)))
-                axes[row, j].set_xticklabels([f"n={n}" for n in noises], fontsize=7)
-            axes[0, j].set_title(t, fontsize=9)
-            axes[0, 0].set_ylabel("return (mean ± std over seeds)")
+                ax(row, j).set_xticks(range(len(noises)))
+                ax(row, j).set_xticklabels([f"n={n}" for n in noises], fontsize=7)
+            ax(0, j).set_title(t, fontsize=9)
+            if j % cols == 0:
+                ax(0, j).set_ylabel("return (mean ± std over seeds)")
             if rows == 2:
-                axes[1, 0].set_ylabel("success % (mean ± std)")
+                if j % cols == 0:
+                    ax(1, j).set_ylabel("success % (mean ± std)")
+                ax(1, j).set_ylim(-4, 104)  # a rate: the std bar of bimodal seeds is cut at its range
                 if not has_success[t]:
-                    axes[1, j].axis("off")
+                    ax(1, j).axis("off")
+        for j in range(len(tasks), blocks * cols):  # the last block's empty places
+            for row in range(rows):
+                ax(row, j).axis("off")
         legend = {}  # every method of the family, whichever panel has it
         for ax in axes.flat:
             for handle, label in zip(*ax.get_legend_handles_labels()):
                 legend.setdefault(label, handle)
         fig.legend(list(legend.values()), list(legend), fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
-        fig.suptitle(f"{fam} (mean ± std over seeds; dashed: expert)", fontsize=9)
+        fig.suptitle(f"{fam} (mean ± std over seeds, each seed a faint dot; dashed: expert)", fontsize=9)
         fig.tight_layout()
         name = "fig_" + fam.split()[0].lower() + ".png"
         fig.savefig(HERE / name, dpi=110, bbox_inches="tight")  # the legend sits right of the panels

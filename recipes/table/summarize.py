@@ -294,15 +294,18 @@ def task_section(task, s) -> list[str]:
 
 
 def inputs_line(cells: list[dict]) -> str:
-    """Which demonstrations (their sha1) and simulator versions the row's cells were measured on, with counts."""
-    demos, sims = defaultdict(int), defaultdict(int)
+    """Which demonstrations (their sha1), simulator versions and processors the row's cells were measured on, with
+    counts."""
+    demos, sims, cpus = defaultdict(int), defaultdict(int), defaultdict(int)
     for c in cells:
         demos[c["demos"][:10] if c.get("demos") else "not recorded"] += 1
         versions = (c.get("code") or {}).get("simulators")
         sims["not recorded" if not versions else
              ", ".join(f"{k} {v}" for k, v in sorted(versions.items()) if v is not None)] += 1
-    return ("demonstrations " + "; ".join(f"{k}: {v}" for k, v in sorted(demos.items()))
-            + "; simulators " + "; ".join(f"{k}: {v}" for k, v in sorted(sims.items())))
+        m = (c.get("code") or {}).get("machine")
+        cpus["not recorded" if not m else f"{m['cpu']} ({m['torch_cpu_capability']})"] += 1
+    return "; ".join(f"{what} " + "; ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+                     for what, counts in (("demonstrations", demos), ("simulators", sims), ("processors", cpus)))
 
 
 def development_lines(task: str) -> list[str]:

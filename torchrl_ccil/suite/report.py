@@ -126,7 +126,7 @@ def code_version(root: str | Path) -> dict:
 
     Examples:
         >>> sorted(code_version("."))
-        ['commit', 'dirty', 'simulators', 'tensordict', 'torch', 'torchrl', 'torchrl_ccil']
+        ['commit', 'dirty', 'machine', 'simulators', 'tensordict', 'torch', 'torchrl', 'torchrl_ccil']
     """
     import tensordict
     import torchrl
@@ -144,7 +144,27 @@ def code_version(root: str | Path) -> dict:
     status = git("status", "--porcelain", "--untracked-files=no") if commit else None
     return {"commit": commit, "dirty": None if status is None else bool(status),
             "torchrl_ccil": torchrl_ccil.__version__, "torch": torch.__version__, "torchrl": torchrl.__version__,
-            "tensordict": tensordict.__version__, "simulators": simulator_versions()}
+            "tensordict": tensordict.__version__, "simulators": simulator_versions(), "machine": machine()}
+
+
+def machine() -> dict[str, str]:
+    """The processor a result was computed on: its architecture, model name and the vector instructions torch's
+    CPU kernels use (``AVX2``, ``AVX512``, ...). Float rounding, and with it a long training's trajectory, can
+    differ between kernels, so two cells of one configuration that differ bit for bit may differ for this alone.
+
+    Examples:
+        >>> sorted(machine())
+        ['arch', 'cpu', 'torch_cpu_capability']
+    """
+    import platform
+
+    cpu = platform.processor() or ""
+    try:  # Linux: the model name the kernel reports (platform.processor() is often empty there)
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"arch": platform.machine(), "cpu": cpu, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 SIMULATORS = ("mujoco", "gymnasium", "metaworld", "dm-control", "numpy", "scipy")

@@ -62,6 +62,9 @@ def test_the_readme_verdict_list_is_rewritten_between_its_markers_only(summarize
     assert text.startswith("# x\nbefore\n") and text.endswith(f"{summarize.README_END}\nafter\n")
     assert "- stale" not in text and "- *unresolved* (seeds so far): hopper (3)." in text
     assert "- *helps*: no row yet." in text
+    # every other row of the protocol is named too, not left out of the list
+    waiting = next(line for line in text.splitlines() if line.startswith("- *no paired seed yet*: "))
+    assert "hopper" not in waiting and "walker2d" in waiting and "f1tenth-paper-budget" in waiting
 
 
 def test_a_reason_read_at_fewer_seeds_than_the_row_has_says_so(summarize):
@@ -76,6 +79,11 @@ def test_a_reason_read_at_fewer_seeds_than_the_row_has_says_so(summarize):
     (summarize.HERE / "reasons.json").write_text(json.dumps({"hopper": {"text": "why", "seeds": 3}}))
     summarize.main()
     assert "| why |" in (summarize.ROOT / "results" / "table.md").read_text()
+    # read on cells the table no longer holds: it says where, whatever the seed counts
+    (summarize.HERE / "reasons.json").write_text(json.dumps({"hopper": {"text": "why", "seeds": 3,
+                                                                        "read_on": "the moved cells"}}))
+    summarize.main()
+    assert "| why *(read on the moved cells)* |" in (summarize.ROOT / "results" / "table.md").read_text()
 
 
 def test_glance_means_are_over_the_seeds_all_compared_methods_share(summarize):

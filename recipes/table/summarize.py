@@ -501,7 +501,8 @@ def verdict(task: str, s: dict) -> dict | None:
 
 def reasons() -> dict:
     """The measured reason, one sentence and a link, for each row where CCIL does not help (hand-written data):
-    a string, or ``{"text": ..., "seeds": N}`` for a reason whose numbers were read at N paired seeds."""
+    a string, or ``{"text": ..., "seeds": N}`` for a reason whose numbers were read at N paired seeds, with
+    ``"read_on": "<markdown>"`` where they were read on cells the table no longer holds."""
     path = HERE / "reasons.json"
     return json.loads(path.read_text()) if path.exists() else {}
 
@@ -513,6 +514,8 @@ def reason_note(reason, seeds: int) -> str:
     if isinstance(reason, str):
         return reason
     text, at = reason["text"], reason.get("seeds")
+    if reason.get("read_on"):
+        return f"{text} *(read on {reason['read_on']})*"
     return text if at is None or at == seeds else f"{text} *(read at {at} seeds; the row has {seeds} now)*"
 
 
@@ -561,8 +564,11 @@ def glance_lines(summaries) -> list[str]:
         note = "" if v["word"] == "helps" else reason_note(why.get(task), v["seeds"])
         words[v["word"]].append(task)
         lines.append(f"| {task} | {n} | {len(three)} | " + " | ".join(cols) + f" | {diff} | *{v['word']}* | {note} |")
+    judged = {t for ts in words.values() for t in ts}
+    waiting = [t for t in ROWS if t not in judged]
     lines += ["", "Rows by verdict: " + "; ".join(f"*{w}* {len(ts)} ({', '.join(ts)})"
-                                                  for w, ts in sorted(words.items())) + ".", ""]
+                                                  for w, ts in sorted(words.items()))
+              + (f"; no seed of BC and CCIL yet {len(waiting)} ({', '.join(waiting)})" if waiting else "") + ".", ""]
     return lines + iqm_lines(summaries)
 
 
@@ -725,6 +731,9 @@ def readme_verdict_lines(verdicts: dict) -> list[str]:
     rows = [f"{t} ({v['seeds']})" for t, v in verdicts.items() if v["word"] == "unresolved"]
     if rows:
         lines.append(f"- *unresolved* (seeds so far): {', '.join(rows)}.")
+    waiting = [t for t in ROWS if t not in verdicts]
+    if waiting:
+        lines.append(f"- *no paired seed yet*: {', '.join(waiting)}.")
     return lines
 
 
@@ -762,7 +771,9 @@ def main() -> None:
         "--protocol paper`, priced below. Returns: mean ± sample std over seeds of each seed's mean episode "
         "return; success rates (in parentheses) where the task defines one. The slack rows' cells made with 0.1's "
         "`slack` are kept apart (`results/table/cells_slack_v0.md`), and so are Ant's first CCIL cells, which held no "
-        "label (`results/table/cells_no_labels.md`).",
+        "label (`results/table/cells_no_labels.md`), and the 154 cells made before 2026-12-21 15:40, which do not "
+        "come out the same on today's inputs (`results/table/cells_other_inputs.md`): the protocol measures them "
+        "again.",
         "",
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "
         "(Gaussian input noise on every row, mean norm = that seed's mean CCIL label distance); `ccil`; "

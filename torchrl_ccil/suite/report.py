@@ -22,6 +22,7 @@ Examples:
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 from functools import lru_cache
 from pathlib import Path
@@ -156,8 +157,6 @@ def machine() -> dict[str, str]:
         >>> sorted(machine())
         ['arch', 'cpu', 'torch_cpu_capability']
     """
-    import platform
-
     cpu = platform.processor() or ""
     try:  # Linux: the model name the kernel reports (platform.processor() is often empty there)
         with open("/proc/cpuinfo") as f:

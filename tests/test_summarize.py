@@ -281,3 +281,25 @@ def test_the_cross_row_interval_estimate_is_the_same_every_run(summarize):
     lines = [summarize.iqm_lines({t: summarize.summarize_task(t) for t in ("hopper", "walker2d", "halfcheetah")})[0]
              for _ in range(2)]
     assert lines[0].startswith("Across rows (3 rows, 3 seeds each") and lines[0] == lines[1]
+
+
+def test_reproduce_tells_a_cell_made_by_this_code_from_an_altered_one(tmp_path, monkeypatch):
+    """recipes/table/reproduce.py measures a committed cell again as the campaign ran it (the cell's own preset,
+    one thread, a child process) and compares every episode's return: the same code gives it bit for bit."""
+    from conftest import run_recipe
+
+    monkeypatch.setenv("TORCHRL_CCIL_CACHE", str(tmp_path / "cache"))
+    cells = tmp_path / "results" / "table" / "pendulum" / "cells"
+    run_recipe(["--task", "pendulum", "--preset", "tiny", "--methods", "bc", "--run-dir", str(tmp_path / "run"),
+                "--cells-dir", str(cells), "--no-progress", "--eval.noise", "0", "--threads", "1"])
+    mod = load_recipe("table/reproduce")
+    code = mod.ROOT
+    monkeypatch.setattr(mod, "ROOT", tmp_path)  # where the committed cells are; the code stays this checkout's
+    path = cells / "pendulum_s40_bc.json"
+    rec = mod.reproduce(path, tmp_path / "scratch", root=code)
+    assert rec["identical"] and rec["difference"] is None, rec
+    cell = json.loads(path.read_text())
+    cell["eval"]["0.0"]["returns"][0] += 1.0
+    path.write_text(json.dumps(cell))
+    rec = mod.reproduce(path, tmp_path / "scratch2", root=code)
+    assert not rec["identical"] and rec["difference"].startswith("n = 0.0, returns:")

@@ -1,6 +1,7 @@
 """Measure committed cells again with this checkout's code and say whether they come out bit for bit the same.
 
     python recipes/table/reproduce.py results/table/hopper/cells/hopper_s41_bc.json
+    python recipes/table/reproduce.py --root ../campaign results/table/*/cells/*_s40_bc.json   # another checkout's code
     nice -n 10 python recipes/table/reproduce.py results/table/*/cells/*_s40_bc.json --out results/table/reproduced.json
 
 Each cell is run as the campaign ran it (``recipes/bc_ccil.py --preset paper --resume --threads 1``, the row's
@@ -8,6 +9,8 @@ Each cell is run as the campaign ran it (``recipes/bc_ccil.py --preset paper --r
 ``expert.json`` (so the width is the one the cell used and nothing else is reused: the dynamics model, the labels
 and the policy are made afresh). Every number under ``eval`` (each episode's return included) is compared with the
 committed cell's; the verdict and the first difference are printed, and with ``--out`` kept in a JSON record.
+``--root`` measures with another checkout's code (a worktree of an older commit, or the campaign's frozen one,
+so that editing this checkout during a long sweep changes nothing), as ``campaign.py --root`` does.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ def first_difference(old: dict, new: dict) -> str | None:
     return None
 
 
-def reproduce(cell_path: Path, scratch: Path) -> dict:
+def reproduce(cell_path: Path, scratch: Path, root: Path = ROOT) -> dict:
     cell = json.loads(cell_path.read_text())
     row_dir = cell_path.parent.parent
     row, task, seed, method = row_dir.name, cell["task"], cell["seed"], cell["method"]
@@ -50,13 +53,15 @@ def reproduce(cell_path: Path, scratch: Path) -> dict:
         shutil.copytree(row_dir / "select", out / "select")
     if (row_dir / "expert.json").exists():
         shutil.copy(row_dir / "expert.json", out / "expert.json")
-    cmd = [sys.executable, str(ROOT / "recipes" / "bc_ccil.py"), "--task", task, "--preset", "paper", "--seeds",
-           str(seed), "--methods", method, "--resume", "--threads", "1", "--no-progress",
-           "--run-dir", str(scratch / "run" / row), "--cells-dir", str(out / "cells")]
+    cmd = [sys.executable, str(root / "recipes" / "bc_ccil.py"), "--task", task,
+           "--preset", cell.get("preset", "paper"), "--seeds", str(seed), "--methods", method, "--resume",
+           "--threads", "1", "--no-progress", "--run-dir", str(scratch / "run" / row),
+           "--cells-dir", str(out / "cells")]
     if row in VARIANTS:
-        cmd += ["--config", str(ROOT / "recipes" / "configs" / f"{row}.json")]
+        cmd += ["--config", str(root / "recipes" / "configs" / f"{row}.json")]
     t0 = time.perf_counter()
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # as the campaign's workers ran
+    env = {**os.environ, "OMP_NUM_THREADS": "1",  # as the campaign's workers ran, on the root's package
+           "PYTHONPATH": str(root.resolve())}
     run = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t0
     record = {"cell": str(cell_path.relative_to(ROOT)), "code_then": cell.get("code", {}).get("commit"),
@@ -72,9 +77,9 @@ def reproduce(cell_path: Path, scratch: Path) -> dict:
                      "bc_now": {k: new.get("bc", {}).get(k) for k in kept}, "new_cell": new}
 
 
-def code_now() -> dict:
+def code_now(root: Path = ROOT) -> dict:
     def git(*args):
-        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True).stdout.strip()
     return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
 
 
@@ -83,14 +88,16 @@ def main() -> None:
     p.add_argument("cells", nargs="+", type=Path, help="committed cell files (results/table/<row>/cells/*.json)")
     p.add_argument("--out", type=Path, default=None, help="keep the records in this JSON file (added to it)")
     p.add_argument("--keep", type=Path, default=None, help="write each cell as measured now into this folder")
+    p.add_argument("--root", type=Path, default=ROOT, help="the checkout whose code measures (default: this one)")
     args = p.parse_args()
     kept = json.loads(args.out.read_text()) if args.out and args.out.exists() else {"records": []}
     kept.setdefault("commands", []).append(" ".join(["python recipes/table/reproduce.py", *map(str, args.cells),
-                                                      *(["--out", str(args.out)] if args.out else [])]))
+                                                      *(["--out", str(args.out)] if args.out else []),
+                                                      *(["--root", str(args.root)] if args.root != ROOT else [])]))
     for path in args.cells:
         with tempfile.TemporaryDirectory(prefix="reproduce_") as scratch:
-            rec = reproduce(path.resolve(), Path(scratch))
-        rec |= {"code_now": code_now(), "machine": f"{platform.machine()}, torch threads 1"}
+            rec = reproduce(path.resolve(), Path(scratch), args.root)
+        rec |= {"code_now": code_now(args.root), "machine": f"{platform.machine()}, torch threads 1"}
         new_cell = rec.pop("new_cell", None)
         if args.keep and new_cell is not None:  # the cell as measured now, to compare with another checkout's
             args.keep.mkdir(parents=True, exist_ok=True)

@@ -59,7 +59,8 @@ for row, what in ROWS.items():
         shared = sorted(set(per["bc"]) & set(per["ccil"]))
         d = np.array([per["ccil"][s] - per["bc"][s] for s in shared])
         lo, hi = stats.t.interval(0.95, d.size - 1, loc=d.mean(), scale=stats.sem(d)) if d.size > 1 else (None, None)
-        lv["ccil_minus_bc"] = {"seeds": len(shared), "mean": float(d.mean()), "t95": [float(lo), float(hi)]}
+        lv["ccil_minus_bc"] = {"seeds": len(shared), "mean": float(d.mean()),
+                               "t95": None if lo is None else [float(lo), float(hi)]}
         # the null the paper's gap is read against: one method, the row's BC and CCIL seeds its outcomes
         pooled = np.array([per["bc"][s] for s in shared] + [per["ccil"][s] for s in shared])
         k = args.experiment_seeds
@@ -77,7 +78,8 @@ for row, res in out["rows"].items():
         ms = ", ".join(f"{m} {v['mean']:.0%} ± {v['std']:.0%} ({v['seeds_that_lap']}/{len(v['seeds'])} lap)"
                        for m, v in lv["methods"].items())
         d, null = lv["ccil_minus_bc"], lv["one_method_null"]
-        print(f"  {name}: {ms}; CCIL − BC {d['mean']:+.1%} t [{d['t95'][0]:+.1%}, {d['t95'][1]:+.1%}] over "
+        t95 = "t [–]" if d["t95"] is None else f"t [{d['t95'][0]:+.1%}, {d['t95'][1]:+.1%}]"
+        print(f"  {name}: {ms}; CCIL − BC {d['mean']:+.1%} {t95} over "
               f"{d['seeds']} seeds; one method, {args.experiment_seeds} seeds each: gap sd {null['gap_sd']:.1%}, "
               f"≥ the paper's {paper_gap:+.1%} in {null['share_at_least_paper_gap']:.1%} of draws "
               f"({null['share_either_way']:.1%} either way)")

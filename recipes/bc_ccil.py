@@ -127,11 +127,13 @@ def main(argv=None) -> list[dict]:
 
     # ---------------------------------------------------------------- demonstrations, and the expert's own score
     expert = expert_transitions(cfg, progress=cfg.progress)
+    code = code_version(Path(__file__).resolve().parent)  # the checkout this recipe runs from (a frozen worktree)
+    demos = demos_digest(expert)
     expert_path = cells_dir.parent / "expert.json"
     if not expert_path.exists() or not cfg.resume:  # the expert at each level, or a dataset's own returns
         ev, label = reference_eval(cfg)
-        atomic_write_json(expert_path, {"task": cfg.task, "eval": ev, "label": label,
-                                        "demo_transitions": expert.shape[0]})
+        atomic_write_json(expert_path, {"task": cfg.task, "eval": ev, "label": label, "code": code,
+                                        "demo_transitions": expert.shape[0], "demos": demos})
     print(f"[bc_ccil] {expert.shape[0]} expert transitions", flush=True)
     if cfg.preset == "quick" and not any(a.startswith("--dynamics.epochs") for a in argv):  # a given count wins
         cfg = quick_dynamics_epochs(cfg, expert.shape[0])
@@ -145,9 +147,8 @@ def main(argv=None) -> list[dict]:
     rewritten = set() if cfg.resume else {cells_dir / f"{cfg.task}_s{s}_{m}.json"
                                           for s in cfg.seeds for m in cfg.methods}
     # every cell the row keeps, whichever seeds this run covers: one configuration, one set of demonstrations
-    check_row(cells_dir, current, rewritten, demos=demos_digest(expert))
+    check_row(cells_dir, current, rewritten, demos=demos)
     atomic_write_json(run_dir / "config.json", dataclasses.asdict(cfg))
-    code = code_version(Path(__file__).resolve().parent)  # the checkout this recipe runs from (a frozen worktree)
     if cfg.labels_only:
         prefit(cfg, expert, run_dir, cells_dir.parent)
         return []

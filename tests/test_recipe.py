@@ -45,6 +45,8 @@ def test_bc_ccil_recipe_smoke_pendulum(tmp_path, monkeypatch):
     # ccil-states trains on the same rows as ccil, only the actions differ
     assert by["ccil-states"]["bc"]["train_rows"] == by["ccil"]["bc"]["train_rows"]
     assert (out / "expert.json").exists() and (out / "config.json").exists()
+    reference = json.loads((out / "expert.json").read_text())  # the reference score says what measured it
+    assert reference["demos"] == cells[0]["demos"] and reference["code"]["machine"] == cells[0]["code"]["machine"]
     assert (out / "labels_reg.png").exists() and (out / "labels_unreg.png").exists()  # Fig. 3b-style scatter
     assert len(list((out / "select").glob("*.json"))) == 2 * len(METHODS)
     assert list((tmp_path / "run" / "logs" / "ccil_s40" / "scalars").rglob("*.csv"))

@@ -35,10 +35,6 @@ def git(*argv: str) -> str:
     return subprocess.run(["git", "-C", str(ROOT), *argv], check=True, capture_output=True, text=True).stdout
 
 
-def levels(record: dict) -> dict[str, dict]:
-    return record["eval"]
-
-
 rows = {}
 for path in sorted(TABLE.glob("*/expert.json")):
     rel = path.relative_to(ROOT).as_posix()
@@ -49,10 +45,8 @@ for path in sorted(TABLE.glob("*/expert.json")):
     now = json.loads(path.read_text())
     task = now.get("task", path.parent.name)
     compared = {}
-    for level, then_eval in levels(before).items():
-        now_eval = levels(now).get(level)
-        if now_eval is None:
-            continue
+    for level in sorted(before["eval"].keys() & now["eval"].keys(), key=float):
+        then_eval, now_eval = before["eval"][level], now["eval"][level]
         compared[level] = {
             "return_mean": [round(then_eval["return_mean"], 3), round(now_eval["return_mean"], 3)],
             "episodes_identical": then_eval.get("returns") == now_eval.get("returns"),
@@ -65,10 +59,9 @@ for path in sorted(TABLE.glob("*/expert.json")):
         "identical": all(c["episodes_identical"] for c in compared.values()) and bool(compared),
     }
 
-kinds = {}
-for name, row in rows.items():
-    kinds.setdefault(row["expert"], {"identical": [], "differ": []})["identical" if row["identical"] else "differ"
-                                                                      ].append(name)
+kinds = {kind: {"identical": [n for n, r in rows.items() if r["expert"] == kind and r["identical"]],
+                "differ": [n for n, r in rows.items() if r["expert"] == kind and not r["identical"]]}
+         for kind in sorted({r["expert"] for r in rows.values()})}
 out = {
     "question": __doc__.split("\n")[0],
     "command": "python recipes/analysis/expert_references.py",

@@ -303,3 +303,27 @@ def test_reproduce_tells_a_cell_made_by_this_code_from_an_altered_one(tmp_path, 
     path.write_text(json.dumps(cell))
     rec = mod.reproduce(path, tmp_path / "scratch2", root=code)
     assert not rec["identical"] and rec["difference"].startswith("n = 0.0, returns:")
+
+
+def test_diagnose_page_clips_a_row_whose_policies_fly_off(tmp_path, monkeypatch):
+    """recipes/table/diagnose_rows.py: a row's relative CCIL − BC counts at most ±1 in a group's mean, so one
+    diverging row (a drone's −1e8 against the expert's −10) cannot outweigh every other row."""
+    mod = load_recipe("table/diagnose_rows")
+    monkeypatch.setattr(mod, "ROOT", tmp_path)
+    monkeypatch.setattr(mod, "REPORTS", tmp_path / "results" / "report")
+    mod.REPORTS.mkdir(parents=True)
+    (tmp_path / "results" / "table").mkdir(parents=True)
+    rel = {"a": -0.1, "b": -0.2, "c": 0.2, "d": 0.4, "e": -3.8e6}  # a, b flagged; c, d, e passed
+    verdicts = {}
+    for t, r in rel.items():
+        verdict = "bad" if t in "ab" else "ok"
+        (mod.REPORTS / f"{t}.json").write_text(json.dumps(
+            {"signals": [{"name": "model skill", "verdict": verdict, "value": 1.0 if verdict == "bad" else 0.1}]}))
+        verdicts[t] = {"n": "0.01", "seeds": 2, "word": "unresolved", "relative": r}
+    (tmp_path / "results" / "table" / "verdicts.json").write_text(json.dumps(verdicts))
+    mod.write_page(list(rel))
+    page = (tmp_path / "results" / "diagnose.md").read_text()
+    line = next(x for x in page.splitlines() if x.startswith("| model skill |"))
+    assert "2: -0.15 (a, b)" in line and "| 3: -0.133 |" in line  # (0.2 + 0.4 − 1) / 3, not −1.27e6
+    assert "without e: flagged rows do worse by 0.45" in line  # the diverging row is still the one set aside
+    assert "| e | no reason against |" in page and "| -3.8e+06 |" in page  # the row's own value stays as measured

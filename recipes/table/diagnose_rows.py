@@ -68,6 +68,7 @@ def run_reports(tasks: list[str]) -> None:
 
 
 BAND = 0.05  # the table's "level" band: 5 % of the expert's |score|
+CLIP = 1.0  # a row's relative CCIL − BC counts at most one expert's |score| in a group's mean
 
 
 def _table_accepted(task: str) -> str:
@@ -107,8 +108,10 @@ def write_page(tasks: list[str]) -> None:
         sig = {s["name"]: s for s in r["signals"]}
         bad = [s["name"] for s in r["signals"] if s["verdict"] == "bad"]
         cells = " | ".join(f"{sig[n]['verdict']} ({_value(sig[n]['value'])})" for n in names)
-        if v:
-            rel[t] = v.get("relative")
+        if v and v.get("relative") is not None:
+            # clipped to one expert's |score| either way: a row whose policies fly off (a drone's return of -1e8
+            # against the expert's -10) counts as a whole loss, not as the sum of every other row many times over
+            rel[t] = max(-CLIP, min(CLIP, v["relative"]))
         table_kept = _table_accepted(t)
         measured = f"*{v['word']}*" if v else "no cells"
         diff = _value(v.get("relative")) if v else "–"
@@ -120,11 +123,13 @@ def write_page(tasks: list[str]) -> None:
     seeds = sorted(verdicts[t]["seeds"] for t in measured)
     lines += ["", "## Which signals go with the outcome", "",
               "For each signal: the rows it judges *bad* (or *warn*) against the rows it judges *ok*, and the mean "
-              "relative CCIL − BC of each group (rows with a measured verdict only). With "
+              f"relative CCIL − BC of each group (rows with a measured verdict only; each row's clipped to ±{CLIP:g}, "
+              "one expert's |score|, so that a row whose policies all fly off counts once). With "
               f"{f'{seeds[0]}–{seeds[-1]}' if seeds else 'no'} seeds a row, "
               "most verdicts are *unresolved*: this compares the groups' mean differences, not resolved outcomes, and "
               f"each reading is repeated without the row of the largest difference ({extreme}, relative "
-              f"{_value(rel[extreme]) if extreme else '–'}, which dominates any group it is in). A reading that holds "
+              f"{_value(rel[extreme]) if extreme else '–'} after clipping, which dominates any group it is in). A "
+              "reading that holds "
               "both ways goes with the outcome on these rows; one that flips does not show it.", "",
               "| signal | flagged rows (mean relative CCIL − BC) | passed rows (mean) | reads as |",
               "|---|---|---|---|"]

@@ -327,3 +327,29 @@ def test_diagnose_page_clips_a_row_whose_policies_fly_off(tmp_path, monkeypatch)
     assert "2: -0.15 (a, b)" in line and "| 3: -0.133 |" in line  # (0.2 + 0.4 − 1) / 3, not −1.27e6
     assert "without e: flagged rows do worse by 0.45" in line  # the diverging row is still the one set aside
     assert "| e | no reason against |" in page and "| -3.8e+06 |" in page  # the row's own value stays as measured
+
+
+def test_policy_on_demos_rebuilds_the_trained_policy_from_its_resume_file(tmp_path, monkeypatch):
+    """recipes/analysis/policy_on_demos.py: the policy read back from a finished resume file gives the trained
+    policy's actions exactly (standardization and the tanh box included), and the newest finished file wins."""
+    from tensordict import TensorDict
+
+    from torchrl_ccil.suite.experiment.policy import make_policy
+
+    mod = load_recipe("analysis/policy_on_demos")
+    monkeypatch.setattr(mod, "ROOT", tmp_path)
+    bc = tmp_path / "runs" / "table" / "t" / "bc"
+    bc.mkdir(parents=True)
+    torch.manual_seed(0)
+    box = (torch.tensor([-2.0, -1.0]), torch.tensor([2.0, 3.0]))
+    trained = make_policy(torch.randn(3), torch.rand(3) + 0.5, box, [16, 16], "tanh")
+    stale = make_policy(torch.zeros(3), torch.ones(3), box, [16, 16], "tanh")
+    torch.save({"policy": stale.state_dict(), "done": True}, bc / "t_s40_ccil_16x16_old.pt")
+    torch.save({"policy": trained.state_dict(), "done": False}, bc / "t_s40_ccil_16x16_running.pt")
+    time.sleep(0.01)
+    torch.save({"policy": trained.state_dict(), "done": True}, bc / "t_s40_ccil_16x16_new.pt")
+    os.utime(bc / "t_s40_ccil_16x16_old.pt", (1, 1))  # older than the others
+    got = mod.policy_of("t", 40, "ccil", [16, 16])
+    x = TensorDict(observation=torch.randn(64, 3) * 3, batch_size=[64])
+    assert torch.equal(got(x.clone())["action"], trained(x.clone())["action"])
+    assert mod.policy_of("t", 41, "ccil", [16, 16]) is None

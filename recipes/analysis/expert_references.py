@@ -24,6 +24,7 @@ from torchrl_ccil.suite.experts import expert_weights_path
 from torchrl_ccil.suite.report import atomic_write_json
 
 ROOT = Path(__file__).resolve().parents[2]
+ROUNDING = 0.001  # episode returns are stored to 3 decimals (the recipe's cells and expert.json)
 TABLE = ROOT / "results" / "table"
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -47,9 +48,14 @@ for path in sorted(TABLE.glob("*/expert.json")):
     compared = {}
     for level in sorted(before["eval"].keys() & now["eval"].keys(), key=float):
         then_eval, now_eval = before["eval"][level], now["eval"][level]
+        a, b = then_eval.get("returns") or [], now_eval.get("returns") or []
         compared[level] = {
             "return_mean": [round(then_eval["return_mean"], 3), round(now_eval["return_mean"], 3)],
-            "episodes_identical": then_eval.get("returns") == now_eval.get("returns"),
+            "episodes_identical": a == b,
+            # the returns are stored to 3 decimals: a difference of 0.001 can be the last digit's rounding of
+            # returns that differ in float32's last bits
+            "episodes_max_difference": max((abs(x - y) for x, y in zip(a, b)), default=None) if len(a) == len(b)
+            else None,
         }
     rows[path.parent.name] = {
         "task": task,
@@ -57,11 +63,20 @@ for path in sorted(TABLE.glob("*/expert.json")):
         "removed_in": removed[:7],
         "levels": compared,
         "identical": all(c["episodes_identical"] for c in compared.values()) and bool(compared),
+        "within_rounding": bool(compared) and all(c["episodes_max_difference"] is not None
+                                                  and c["episodes_max_difference"] <= ROUNDING + 1e-9
+                                                  for c in compared.values()),
     }
 
-kinds = {kind: {"identical": [n for n, r in rows.items() if r["expert"] == kind and r["identical"]],
-                "differ": [n for n, r in rows.items() if r["expert"] == kind and not r["identical"]]}
-         for kind in sorted({r["expert"] for r in rows.values()})}
+
+def split(kind: str) -> dict:
+    mine = {n: r for n, r in rows.items() if r["expert"] == kind}
+    return {"identical": [n for n, r in mine.items() if r["identical"]],
+            "within_rounding": [n for n, r in mine.items() if not r["identical"] and r["within_rounding"]],
+            "differ": [n for n, r in mine.items() if not r["within_rounding"]]}
+
+
+kinds = {kind: split(kind) for kind in sorted({r["expert"] for r in rows.values()})}
 out = {
     "question": __doc__.split("\n")[0],
     "command": "python recipes/analysis/expert_references.py",
@@ -69,6 +84,7 @@ out = {
     "by_kind": kinds,
 }
 atomic_write_json(args.out, out)
-for kind, split in kinds.items():
-    print(f"{kind}: identical {split['identical'] or '-'}; differ {split['differ'] or '-'}")
+for kind, found in kinds.items():
+    print(f"{kind}: identical {found['identical'] or '-'}; within the stored rounding (0.001) "
+          f"{found['within_rounding'] or '-'}; differ {found['differ'] or '-'}")
 print(f"wrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")

@@ -88,8 +88,11 @@ def main() -> None:
         if policy is None:
             print(f"{path.name}: no finished policy in runs/table/{task}/bc (run on another machine?)", flush=True)
             continue
-        low, high = policy.module[2].low, policy.module[2].high
-        half = (high - low) / 2
+        if len(policy.module) > 2:  # the tanh head's box
+            low, high = policy.module[2].low, policy.module[2].high
+        else:  # an unbounded head: the demonstrations' range
+            low, high = act.min(0).values, act.max(0).values
+        half = ((high - low) / 2).clamp_min(1e-6)
         row = {"seed": cell["seed"], "method": cell["method"], "width": cell["bc"]["hidden"],
                "train_rows": cell["bc"].get("train_rows"), "demo_rows": int(obs.shape[0]),
                "rms_on_demos": round(rms(policy, obs, act, half), 5)}

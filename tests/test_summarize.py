@@ -353,3 +353,7 @@ def test_policy_on_demos_rebuilds_the_trained_policy_from_its_resume_file(tmp_pa
     x = TensorDict(observation=torch.randn(64, 3) * 3, batch_size=[64])
     assert torch.equal(got(x.clone())["action"], trained(x.clone())["action"])
     assert mod.policy_of("t", 41, "ccil", [16, 16]) is None
+    clipped = make_policy(torch.randn(3), torch.rand(3) + 0.5, box, [16, 16], "tanh", obs_clip=0.5)  # not a buffer
+    torch.save({"policy": clipped.state_dict(), "done": True}, bc / "t_s42_ccil_16x16_c.pt")
+    got = mod.policy_of("t", 42, "ccil", [16, 16], obs_clip=0.5)
+    assert torch.equal(got(x.clone())["action"], clipped(x.clone())["action"])

@@ -10,8 +10,7 @@ file, the finished policy), this measures the policy's action error on every dem
 square, in units of the action box's half-width) and, for ``ccil``, on a sample of its seed's cached labels
 (``runs/table/<task>/labels/``), with how far the labels' actions are from their source rows' expert actions
 (where that is ~0 the labels are the ``ccil-states`` control's rows), beside the cell's success rate and return at
-the row's headline level. Nothing
-is trained or simulated: forward passes only, seconds a row.
+the row's headline level. Nothing is trained or simulated: forward passes only, seconds a row.
 
 Writes ``results/table/<task>/policy_on_demos.json`` (the command and machine with it).
 """
@@ -37,8 +36,11 @@ ROOT = Path(__file__).resolve().parents[2]
 TABLE = ROOT / "results" / "table"
 
 
-def policy_of(task: str, seed: int, method: str, width: list[int]):
-    """The finished policy of a cell, rebuilt from its resume file (every buffer included), or None."""
+def policy_of(task: str, seed: int, method: str, width: list[int], obs_clip: float = 0.0):
+    """The finished policy of a cell, rebuilt from its resume file, or None.
+
+    The state dict holds every buffer (standardization, the tanh head's box) but not ``obs_clip``, a plain
+    attribute: pass the row's ``bc.obs_clip``."""
     name = f"{task}_s{seed}_{method}_{'x'.join(map(str, width))}_"
     found = [p for p in (ROOT / "runs" / "table" / task / "bc").glob(name + "*.pt")]
     states = [torch.load(p, weights_only=True, map_location="cpu") for p in sorted(found, key=os.path.getmtime)]
@@ -51,7 +53,7 @@ def policy_of(task: str, seed: int, method: str, width: list[int]):
     act_dim = sd[last].numel()  # the MLP's last layer
     head = "tanh" if "module.2.low" in sd else "none"
     box = (sd["module.2.low"], sd["module.2.high"]) if head == "tanh" else (torch.zeros(act_dim), torch.ones(act_dim))
-    policy = make_policy(torch.zeros(obs_dim), torch.ones(obs_dim), box, width, head)
+    policy = make_policy(torch.zeros(obs_dim), torch.ones(obs_dim), box, width, head, obs_clip)
     policy.load_state_dict(sd)
     return policy.eval()
 
@@ -84,7 +86,7 @@ def main() -> None:
             continue
         if cell.get("demos", digest) != digest:  # cells from before the digest was recorded: the row's check
             raise SystemExit(f"{path.name} was trained on other demonstrations than these ({cell['demos']})")
-        policy = policy_of(task, cell["seed"], cell["method"], cell["bc"]["hidden"])
+        policy = policy_of(task, cell["seed"], cell["method"], cell["bc"]["hidden"], cfg.bc.obs_clip)
         if policy is None:
             print(f"{path.name}: no finished policy in runs/table/{task}/bc (run on another machine?)", flush=True)
             continue

@@ -197,12 +197,33 @@ def test_a_row_whose_cells_fit_no_model_yet_is_costed_by_the_estimate(summarize)
     write_cell(here, "hopper", 40, "bc", {"0.0": 1.0})  # 10 s: a mean that leaves out every model fit
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
     row = next(line for line in lines if line.startswith("| hopper"))
-    # the table's protocol: seeds 40-44 of bc, noisebc, ccil and the control ccil-states, 19 of 20 left at the
-    # estimate's 30 h over its 10 seeds × 5 methods
-    assert row.endswith("| 11.4 | estimate (the cells so far fit no model) |") and "| 1 | 20 |" in row
+    # the table's protocol: seeds 40-44 of bc, noisebc, ccil and the control ccil-states, 19 of 20 left: bc's 4 at
+    # its own 10 s, the other 15 at the estimate's 30 h over its 10 seeds × 5 methods
+    assert row.endswith("| 9.0 | estimate (the cells so far fit no model) |")
+    assert "| 1 | 20 |" in row
     write_cell(here, "hopper", 40, "ccil", {"0.0": 1.0})
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
     assert next(line for line in lines if line.startswith("| hopper")).endswith("first seed's mean (upper bound) |")
+
+
+def test_a_missing_cell_is_priced_by_its_own_methods_time(summarize):
+    """drone-gate, seed 41: its cheap BC cells landed before the CCIL cell that fits the model (75 min at seed 40),
+    so the row's later-seed mean (BC's) priced every missing cell as a BC cell: 0.7 h left where 4 fits remain."""
+    here = summarize.HERE
+    configs = here.parents[1] / "recipes" / "configs"
+    configs.mkdir(parents=True)
+    (configs / "hopper.json").write_text(json.dumps({"methods": ["bc", "ccil"],
+                                                     "labels": {"technique": "disturbed_action"}}))
+    for seed, method, seconds in ((40, "bc", 10.0), (40, "ccil", 1000.0), (41, "bc", 20.0)):
+        write_cell(here, "hopper", seed, method, {"0.0": 1.0})
+        path = here / "hopper" / "cells" / f"hopper_s{seed}_{method}.json"
+        path.write_text(json.dumps(json.loads(path.read_text()) | {"cpu_seconds": seconds}))
+    lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
+    row = next(line for line in lines if line.startswith("| hopper")).split("|")
+    # left: bc at 42-44 (its later seed's 20 s), ccil at 41-44 (seed 40's 1000 s), noisebc and ccil-states at 40-44
+    # (no cell of their own: the row's later-seed mean, 20 s)
+    assert float(row[5]) == pytest.approx((3 * 20 + 4 * 1000 + 10 * 20) / 3600, abs=0.05)
+    assert row[6].strip() == "later seeds' mean"
 
 
 def test_label_scatter_draws_labels_whose_distances_agree_to_float32_precision(tmp_path):

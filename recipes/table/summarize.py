@@ -108,6 +108,7 @@ def summarize_task(task):
     per = defaultdict(lambda: defaultdict(dict))  # method -> noise -> seed -> (return, success)
     seconds = defaultdict(list)
     seconds_by_seed = defaultdict(list)
+    seconds_by_method = defaultdict(dict)  # method -> seed -> seconds: a missing cell is priced by its own method
     audits = defaultdict(list)
     geometry = defaultdict(list)
     novelty = defaultdict(list)
@@ -118,6 +119,7 @@ def summarize_task(task):
         if "identical_to" not in c:  # a reused twin cost nothing
             # CPU seconds where the cell has them (one thread: the work, whatever else ran or paused it), else wall
             seconds_by_seed[c["seed"]].append(c.get("cpu_seconds", c.get("seconds", 0.0)))
+            seconds_by_method[c["method"]][c["seed"]] = seconds_by_seed[c["seed"]][-1]
         for n, ev in c["eval"].items():
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
         if c.get("identical_to"):  # the same labels as the cell it copies: counted once
@@ -140,7 +142,8 @@ def summarize_task(task):
     prefit = {r["seed"]: r["seconds"] for r in records}
     prefit_estimated = sorted(r["seed"] for r in records if r.get("estimated"))  # a lost log's fit, estimated
     return {"cells": cells, "per": per, "expert": expert, "config": config, "seconds": seconds,
-            "seconds_by_seed": dict(seconds_by_seed), "prefit": prefit,
+            "seconds_by_seed": dict(seconds_by_seed), "seconds_by_method": dict(seconds_by_method),
+            "prefit": prefit,
             "prefit_estimated": prefit_estimated, "audits": audits,
             "geometry": geometry, "novelty": novelty, "models": models, "isotropic": isotropic}
 
@@ -373,9 +376,11 @@ def estimate_lines() -> list[str]:
 def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[int, int, float, str, str]:
     """``(cells done, cells wanted, worker-hours left, per-cell shown, source)`` of one row under a protocol.
 
-    Cells still missing are priced at the row's measured mean seconds per cell (seeds after the first where there
-    are some: the first seed's cells also paid its fits), else the estimate; a seed still without a model fit pays
-    one more at the recorded prefit fits' mean."""
+    A missing cell is priced at its own method's measured mean seconds (the seeds after the row's first where
+    there are some: the first seed's cells also paid its fits), so a seed whose cheap BC cells landed first does
+    not price the CCIL cell that fits the model at BC's time; a method without a cell takes the row's mean
+    (later seeds' where there are some), else the estimate; a seed still without a model fit pays one more at the
+    recorded prefit fits' mean."""
     seeds, methods = protocol(task, protocol_name, HERE.parents[1] / "recipes" / "configs")
     have = {(c["seed"], c["method"]) for c in s["cells"]}
     want = [(seed, m) for seed in seeds for m in methods]
@@ -396,7 +401,14 @@ def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[
         source, shown = "estimate", "– / –"
     else:
         return done, len(want), math.nan, "– / –", "not estimated yet"
-    hours = len(missing) * per / 3600
+    first_seed = min(s["seconds_by_seed"], default=None)
+
+    def price(method: str) -> float:
+        own = s.get("seconds_by_method", {}).get(method, {})
+        own_later = [x for seed, x in own.items() if seed != first_seed]
+        return float(np.mean(own_later or list(own.values()))) if own else per
+
+    hours = sum(price(m) for _, m in missing) / 3600
     fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
     if fits:
         fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s["prefit"])
@@ -415,8 +427,10 @@ def cost_lines(summaries) -> list[str]:
     est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
     lines = ["## Campaign progress: the table's protocol (cells' own time)", "",
              "Cells done and wanted under the table's protocol (`campaign.py --protocol table`), and the worker-hours "
-             "left at each row's measured mean seconds per cell (CPU seconds where a cell records them, one thread; "
-             "wall seconds before, timed beside other jobs at about two per core: upper bounds). A "
+             "left, each missing cell at its own method's measured mean seconds on the row (the seeds after the first "
+             "where it has some; a method with no cell yet at the row's mean, from the source in the last column). "
+             "Times are CPU seconds where a cell records them (one thread), wall seconds before, timed beside other "
+             "jobs at about two per core: upper bounds. A "
              "cell's time holds its seed's model fit when the fit ran inside it; fits run by `campaign.py --prefit` "
              "are added from their records (`<task>/prefit/`).", "",
              "| task | cells done | of | mean s/cell (first seed / later seeds) | remaining worker-hours | from |",

@@ -242,6 +242,38 @@ def test_tanh_data_head_acts_inside_the_demonstrations_range(tmp_path, monkeypat
     assert (out >= act.min() - 1e-6).all() and (out <= act.max() + 1e-6).all()
 
 
+def test_constant_dims_ignore_makes_the_policy_deaf_to_dims_the_demos_never_move(tmp_path):
+    """bc.constant_dims=ignore: a dim constant in the demonstrations (MetaWorld's unused object slots) reaches the
+    policy as its demonstrated value, whatever the sensor says, and the trained policy round-trips through its
+    state dict; read (the default, the table's protocol) lets noise on it through, ×1000 after the 1e-3 floor."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.record.loggers import CSVLogger
+
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(256, 3, generator=g)
+    obs[:, 2] = 0.7  # never moves in the demos
+    act = torch.tanh(obs[:, :1])
+    rows = TensorDict(observation=obs, action=act, batch_size=[256])
+    rows.set(CCIL_MASK_KEY, torch.ones(256, dtype=torch.bool))
+    stats = (obs.mean(0), obs.std(0), (-torch.ones(1), torch.ones(1)), (act.min(0).values, act.max(0).values))
+    noisy = obs[:64].clone()
+    noisy[:, 2] += 0.01 * torch.randn(64, generator=g)  # the table's sensor noise at n = 0.01 on that dim alone
+    out = {}
+    for mode in ("read", "ignore"):
+        cfg = experiment.parse_config(["--task", "pendulum", "--preset", "tiny", "--bc.constant-dims", mode])
+        policy, _ = experiment.train_bc(cfg, 0, (16,), {"train": rows, "val": rows}, stats, "bc",
+                                        CSVLogger(mode, log_dir=str(tmp_path)))
+        clean, moved = (policy(TensorDict(observation=x, batch_size=[64]))["action"] for x in (obs[:64], noisy))
+        out[mode] = (clean - moved).abs().max().item()
+        if mode == "ignore":
+            rebuilt = experiment.make_policy(torch.zeros(3), torch.ones(3), (-torch.ones(1), torch.ones(1)), (16,),
+                                             "tanh")
+            rebuilt.load_state_dict(policy.state_dict())
+            assert torch.equal(rebuilt(TensorDict(observation=noisy, batch_size=[64]))["action"], moved)
+    assert out["ignore"] == 0.0 and out["read"] > 0.0
+
+
 def test_obs_clip_bounds_the_policy_input_and_is_recorded(tmp_path, monkeypatch):
     """bc.obs_clip clamps the standardized input: a row 60 std out acts like one at the clip; 0 (the default)
     clamps nothing; either way the cell records it (fingerprints are schema-versioned, no setting is left out)."""

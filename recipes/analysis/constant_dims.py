@@ -13,7 +13,9 @@ the same disturbance applied to the sensors on all dims, on the constant dims on
 only, and to the actuators only (and the table's sensors + actuators), so the failure is located by
 measurement. ``--methods bc ccil noisebc-matched`` does the same for the recipe's other methods (their
 policies trained as the recipe trains them, on the same development seed), so the question "does CCIL help
-once the constant dims are out of the way" is measured too. Development seed only; writes
+once the constant dims are out of the way" is measured too; ``--ignore-constant-dims`` trains them with
+``--bc.constant-dims ignore`` (the policy reads those dims as their demonstrated value), the fix measured beside
+the failure. Development seed only; writes
 ``results/table/<task>/constant_dims.json``.
 """
 
@@ -55,12 +57,17 @@ p.add_argument("--run-dir", type=Path, default=None,
                help="default runs/table/<task>: the campaign's own, whose fingerprinted model, label and policy files "
                     "are then read back instead of trained again")
 p.add_argument("--again", action="store_true", help="measure methods already in the JSON again")
+p.add_argument("--ignore-constant-dims", action="store_true",
+               help="train the policies with --bc.constant-dims ignore (they read those dims as their demonstrated "
+                    "value); lands in the JSON as '<method>, constant dims ignored'")
 args = p.parse_args()
 if 40 <= args.seed <= 49:
     raise SystemExit("seeds 40-49 are the evaluation seeds: use a development seed (e.g. 1)")
 torch.set_num_threads(args.threads)
 
 argv = ["--task", args.task, "--preset", "paper"] + (["--bc.max-steps", str(args.steps)] if args.steps else [])
+argv += ["--bc.constant-dims", "ignore"] if args.ignore_constant_dims else []
+SUFFIX = ", constant dims ignored" if args.ignore_constant_dims else ""
 cfg = experiment.parse_config(argv)
 run_dir = args.run_dir or ROOT / "runs" / "table" / args.task
 expert = experiment.expert_transitions(cfg)
@@ -99,15 +106,16 @@ if any(summary.get(k) != v for k, v in settings.items()):
     summary = {}  # measured under other settings: measured again
 methods = summary.get("methods", {})
 for method in args.methods:
-    if method in methods and not args.again:  # its evaluations are deterministic under the seed: not repeated
-        print(f"[dims] {method}: measured before under these settings (--again to repeat)", flush=True)
+    key = method + SUFFIX
+    if key in methods and not args.again:  # its evaluations are deterministic under the seed: not repeated
+        print(f"[dims] {key}: measured before under these settings (--again to repeat)", flush=True)
         continue
     t0 = time.perf_counter()
     logger = CSVLogger(f"dims_{method}_s{args.seed}", log_dir=str(run_dir / "logs"))
     policy, rec = seed.run(method, hidden, logger)  # resumable; read back where the campaign trained it
     print(f"[dims] {method} {args.width}: {rec['steps_run']} steps, val loss {rec['final_val_loss']:.3g} "
           f"[{time.perf_counter() - t0:.0f}s]", flush=True)
-    methods[method] = {"bc": rec, "rows": [
+    methods[key] = {"bc": rec, "rows": [
         run(policy, "no disturbance"),
         run(policy, f"sensors, all dims (n = {n:g})", obs_noise=n),
         run(policy, "sensors, constant dims only", constant, obs_noise=n),
@@ -120,4 +128,4 @@ for method in args.methods:
                "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"}
     if args.task != "pendulum":  # the pendulum run is a smoke test of the script
         atomic_write_json(out_path, summary)  # after every method: a kill loses at most the one being measured
-        print(f"[dims] written {out_path.relative_to(ROOT)} ({method})", flush=True)
+        print(f"[dims] written {out_path.relative_to(ROOT)} ({key})", flush=True)

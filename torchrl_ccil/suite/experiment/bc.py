@@ -105,6 +105,8 @@ def train_bc(cfg: Config, seed, hidden, data, obs_stats, method, logger, noise=N
     """
     torch.manual_seed(seed)
     mean, std, box, data_range = obs_stats
+    if cfg.bc.constant_dims == "ignore":  # constant to float precision; an infinite std: read as their mean
+        std = torch.where(std < 1e-6, torch.full_like(std, math.inf), std)
     if cfg.bc.head == "tanh_data":  # the demonstrations' range, inside the env's box
         box = tuple(d.clamp(box[0], box[1]) for d in data_range)
     policy = make_policy(mean, std, box, hidden, cfg.bc.head, cfg.bc.obs_clip)

@@ -24,6 +24,13 @@ class Standardize(nn.Module):
     The 1e-3 matters: MetaWorld observations hold dims that are constant in the demos (unused
     object slots); with ``std`` clamped at 1e-6 instead, a disturbance of n = 3e-4 moved them
     by hundreds of standard deviations and BC fell from 100 % to 0 % success (measured).
+    A dim whose ``std`` is ``inf`` is not read: its standardized value is 0 (its mean) for any
+    finite input (``bc.constant_dims="ignore"``; kept in the state dict, so a saved policy
+    rebuilds as it was trained).
+
+    >>> z = Standardize(torch.zeros(2), torch.tensor([1.0, float("inf")]))(torch.tensor([[2.0, 5.0]]))
+    >>> [round(v, 3) for v in z[0].tolist()]
+    [1.998, 0.0]
     """
 
     def __init__(self, mean: torch.Tensor, std: torch.Tensor, clip: float = 0.0):

@@ -13,8 +13,9 @@ judges each signal by a threshold taken from the results table's measurements (`
   state beside it). Informational: the backtrack rows.
 - **novelty**: a label's action gap to its nearest demonstration row ÷ the data's own at its revisits (> 1: the
   labels answer differently). The pendulum: 0.45 against 0.0002, where CCIL wins.
-- **constant observation dims**: dims the demonstrations never move (0 ok). Coffee-pull: noise on them alone
-  takes BC from 100 % to 0 % success.
+- **constant observation dims**: dims the demonstrations never move (0 ok). MetaWorld: noise on them alone
+  takes BC from 100 % to 0 % success; a policy that reads them as constant keeps 100 % (the recipe's
+  ``--bc.constant-dims ignore``).
 - **actions beyond the data**: the share of labels acting outside the data's range (< 5 % ok). The pendulum's
   δ = 1: 12 %.
 - **audit gap** (only with ``ground_truth``): ``‖step(s_G, a) − s_target‖`` ÷ offset in the true simulator
@@ -284,7 +285,8 @@ def diagnose(aug, rb, *, ground_truth: Callable | None = None, max_source_rows: 
     signals.append(Signal("constant observation dims", float(len(const)), "dims the data never moves: 0 ok",
                           "warn" if const else "ok",
                           f"a disturbance on dims {const[:6]}{'…' if len(const) > 6 else ''} is outside all the "
-                          f"data; no label varies them" if const else "every dim moves in the data"))
+                          f"data and no label varies them: have the policy read them as constant" if const
+                          else "every dim moves in the data"))
 
     beyond = summary.beyond_data_share
     signals.append(Signal("actions beyond the data", beyond, "share of labels: < 5 % ok",

@@ -29,8 +29,8 @@ class Standardize(nn.Module):
     rebuilds as it was trained).
 
     >>> z = Standardize(torch.zeros(2), torch.tensor([1.0, float("inf")]))(torch.tensor([[2.0, 5.0]]))
-    >>> [round(v, 3) for v in z[0].tolist()]
-    [1.998, 0.0]
+    >>> round(z[0, 0].item(), 3), z[0, 1].item()
+    (1.998, 0.0)
     """
 
     def __init__(self, mean: torch.Tensor, std: torch.Tensor, clip: float = 0.0):

@@ -118,8 +118,9 @@ def summarize_task(task):
         seconds[c["method"]].append(c.get("seconds", 0.0))
         if "identical_to" not in c:  # a reused twin cost nothing
             # CPU seconds where the cell has them (one thread: the work, whatever else ran or paused it), else wall
-            seconds_by_seed[c["seed"]].append(c.get("cpu_seconds", c.get("seconds", 0.0)))
-            seconds_by_method[c["method"]][c["seed"]] = seconds_by_seed[c["seed"]][-1]
+            spent = c.get("cpu_seconds", c.get("seconds", 0.0))
+            seconds_by_seed[c["seed"]].append(spent)
+            seconds_by_method[c["method"]][c["seed"]] = spent
         for n, ev in c["eval"].items():
             per[c["method"]][n][c["seed"]] = (ev["return_mean"], ev.get("success_rate"))
         if c.get("identical_to"):  # the same labels as the cell it copies: counted once
@@ -404,7 +405,7 @@ def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[
     first_seed = min(s["seconds_by_seed"], default=None)
 
     def price(method: str) -> float:
-        own = s.get("seconds_by_method", {}).get(method, {})
+        own = s["seconds_by_method"].get(method, {})
         own_later = [x for seed, x in own.items() if seed != first_seed]
         return float(np.mean(own_later or list(own.values()))) if own else per
 
@@ -443,7 +444,7 @@ def cost_lines(summaries) -> list[str]:
         if task not in ROWS:  # a task the protocol does not run (dmc-walker-walk: no trained expert yet)
             lines.append(f"| {task} | – | – | – | – | not in the protocol (`torchrl_ccil/suite/table.py`) |")
             continue
-        s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}, "prefit": {}}
+        s = summaries.get(task) or {"cells": [], "seconds_by_seed": {}, "seconds_by_method": {}, "prefit": {}}
         done, want, hours, shown, source = remaining_hours(task, s, est, "table")
         totals["table"] += 0.0 if math.isnan(hours) else hours
         paper = remaining_hours(task, s, est, "paper")[2]

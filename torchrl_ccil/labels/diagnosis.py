@@ -14,8 +14,8 @@ judges each signal by a threshold taken from the results table's measurements (`
 - **novelty**: a label's action gap to its nearest demonstration row ÷ the data's own at its revisits (> 1: the
   labels answer differently). The pendulum: 0.45 against 0.0002, where CCIL wins.
 - **constant observation dims**: dims the demonstrations never move (0 ok). MetaWorld: noise on them alone
-  takes BC from 100 % to 0 % success; a policy that reads them as constant keeps 100 % (the recipe's
-  ``--bc.constant-dims ignore``).
+  takes BC from 100 % to 0 % success on seven of eight rows; a policy that reads them as constant keeps 100 % on
+  six (the recipe's ``--bc.constant-dims ignore``).
 - **actions beyond the data**: the share of labels acting outside the data's range (< 5 % ok). The pendulum's
   δ = 1: 12 %.
 - **audit gap** (only with ``ground_truth``): ``‖step(s_G, a) − s_target‖`` ÷ offset in the true simulator

@@ -80,9 +80,10 @@ class BCConfig:
     constant_dims: Literal["read", "ignore"] = "read"
     """observation dims that never change in the demonstrations: read (the table's protocol) or ignore (the policy
     reads them as their demonstrated value, whatever the sensor says). The policy standardizes by the demos' std
-    + 1e-3, so sensor noise n on such a dim reaches the MLP ×1000, along weights the data never trained: on every
-    MetaWorld row that noise alone (n = 0.01) takes BC from 100 % to 0 % success, noise on the other dims leaves it
-    at 100 % (``recipes/analysis/constant_dims.py``; ``ConstantObservationWarning``)"""
+    + 1e-3, so sensor noise n on such a dim reaches the MLP ×1000, along weights the data never trained: on seven of
+    the eight MetaWorld rows that noise alone (n = 0.01) takes BC from 100 % to 0 % success (soccer 77 % to 7 %);
+    trained with ignore, BC keeps 100 % under the table's full disturbance on six rows, soccer 80 %, coffee-pull
+    27 % (``recipes/analysis/constant_dims.py --ignore-constant-dims``; ``ConstantObservationWarning``)"""
     loss: Literal["l2", "l1", "smooth_l1"] = "l2"
     """BCLoss's loss_function (the held-out loss stays the MSE, in every case): l1 for demonstrations whose few
     outlying actions (a take-off transient) would carry a squared error"""

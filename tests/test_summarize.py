@@ -1,5 +1,7 @@
 """recipes/table/summarize.py: the table is derived from the cells, and a row of mixed settings is refused."""
 
+import argparse
+import datetime
 import json
 import os
 import time
@@ -206,10 +208,8 @@ def test_a_row_whose_cells_fit_no_model_yet_is_costed_by_the_estimate(summarize)
     assert next(line for line in lines if line.startswith("| hopper")).endswith("first seed's mean (upper bound) |")
 
 
-def test_a_missing_cell_is_priced_by_its_own_methods_time(summarize):
-    """drone-gate, seed 41: its cheap BC cells landed before the CCIL cell that fits the model (75 min at seed 40),
-    so the row's later-seed mean (BC's) priced every missing cell as a BC cell: 0.7 h left where 4 fits remain."""
-    here = summarize.HERE
+def timed_hopper_cells(here):
+    """A hopper row whose seed 40 has BC (10 s) and the model-fitting CCIL cell (1000 s), seed 41 only BC (20 s)."""
     configs = here.parents[1] / "recipes" / "configs"
     configs.mkdir(parents=True)
     (configs / "hopper.json").write_text(json.dumps({"methods": ["bc", "ccil"],
@@ -218,6 +218,12 @@ def test_a_missing_cell_is_priced_by_its_own_methods_time(summarize):
         write_cell(here, "hopper", seed, method, {"0.0": 1.0})
         path = here / "hopper" / "cells" / f"hopper_s{seed}_{method}.json"
         path.write_text(json.dumps(json.loads(path.read_text()) | {"cpu_seconds": seconds}))
+
+
+def test_a_missing_cell_is_priced_by_its_own_methods_time(summarize):
+    """drone-gate, seed 41: its cheap BC cells landed before the CCIL cell that fits the model (75 min at seed 40),
+    so the row's later-seed mean (BC's) priced every missing cell as a BC cell: 0.7 h left where 4 fits remain."""
+    timed_hopper_cells(summarize.HERE)
     lines = summarize.cost_lines({"hopper": summarize.summarize_task("hopper")})
     row = next(line for line in lines if line.startswith("| hopper")).split("|")
     # left: bc at 42-44 (its later seed's 20 s), ccil at 41-44 (seed 40's 1000 s), noisebc and ccil-states at 40-44
@@ -378,3 +384,28 @@ def test_policy_on_demos_rebuilds_the_trained_policy_from_its_resume_file(tmp_pa
     torch.save({"policy": clipped.state_dict(), "done": True}, bc / "t_s42_ccil_16x16_c.pt")
     got = mod.policy_of("t", 42, "ccil", [16, 16], obs_clip=0.5)
     assert torch.equal(got(x.clone())["action"], clipped(x.clone())["action"])
+
+
+def test_campaign_until_starts_only_what_its_price_says_will_finish(summarize, monkeypatch):
+    """`campaign.py --until`: a machine given back at a known time loses a fit still running, so a run priced past
+    the time waits, and its cells that need no model go alone where they fit (priced as the cost table prices)."""
+    campaign = load_recipe("table/campaign")
+    monkeypatch.setattr(campaign, "ROOT", summarize.ROOT)
+    timed_hopper_cells(summarize.HERE)
+    run = ["bc", "noisebc", "ccil", "ccil-states"]
+    # bc 20 s (its later seed), ccil 1000 s (its one seed), noisebc and ccil-states the row's later mean (20 s)
+    assert campaign.fitting("hopper", 42, run, 1100.0, "table", summarize) == (run, "", 1060.0)
+    methods, why, seconds = campaign.fitting("hopper", 42, run, 500.0, "table", summarize)
+    assert methods == ["bc", "noisebc"] and seconds == 40.0
+    assert why == "ccil ccil-states wait: priced 18 min, 8 min left"
+    assert campaign.fitting("hopper", 42, run, 30.0, "table", summarize)[:2] == ([], "waits: priced 18 min, 0 min left")
+    # a row whose fits run apart (--prefit): a seed without a fit pays one more, a seed with one does not
+    campaign.record_prefit("hopper", 40, 3600.0, "cmd")
+    assert campaign.fitting("hopper", 42, ["ccil"], 1e9, "table", summarize)[2] == 1000.0 + 3600.0
+    assert campaign.fitting("hopper", 42, ["bc"], 1e9, "table", summarize)[2] == 20.0
+    campaign.record_prefit("hopper", 42, 3000.0, "cmd")
+    assert campaign.fitting("hopper", 42, ["ccil"], 1e9, "table", summarize)[2] == 1000.0
+    assert campaign.parse_until("2026-12-25T05:00") == datetime.datetime(2026, 12, 25, 5, 0).timestamp()
+    assert 0 < campaign.parse_until("05:00") - time.time() <= 86400  # the next 05:00
+    with pytest.raises(argparse.ArgumentTypeError, match="give HH:MM"):
+        campaign.parse_until("25:99")

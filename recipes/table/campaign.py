@@ -5,6 +5,7 @@ resumable.
     nice -n 15 python recipes/table/campaign.py --tasks hopper ant  # run it (one process, one core)
     python recipes/table/campaign.py --status                       # fits and trainings in progress
     python recipes/table/campaign.py --protocol paper               # the paper's 10 seeds of every method
+    python recipes/table/campaign.py --until 05:00                  # start nothing priced to end after 05:00
 
 Protocols (:mod:`torchrl_ccil.suite.table`): ``table`` (default) runs seeds 40–44 of each row's ``bc``, ``noisebc``,
 ``ccil`` and its control (racing: seeds 40–59); ``paper`` seeds 40–49 of every method a row's config lists. Each
@@ -27,11 +28,16 @@ Rows whose model fits take hours (the drones: ~70 min per seed on a core) fit th
 (``--prefit``, ``bc_ccil.py --labels-only``); each prefit's wall time is recorded in
 ``results/table/<row>/prefit/`` (commit it with the cells: the cost table counts it). Logs:
 ``runs/table/<row>/campaign.log`` (each run's output) and ``runs/table/campaign.log`` (starts and ends).
+
+A machine given back at a known time loses ``runs/`` with it, and so any fit still running then: ``--until HH:MM``
+starts no run priced to end after that time, and fills the last minutes with the cells that need no model.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import importlib.util
 import json
 import os
 import platform
@@ -155,6 +161,50 @@ def prefit(args, env: dict, log: Path) -> None:
                 record_prefit(*key, time.time() - t0, " ".join(proc.args))
 
 
+def parse_until(text: str) -> float:
+    """``HH:MM`` (its next occurrence, local time) or an ISO date-time, as a Unix time."""
+    try:
+        if len(text) <= 5 and ":" in text:
+            h, m = (int(x) for x in text.split(":"))
+            now = datetime.datetime.now()
+            at = now.replace(hour=h, minute=m, second=0, microsecond=0)
+            return (at if at > now else at + datetime.timedelta(days=1)).timestamp()
+        return datetime.datetime.fromisoformat(text).timestamp()
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--until {text!r}: give HH:MM or YYYY-MM-DDTHH:MM ({e})") from None
+
+
+def _summarize():
+    """The cost table's pricing (``summarize.py`` beside this file: one source for the price of a cell)."""
+    spec = importlib.util.spec_from_file_location("summarize", Path(__file__).with_name("summarize.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(mod)
+    mod.HERE = ROOT / "results" / "table"  # the cells this campaign writes (ROOT is patched in tests)
+    return mod
+
+
+def fitting(row: str, seed: int, methods: list[str], seconds_left: float, protocol_name: str, summarize=None):
+    """``(methods, why, seconds)``: the methods of one recipe run that finish in ``seconds_left``, why the rest
+    wait, and the price of those that run.
+
+    Priced as ``results/table.md``'s cost table prices them (each missing cell at its method's measured mean on the
+    row, a seed's prefit fit where the row's fits run apart). When the whole run does not fit, the cells that need
+    no model (``bc``, ``noisebc``) go alone where they fit: a session that ends at a known time fills its last
+    minutes with cells that land, not with a model fit that the next machine starts again."""
+    summarize = summarize or _summarize()
+    price = summarize.row_price(row, summarize.summarize_task(row), summarize.estimates(), protocol_name)
+    whole = price.run_seconds(seed, methods)
+    if whole <= seconds_left:
+        return methods, "", whole
+    why = (f"priced {whole / 60:.0f} min, {seconds_left / 60:.0f} min left" if whole == whole
+           else "not priced yet (no cell or estimate of this row)")
+    cheap = [m for m in methods if m in summarize.NO_MODEL]
+    if cheap and cheap != methods and price.run_seconds(seed, cheap) <= seconds_left:
+        return cheap, f"{' '.join(m for m in methods if m not in cheap)} wait: {why}", price.run_seconds(seed, cheap)
+    return [], f"waits: {why}", 0.0
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(ROWS))
@@ -177,6 +227,11 @@ def main() -> None:
     p.add_argument("--dry-run", action="store_true")
     p.add_argument("--status", action="store_true",
                    help="print the model fits and BC trainings in progress (from their resume files) and exit")
+    p.add_argument("--until", type=parse_until, default=None, metavar="HH:MM",
+                   help="start no run priced to end after this time (HH:MM next, or YYYY-MM-DDTHH:MM): each "
+                        "(row, seed) is priced as results/table.md's cost table prices its cells; one that does not "
+                        "fit runs its bc/noisebc cells alone where those fit, else waits for a later campaign. For a "
+                        "machine that is given back at a known time: what runs past it is lost with runs/")
     p.add_argument("--root", type=Path, default=ROOT,
                    help="checkout whose code runs (e.g. a `git worktree` frozen at one commit, so edits to the "
                         "working tree never change a campaign mid-way); cells and runs/ still land in ./")
@@ -196,6 +251,8 @@ def main() -> None:
         return
     plans = {task: protocol(task, args.protocol) for task in args.tasks}
     seeds = sorted({s for seeds, _ in plans.values() for s in seeds if args.seeds is None or s in args.seeds})
+    waited, pricing = 0, (_summarize() if args.until is not None else None)
+    planned = time.time() if args.dry_run else 0.0  # a dry run's clock: now plus the runs it listed
     for seed in seeds:
         for task in args.tasks:
             task_seeds, methods = plans[task]
@@ -207,6 +264,15 @@ def main() -> None:
             methods = [m for m in methods if not (cells / f"{task_name}_s{seed}_{m}.json").exists()]
             if not methods:
                 continue  # every cell already landed
+            if args.until is not None:  # the dry run shows what would wait, its clock moved by each run's price
+                methods, why, priced = fitting(row, seed, methods, args.until - (planned or time.time()), args.protocol,
+                                               pricing)
+                planned = planned and planned + priced
+                if why:
+                    waited += 1
+                    print(f"{row} seed {seed}: {why}", flush=True)
+                if not methods:
+                    continue
             cmd = [sys.executable, str(args.root / "recipes" / "bc_ccil.py"), "--task", task_name, "--preset",
                    "paper", "--seeds", str(seed), "--methods", *methods,
                    "--resume", "--threads", str(args.threads), "--run-dir", f"runs/table/{row}", "--no-progress"]
@@ -232,6 +298,8 @@ def main() -> None:
             with log.open("a") as f:
                 f.write(f"# rc {rc} after {time.time() - t0:.0f}s: {task} seed {seed} ({task_log.relative_to(ROOT)})\n")
             print(f"  rc {rc} after {time.time() - t0:.0f}s", flush=True)
+    if waited:
+        print(f"{waited} runs (or parts) waited for --until: run the campaign again on the next machine", flush=True)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -374,8 +375,44 @@ def estimate_lines() -> list[str]:
     return lines
 
 
-def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[int, int, float, str, str]:
-    """``(cells done, cells wanted, worker-hours left, per-cell shown, source)`` of one row under a protocol.
+@dataclass
+class RowPrice:
+    """What a row's missing cells cost under a protocol, in one worker's CPU seconds (:func:`row_price`).
+
+    ``cells`` prices each missing ``(seed, method)``; a seed in neither ``fitted`` nor a cell that fits a model
+    pays ``fit`` once more where the row's fits ran apart from its cells (``campaign.py --prefit``; else 0: a
+    model-fitting cell's own time holds its fit)."""
+
+    done: int
+    want: int
+    cells: dict[tuple[int, str], float]
+    fit: float
+    fitted: set[int]
+    shown: str
+    source: str
+
+    def run_seconds(self, seed: int, methods) -> float:
+        """One recipe run's price: these methods' missing cells of this seed, and its fit if it still needs one."""
+        seconds = sum(self.cells.get((seed, m), 0.0) for m in methods)
+        needs_fit = any((seed, m) in self.cells and m not in NO_MODEL for m in methods) and seed not in self.fitted
+        return seconds + (self.fit if needs_fit else 0.0)
+
+    @property
+    def unfitted(self) -> int:
+        return len({seed for seed, m in self.cells if m not in NO_MODEL and seed not in self.fitted}) if self.fit else 0
+
+    @property
+    def hours(self) -> float:
+        return (sum(self.cells.values()) + self.unfitted * self.fit) / 3600
+
+
+def estimates() -> dict:
+    """``recipes/table/estimate.py``'s measured per-row costs, where it ran."""
+    return json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
+
+
+def row_price(task: str, s: dict, est: dict, protocol_name: str) -> RowPrice:
+    """Each missing cell of one row under a protocol, priced (NaN where nothing measured prices the row).
 
     A missing cell is priced at its own method's measured mean seconds (the seeds after the row's first where
     there are some: the first seed's cells also paid its fits), so a seed whose cheap BC cells landed first does
@@ -401,7 +438,7 @@ def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[
         per = est[task]["campaign_s"] / max(PROTOCOL_SEEDS * 5, 1)  # the estimate's 10 seeds × 5 methods
         source, shown = "estimate", "– / –"
     else:
-        return done, len(want), math.nan, "– / –", "not estimated yet"
+        per, source, shown = math.nan, "not estimated yet", "– / –"  # the row's cells are unpriced: nan hours
     first_seed = min(s["seconds_by_seed"], default=None)
 
     def price(method: str) -> float:
@@ -409,14 +446,19 @@ def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[
         own_later = [x for seed, x in own.items() if seed != first_seed]
         return float(np.mean(own_later or list(own.values()))) if own else per
 
-    hours = sum(price(m) for _, m in missing) / 3600
     fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
+    fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s.get("prefit", {}))
+    row = RowPrice(done, len(want), {(seed, m): price(m) for seed, m in missing}, float(np.mean(fits)) if fits
+                   else 0.0, fitted, shown, source)
     if fits:
-        fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s["prefit"])
-        left = len({seed for seed, m in missing if m not in NO_MODEL and seed not in fitted})
-        hours += left * float(np.mean(fits)) / 3600
-        source += f" + {left} prefit fits at {np.mean(fits) / 60:.0f} min"
-    return done, len(want), hours, shown, source
+        row.source += f" + {row.unfitted} prefit fits at {row.fit / 60:.0f} min"
+    return row
+
+
+def remaining_hours(task: str, s: dict, est: dict, protocol_name: str) -> tuple[int, int, float, str, str]:
+    """``(cells done, cells wanted, worker-hours left, per-cell shown, source)`` of one row (:func:`row_price`)."""
+    row = row_price(task, s, est, protocol_name)
+    return row.done, row.want, row.hours, row.shown, row.source
 
 
 def cost_lines(summaries) -> list[str]:
@@ -425,7 +467,7 @@ def cost_lines(summaries) -> list[str]:
     A worker-hour is an hour of one campaign worker as it runs here (one thread, nice): cells record their CPU
     seconds (since 2026-12-24; their wall time before), so the remaining time is in the campaign's own units.
     Cells timed by wall before the table's protocol ran at about two jobs per core: their means are upper bounds."""
-    est = json.loads((HERE / "estimate.json").read_text())["rows"] if (HERE / "estimate.json").exists() else {}
+    est = estimates()
     lines = ["## Campaign progress: the table's protocol (cells' own time)", "",
              "Cells done and wanted under the table's protocol (`campaign.py --protocol table`), and the worker-hours "
              "left, each missing cell at its own method's measured mean seconds on the row (the seeds after the first "

@@ -25,12 +25,12 @@ from .data.transitions import (
     usable_rows,
     validate_transitions,
 )
+from .dynamics import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .dynamics.functional import as_residual_function, check_dynamics_module, resolve_dynamics
 from .dynamics.lipschitz import LearnedSlack
 from .dynamics.model import DynamicsModel
 from .dynamics.selection import SelectionResult, select_dynamics
 from .dynamics.state import build_model, model_spec, report_from_state, report_state
-from .dynamics.training import DynamicsConfig, DynamicsReport, fit_dynamics, measure_dynamics
 from .labels import diagnostics
 from .labels.assemble import sampled_columns
 from .labels.bounds import BoundConstants

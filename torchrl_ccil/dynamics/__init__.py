@@ -21,19 +21,10 @@ from .lipschitz import (
     make_regularizer,
 )
 from .model import DynamicsModel, ResidualMLP
+from .report import DynamicsReport, measure_dynamics
 from .selection import SelectionResult, batchable, bound_objective, fit_candidates, paper_grid, select_dynamics
-from .training import (
-    DynamicsConfig,
-    DynamicsReport,
-    EarlyStoppingWarning,
-    LargeStepWarning,
-    StorageTransitions,
-    TransitionTensors,
-    bake_parametrizations,
-    fit_dynamics,
-    load_transitions,
-    measure_dynamics,
-)
+from .training import DynamicsConfig, EarlyStoppingWarning, LargeStepWarning, bake_parametrizations, fit_dynamics
+from .transition_tensors import StorageTransitions, TransitionTensors, load_transitions
 
 __all__ = [
     "LIPSCHITZ_OPTIONS",

@@ -22,7 +22,8 @@ from ..data.transitions import DEFAULT_KEYS, TransitionKeys
 from ..validation import OptionError, check_int
 from .lipschitz import LearnedSlack, make_regularizer
 from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
-from .training import DynamicsConfig, DynamicsReport, fit_dynamics
+from .report import DynamicsReport
+from .training import DynamicsConfig, fit_dynamics
 
 __all__ = ["fit_dynamics_ddp"]
 

@@ -43,25 +43,20 @@ from .ensemble import EnsembleResidualMLP
 from .functional import ResidualFunction
 from .lipschitz import LipschitzConfig, SampledPenalty, make_regularizer
 from .model import DynamicsModel, ResidualMLP
+from .report import DynamicsReport, _local_lipschitz, _percentiles, _prediction_errors, _versus_no_change, data_ranges
 from .training import (
     _NOT_FINGERPRINTED,
     DynamicsConfig,
-    DynamicsReport,
     _fit_fingerprint,
     _load_checkpoint,
-    _local_lipschitz,
     _normalization,
-    _percentiles,
-    _prediction_errors,
     _save_checkpoint,
-    _versus_no_change,
     _warn_if_first_epoch_best,
     _warn_if_large_steps,
-    data_ranges,
     fit_dynamics,
-    load_transitions,
     split_train_val,
 )
+from .transition_tensors import load_transitions
 
 __all__ = ["SelectionResult", "batchable", "bound_objective", "fit_candidates", "paper_grid", "select_dynamics"]
 

@@ -11,7 +11,7 @@ import torch
 from .ensemble import EnsembleResidualMLP
 from .lipschitz import LearnedSlack, LipschitzConfig, make_regularizer
 from .model import ACTIVATIONS, DynamicsModel, ResidualMLP
-from .training import DynamicsReport
+from .report import DynamicsReport
 
 __all__ = ["build_model", "model_spec", "report_from_state", "report_state"]
 

@@ -409,3 +409,12 @@ def test_campaign_until_starts_only_what_its_price_says_will_finish(summarize, m
     assert 0 < campaign.parse_until("05:00") - time.time() <= 86400  # the next 05:00
     with pytest.raises(argparse.ArgumentTypeError, match="give HH:MM"):
         campaign.parse_until("25:99")
+
+
+def test_a_return_panel_goes_symlog_only_where_returns_span_orders_of_magnitude(summarize):
+    """drone-gate: BC's returns reach −1e7 after the gate where the expert's is −4,522, and on a linear axis every
+    other policy was one flat line at zero; a row whose returns stay within 100× of the expert's keeps its axis."""
+    assert summarize.symlog_scale([-4600.0, -5100.0, -1.0e7], -4522.0) == 4522.0
+    assert summarize.symlog_scale([-2000.0, -150.0, -2300.0], -150.0) is None
+    assert summarize.symlog_scale([-1.0, -2.0, -3.0, -1.0e6], None) == 2.5  # no expert: the median |return|
+    assert summarize.symlog_scale([float("nan")], None) is None

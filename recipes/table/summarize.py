@@ -677,6 +677,21 @@ def iqm_lines(summaries) -> list[str]:
 FIGURE_COLUMNS = 4
 
 
+SYMLOG_SPAN = 100.0  # returns reaching past this × the expert's |return| are drawn on a symmetric log axis
+
+
+def symlog_scale(returns: list[float], expert: float | None) -> float | None:
+    """The linear range of a symmetric-log return axis where the returns span orders of magnitude, else None.
+
+    The scale is the expert's |return| (its median |return| over the panel where there is no expert): returns
+    within it stay linear, and a policy that diverges to 1e7× the expert's cost no longer flattens the others."""
+    values = np.abs(np.asarray([r for r in returns if r is not None and np.isfinite(r)], dtype=float))
+    if values.size == 0:
+        return None
+    ref = abs(expert) if expert else float(np.median(values))
+    return ref if ref > 0 and values.max() > SYMLOG_SPAN * ref else None
+
+
 def figures(summaries) -> list[str]:
     try:
         import matplotlib
@@ -704,6 +719,10 @@ def figures(summaries) -> list[str]:
             s = summaries[t]
             noises = sorted({n for m in s["per"].values() for n in m}, key=float)
             methods = [m for m in METHOD_ORDER if m in s["per"]]
+            expert = {n: e["return_mean"] for n, e in (s["expert"] or {}).get("eval", {}).items()}
+            # every seed's return in the panel, and the expert's: the panel's scale
+            returns = [v[0] for m in methods for n in noises for v in s["per"][m].get(n, {}).values()]
+            linthresh = symlog_scale(returns + [expert[n] for n in noises if n in expert], expert.get("0.0"))
             for k, m in enumerate(methods):
                 for row, idx in ((0, 0), (1, 1)):
                     if row == 1 and (rows == 1 or not has_success[t]):
@@ -716,7 +735,10 @@ def figures(summaries) -> list[str]:
                             x = i + (k - (len(methods) - 1) / 2) * min(0.12, 0.8 / len(methods))
                             xs.append(x)
                             ys.append(np.mean(vals) * scale)
-                            es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * scale)
+                            if row == 0 and linthresh:  # a std of values orders apart reaches past 0: the range
+                                es.append((np.mean(vals) - min(vals), max(vals) - np.mean(vals)))
+                            else:
+                                es.append((np.std(vals, ddof=1) if len(vals) > 1 else 0.0) * scale)
                             # every seed as a dot: racing's and the pendulum's outcomes are bimodal, which a
                             # mean ± std bar hides (it reaches below 0 % success)
                             dots_x += list(x + np.linspace(-0.035, 0.035, len(vals)))
@@ -724,16 +746,22 @@ def figures(summaries) -> list[str]:
                     # one colour per method in every panel (the legend sits in the last one only)
                     color = f"C{METHOD_ORDER.index(m) % 10}"
                     ax(row, j).plot(dots_x, dots_y, ".", ms=3, alpha=0.35, color=color)
-                    ax(row, j).errorbar(xs, ys, yerr=es, fmt="o", capsize=2, label=m, ms=4, lw=0.8,
+                    yerr = np.asarray(es).T if es and np.ndim(es[0]) else es
+                    ax(row, j).errorbar(xs, ys, yerr=yerr, fmt="o", capsize=2, label=m, ms=4, lw=0.8,
                                           color=color, markeredgecolor="k", markeredgewidth=0.5)
             if s["expert"]:
                 ev = [s["expert"]["eval"].get(n) for n in noises]
                 ax(0, j).plot(range(len(noises)), [e["return_mean"] if e else np.nan for e in ev], "k--", lw=1,
                                 label="expert")
+            if linthresh:  # a policy that flies off returns 1e7× the expert's: on a linear axis the rest is a line
+                ax(0, j).set_yscale("symlog", linthresh=linthresh)
+                ax(0, j).set_title(f"{t}\n(symlog, linear within ±{linthresh:.3g}; bars: the seeds' range)",
+                                   fontsize=8)
             for row in range(rows):
                 ax(row, j).set_xticks(range(len(noises)))
                 ax(row, j).set_xticklabels([f"n={n}" for n in noises], fontsize=7)
-            ax(0, j).set_title(t, fontsize=9)
+            if not linthresh:
+                ax(0, j).set_title(t, fontsize=9)
             if j % cols == 0:
                 ax(0, j).set_ylabel("return (mean ± std over seeds)")
             if rows == 2:

@@ -418,3 +418,19 @@ def test_a_return_panel_goes_symlog_only_where_returns_span_orders_of_magnitude(
     assert summarize.symlog_scale([-2000.0, -150.0, -2300.0], -150.0) is None
     assert summarize.symlog_scale([-1.0, -2.0, -3.0, -1.0e6], None) == 2.5  # no expert: the median |return|
     assert summarize.symlog_scale([float("nan")], None) is None
+
+
+def test_a_seed_fitted_inside_its_cells_prices_the_later_fits_without_the_prefit_record(summarize, monkeypatch):
+    """button-press-topdown: seed 40's model was fitted apart (`--prefit`, 82 min), seed 41's inside its CCIL cell
+    (7 min, early stopping): priced by seed 41's cell, a later seed's fit is already in the price."""
+    campaign = load_recipe("table/campaign")
+    monkeypatch.setattr(campaign, "ROOT", summarize.ROOT)
+    timed_hopper_cells(summarize.HERE)  # seed 40: bc 10 s, ccil 1000 s; seed 41: bc 20 s
+    campaign.record_prefit("hopper", 40, 3600.0, "cmd")
+    assert campaign.fitting("hopper", 42, ["ccil"], 1e9, "table", summarize)[2] == 1000.0 + 3600.0
+    write_cell(summarize.HERE, "hopper", 41, "ccil", {"0.0": 1.0})
+    path = summarize.HERE / "hopper" / "cells" / "hopper_s41_ccil.json"
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"cpu_seconds": 500.0}))  # its fit inside
+    assert campaign.fitting("hopper", 42, ["ccil"], 1e9, "table", summarize)[2] == 500.0
+    row = summarize.row_price("hopper", summarize.summarize_task("hopper"), {}, "table")
+    assert row.fit == 0.0 and "prefit" not in row.source

@@ -441,13 +441,22 @@ def row_price(task: str, s: dict, est: dict, protocol_name: str) -> RowPrice:
         per, source, shown = math.nan, "not estimated yet", "– / –"  # the row's cells are unpriced: nan hours
     first_seed = min(s["seconds_by_seed"], default=None)
 
-    def price(method: str) -> float:
+    def priced_by(method: str) -> dict[int, float]:  # the seeds a method's price is the mean of
         own = s["seconds_by_method"].get(method, {})
-        own_later = [x for seed, x in own.items() if seed != first_seed]
-        return float(np.mean(own_later or list(own.values()))) if own else per
+        return {seed: x for seed, x in own.items() if seed != first_seed} or own
 
-    fits = [x for seed, x in s.get("prefit", {}).items() if seed >= FIRST_SEED]
-    fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(s.get("prefit", {}))
+    def price(method: str) -> float:
+        own = priced_by(method)
+        return float(np.mean(list(own.values()))) if own else per
+
+    prefit = s.get("prefit", {})
+    fits = [x for seed, x in prefit.items() if seed >= FIRST_SEED]
+    # a model cell of a seed fitted in its own run holds the fit in its time: priced by such cells, a missing
+    # seed pays no prefit fit on top (button-press-topdown: seed 40 prefit, seed 41's fit inside its CCIL cell)
+    model_seeds = {seed for m in s["seconds_by_method"] if m not in NO_MODEL for seed in priced_by(m)}
+    if any(seed not in prefit for seed in model_seeds):
+        fits = []
+    fitted = {c["seed"] for c in s["cells"] if c["method"] not in NO_MODEL} | set(prefit)
     row = RowPrice(done, len(want), {(seed, m): price(m) for seed, m in missing}, float(np.mean(fits)) if fits
                    else 0.0, fitted, shown, source)
     if fits:

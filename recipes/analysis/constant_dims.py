@@ -15,8 +15,8 @@ measurement. ``--methods bc ccil noisebc-matched`` does the same for the recipe'
 policies trained as the recipe trains them, on the same development seed), so the question "does CCIL help
 once the constant dims are out of the way" is measured too; ``--ignore-constant-dims`` trains them with
 ``--bc.constant-dims ignore`` (the policy reads those dims as their demonstrated value), the fix measured beside
-the failure. Development seed only; writes
-``results/table/<task>/constant_dims.json``.
+the failure. Development seeds only; writes ``results/table/<task>/constant_dims.json`` (seed 1) or
+``constant_dims_s<seed>.json`` (``--seed``: a second development seed, so a reading is not one seed's).
 """
 
 from __future__ import annotations
@@ -96,7 +96,9 @@ def run(policy, name: str, obs_dims: torch.Tensor | None = None, obs_noise: floa
 
 
 n = args.noise
-out_path = ROOT / "results" / "table" / cfg.task / "constant_dims.json"
+# development seed 1 in constant_dims.json (what the table's reasons cite), any other beside it
+out_path = ROOT / "results" / "table" / cfg.task / ("constant_dims.json" if args.seed == 1
+                                                     else f"constant_dims_s{args.seed}.json")
 settings = {"task": cfg.task, "seed": args.seed, "noise": n, "episodes": args.episodes, "width": args.width}
 summary = json.loads(out_path.read_text()) if out_path.exists() else {}
 if "rows" in summary:  # the first layout: BC only, at the default width

@@ -39,6 +39,7 @@ import argparse
 import datetime
 import importlib.util
 import json
+import math
 import os
 import platform
 import subprocess
@@ -197,7 +198,7 @@ def fitting(row: str, seed: int, methods: list[str], seconds_left: float, protoc
     whole = price.run_seconds(seed, methods)
     if whole <= seconds_left:
         return methods, "", whole
-    why = (f"priced {whole / 60:.0f} min, {seconds_left / 60:.0f} min left" if whole == whole
+    why = (f"priced {whole / 60:.0f} min, {seconds_left / 60:.0f} min left" if not math.isnan(whole)
            else "not priced yet (no cell or estimate of this row)")
     cheap = [m for m in methods if m in summarize.NO_MODEL]
     if cheap and cheap != methods and price.run_seconds(seed, cheap) <= seconds_left:
@@ -267,7 +268,8 @@ def main() -> None:
             if args.until is not None:  # the dry run shows what would wait, its clock moved by each run's price
                 methods, why, priced = fitting(row, seed, methods, args.until - (planned or time.time()), args.protocol,
                                                pricing)
-                planned = planned and planned + priced
+                if args.dry_run:
+                    planned += priced
                 if why:
                     waited += 1
                     print(f"{row} seed {seed}: {why}", flush=True)

@@ -310,6 +310,23 @@ def test_the_cross_row_interval_estimate_is_the_same_every_run(summarize):
     assert lines[0].startswith("Across rows (3 rows, 3 seeds each") and lines[0] == lines[1]
 
 
+def test_the_probability_of_improvement_is_rliables_number(summarize):
+    """The table's one-comparison probability of improvement equals rliable's scipy loop, ties and identical rows
+    included (the bootstrap hands it resampled rows, which repeat seeds)."""
+    pytest.importorskip("rliable")
+    import numpy as np
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for runs_x, runs_y in ((5, 5), (3, 7), (1, 4)):
+        x = rng.integers(0, 4, size=(runs_x, 6)).astype(float)  # few values: many ties
+        y = rng.integers(0, 4, size=(runs_y, 6)).astype(float)
+        if runs_x == runs_y:
+            y[:, 0] = x[:, 0]  # one row where the two are the same runs
+        assert summarize.probability_of_improvement(x, y) == pytest.approx(
+            metrics.probability_of_improvement(x, y), abs=1e-12)
+
+
 def test_reproduce_tells_a_cell_made_by_this_code_from_an_altered_one(tmp_path, monkeypatch):
     """recipes/table/reproduce.py measures a committed cell again as the campaign ran it (the cell's own preset,
     one thread, a child process) and compares every episode's return: the same code gives it bit for bit."""

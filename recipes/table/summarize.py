@@ -673,7 +673,7 @@ def iqm_lines(summaries) -> list[str]:
     np.random.seed(0)
     point, ci = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=5000)
     pair = {"ccil,bc": (scores["ccil"], scores["bc"])}
-    p_point, p_ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=5000)
+    p_point, p_ci = rly.get_interval_estimates(pair, probability_of_improvement, reps=5000)
     np.random.set_state(saved)
     return [f"Across rows ({len(rows)} rows, {k} seeds each: {', '.join(rows)}): IQM of the expert-normalized "
             f"return, BC {point['bc'][0]:.3f} [{ci['bc'][0][0]:.3f}, {ci['bc'][1][0]:.3f}], CCIL "
@@ -681,6 +681,14 @@ def iqm_lines(summaries) -> list[str]:
             f"improves on BC {np.ravel(p_point['ccil,bc'])[0]:.2f} [{np.ravel(p_ci['ccil,bc'])[0]:.2f}, "
             f"{np.ravel(p_ci['ccil,bc'])[1]:.2f}] (rliable, stratified bootstrap, 95 %; rows with returns that are "
             "costs are left out).", ""]
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """rliable's ``metrics.probability_of_improvement`` as one array comparison: each row's Mann-Whitney U ÷ (m·n),
+    ``P(X > Y) + ½·P(X = Y)``, averaged over rows. The same number; rliable's calls scipy once per row per bootstrap
+    draw, two minutes of the table's rebuild at 16 rows × 5,000 draws (test: equal to rliable's)."""
+    x, y = scores_x[:, None, :], scores_y[None, :, :]  # [runs_x, 1, rows], [1, runs_y, rows]
+    return float(np.mean((x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))))
 
 
 FIGURE_COLUMNS = 4

@@ -874,7 +874,7 @@ def main() -> None:
         "return; success rates (in parentheses) where the task defines one. The slack rows' cells made with 0.1's "
         "`slack` are kept apart (`results/table/cells_slack_v0.md`), and so are Ant's first CCIL cells, which held no "
         "label (`results/table/cells_no_labels.md`), and the 154 cells made before 2026-12-21 15:40, which do not "
-        "come out the same on today's inputs (`results/table/cells_other_inputs.md`): the protocol measures them "
+        "come out the same on the current inputs (`results/table/cells_other_inputs.md`): the protocol measures them "
         "again.",
         "",
         "Methods: `bc`; `noisebc` (the authors' NoiseBC, 1e-4·U[0,1) on half of each batch); `noisebc-matched` "

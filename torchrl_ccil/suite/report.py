@@ -172,7 +172,8 @@ SIMULATORS = ("mujoco", "gymnasium", "metaworld", "dm-control", "numpy", "scipy"
 def simulator_versions() -> dict[str, str | None]:
     """The installed versions of the packages the simulators' numbers depend on (``None``: not installed), read
     from the package metadata without importing them. Two cells of one row that differ here may differ for it
-    (measured: four of the table's old cells did not reproduce from the current inputs, ``results/table/reproduced.json``).
+    (measured: four of the table's old cells did not reproduce from the current inputs,
+    ``results/table/reproduced.json``).
 
     Examples:
         >>> sorted(simulator_versions())

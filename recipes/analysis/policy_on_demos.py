@@ -79,7 +79,11 @@ def main() -> None:
     expert = experiment.expert_transitions(cfg)
     obs, act = expert["observation"].float(), expert["action"].float()
     digest = experiment.demos_digest(expert)
-    rows = []
+    out = TABLE / task / "policy_on_demos.json"
+    # a cell whose policy lives on another machine keeps the row measured there, if it is still that cell's
+    # (same seed, method, width and headline result): re-running on a new seed must not erase the old seeds
+    earlier = {(r["seed"], r["method"]): r for r in json.loads(out.read_text())["rows"]} if out.exists() else {}
+    rows, kept = [], 0
     for path in sorted((TABLE / task / "cells").glob(f"{task}_s*.json")):
         cell = json.loads(path.read_text())
         if cell["seed"] not in args.seeds:
@@ -88,7 +92,16 @@ def main() -> None:
             raise SystemExit(f"{path.name} was trained on other demonstrations than these ({cell['demos']})")
         policy = policy_of(task, cell["seed"], cell["method"], cell["bc"]["hidden"], cfg.bc.obs_clip)
         if policy is None:
-            print(f"{path.name}: no finished policy in runs/table/{task}/bc (run on another machine?)", flush=True)
+            old = earlier.get((cell["seed"], cell["method"]))
+            same = old is not None and old["width"] == cell["bc"]["hidden"] and (
+                level is None or old.get("return") == round(cell["eval"][level]["return_mean"], 1))
+            if same:
+                rows.append(old)
+                kept += 1
+                print(f"{path.name}: no finished policy here; kept the row measured earlier", flush=True)
+            else:
+                print(f"{path.name}: no finished policy in runs/table/{task}/bc (run on another machine?)",
+                      flush=True)
             continue
         if len(policy.module) > 2:  # the tanh head's box
             low, high = policy.module[2].low, policy.module[2].high
@@ -123,7 +136,9 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         rows.append(row)
     seeds = " ".join(map(str, args.seeds))
-    atomic_write_json(TABLE / task / "policy_on_demos.json", {
+    if kept:
+        print(f"{kept} rows kept from the earlier measurement (their policies are not on this machine)")
+    atomic_write_json(out, {
         "question": "does training on the labels pull the policy off the expert's own actions?",
         "command": f"python recipes/analysis/policy_on_demos.py --task {task} --seeds {seeds}",
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",

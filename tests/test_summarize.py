@@ -403,6 +403,20 @@ def test_policy_on_demos_rebuilds_the_trained_policy_from_its_resume_file(tmp_pa
     assert torch.equal(got(x.clone())["action"], clipped(x.clone())["action"])
 
 
+def test_policy_on_demos_keeps_a_row_measured_elsewhere_only_while_it_is_that_cells():
+    """A cell whose policy is on another machine keeps its earlier row; a re-run cell (other width or another
+    headline return) does not, so a new seed's measurement never erases the old seeds' nor keeps a stale one."""
+    mod = load_recipe("analysis/policy_on_demos")
+    old = {"seed": 40, "method": "ccil", "width": [256, 256], "return": -2069.4, "rms_on_demos": 0.015}
+    earlier = {(40, "ccil"): old}
+    cell = {"seed": 40, "method": "ccil", "bc": {"hidden": [256, 256]}, "eval": {"0.01": {"return_mean": -2069.41}}}
+    assert mod.kept_row(earlier, cell, "0.01") is old
+    assert mod.kept_row(earlier, cell, None) is old
+    assert mod.kept_row(earlier, {**cell, "seed": 41}, "0.01") is None
+    assert mod.kept_row(earlier, {**cell, "bc": {"hidden": [64, 64]}}, "0.01") is None
+    assert mod.kept_row(earlier, {**cell, "eval": {"0.01": {"return_mean": -2100.0}}}, "0.01") is None
+
+
 def test_campaign_until_starts_only_what_its_price_says_will_finish(summarize, monkeypatch):
     """`campaign.py --until`: a machine given back at a known time loses a fit still running, so a run priced past
     the time waits, and its cells that need no model go alone where they fit (priced as the cost table prices)."""

@@ -58,6 +58,17 @@ def policy_of(task: str, seed: int, method: str, width: list[int], obs_clip: flo
     return policy.eval()
 
 
+def kept_row(earlier: dict, cell: dict, level: str | None) -> dict | None:
+    """The row measured earlier for this cell, where it is still this cell's: same seed, method, width and
+    headline return (a cell re-run on other inputs gets no stale row); else None."""
+    old = earlier.get((cell["seed"], cell["method"]))
+    if old is None or old["width"] != cell["bc"]["hidden"]:
+        return None
+    if level is not None and old.get("return") != round(cell["eval"][level]["return_mean"], 1):
+        return None
+    return old
+
+
 def rms(policy, obs: torch.Tensor, act: torch.Tensor, half: torch.Tensor) -> float:
     with torch.no_grad():
         pred = torch.cat([policy(TensorDict(observation=o, batch_size=[o.shape[0]]))["action"]
@@ -92,10 +103,8 @@ def main() -> None:
             raise SystemExit(f"{path.name} was trained on other demonstrations than these ({cell['demos']})")
         policy = policy_of(task, cell["seed"], cell["method"], cell["bc"]["hidden"], cfg.bc.obs_clip)
         if policy is None:
-            old = earlier.get((cell["seed"], cell["method"]))
-            same = old is not None and old["width"] == cell["bc"]["hidden"] and (
-                level is None or old.get("return") == round(cell["eval"][level]["return_mean"], 1))
-            if same:
+            old = kept_row(earlier, cell, level)
+            if old is not None:
                 rows.append(old)
                 kept += 1
                 print(f"{path.name}: no finished policy here; kept the row measured earlier", flush=True)

@@ -12,7 +12,8 @@ square, in units of the action box's half-width) and, for ``ccil``, on a sample 
 (where that is ~0 the labels are the ``ccil-states`` control's rows), beside the cell's success rate and return at
 the row's headline level. Nothing is trained or simulated: forward passes only, seconds a row.
 
-Writes ``results/table/<task>/policy_on_demos.json`` (the command and machine with it).
+Writes ``results/table/<task>/policy_on_demos.json`` (the command and machine with it); a cell whose policy is not
+on this machine keeps the row that file already holds for it, while that row is still the cell's (``kept_row``).
 """
 
 from __future__ import annotations

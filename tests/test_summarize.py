@@ -53,6 +53,25 @@ def test_glance_row_pairs_seeds_and_gives_the_verdict(summarize):
     assert "Code of the cells: abcdef1234: 9." in table
 
 
+def test_a_row_where_ccil_helps_shows_its_controls_paired_beside_it(summarize):
+    """A win counts once its controls stand beside it: CCIL − NoiseBC and CCIL − the row's control, paired."""
+    here = summarize.HERE
+    rows = {40: (100.0, 140.0, 150.0, 110.0), 41: (110.0, 120.0, 160.0, 112.0), 42: (90.0, 150.0, 135.0, 100.0)}
+    for seed, (bc, nbc, ccil, iso) in rows.items():
+        for method, r in (("bc", bc), ("noisebc", nbc), ("ccil", ccil), ("ccil-isotropic", iso)):
+            write_cell(here, "hopper", seed, method, {"0.01": r})
+    summarize.main()
+    row = next(line for line in (summarize.ROOT / "results" / "table.md").read_text().splitlines()
+               if line.startswith("| hopper | 0.01 |")).split("|")
+    assert row[8].strip() == "*helps*"  # +48.3 [+37.3, +59.4]
+    # hopper's labels are backtrack: its control is ccil-isotropic (40, 48, 35: resolved above zero); NoiseBC
+    # (10, 40, -15) is not resolved from CCIL
+    assert row[9].strip() == (
+        "its controls at n = 0.01: CCIL − noisebc +11.7 [-56.7, +80.1] (3); CCIL − ccil-isotropic +41.0 "
+        "[+24.7, +57.3] (3): not resolved from NoiseBC's input noise; where the labels point does work (random "
+        "directions at the same distances do less)")
+
+
 def test_the_readme_verdict_list_is_rewritten_between_its_markers_only(summarize):
     for seed, (bc, ccil) in {40: (100.0, 130.0), 41: (110.0, 150.0), 42: (90.0, 100.0)}.items():
         for method, r in (("bc", bc), ("noisebc", bc), ("ccil", ccil)):

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_ccil.suite.experiment.cells import comparable_settings
-from torchrl_ccil.suite.table import REST, ROWS, TABLE1, protocol
+from torchrl_ccil.suite.table import CONTROL, REST, ROWS, TABLE1, config_of, protocol
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = ROOT / "results" / "table"  # the cells, and the tables and figures made from them
@@ -585,6 +585,36 @@ def reason_note(reason, seeds: int) -> str:
     return text if at is None or at == seeds else f"{text} *(read at {at} seeds; the row has {seeds} now)*"
 
 
+CONTROL_READING = {  # what CCIL − control says, by the sign its paired interval resolves (+1, 0, -1)
+    "noisebc": {1: "CCIL does more than NoiseBC's input noise", 0: "not resolved from NoiseBC's input noise",
+                -1: "NoiseBC's input noise does more"},
+    "ccil-isotropic": {1: "where the labels point does work (random directions at the same distances do less)",
+                       0: "the labels' direction not resolved from random ones", -1: "random directions do more"},
+    "ccil-states": {1: "the labels' actions do work (their states with the expert's action do less)",
+                    0: "the labels' actions not resolved from the expert's", -1: "the expert's actions do more"},
+}
+
+
+def controls_note(task: str, s: dict, v: dict) -> str:
+    """For a row where CCIL helps: CCIL against NoiseBC and the row's control, paired at the headline level, so a
+    win says which ingredient does the work (a win counts once its controls are measured beside it)."""
+    per, n = s["per"], v["n"]
+    idx = 1 if v["unit"] == "success points" else 0
+    scale = 100.0 if idx else 1.0
+    technique = config_of(task).get("labels", {}).get("technique", "backtrack")
+    parts, readings = [], []
+    for other in ("noisebc", CONTROL[technique]):
+        seeds = shared_seeds(per, ("ccil", other), n) if other in per and "ccil" in per else []
+        r = paired_bootstrap({k: per["ccil"][n][k][idx] * scale for k in seeds},
+                             {k: per[other][n][k][idx] * scale for k in seeds}) if seeds else None
+        if r is None:
+            parts.append(f"CCIL − {other} not measured ({len(seeds)} shared seeds)")
+            continue
+        parts.append(f"CCIL − {other} {r[0]:+.1f} [{r[4]:+.1f}, {r[5]:+.1f}] ({r[3]})")
+        readings.append(CONTROL_READING[other][1 if r[4] > 0 else -1 if r[5] < 0 else 0])
+    return f"its controls at n = {n}: " + "; ".join(parts) + (": " + "; ".join(readings) if readings else "")
+
+
 def glance_lines(summaries) -> list[str]:
     """One line per row: BC, NoiseBC, CCIL at the headline level over the seeds all three share, and the verdict.
 
@@ -598,10 +628,12 @@ def glance_lines(summaries) -> list[str]:
              "parentheses) with the paired Student-t 95 % interval (`scipy.stats.t`). Verdict: *helps* / *hurts* "
              "where the interval excludes zero, *level* where it includes zero and lies within ±5 % of the "
              "expert's |score| (±5 success points), else *unresolved*. For each row where CCIL does not help, the "
-             "measured reason (`results/table/reasons.json`, linking the measurement). Unpaired per-method "
+             "measured reason (`results/table/reasons.json`, linking the measurement); for each where it helps, "
+             "CCIL paired against NoiseBC and the row's control at the same level (which ingredient does the "
+             "work). Unpaired per-method "
              "means over all their seeds are in the per-task tables below, labelled so.", "",
              "| task | n | seeds | BC | NoiseBC | CCIL | CCIL − BC [t 95 %] (seeds) | verdict "
-             "| where CCIL does not help |",
+             "| where CCIL does not help: the measured reason; where it helps: its controls |",
              "|---|---|---|---|---|---|---|---|---|"]
     words = defaultdict(list)
     for task in ALL_TASKS:
@@ -627,7 +659,8 @@ def glance_lines(summaries) -> list[str]:
                 else f"{v['mean']:+.1f} ({v['seeds']})")
         if idx:
             diff += " pts"
-        note = "" if v["word"] == "helps" else reason_note(why.get(task), v["seeds"])
+        note = (controls_note(task, s, v) if v["word"] == "helps"
+                else reason_note(why.get(task), v["seeds"]))
         words[v["word"]].append(task)
         lines.append(f"| {task} | {n} | {len(three)} | " + " | ".join(cols) + f" | {diff} | *{v['word']}* | {note} |")
     judged = {t for ts in words.values() for t in ts}

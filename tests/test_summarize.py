@@ -70,6 +70,10 @@ def test_a_row_where_ccil_helps_shows_its_controls_paired_beside_it(summarize):
         "its controls at n = 0.01: CCIL − noisebc +11.7 [-56.7, +80.1] (3); CCIL − ccil-isotropic +41.0 "
         "[+24.7, +57.3] (3): not resolved from NoiseBC's input noise; where the labels point does work (random "
         "directions at the same distances do less)")
+    # a reading written for the row follows its controls
+    (here / "reasons.json").write_text(json.dumps({"hopper": {"text": "why", "seeds": 3}}))
+    summarize.main()
+    assert "do less); why |" in (summarize.ROOT / "results" / "table.md").read_text()
 
 
 def test_the_readme_verdict_list_is_rewritten_between_its_markers_only(summarize):

@@ -633,7 +633,7 @@ def glance_lines(summaries) -> list[str]:
              "work). Unpaired per-method "
              "means over all their seeds are in the per-task tables below, labelled so.", "",
              "| task | n | seeds | BC | NoiseBC | CCIL | CCIL − BC [t 95 %] (seeds) | verdict "
-             "| where CCIL does not help: the measured reason; where it helps: its controls |",
+             "| where CCIL does not help: the measured reason; where it helps: its controls, then the reading |",
              "|---|---|---|---|---|---|---|---|---|"]
     words = defaultdict(list)
     for task in ALL_TASKS:
@@ -659,8 +659,9 @@ def glance_lines(summaries) -> list[str]:
                 else f"{v['mean']:+.1f} ({v['seeds']})")
         if idx:
             diff += " pts"
-        note = (controls_note(task, s, v) if v["word"] == "helps"
-                else reason_note(why.get(task), v["seeds"]))
+        note = reason_note(why.get(task), v["seeds"])
+        if v["word"] == "helps":  # its controls, then the reading of its seeds where one is written
+            note = controls_note(task, s, v) + (f"; {note}" if task in why else "")
         words[v["word"]].append(task)
         lines.append(f"| {task} | {n} | {len(three)} | " + " | ".join(cols) + f" | {diff} | *{v['word']}* | {note} |")
     judged = {t for ts in words.values() for t in ts}

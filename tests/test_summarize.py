@@ -63,7 +63,7 @@ def test_a_row_where_ccil_helps_shows_its_controls_paired_beside_it(summarize):
     summarize.main()
     row = next(line for line in (summarize.ROOT / "results" / "table.md").read_text().splitlines()
                if line.startswith("| hopper | 0.01 |")).split("|")
-    assert row[8].strip() == "*helps*"  # +48.3 [+37.3, +59.4]
+    assert row[8].strip() == "*helps*"  # CCIL − BC 50, 50, 45: +48.3 [+41.2, +55.5]
     # hopper's labels are backtrack: its control is ccil-isotropic (40, 48, 35: resolved above zero); NoiseBC
     # (10, 40, -15) is not resolved from CCIL
     assert row[9].strip() == (

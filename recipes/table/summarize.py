@@ -531,6 +531,15 @@ def headline(task: str, per, noises) -> tuple[str | None, int]:
     return level_of(task, noises), 1 if task.startswith("f1tenth") else 0
 
 
+def paired_at(per, x: str, y: str, n: str, idx: int):
+    """``paired_bootstrap`` of method ``x`` against ``y`` at level ``n`` over the seeds both have (value ``idx``;
+    success rates in points)."""
+    seeds = shared_seeds(per, (x, y), n)
+    scale = 100.0 if idx else 1.0
+    return paired_bootstrap({k: per[x][n][k][idx] * scale for k in seeds},
+                            {k: per[y][n][k][idx] * scale for k in seeds})
+
+
 def verdict(task: str, s: dict) -> dict | None:
     """The row's CCIL − BC verdict at its headline level, over the seeds both methods share.
 
@@ -544,11 +553,9 @@ def verdict(task: str, s: dict) -> dict | None:
     if not seeds:
         return None
     scale = 100.0 if idx else 1.0
-    a = {k: per["ccil"][n][k][idx] * scale for k in seeds}
-    b = {k: per["bc"][n][k][idx] * scale for k in seeds}
     out = {"n": n, "seeds": len(seeds), "unit": "success points" if idx else "return",
-           "mean": float(np.mean([a[k] - b[k] for k in seeds]))}
-    r = paired_bootstrap(a, b)
+           "mean": float(np.mean([(per["ccil"][n][k][idx] - per["bc"][n][k][idx]) * scale for k in seeds]))}
+    r = paired_at(per, "ccil", "bc", n, idx)
     if r is None:
         return {**out, "word": "unresolved", "lo": None, "hi": None}
     lo, hi = r[4], r[5]
@@ -600,15 +607,12 @@ def controls_note(task: str, s: dict, v: dict) -> str:
     win says which ingredient does the work (a win counts once its controls are measured beside it)."""
     per, n = s["per"], v["n"]
     idx = 1 if v["unit"] == "success points" else 0
-    scale = 100.0 if idx else 1.0
     technique = config_of(task).get("labels", {}).get("technique", "backtrack")
     parts, readings = [], []
     for other in ("noisebc", CONTROL[technique]):
-        seeds = shared_seeds(per, ("ccil", other), n) if other in per and "ccil" in per else []
-        r = paired_bootstrap({k: per["ccil"][n][k][idx] * scale for k in seeds},
-                             {k: per[other][n][k][idx] * scale for k in seeds}) if seeds else None
+        r = paired_at(per, "ccil", other, n, idx)
         if r is None:
-            parts.append(f"CCIL − {other} not measured ({len(seeds)} shared seeds)")
+            parts.append(f"CCIL − {other} not measured ({len(shared_seeds(per, ('ccil', other), n))} shared seeds)")
             continue
         parts.append(f"CCIL − {other} {r[0]:+.1f} [{r[4]:+.1f}, {r[5]:+.1f}] ({r[3]})")
         readings.append(CONTROL_READING[other][1 if r[4] > 0 else -1 if r[5] < 0 else 0])
